@@ -1,0 +1,224 @@
+"""Every equation of DESIGN.md section 4, written once.
+
+These are plain functions of float64 arrays, compiled with numba, so that the 500 Hz loop (through
+the stages in ``controller.py``, ``allocator.py``, ``sitl/plant.py``) and the planner's compiled
+prediction model call the very same code. Nothing here holds state: every input is an argument and
+every output a return value.
+
+Conventions: SI units; world frame z up (gravity along -z); body frame of the allocation matrix;
+``R`` maps body to world. Shapes are given as (rows,) or (rows, cols).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_JIT = dict(cache=True, nogil=True, fastmath=False)
+
+
+# --------------------------------------------------------------------------------------------
+# SO(3) helpers
+# --------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew matrix of w (3,): hat(w) @ x == cross(w, x). Returns (3, 3)."""
+    out = np.zeros((3, 3))
+    out[0, 1] = -w[2]
+    out[0, 2] = w[1]
+    out[1, 0] = w[2]
+    out[1, 2] = -w[0]
+    out[2, 0] = -w[1]
+    out[2, 1] = w[0]
+    return out
+
+
+@njit(**_JIT)
+def vee(m: np.ndarray) -> np.ndarray:
+    """Inverse of hat for a skew matrix m (3, 3). Returns (3,)."""
+    out = np.empty(3)
+    out[0] = m[2, 1]
+    out[1] = m[0, 2]
+    out[2] = m[1, 0]
+    return out
+
+
+@njit(**_JIT)
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of two (3,) vectors."""
+    out = np.empty(3)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@njit(**_JIT)
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues)."""
+    theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    K = hat(phi)
+    if theta2 < 1e-12:
+        # Taylor terms keep full precision near zero, where sin(t)/t and (1-cos t)/t^2 cancel.
+        a = 1.0 - theta2 / 6.0
+        b = 0.5 - theta2 / 24.0
+    else:
+        theta = np.sqrt(theta2)
+        a = np.sin(theta) / theta
+        b = (1.0 - np.cos(theta)) / theta2
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+@njit(**_JIT)
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Logarithm map: rotation matrix (3, 3) -> rotation vector (3,) [rad], angle in [0, pi]."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    theta = np.arccos(c)
+    w = np.empty(3)
+    w[0] = R[2, 1] - R[1, 2]
+    w[1] = R[0, 2] - R[2, 0]
+    w[2] = R[1, 0] - R[0, 1]
+    if theta < 1e-6:
+        return 0.5 * w
+    if np.pi - theta < 1e-4:
+        # Near pi the antisymmetric part vanishes; take the axis from the symmetric part.
+        B = 0.5 * (R + np.eye(3))
+        i = 0
+        for j in range(1, 3):
+            if B[j, j] > B[i, i]:
+                i = j
+        axis = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
+        if axis[0] * w[0] + axis[1] * w[1] + axis[2] * w[2] < 0.0:
+            axis = -axis
+        return theta * axis
+    return theta / (2.0 * np.sin(theta)) * w
+
+
+# --------------------------------------------------------------------------------------------
+# Controller (paper Sec. III-B, with the consistent attitude law of DESIGN.md section 4)
+# --------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def saturate(x: np.ndarray, limit: float) -> np.ndarray:
+    """Component-wise magnitude saturation of x to [-limit, limit]."""
+    out = np.empty_like(x)
+    for i in range(x.shape[0]):
+        out[i] = min(limit, max(-limit, x[i]))
+    return out
+
+
+@njit(**_JIT)
+def position_force(p, v, e_int, p_ref, v_ref, a_ref, mass, gravity, k_p, k_d, k_i,
+                   position_error_max, velocity_error_max, dt):
+    """Desired world-frame force of the position PID.
+
+    e_p = sat(p_ref - p), e_v = sat(v_ref - v), e_int+ = e_int + e_p dt,
+    f_w* = m (a_ref + g e3) + K_p e_p + K_d e_v + K_i e_int+.
+
+    Inputs: p, v, p_ref, v_ref, a_ref (3,) [m, m/s, m/s^2]; e_int (3,) [m s] integrator state;
+    mass [kg]; gravity [m/s^2]; k_p, k_d, k_i (3,) diagonal gains; saturations [m], [m/s]; dt [s].
+    Returns (f_world (3,) [N], e_int_next (3,) [m s]). The updated integrator enters the force, so
+    the current error acts at once.
+    """
+    e_p = saturate(p_ref - p, position_error_max)
+    e_v = saturate(v_ref - v, velocity_error_max)
+    e_int_next = e_int + e_p * dt
+    f = mass * a_ref + k_p * e_p + k_d * e_v + k_i * e_int_next
+    f[2] += mass * gravity
+    return f, e_int_next
+
+
+@njit(**_JIT)
+def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
+    """Desired body torque of the geometric attitude law (Lee, Leok, McClamroch 2010).
+
+    e_R = 1/2 (R_ref^T R - R^T R_ref)^vee, w_d = R^T R_ref w_ref, e_w = w - w_d,
+    tau_b* = -K_R e_R - K_w e_w + w x (J w) - J (hat(w) w_d - R^T R_ref dw_ref).
+
+    The paper prints this law with mixed signs (DESIGN.md section 4); this is the consistent one.
+    Inputs: R, R_ref (3, 3); w, w_ref, dw_ref (3,) body rates [rad/s, rad/s^2] (w_ref, dw_ref in
+    the reference body frame); inertia (3, 3) [kg m^2]; k_R, k_w (3,) diagonal gains.
+    Returns tau_body (3,) [N m].
+    """
+    Rt_Rr = R.T @ R_ref
+    e_R = 0.5 * vee(R_ref.T @ R - Rt_Rr)
+    w_d = Rt_Rr @ w_ref
+    e_w = w - w_d
+    Jw = inertia @ w
+    feedforward = inertia @ (cross(w, w_d) - Rt_Rr @ dw_ref)
+    return -k_R * e_R - k_w * e_w + cross(w, Jw) - feedforward
+
+
+# --------------------------------------------------------------------------------------------
+# Allocation (DESIGN.md section 4: the full pseudo-inverse, not the paper's block pseudo-inverses)
+# --------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def body_wrench_request(R, f_world, tau_body):
+    """Requested body wrench [R^T f_w*; tau_b*] (6,) [N, N m] from the controller's outputs."""
+    out = np.empty(6)
+    out[:3] = R.T @ f_world
+    out[3:] = tau_body
+    return out
+
+
+@njit(**_JIT)
+def nominal_allocation(wrench_body, allocation_pinv):
+    """u0 = A^+ [f_b; tau_b]: minimum-norm thrusts (n,) [N] that make the body wrench (6,) exactly.
+
+    allocation_pinv is A^+ (n, 6). u0 may be negative or above the bounds; the nullspace QP fixes it.
+    """
+    return allocation_pinv @ wrench_body
+
+
+# --------------------------------------------------------------------------------------------
+# Motors (paper Sec. II-B): asymmetric first order, discretized with per-direction gains alpha
+# --------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def motor_step(u_act_prev, u_cmd, alpha_rise, alpha_fall):
+    """u_act,k = u_act,k-1 + alpha(e) e, e = u_cmd,k - u_act,k-1; alpha_rise if e >= 0 else alpha_fall.
+
+    Inputs (n,) [N]; alpha = dt/tau (Euler, the paper's) or 1 - exp(-dt/tau) (exact), chosen by the
+    vehicle file. Returns u_act,k (n,) [N].
+    """
+    out = np.empty_like(u_act_prev)
+    for i in range(u_act_prev.shape[0]):
+        e = u_cmd[i] - u_act_prev[i]
+        out[i] = u_act_prev[i] + (alpha_rise if e >= 0.0 else alpha_fall) * e
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Rigid body (paper eqs. 1-2) on SO(3)
+# --------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity, dt, substeps):
+    """Advance the rigid body by dt [s] under a body wrench held constant over the step.
+
+    m dv/dt = -m g e3 + R f_B;  J dw/dt = -w x (J w) + tau_B;  dR/dt = R hat(w).
+
+    Each of the ``substeps`` sub-steps of h = dt/substeps: translation exact for the force held over
+    the sub-step; w by Heun's method (second order, so torque-free energy drift is O(h^2));
+    R <- R Exp(h (w + w+)/2), which stays on SO(3) by construction.
+    Inputs: p, v (3,) world [m, m/s]; R (3, 3); w (3,) body [rad/s]; wrench_body (6,) [N, N m];
+    mass [kg]; inertia, inertia_inv (3, 3); gravity [m/s^2]; substeps >= 1.
+    Returns (p, v, R, w) after the step.
+    """
+    h = dt / substeps
+    f_b = wrench_body[:3]
+    tau_b = wrench_body[3:]
+    p = p.copy()
+    v = v.copy()
+    R = R.copy()
+    w = w.copy()
+    for _ in range(substeps):
+        a = R @ f_b / mass
+        a[2] -= gravity
+        p += v * h + 0.5 * h * h * a
+        v += a * h
+        wdot1 = inertia_inv @ (tau_b - cross(w, inertia @ w))
+        w_pred = w + h * wdot1
+        wdot2 = inertia_inv @ (tau_b - cross(w_pred, inertia @ w_pred))
+        w_next = w + 0.5 * h * (wdot1 + wdot2)
+        R = R @ so3_exp(0.5 * h * (w + w_next))
+        w = w_next
+    return p, v, R, w

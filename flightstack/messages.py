@@ -1,0 +1,85 @@
+"""Messages passed between stages, one dataclass per topic (PX4's uORB topics, in spirit).
+
+Arrays are float64 numpy arrays; shapes and units are given per field. A stage never mutates a
+message it received: it builds a new one.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(slots=True)
+class SensorData:
+    """What the vehicle's sensors report at one tick (ground truth plus optional noise)."""
+
+    tick: int
+    position: np.ndarray          # (3,) m, world
+    velocity: np.ndarray          # (3,) m/s, world
+    attitude: np.ndarray          # (3, 3) body -> world rotation
+    angular_velocity: np.ndarray  # (3,) rad/s, body
+
+
+@dataclass(slots=True)
+class StateEstimate:
+    """The estimator's output: rigid-body state and the motor observer's thrust estimate."""
+
+    tick: int
+    position: np.ndarray          # (3,) m
+    velocity: np.ndarray          # (3,) m/s
+    attitude: np.ndarray          # (3, 3)
+    angular_velocity: np.ndarray  # (3,) rad/s, body
+    motor_thrust: np.ndarray      # (n,) N, estimated u_act before this tick's command
+
+
+@dataclass(slots=True)
+class Reference:
+    """A full-pose reference: position, attitude and their first and second derivatives."""
+
+    position: np.ndarray              # (3,) m
+    velocity: np.ndarray              # (3,) m/s
+    acceleration: np.ndarray          # (3,) m/s^2
+    attitude: np.ndarray              # (3, 3)
+    angular_velocity: np.ndarray      # (3,) rad/s, reference body frame
+    angular_acceleration: np.ndarray  # (3,) rad/s^2, reference body frame
+
+
+@dataclass(slots=True)
+class WrenchRequest:
+    """The controller's output: the desired wrench and the integrator it used."""
+
+    force_world: np.ndarray       # (3,) N, f_w*
+    torque_body: np.ndarray       # (3,) N m, tau_b*
+    wrench_body: np.ndarray       # (6,) [R^T f_w*; tau_b*]
+    position_integral: np.ndarray  # (3,) m s, e_I after this tick
+
+
+class AllocationStatus(enum.IntEnum):
+    """What the allocator did on a tick. Logged as an integer."""
+
+    OK = 0                  # wrench made exactly, bounds hold
+    WRENCH_INFEASIBLE = 1   # no thrusts in bounds make the wrench: bounded fit, attitude first
+    INPUT_REJECTED = 2      # non-finite wrench request: previous command held
+    SOLVER_FAILED = 3       # QP solver failed on a feasible-looking problem: bounded fit used
+
+
+class AllocationSource(enum.IntEnum):
+    """Where the nullspace reference X_ref of the tick came from."""
+
+    MBNO = 0        # X_ref = 0: the single-step baseline
+    PLAN = 1        # a planner's X_plan for this tick
+
+
+@dataclass(slots=True)
+class ActuatorCommand:
+    """The allocator's output: thrust commands for every rotor, always finite and in bounds."""
+
+    tick: int
+    thrust: np.ndarray            # (n,) N, u_cmd
+    nullspace_coordinates: np.ndarray  # (n - 6,) X applied: u_cmd = u0 + N X
+    nominal: np.ndarray           # (n,) N, u0 = A^+ wrench
+    status: AllocationStatus
+    source: AllocationSource

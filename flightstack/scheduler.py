@@ -1,0 +1,118 @@
+"""The fixed-rate loop: one flight-stack tick, wired by a builder, and the clocks that pace it.
+
+One tick (DESIGN.md section 6): sensors -> estimator -> setpoint source -> controller ->
+nullspace reference source (MBNO or the planner's handoff) -> allocator -> actuator command.
+Integer tick counts drive everything (t = tick * dt), so no float drift breaks determinism.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .allocator import AllocatorStage
+from .controller import Controller
+from .estimator import Estimator
+from .messages import ActuatorCommand, Reference, SensorData, StateEstimate, WrenchRequest
+from .setpoint import SetpointSource
+from .vehicle import VehicleParams
+
+
+class NullspaceReferenceSource(Protocol):
+    """Supplies the allocator's X_ref for a tick: None means MBNO (X_ref = 0).
+
+    ``reference`` is called before allocation, ``after_tick`` with the command actually sent.
+    The CiLQR planner's handoff implements this; MBNO needs no source at all.
+    """
+
+    def reference(self, tick: int, estimate: StateEstimate, wrench: WrenchRequest) -> np.ndarray | None: ...
+
+    def after_tick(self, tick: int, command: ActuatorCommand) -> None: ...
+
+
+@dataclass(slots=True)
+class TickOutput:
+    """Everything one tick produced, for logs and telemetry."""
+
+    estimate: StateEstimate
+    reference: Reference
+    wrench: WrenchRequest
+    command: ActuatorCommand
+
+
+class FlightStack:
+    """The builder: wires estimator, setpoint source, controller and allocator in a fixed order."""
+
+    def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
+                 reference_source: NullspaceReferenceSource | None = None,
+                 initial_motor_thrust: np.ndarray | None = None, report=None) -> None:
+        self.vehicle = vehicle
+        self.allocator = AllocatorStage(vehicle, report=report)
+        if initial_motor_thrust is None:
+            initial_motor_thrust = self.allocator._last.thrust
+        self.estimator = Estimator(vehicle, initial_motor_thrust)
+        self.setpoint_source = setpoint_source
+        self.controller = Controller(vehicle)
+        self.reference_source = reference_source
+
+    def tick(self, sensors: SensorData) -> TickOutput:
+        k = sensors.tick
+        estimate = self.estimator.update(sensors)
+        reference = self.setpoint_source.update(k)
+        wrench = self.controller.update(estimate, reference)
+        x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, wrench)
+        command = self.allocator.update(k, wrench, x_ref)
+        self.estimator.observe_command(command.thrust)
+        if self.reference_source is not None:
+            self.reference_source.after_tick(k, command)
+        return TickOutput(estimate, reference, wrench, command)
+
+
+class LockstepClock:
+    """Simulated time only: each tick starts as soon as the previous one is done."""
+
+    realtime = False
+
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
+        self.overruns = 0
+
+    def wait_for_tick(self, tick: int) -> None:
+        return None
+
+
+class RealTimeClock:
+    """Paces ticks by the wall clock (monotonic). A tick that starts past its deadline is an overrun.
+
+    Args:
+        dt: tick period [s]. speed: simulated seconds per wall second (1.0 = real time).
+    """
+
+    realtime = True
+
+    def __init__(self, dt: float, speed: float = 1.0) -> None:
+        self.dt = dt
+        self.period = dt / speed
+        self.overruns = 0
+        self.start_jitter_max = 0.0
+        self._t0: float | None = None
+
+    def wait_for_tick(self, tick: int) -> None:
+        now = time.perf_counter()
+        if self._t0 is None:
+            self._t0 = now - tick * self.period
+        due = self._t0 + tick * self.period
+        if now > due + self.period:
+            # Started more than one period late: the tick missed its deadline.
+            self.overruns += 1
+        while True:
+            remaining = due - time.perf_counter()
+            if remaining <= 0:
+                break
+            # Sleep most of the way, spin the last 0.2 ms: sleep() overshoots by ~0.1 ms on Linux.
+            if remaining > 3e-4:
+                time.sleep(remaining - 2e-4)
+        self.start_jitter_max = max(self.start_jitter_max, time.perf_counter() - due)

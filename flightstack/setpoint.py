@@ -1,0 +1,34 @@
+"""Setpoint sources: what the controller should track at a tick.
+
+A source answers ``update(tick) -> Reference`` and, for a planner that predicts ahead,
+``preview(tick, count)``. Offboard and mission sources (MAVLink) implement the same interface.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from .messages import Reference
+from .trajectory import PoseTrajectory
+
+
+class SetpointSource(Protocol):
+    def update(self, tick: int) -> Reference: ...
+
+    def preview(self, tick: int, count: int) -> list[Reference]: ...
+
+
+class TrajectorySetpoint:
+    """A time-parameterized pose trajectory sampled at t = tick * dt. period: every tick."""
+
+    period_ticks = 1
+
+    def __init__(self, trajectory: PoseTrajectory, dt: float) -> None:
+        self.trajectory = trajectory
+        self.dt = dt
+
+    def update(self, tick: int) -> Reference:
+        return self.trajectory.sample(tick * self.dt)
+
+    def preview(self, tick: int, count: int) -> list[Reference]:
+        return [self.trajectory.sample((tick + i) * self.dt) for i in range(count)]

@@ -1,0 +1,212 @@
+"""Vehicle data: load and validate a vehicle TOML file into :class:`VehicleParams`.
+
+Every value in a vehicle file carries a unit and a provenance note (see
+``flightstack/vehicles/omniocta.toml``). The loader checks shapes, the rank of the allocation matrix,
+the nullspace dimension, that a strictly positive internal force exists, and sane bounds and time
+constants; a bad file fails with :class:`VehicleConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import effectiveness
+
+VEHICLE_DIR = Path(__file__).resolve().parent / "vehicles"
+DEFAULT_VEHICLE = VEHICLE_DIR / "omniocta.toml"
+
+
+class VehicleConfigError(ValueError):
+    """A vehicle file is malformed; the message names the field."""
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Diagonals of the controller gain matrices and the error saturations."""
+
+    position_p: np.ndarray          # (3,) N/m
+    position_d: np.ndarray          # (3,) N s/m
+    position_i: np.ndarray          # (3,) N/(m s)
+    position_error_max: float       # m
+    velocity_error_max: float       # m/s
+    attitude_p: np.ndarray          # (3,) N m/rad   (K_R)
+    attitude_d: np.ndarray          # (3,) N m s/rad (K_w)
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Everything the flight stack and the plant know about a vehicle, in SI units."""
+
+    name: str
+    mass: float                      # kg
+    inertia: np.ndarray              # (3, 3) kg m^2
+    gravity: float                   # m/s^2
+    thrust_min: np.ndarray           # (n,) N
+    thrust_max: np.ndarray           # (n,) N
+    tau_rise: float                  # s
+    tau_fall: float                  # s
+    motor_discretization: str        # "euler" | "exact"
+    allocation_matrix: np.ndarray    # (6, n)
+    gains: ControllerGains
+    rate_hz: float                   # Hz, the control loop rate
+    source: str = ""                 # path of the file it came from
+    # Derived, filled in __post_init__:
+    allocation_pinv: np.ndarray = field(init=False)   # (n, 6)
+    nullspace: np.ndarray = field(init=False)         # (n, n - 6), orthonormal
+    inertia_inv: np.ndarray = field(init=False)       # (3, 3)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "allocation_pinv", effectiveness.allocation_pinv(self.allocation_matrix))
+        object.__setattr__(self, "nullspace", effectiveness.nullspace_basis(self.allocation_matrix))
+        object.__setattr__(self, "inertia_inv", np.ascontiguousarray(np.linalg.inv(self.inertia)))
+
+    @property
+    def rotor_count(self) -> int:
+        return self.allocation_matrix.shape[1]
+
+    @property
+    def dt(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+    def motor_alphas(self, dt: float | None = None) -> tuple[float, float]:
+        """Per-step motor gains (alpha_rise, alpha_fall) [-] for period dt [s] (default: the loop's)."""
+        dt = self.dt if dt is None else dt
+        if self.motor_discretization == "exact":
+            return 1.0 - math.exp(-dt / self.tau_rise), 1.0 - math.exp(-dt / self.tau_fall)
+        return dt / self.tau_rise, dt / self.tau_fall
+
+    def hover_wrench_body(self) -> np.ndarray:
+        """Body wrench (6,) that holds the vehicle at rest in the body-equals-world attitude."""
+        return np.array([0.0, 0.0, self.mass * self.gravity, 0.0, 0.0, 0.0])
+
+
+def _get(table: dict, key: str, where: str):
+    if key not in table:
+        raise VehicleConfigError(f"{where}.{key}: missing")
+    return table[key]
+
+
+def _number(table: dict, key: str, where: str, positive: bool = True) -> float:
+    value = _get(table, key, where)
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise VehicleConfigError(f"{where}.{key}: expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise VehicleConfigError(f"{where}.{key}: must be > 0, got {value}")
+    return float(value)
+
+
+def _vector(table: dict, key: str, where: str, length: int, positive: bool = False) -> np.ndarray:
+    value = _get(table, key, where)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise VehicleConfigError(f"{where}.{key}: expected {length} numbers, got {value!r}") from None
+    if arr.shape != (length,) or not np.all(np.isfinite(arr)):
+        raise VehicleConfigError(f"{where}.{key}: expected {length} finite numbers, got {value!r}")
+    if positive and np.any(arr <= 0):
+        raise VehicleConfigError(f"{where}.{key}: every entry must be > 0, got {value!r}")
+    return arr
+
+
+def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
+    """Validate a parsed vehicle TOML document and build :class:`VehicleParams`."""
+    body = _get(data, "rigid_body", "")
+    mass = _number(body, "mass", "rigid_body")
+    gravity = _number(body, "gravity", "rigid_body")
+    try:
+        inertia = np.asarray(_get(body, "inertia", "rigid_body"), dtype=float)
+    except (TypeError, ValueError):
+        raise VehicleConfigError("rigid_body.inertia: expected a 3x3 matrix of numbers") from None
+    if inertia.shape != (3, 3) or not np.all(np.isfinite(inertia)):
+        raise VehicleConfigError(f"rigid_body.inertia: expected a finite 3x3 matrix, got shape {inertia.shape}")
+    if not np.allclose(inertia, inertia.T) or np.min(np.linalg.eigvalsh(inertia)) <= 0:
+        raise VehicleConfigError("rigid_body.inertia: must be symmetric positive definite")
+
+    motors = _get(data, "motors", "")
+    thrust_min = _number(motors, "thrust_min", "motors", positive=False)
+    thrust_max = _number(motors, "thrust_max", "motors")
+    if thrust_min < 0 or thrust_min >= thrust_max:
+        raise VehicleConfigError(
+            f"motors.thrust_min: need 0 <= thrust_min < thrust_max, got {thrust_min} and {thrust_max}")
+    tau_rise = _number(motors, "tau_rise", "motors")
+    tau_fall = _number(motors, "tau_fall", "motors")
+    discretization = motors.get("discretization", "euler")
+    if discretization not in ("euler", "exact"):
+        raise VehicleConfigError(f"motors.discretization: expected 'euler' or 'exact', got {discretization!r}")
+
+    loop = data.get("loop", {})
+    rate_hz = _number(loop, "rate_hz", "loop") if "rate_hz" in loop else 500.0
+    dt = 1.0 / rate_hz
+    if discretization == "euler" and dt >= min(tau_rise, tau_fall):
+        raise VehicleConfigError(
+            f"motors.tau_fall: Euler motor model needs tau > dt = {dt} s for a stable step, got "
+            f"tau_rise={tau_rise}, tau_fall={tau_fall}")
+
+    rotors = _get(data, "rotors", "")
+    if not isinstance(rotors, list) or len(rotors) < 7:
+        raise VehicleConfigError("rotors: need at least 7 [[rotors]] tables for an over-actuated vehicle")
+    axes, moments = [], []
+    for i, rotor in enumerate(rotors):
+        where = f"rotors[{i}]"
+        axis = _vector(rotor, "thrust_axis", where, 3)
+        if abs(np.linalg.norm(axis) - 1.0) > 5e-3:
+            raise VehicleConfigError(f"{where}.thrust_axis: must be a unit vector, has norm {np.linalg.norm(axis):.4f}")
+        if "moment" in rotor:
+            moment = _vector(rotor, "moment", where, 3)
+        else:
+            position = _vector(rotor, "position", where, 3)
+            kappa = _number(rotor, "drag_coefficient", where, positive=False)
+            moment = effectiveness.rotor_moments(position[None], axis[None], np.array([kappa]))[0]
+        axes.append(axis)
+        moments.append(moment)
+    A = effectiveness.allocation_matrix(np.array(axes), np.array(moments))
+    n = A.shape[1]
+    rank = np.linalg.matrix_rank(A, tol=1e-9)
+    if rank != 6:
+        raise VehicleConfigError(f"rotors: allocation matrix has rank {rank}, need 6 (full wrench control)")
+    nullspace = effectiveness.nullspace_basis(A)
+    if nullspace.shape[1] != n - 6:
+        raise VehicleConfigError(f"rotors: nullspace has dimension {nullspace.shape[1]}, expected {n - 6}")
+    if thrust_min == 0.0 and effectiveness.positive_internal_force(nullspace) is None:
+        raise VehicleConfigError(
+            "rotors: no strictly positive internal force exists in ker A, so unidirectional rotors "
+            "cannot make every wrench")
+
+    ctrl = _get(data, "controller", "")
+    gains = ControllerGains(
+        position_p=_vector(ctrl, "position_p", "controller", 3, positive=True),
+        position_d=_vector(ctrl, "position_d", "controller", 3, positive=True),
+        position_i=_vector(ctrl, "position_i", "controller", 3),
+        position_error_max=_number(ctrl, "position_error_max", "controller"),
+        velocity_error_max=_number(ctrl, "velocity_error_max", "controller"),
+        attitude_p=_vector(ctrl, "attitude_p", "controller", 3, positive=True),
+        attitude_d=_vector(ctrl, "attitude_d", "controller", 3, positive=True),
+    )
+    name = data.get("vehicle", {}).get("name", Path(source).stem)
+    return VehicleParams(
+        name=str(name), mass=mass, inertia=np.ascontiguousarray(inertia), gravity=gravity,
+        thrust_min=np.full(n, thrust_min), thrust_max=np.full(n, thrust_max),
+        tau_rise=tau_rise, tau_fall=tau_fall, motor_discretization=discretization,
+        allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source,
+    )
+
+
+def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
+    """Load a vehicle TOML file. A bare name (e.g. "omniocta") is looked up in flightstack/vehicles."""
+    path = Path(path)
+    if not path.exists() and (VEHICLE_DIR / f"{path.name}.toml").exists():
+        path = VEHICLE_DIR / f"{path.name}.toml"
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise VehicleConfigError(f"{path}: no such vehicle file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise VehicleConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_vehicle(data, source=str(path))

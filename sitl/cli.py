@@ -1,0 +1,114 @@
+"""Command line: ``python -m sitl run --scenario paper --allocator mbno --out DIR``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from flightstack.vehicle import VehicleConfigError, load_vehicle
+
+from .runner import ALLOCATORS, run_scenario, write_outputs
+from .scenarios import SCENARIOS
+
+
+class CliError(Exception):
+    """Ends the program with a one-line message and exit code 2."""
+
+
+def _check_out_dir(path: str) -> Path:
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"cannot create output directory {out}: {exc.strerror}") from None
+    if not os.access(out, os.W_OK):
+        raise CliError(f"output directory {out} is not writable")
+    return out
+
+
+def format_metrics(metrics: dict) -> str:
+    rows = [
+        ("position error mean [m]", metrics["pos_err_mean_m"]),
+        ("position error RMS [m]", metrics["pos_err_rms_m"]),
+        ("orientation error geodesic mean [rad]", metrics["ori_err_geodesic_mean_rad"]),
+        ("orientation error geodesic RMS [rad]", metrics["ori_err_geodesic_rms_rad"]),
+        ("orientation error Euler mean [rad]", metrics["ori_err_euler_mean_rad"]),
+        ("orientation error Euler RMS [rad]", metrics["ori_err_euler_rms_rad"]),
+        ("orientation error Euler pre-wrap mean [rad]", metrics["ori_err_euler_prewrap_mean_rad"]),
+        ("orientation error Euler pre-wrap RMS [rad]", metrics["ori_err_euler_prewrap_rms_rad"]),
+        ("u_act total variation [N]", metrics["u_act_tv_total"]),
+        ("u_act total variation 30-37 s [N]", metrics["u_act_tv_30_37s_total"]),
+        ("ticks with a motor at zero", metrics["ticks_with_motor_at_zero"]),
+        ("ticks", metrics["ticks"]),
+        ("wall time [s]", metrics["wall_time_s"]),
+        ("real-time factor", metrics["real_time_factor"]),
+        ("tick compute p50 [ms]", metrics.get("tick_compute_ms_p50", float("nan"))),
+        ("tick compute p99 [ms]", metrics.get("tick_compute_ms_p99", float("nan"))),
+    ]
+    for key in sorted(k for k in metrics if k.startswith("planner_")):
+        rows.append((key, metrics[key]))
+    width = max(len(name) for name, _ in rows)
+    lines = []
+    for name, value in rows:
+        text = f"{value:.6g}" if isinstance(value, float) else str(value)
+        lines.append(f"  {name:<{width}}  {text}")
+    return "\n".join(lines)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    if args.scenario not in SCENARIOS:
+        raise CliError(f"unknown scenario {args.scenario!r}; choose from {', '.join(sorted(SCENARIOS))}")
+    if args.allocator not in ALLOCATORS:
+        raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATORS)}")
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration must be > 0, got {args.duration}")
+    out = _check_out_dir(args.out) if args.out else None
+    try:
+        vehicle = load_vehicle(args.vehicle)
+    except VehicleConfigError as exc:
+        raise CliError(f"vehicle: {exc}") from None
+    result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
+                          realtime=args.realtime, substeps=args.substeps, seed=args.seed,
+                          progress=not args.quiet)
+    print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
+    print(format_metrics(result.metrics))
+    if out is not None:
+        write_outputs(result, out)
+        print(f"wrote {out / 'log.npz'} and {out / 'metrics.json'}")
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sitl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a scenario in lockstep and write its log and metrics")
+    run.add_argument("--scenario", default="paper", help=f"one of: {', '.join(sorted(SCENARIOS))}")
+    run.add_argument("--allocator", default="mbno", help=f"one of: {', '.join(ALLOCATORS)}")
+    run.add_argument("--out", default=None, help="directory for log.npz and metrics.json")
+    run.add_argument("--vehicle", default="omniocta", help="vehicle TOML file or built-in name")
+    run.add_argument("--duration", type=float, default=None, help="seconds to simulate (default: scenario's)")
+    run.add_argument("--substeps", type=int, default=1, help="rigid-body sub-steps per 2 ms tick")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=_cmd_run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Per-tick flight log, preallocated and written as a compressed ``.npz``.
+
+Format (``log.npz``), one row per tick k, time t = k * dt; n rotors, k_ns = n - 6:
+
+=================  ===========  =====  ===================================================
+key                shape        unit   meaning
+=================  ===========  =====  ===================================================
+t                  (T,)         s      tick time
+position           (T, 3)       m      p, world (z up), at the start of the tick
+velocity           (T, 3)       m/s    v, world
+attitude           (T, 3, 3)    -      R, body -> world
+angular_velocity   (T, 3)       rad/s  w, body
+ref_position       (T, 3)       m      p_r
+ref_velocity       (T, 3)       m/s    v_r
+ref_attitude       (T, 3, 3)    -      R_r
+ref_angular_vel    (T, 3)       rad/s  w_r, reference body frame
+wrench_request     (T, 6)       N, Nm  [R^T f_w*; tau_b*], the controller's requested body wrench
+u_cmd              (T, n)       N      commanded thrusts
+u_act              (T, n)       N      motor thrusts after this tick's motor step (plant truth)
+nullspace_x        (T, k_ns)    -      X with u_cmd = u0 + N X
+alloc_status       (T,)         -      flightstack.messages.AllocationStatus
+alloc_source       (T,)         -      flightstack.messages.AllocationSource (0 MBNO, 1 plan)
+tick_compute_s     (T,)         s      wall time of the flight-stack tick (not the plant)
+=================  ===========  =====  ===================================================
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.scheduler import TickOutput
+
+
+class TickLog:
+    """Preallocated arrays for ``ticks`` rows; ``record`` fills row i."""
+
+    def __init__(self, ticks: int, rotors: int, nullspace_dim: int, dt: float) -> None:
+        self.dt = dt
+        self.rows = 0
+        T = ticks
+        self.data: dict[str, np.ndarray] = {
+            "t": np.zeros(T), "position": np.zeros((T, 3)), "velocity": np.zeros((T, 3)),
+            "attitude": np.zeros((T, 3, 3)), "angular_velocity": np.zeros((T, 3)),
+            "ref_position": np.zeros((T, 3)), "ref_velocity": np.zeros((T, 3)),
+            "ref_attitude": np.zeros((T, 3, 3)), "ref_angular_vel": np.zeros((T, 3)),
+            "wrench_request": np.zeros((T, 6)), "u_cmd": np.zeros((T, rotors)),
+            "u_act": np.zeros((T, rotors)), "nullspace_x": np.zeros((T, nullspace_dim)),
+            "alloc_status": np.zeros(T, dtype=np.int8), "alloc_source": np.zeros(T, dtype=np.int8),
+            "tick_compute_s": np.zeros(T),
+        }
+
+    def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float) -> None:
+        i, d = self.rows, self.data
+        est, ref, cmd = out.estimate, out.reference, out.command
+        d["t"][i] = est.tick * self.dt
+        d["position"][i] = est.position
+        d["velocity"][i] = est.velocity
+        d["attitude"][i] = est.attitude
+        d["angular_velocity"][i] = est.angular_velocity
+        d["ref_position"][i] = ref.position
+        d["ref_velocity"][i] = ref.velocity
+        d["ref_attitude"][i] = ref.attitude
+        d["ref_angular_vel"][i] = ref.angular_velocity
+        d["wrench_request"][i] = out.wrench.wrench_body
+        d["u_cmd"][i] = cmd.thrust
+        d["u_act"][i] = motor_thrust
+        d["nullspace_x"][i] = cmd.nullspace_coordinates
+        d["alloc_status"][i] = int(cmd.status)
+        d["alloc_source"][i] = int(cmd.source)
+        d["tick_compute_s"][i] = compute_s
+        self.rows += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded rows (a view per key)."""
+        return {k: v[: self.rows] for k, v in self.data.items()}
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(path, **self.arrays())
+
+
+def load_log(path: str | Path) -> dict[str, np.ndarray]:
+    with np.load(path) as npz:
+        return {k: npz[k] for k in npz.files}

@@ -1,0 +1,86 @@
+"""Tracking and smoothness metrics of a flight log (the keys of ``metrics.json``).
+
+Orientation errors come in three flavours:
+
+* geodesic: the angle of R_r^T R [rad], singularity-free (the metric the paper names as future work);
+* Euler (the paper's): |eul(R) - eul(R_r)| with Euler angles of the intrinsic Y-X-Z sequence
+  (R = R_y(a) R_x(b) R_z(c)), differenced without unwrapping. For the paper's turn about y, the
+  y angle a then runs through pi at t = 30 s and wraps to -pi, as the paper describes; for the few
+  ticks where one of R, R_r has wrapped and the other not, the error is about 2 pi. That artifact is
+  what inflates the paper's orientation RMS (0.57 rad), and it is kept here on purpose;
+* Euler pre-wrap: the same, over the ticks before the first wrap (first tick where any Euler angle of
+  R or R_r jumps by more than pi), the paper's "portion of the trajectory prior to this switching event".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def euler_yxz(R: np.ndarray) -> np.ndarray:
+    """Intrinsic Y-X-Z Euler angles (T, 3) [rad] of rotations (T, 3, 3): R = R_y(a) R_x(b) R_z(c)."""
+    a = np.arctan2(R[:, 0, 2], R[:, 2, 2])
+    b = np.arcsin(np.clip(-R[:, 1, 2], -1.0, 1.0))
+    c = np.arctan2(R[:, 1, 0], R[:, 1, 1])
+    return np.stack([a, b, c], axis=1)
+
+
+def geodesic_angle(R_ref: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Angle of R_ref^T R (T,) [rad] for stacks of rotations (T, 3, 3)."""
+    trace = np.einsum("tij,tij->t", R_ref, R)   # trace(R_ref^T R)
+    return np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0))
+
+
+def _mean_rms(x: np.ndarray) -> tuple[float, float]:
+    if x.size == 0:
+        return float("nan"), float("nan")
+    return float(np.mean(x)), float(np.sqrt(np.mean(x * x)))
+
+
+def first_wrap_index(*angle_series: np.ndarray) -> int:
+    """Index of the first row where any angle of any series jumps by more than pi (len if none)."""
+    first = angle_series[0].shape[0]
+    for angles in angle_series:
+        jumps = np.nonzero(np.any(np.abs(np.diff(angles, axis=0)) > np.pi, axis=1))[0]
+        if jumps.size:
+            first = min(first, int(jumps[0]) + 1)
+    return first
+
+
+def total_variation(u: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Per-motor sum over ticks of |u_k - u_k-1| (n,) [N]; mask (T,) selects the ticks k counted."""
+    du = np.abs(np.diff(u, axis=0))
+    if mask is not None:
+        du = du[mask[1:]]
+    return du.sum(axis=0)
+
+
+def compute_metrics(log: dict[str, np.ndarray]) -> dict:
+    """The metrics of a log as a dict of floats and lists (JSON-ready)."""
+    t = log["t"]
+    pos_err = np.linalg.norm(log["ref_position"] - log["position"], axis=1)
+    geo = geodesic_angle(log["ref_attitude"], log["attitude"])
+    eul, eul_ref = euler_yxz(log["attitude"]), euler_yxz(log["ref_attitude"])
+    eul_err = np.linalg.norm(eul - eul_ref, axis=1)
+    wrap = first_wrap_index(eul, eul_ref)
+    u_act, u_cmd = log["u_act"], log["u_cmd"]
+    tv = total_variation(u_act)
+    window = (t >= 30.0) & (t < 37.0)
+    m = {}
+    m["pos_err_mean_m"], m["pos_err_rms_m"] = _mean_rms(pos_err)
+    m["pos_err_max_m"] = float(pos_err.max()) if pos_err.size else float("nan")
+    m["ori_err_geodesic_mean_rad"], m["ori_err_geodesic_rms_rad"] = _mean_rms(geo)
+    m["ori_err_euler_mean_rad"], m["ori_err_euler_rms_rad"] = _mean_rms(eul_err)
+    m["ori_err_euler_prewrap_mean_rad"], m["ori_err_euler_prewrap_rms_rad"] = _mean_rms(eul_err[:wrap])
+    m["euler_first_wrap_t_s"] = float(t[wrap]) if wrap < t.size else None
+    m["u_act_tv_per_motor"] = [float(x) for x in tv]
+    m["u_act_tv_total"] = float(tv.sum())
+    m["u_act_tv_30_37s_total"] = float(total_variation(u_act, window).sum())
+    m["ticks_with_motor_at_zero"] = int(np.sum(np.any(u_cmd <= 1e-6, axis=1)))
+    m["ticks_wrench_infeasible"] = int(np.sum(log["alloc_status"] == 1))
+    m["ticks"] = int(t.size)
+    compute = log.get("tick_compute_s")
+    if compute is not None and compute.size:
+        m["tick_compute_ms_p50"] = float(np.percentile(compute, 50) * 1e3)
+        m["tick_compute_ms_p99"] = float(np.percentile(compute, 99) * 1e3)
+    return m

@@ -1,0 +1,84 @@
+"""The simulated vehicle: rigid body on SO(3), asymmetric first-order motors and sensors.
+
+Uses the same equations as the flight stack (``flightstack/equations.py``): the motor model and the
+rigid body are written once. The plant may take several rigid-body sub-steps per control period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightstack.equations import motor_step, rigid_body_step, so3_exp
+from flightstack.messages import SensorData
+from flightstack.vehicle import VehicleParams
+
+
+@dataclass
+class SensorNoise:
+    """Standard deviations of white Gaussian sensor noise (all zero: ground truth)."""
+
+    position: float = 0.0          # m
+    velocity: float = 0.0          # m/s
+    attitude: float = 0.0          # rad, small rotation about a random axis
+    angular_velocity: float = 0.0  # rad/s
+
+    @property
+    def enabled(self) -> bool:
+        return any(x > 0 for x in (self.position, self.velocity, self.attitude, self.angular_velocity))
+
+
+@dataclass
+class PlantState:
+    position: np.ndarray          # (3,) m, world
+    velocity: np.ndarray          # (3,) m/s, world
+    attitude: np.ndarray          # (3, 3) body -> world
+    angular_velocity: np.ndarray  # (3,) rad/s, body
+    motor_thrust: np.ndarray      # (n,) N, u_act
+
+
+class Plant:
+    """step(u_cmd) advances one control period; sensors(tick) reports the state.
+
+    Args:
+        vehicle: vehicle parameters.
+        state: initial state.
+        substeps: rigid-body sub-steps per period (1 matches the planner's prediction exactly).
+        noise: sensor noise; seed: seed of its generator.
+    """
+
+    def __init__(self, vehicle: VehicleParams, state: PlantState, substeps: int = 1,
+                 noise: SensorNoise | None = None, seed: int = 0) -> None:
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.vehicle = vehicle
+        self.state = state
+        self.substeps = substeps
+        self.noise = noise or SensorNoise()
+        self._rng = np.random.default_rng(seed)
+        self.alpha_rise, self.alpha_fall = vehicle.motor_alphas()
+
+    def sensors(self, tick: int) -> SensorData:
+        s = self.state
+        if not self.noise.enabled:
+            return SensorData(tick, s.position.copy(), s.velocity.copy(), s.attitude.copy(),
+                              s.angular_velocity.copy())
+        n, rng = self.noise, self._rng
+        return SensorData(
+            tick,
+            s.position + n.position * rng.standard_normal(3),
+            s.velocity + n.velocity * rng.standard_normal(3),
+            s.attitude @ so3_exp(n.attitude * rng.standard_normal(3)),
+            s.angular_velocity + n.angular_velocity * rng.standard_normal(3))
+
+    def step(self, thrust_command: np.ndarray) -> None:
+        """Apply u_cmd (n,) [N] for one period: motors first, then the rigid body under A u_act."""
+        v, s = self.vehicle, self.state
+        # The plant is the physical guard too: a motor cannot spin outside its range.
+        u_cmd = np.clip(thrust_command, v.thrust_min, v.thrust_max)
+        s.motor_thrust = motor_step(s.motor_thrust, u_cmd, self.alpha_rise, self.alpha_fall)
+        wrench = v.allocation_matrix @ s.motor_thrust
+        s.position, s.velocity, s.attitude, s.angular_velocity = rigid_body_step(
+            s.position, s.velocity, s.attitude, s.angular_velocity, wrench,
+            v.mass, v.inertia, v.inertia_inv, v.gravity, v.dt, self.substeps)

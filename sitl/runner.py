@@ -1,0 +1,117 @@
+"""Run a scenario: plant + flight stack, lockstep or real time, with a per-tick log and metrics."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock
+from flightstack.setpoint import TrajectorySetpoint
+from flightstack.vehicle import VehicleParams, load_vehicle
+
+from .log import TickLog
+from .metrics import compute_metrics
+from .plant import Plant, PlantState, SensorNoise
+from .scenarios import Scenario, get_scenario
+
+ALLOCATORS = ("mbno",)
+
+
+@dataclass
+class RunResult:
+    log: dict[str, np.ndarray]
+    metrics: dict
+    flight_stack: FlightStack
+    plant: Plant
+
+
+class Progress:
+    """A one-line progress bar on stderr, redrawn at most every 0.2 s."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True) -> None:
+        self.total, self.label, self.enabled = total, label, enabled
+        self._t0 = time.perf_counter()
+        self._last = 0.0
+
+    def update(self, done: int, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self._last < 0.2:
+            return
+        self._last = now
+        frac = done / max(1, self.total)
+        bar = "#" * int(30 * frac)
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {now - self._t0:6.1f} s")
+        if force:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
+          noise: SensorNoise | None = None, seed: int = 0) -> tuple[FlightStack, Plant]:
+    """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory."""
+    if allocator not in ALLOCATORS:
+        raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
+    stack = FlightStack(vehicle, TrajectorySetpoint(scenario.trajectory, vehicle.dt))
+    # Start in trim: the motors already make the hover wrench, as after a long hover.
+    R0 = scenario.initial_attitude
+    hover = stack.allocator.algorithm.allocate(
+        np.concatenate([R0.T @ np.array([0.0, 0.0, vehicle.mass * vehicle.gravity]), np.zeros(3)]))
+    stack.estimator.motor_thrust = hover.thrust.copy()
+    state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
+                       hover.thrust.copy())
+    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed)
+
+
+def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
+                 vehicle: VehicleParams | None = None, duration: float | None = None,
+                 realtime: bool = False, speed: float = 1.0, substeps: int = 1,
+                 noise: SensorNoise | None = None, seed: int = 0, progress: bool = False) -> RunResult:
+    """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
+    vehicle = vehicle or load_vehicle()
+    scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed)
+    duration = scenario.duration if duration is None else duration
+    ticks = int(round(duration * vehicle.rate_hz))
+    clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
+    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
+    bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
+    perf = time.perf_counter
+    wall0 = perf()
+    for k in range(ticks):
+        clock.wait_for_tick(k)
+        sensors = plant.sensors(k)
+        t0 = perf()
+        out = stack.tick(sensors)
+        t1 = perf()
+        plant.step(out.command.thrust)
+        log.record(out, plant.state.motor_thrust, t1 - t0)
+        if k % 500 == 0:
+            bar.update(k)
+    wall = perf() - wall0
+    bar.update(ticks, force=True)
+    arrays = log.arrays()
+    metrics = compute_metrics(arrays)
+    metrics.update({
+        "scenario": scenario.name, "allocator": allocator, "vehicle": vehicle.name,
+        "clock": "realtime" if realtime else "lockstep", "substeps": substeps,
+        "wall_time_s": wall, "real_time_factor": (ticks * vehicle.dt) / wall if wall > 0 else float("inf"),
+        "tick_overruns": clock.overruns,
+        "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
+    })
+    return RunResult(arrays, metrics, stack, plant)
+
+
+def write_outputs(result: RunResult, out_dir: str | Path) -> None:
+    """Write log.npz and metrics.json into out_dir (created if needed)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "log.npz", **result.log)
+    with open(out / "metrics.json", "w") as fh:
+        json.dump(result.metrics, fh, indent=2)
