@@ -5,7 +5,10 @@
 With N orthonormal and u0 = A^+ w in the row space of A (so N^T u0 = 0), X_ref = 0 is the paper's
 MBNO (eq. 14); X_ref = X_plan makes the planner's output reach the motors with the bounds enforced.
 Every u0 + N X makes the same wrench, so the QP only picks among exact allocations.
-Solved with piqp's dense interior-point solver, set up once and updated per tick.
+Solved with piqp's dense interior-point solver, set up once and updated per tick, then polished:
+an interior-point iterate sits ~1e-9 off its active bounds, so the active set it identifies is
+solved exactly (as OSQP's polish does), which makes the wrench exact to rounding and the bounds hold
+without clipping away wrench accuracy.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
+from numba import njit
 
 
 @dataclass(slots=True)
@@ -59,9 +63,52 @@ class NullspaceQP:
         result = self._solver.result
         iterations = int(result.info.iter)
         if status == piqp.PIQP_SOLVED:
-            x = np.array(result.x)
+            x = polish_active_set(result.x, nominal, reference, result.z_l, result.z_u,
+                                  self.nullspace, self.thrust_min, self.thrust_max)
             thrust = np.clip(nominal + self.nullspace @ x, self.thrust_min, self.thrust_max)
             return QPResult(True, True, x, thrust, iterations)
         infeasible = status == piqp.PIQP_PRIMAL_INFEASIBLE
         return QPResult(False, infeasible, np.zeros(self.nullspace.shape[1]),
                         np.clip(nominal, self.thrust_min, self.thrust_max), iterations)
+
+
+@njit(cache=True, nogil=True)
+def polish_active_set(x, nominal, reference, dual_lower, dual_upper, nullspace, thrust_min, thrust_max):
+    """Re-solve the QP exactly on the active set read off an interior-point solution x (k,).
+
+    A bound is active when it is tight (slack < 1e-4 N) and its multiplier is not negligible, so a
+    bound that merely passes near the optimum is not forced to equality. On active rows E X = d:
+    X = X_ref - E^T (E E^T)^-1 (E X_ref - d). Returns the polished point if it is feasible to 1e-12,
+    else x unchanged (also when more bounds are active than there are dimensions).
+    """
+    n, k = nullspace.shape
+    u = nominal + nullspace @ x
+    gap = 0.0
+    for j in range(k):
+        gap = max(gap, abs(reference[j] - x[j]))
+    dual_tol = 1e-7 * max(1.0, gap)
+    E = np.zeros((k, k))
+    d = np.zeros(k)
+    m = 0
+    for i in range(n):
+        is_lower = u[i] - thrust_min[i] < 1e-4 and dual_lower[i] > dual_tol
+        is_upper = thrust_max[i] - u[i] < 1e-4 and dual_upper[i] > dual_tol
+        if not (is_lower or is_upper):
+            continue
+        if m == k:
+            return x
+        E[m] = nullspace[i]
+        d[m] = (thrust_min[i] if is_lower else thrust_max[i]) - nominal[i]
+        m += 1
+    if m == 0:
+        return x
+    Em = E[:m]
+    gram = Em @ Em.T
+    if np.linalg.cond(gram) > 1e10:
+        return x
+    polished = reference - Em.T @ np.linalg.solve(gram, Em @ reference - d[:m])
+    u_pol = nominal + nullspace @ polished
+    for i in range(n):
+        if u_pol[i] < thrust_min[i] - 1e-12 or u_pol[i] > thrust_max[i] + 1e-12:
+            return x
+    return polished
