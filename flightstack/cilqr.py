@@ -1,0 +1,410 @@
+"""A general constrained iLQR solver: augmented Lagrangian around iLQR (ALTRO-style CiLQR).
+
+Vehicle-independent. A problem is six compiled functions with fixed signatures (``PROBLEM_TYPES``),
+passed to the compiled kernels as numba first-class functions, so that the kernels compile once and
+are cached on disk (``cache=True``) for every problem. States may live on a manifold: the problem
+gives a ``difference`` x_a (-) x_b in the tangent space (dimension ndx), and its Jacobians are taken
+in that tangent space.
+
+Problem, for a horizon of T steps, stage data s_k (one row per step) and parameters P::
+
+    min_U  sum_k l(x_k, u_k; s_k, P) + l_T(x_T; P)
+    s.t.   x_{k+1} = f(x_k, u_k; s_k, P),   c(x_k, u_k; s_k, P) <= 0   (k = 0..T-1).
+
+Algorithm (Howell, Jackson, Manchester, "ALTRO", IROS 2019): the inner loop runs iLQR on the
+augmented Lagrangian L_A = sum l + lambda^T c + 1/2 c^T I_mu c (I_mu = mu on constraints that are
+violated or have lambda > 0), with a Levenberg-Marquardt regularized backward pass and a
+backtracking line search on the expected decrease; the outer loop updates lambda <- max(0,
+lambda + mu c) and mu <- phi mu. Each inner iteration (linearize, backward pass, line search) is one
+compiled ``nogil`` call, so a planner thread never holds the GIL for longer than the Python glue
+between iterations; the Python driver enforces the iteration and time budgets.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit, types
+
+_f8v = types.float64[::1]
+_f8m = types.float64[:, ::1]
+
+#: Signatures of the six problem functions (x, u, k, stage row, params, ...).
+DYNAMICS_SIG = _f8v(_f8v, _f8v, types.int64, _f8v, _f8v)                       # -> x_next (nx,)
+STAGE_COST_SIG = types.float64(_f8v, _f8v, types.int64, _f8v, _f8v)            # -> l
+CONSTRAINT_SIG = _f8v(_f8v, _f8v, types.int64, _f8v, _f8v)                     # -> c (nc,), feasible c <= 0
+# Fills fx (ndx, ndx), fu (ndx, nu), lx (ndx,), lu (nu,), lxx, luu (nu, nu), lux (nu, ndx),
+# cx (nc, ndx), cu (nc, nu) at (x, u); l's Hessians may be Gauss-Newton approximations.
+DERIVATIVES_SIG = types.none(_f8v, _f8v, types.int64, _f8v, _f8v, _f8m, _f8m, _f8v, _f8v, _f8m, _f8m,
+                             _f8m, _f8m, _f8m)
+TERMINAL_SIG = types.float64(_f8v, _f8v, _f8v, _f8m)                            # x, P, lx out, lxx out -> l_T
+DIFFERENCE_SIG = _f8v(_f8v, _f8v)                                               # x_a (-) x_b -> (ndx,)
+
+PROBLEM_TYPES = tuple(types.FunctionType(sig) for sig in
+                      (DYNAMICS_SIG, STAGE_COST_SIG, CONSTRAINT_SIG, DERIVATIVES_SIG, TERMINAL_SIG,
+                       DIFFERENCE_SIG))
+
+_JIT = dict(cache=True, nogil=True)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A trajectory-optimization problem: compiled functions and dimensions."""
+
+    dynamics: object
+    stage_cost: object
+    constraints: object
+    derivatives: object
+    terminal: object
+    difference: object
+    nx: int       # stored state size
+    ndx: int      # tangent state size
+    nu: int       # control size
+    nc: int       # constraints per step
+
+
+@dataclass
+class Settings:
+    max_iterations: int = 50            # inner iLQR iterations, all outer loops together
+    max_outer: int = 8                  # augmented-Lagrangian updates
+    cost_tolerance: float = 1e-6        # relative decrease that ends an inner loop
+    constraint_tolerance: float = 1e-4  # max c for "feasible" (units of c)
+    penalty_initial: float = 10.0
+    penalty_scaling: float = 10.0
+    penalty_max: float = 1e8
+    regularization_initial: float = 1e-6
+    regularization_min: float = 1e-8
+    regularization_max: float = 1e8
+    line_search_min_step: float = 1e-3
+    time_budget: float | None = None    # s; the solve stops (status TIME_BUDGET) past it
+
+
+STATUS_CONVERGED = 0         # inner converged and constraints satisfied
+STATUS_MAX_ITERATIONS = 1    # iteration budget spent; the best iterate is returned
+STATUS_TIME_BUDGET = 2       # time budget spent
+STATUS_FAILED = 3            # backward pass or line search failed beyond regularization's reach
+STATUS_NON_FINITE = 4        # a rollout produced NaN/inf
+
+STATUS_NAMES = {STATUS_CONVERGED: "converged", STATUS_MAX_ITERATIONS: "max_iterations",
+                STATUS_TIME_BUDGET: "time_budget", STATUS_FAILED: "failed",
+                STATUS_NON_FINITE: "non_finite"}
+
+
+@dataclass
+class Result:
+    controls: np.ndarray       # (T, nu)
+    states: np.ndarray         # (T + 1, nx)
+    cost: float                # objective (without augmented terms)
+    max_violation: float       # max over k, i of c_i(x_k, u_k)
+    iterations: int
+    outer_iterations: int
+    status: int
+    solve_time: float          # s
+    multipliers: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def status_name(self) -> str:
+        return STATUS_NAMES[self.status]
+
+    @property
+    def ok(self) -> bool:
+        """Usable: finite, and feasible to the tolerance (converged or a good enough iterate)."""
+        return self.status in (STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_TIME_BUDGET) and \
+            np.all(np.isfinite(self.controls))
+
+
+# ----------------------------------------------------------------------------------------------
+# Compiled kernels
+# ----------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def _al_stage(c, lam, mu):
+    """Augmented-Lagrangian terms of one step: value, gradient weights, active penalties."""
+    value = 0.0
+    nc = c.shape[0]
+    grad_w = np.empty(nc)
+    act = np.empty(nc)
+    for i in range(nc):
+        active = c[i] > 0.0 or lam[i] > 0.0
+        m = mu[i] if active else 0.0
+        value += lam[i] * c[i] + 0.5 * m * c[i] * c[i]
+        grad_w[i] = lam[i] + m * c[i]
+        act[i] = m
+    return value, grad_w, act
+
+
+_f8t = types.float64[:, :, ::1]
+_DYN_T, _COST_T, _CONS_T, _DER_T, _TERM_T, _DIFF_T = PROBLEM_TYPES
+ROLLOUT_SIG = types.Tuple((types.float64, types.float64, types.float64, types.boolean))(
+    _DYN_T, _COST_T, _CONS_T, _TERM_T, _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8v, _f8m)
+ITERATE_SIG = types.Tuple((types.boolean, types.float64, types.float64, types.float64, types.float64,
+                           types.float64, types.int64))(
+    _DYN_T, _COST_T, _CONS_T, _DER_T, _TERM_T, _DIFF_T,
+    _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m,      # x0 U S P lam mu X C Un Xn Cn
+    _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t, _f8t, _f8t,                  # fx fu lx lu lxx luu lux cx cu
+    _f8t, _f8m, _f8v, _f8m, types.float64, _f8v)                           # K d lxT lxxT reg settings
+
+
+@njit(ROLLOUT_SIG, **_JIT)
+def rollout(dynamics, stage_cost, constraints, terminal, x0, U, S, P, lam, mu, X, C, lx_tmp, lxx_tmp):
+    """Simulate U from x0 into X (T+1, nx), constraints into C (T, nc).
+
+    Returns (objective, augmented objective, max violation, finite).
+    """
+    T = U.shape[0]
+    X[0] = x0
+    J = 0.0
+    Ja = 0.0
+    vmax = -np.inf
+    for k in range(T):
+        J += stage_cost(X[k], U[k], k, S[k], P)
+        c = constraints(X[k], U[k], k, S[k], P)
+        C[k] = c
+        al, _, _ = _al_stage(c, lam[k], mu[k])
+        Ja += al
+        for i in range(c.shape[0]):
+            if c[i] > vmax:
+                vmax = c[i]
+        X[k + 1] = dynamics(X[k], U[k], k, S[k], P)
+    J += terminal(X[T], P, lx_tmp, lxx_tmp)
+    finite = np.isfinite(J) and np.isfinite(Ja)
+    if finite:
+        for k in range(T + 1):
+            for j in range(X.shape[1]):
+                if not np.isfinite(X[k, j]):
+                    finite = False
+    return J, J + Ja, vmax, finite
+
+
+@njit(**_JIT)
+def _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, rho, K, d):
+    """Riccati recursion on the quadratized augmented Lagrangian. Returns (ok, dV1, dV2)."""
+    T = fx.shape[0]
+    nu = fu.shape[2]
+    Vx = lxT.copy()
+    Vxx = lxxT.copy()
+    dV1 = 0.0
+    dV2 = 0.0
+    for k in range(T - 1, -1, -1):
+        A = fx[k]
+        B = fu[k]
+        VxxA = Vxx @ A
+        VxxB = Vxx @ B
+        Qx = lx[k] + A.T @ Vx
+        Qu = lu[k] + B.T @ Vx
+        Qxx = lxx[k] + A.T @ VxxA
+        Quu = luu[k] + B.T @ VxxB
+        Qux = lux[k] + B.T @ VxxA
+        Quu_reg = Quu + rho * np.eye(nu)
+        # Cholesky by hand (nu is tiny); failure means Quu_reg is not positive definite.
+        L = np.zeros((nu, nu))
+        for i in range(nu):
+            for j in range(i + 1):
+                s = Quu_reg[i, j]
+                for m in range(j):
+                    s -= L[i, m] * L[j, m]
+                if i == j:
+                    if s <= 1e-14:
+                        return False, 0.0, 0.0
+                    L[i, i] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+        # Solve Quu_reg [K d] = -[Qux Qu]
+        rhs = np.empty((nu, Qux.shape[1] + 1))
+        rhs[:, :-1] = -Qux
+        rhs[:, -1] = -Qu
+        for col in range(rhs.shape[1]):
+            for i in range(nu):
+                s = rhs[i, col]
+                for m in range(i):
+                    s -= L[i, m] * rhs[m, col]
+                rhs[i, col] = s / L[i, i]
+            for i in range(nu - 1, -1, -1):
+                s = rhs[i, col]
+                for m in range(i + 1, nu):
+                    s -= L[m, i] * rhs[m, col]
+                rhs[i, col] = s / L[i, i]
+        Kk = rhs[:, :-1].copy()
+        dk = rhs[:, -1].copy()
+        K[k] = Kk
+        d[k] = dk
+        dV1 += dk @ Qu
+        dV2 += 0.5 * dk @ (Quu @ dk)
+        KtQuu = Kk.T @ Quu
+        Vx = Qx + KtQuu @ dk + Kk.T @ Qu + Qux.T @ dk
+        Vxx = Qxx + KtQuu @ Kk + Kk.T @ Qux + Qux.T @ Kk
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    return True, dV1, dV2
+
+
+@njit(ITERATE_SIG, **_JIT)
+def iterate(dynamics, stage_cost, constraints, derivatives, terminal, difference,
+            x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux, cx, cu,
+            K, d, lxT, lxxT, reg, settings):
+    """One inner iLQR iteration on the augmented Lagrangian at (X, U) (X must be U's rollout).
+
+    settings: [reg_min, reg_max, min_step]. On an accepted step, U, X, C hold the new iterate.
+    Returns (accepted, objective, augmented objective, max violation, new regularization,
+    expected decrease, status) where status is 0 ok, 3 failed, 4 non-finite.
+    """
+    T = U.shape[0]
+    reg_min, reg_max, min_step = settings[0], settings[1], settings[2]
+    # Current augmented objective (X is the rollout of U).
+    J0 = 0.0
+    Ja0 = 0.0
+    for k in range(T):
+        J0 += stage_cost(X[k], U[k], k, S[k], P)
+        al, grad_w, act = _al_stage(C[k], lam[k], mu[k])
+        Ja0 += al
+        derivatives(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
+        # Augment with the constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
+        cxk = cx[k]
+        cuk = cu[k]
+        lx[k] += cxk.T @ grad_w
+        lu[k] += cuk.T @ grad_w
+        Wcx = cxk * act.reshape(-1, 1)
+        Wcu = cuk * act.reshape(-1, 1)
+        lxx[k] += cxk.T @ Wcx
+        luu[k] += cuk.T @ Wcu
+        lux[k] += cuk.T @ Wcx
+    J0 += terminal(X[T], P, lxT, lxxT)
+    Ja0 += J0
+    while True:
+        ok, dV1, dV2 = _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, K, d)
+        if ok:
+            break
+        reg = max(reg * 10.0, 1e-6)
+        if reg > reg_max:
+            return False, J0, Ja0, 0.0, reg, 0.0, 3
+    alpha = 1.0
+    while alpha >= min_step:
+        Xn[0] = x0
+        for k in range(T):
+            dx = difference(Xn[k], X[k])
+            Un[k] = U[k] + alpha * d[k] + K[k] @ dx
+            Xn[k + 1] = dynamics(Xn[k], Un[k], k, S[k], P)
+        J, Ja, vmax, finite = rollout(dynamics, stage_cost, constraints, terminal, x0, Un, S, P, lam, mu,
+                                      Xn, Cn, lxT, lxxT)
+        expected = -(alpha * dV1 + alpha * alpha * dV2)
+        if finite and Ja < Ja0 and (expected <= 0.0 or (Ja0 - Ja) / expected > 1e-4):
+            U[:] = Un
+            X[:] = Xn
+            C[:] = Cn
+            reg = max(reg / 10.0, reg_min)
+            return True, J, Ja, vmax, reg, Ja0 - Ja, 0
+        alpha *= 0.5
+    # No decrease along the Newton direction: ask for a more conservative step next time.
+    reg = min(max(reg * 10.0, 1e-6), reg_max * 10.0)
+    vmax = -np.inf
+    for k in range(T):
+        for i in range(C.shape[1]):
+            vmax = max(vmax, C[k, i])
+    return False, J0, Ja0, vmax, reg, 0.0, 0
+
+
+@njit(**_JIT)
+def update_multipliers(C, lam, mu, scaling, mu_max):
+    """lambda <- max(0, lambda + mu c); mu <- min(phi mu, mu_max)."""
+    for k in range(C.shape[0]):
+        for i in range(C.shape[1]):
+            lam[k, i] = max(0.0, lam[k, i] + mu[k, i] * C[k, i])
+            mu[k, i] = min(mu[k, i] * scaling, mu_max)
+
+
+# ----------------------------------------------------------------------------------------------
+# Driver
+# ----------------------------------------------------------------------------------------------
+class Solver:
+    """Preallocated AL-iLQR solver for one problem and horizon.
+
+    Args: problem; horizon T; settings. ``solve`` may be called repeatedly (receding horizon).
+    """
+
+    def __init__(self, problem: Problem, horizon: int, settings: Settings | None = None) -> None:
+        self.problem = problem
+        self.horizon = T = horizon
+        self.settings = settings or Settings()
+        nx, ndx, nu, nc = problem.nx, problem.ndx, problem.nu, problem.nc
+        z = np.zeros
+        self.X, self.Xn = z((T + 1, nx)), z((T + 1, nx))
+        self.U, self.Un = z((T, nu)), z((T, nu))
+        self.C, self.Cn = z((T, nc)), z((T, nc))
+        self.fx, self.fu = z((T, ndx, ndx)), z((T, ndx, nu))
+        self.lx, self.lu = z((T, ndx)), z((T, nu))
+        self.lxx, self.luu, self.lux = z((T, ndx, ndx)), z((T, nu, nu)), z((T, nu, ndx))
+        self.cx, self.cu = z((T, nc, ndx)), z((T, nc, nu))
+        self.K, self.d = z((T, nu, ndx)), z((T, nu))
+        self.lxT, self.lxxT = z(ndx), z((ndx, ndx))
+        self.lam, self.mu = z((T, nc)), z((T, nc))
+
+    def solve(self, x0: np.ndarray, U0: np.ndarray, stage: np.ndarray, params: np.ndarray,
+              multipliers: np.ndarray | None = None, deadline: float | None = None) -> Result:
+        """Solve from x0 (nx,) with initial controls U0 (T, nu), stage data (T, ns), params (np,).
+
+        multipliers: optional warm start of lambda (T, nc). deadline: time.perf_counter() value past
+        which the solve stops; settings.time_budget sets one relative to now.
+        """
+        p, s = self.problem, self.settings
+        t_start = time.perf_counter()
+        if s.time_budget is not None:
+            budget_deadline = t_start + s.time_budget
+            deadline = budget_deadline if deadline is None else min(deadline, budget_deadline)
+        x0 = np.ascontiguousarray(x0, dtype=float)
+        stage = np.ascontiguousarray(stage, dtype=float)
+        params = np.ascontiguousarray(params, dtype=float)
+        self.U[:] = U0
+        self.lam[:] = 0.0 if multipliers is None else multipliers
+        self.mu[:] = s.penalty_initial
+        funcs = (p.dynamics, p.stage_cost, p.constraints, p.derivatives, p.terminal, p.difference)
+        J, Ja, vmax, finite = rollout(p.dynamics, p.stage_cost, p.constraints, p.terminal, x0, self.U,
+                                      stage, params, self.lam, self.mu, self.X, self.C, self.lxT, self.lxxT)
+        if not finite:
+            return self._result(J, vmax, 0, 0, STATUS_NON_FINITE, t_start)
+        ls_settings = np.array([s.regularization_min, s.regularization_max, s.line_search_min_step])
+        reg = s.regularization_initial
+        iterations = outer = 0
+        status = STATUS_MAX_ITERATIONS
+        while iterations < s.max_iterations:
+            if deadline is not None and time.perf_counter() > deadline:
+                status = STATUS_TIME_BUDGET
+                break
+            accepted, J, Ja_new, vmax, reg, decrease, kstatus = iterate(
+                *funcs, x0, self.U, stage, params, self.lam, self.mu, self.X, self.C,
+                self.Un, self.Xn, self.Cn, self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu,
+                self.lux, self.cx, self.cu, self.K, self.d, self.lxT, self.lxxT, reg, ls_settings)
+            iterations += 1
+            if kstatus != 0:
+                status = kstatus
+                break
+            inner_done = (not accepted and reg > s.regularization_max) or \
+                (accepted and decrease <= s.cost_tolerance * max(1.0, abs(Ja_new))) or \
+                (not accepted and reg >= 1e2)
+            if accepted:
+                Ja = Ja_new
+            if not inner_done:
+                continue
+            if vmax <= s.constraint_tolerance:
+                status = STATUS_CONVERGED
+                break
+            if outer >= s.max_outer:
+                break
+            update_multipliers(self.C, self.lam, self.mu, s.penalty_scaling, s.penalty_max)
+            outer += 1
+            reg = s.regularization_initial
+            # The multipliers changed the augmented objective: re-evaluate it at the current iterate.
+            J, Ja, vmax, finite = rollout(p.dynamics, p.stage_cost, p.constraints, p.terminal, x0, self.U,
+                                          stage, params, self.lam, self.mu, self.X, self.C, self.lxT, self.lxxT)
+        if status == STATUS_MAX_ITERATIONS and vmax > s.constraint_tolerance and iterations < s.max_iterations:
+            status = STATUS_FAILED
+        return self._result(J, vmax, iterations, outer, status, t_start)
+
+    def _result(self, J, vmax, iterations, outer, status, t_start) -> Result:
+        return Result(self.U.copy(), self.X.copy(), float(J), float(vmax), iterations, outer, status,
+                      time.perf_counter() - t_start, self.lam.copy())
+
+
+def compile_problem_function(py_func, signature):
+    """Compile a problem function with its fixed signature (cached on disk, releases the GIL)."""
+    return njit(signature, **_JIT)(py_func)
