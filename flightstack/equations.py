@@ -187,6 +187,39 @@ def motor_step(u_act_prev, u_cmd, alpha_rise, alpha_fall):
     return out
 
 
+@njit(**_JIT)
+def motor_gain_smooth(e, alpha_rise, alpha_fall, smoothing):
+    """Smoothed per-direction gain alpha(e) = a_f + (a_r - a_f) sigmoid(e / eps), and d alpha/de.
+
+    For the planner's prediction model only (DESIGN.md section 5): the exact model's kink at e = 0,
+    where every motor sits at steady state, stalls iLQR's line search. The sigmoid blend of the two
+    gains, u+ = u + alpha(e) e, is smooth, tends to the exact model for |e| >> eps, and, unlike the
+    softplus form u + a_f e + (a_r - a_f) eps log(1 + exp(e / eps)), leaves a motor at rest
+    (e = 0) exactly at rest instead of biasing it by (a_r - a_f) eps log 2 per step.
+    Inputs: e [N], gains [-], smoothing eps [N] > 0. Returns (alpha, d alpha / de [1/N]).
+    """
+    z = e / smoothing
+    if z >= 0.0:
+        ez = np.exp(-z)
+        sig = 1.0 / (1.0 + ez)
+    else:
+        ez = np.exp(z)
+        sig = ez / (1.0 + ez)
+    alpha = alpha_fall + (alpha_rise - alpha_fall) * sig
+    return alpha, (alpha_rise - alpha_fall) * sig * (1.0 - sig) / smoothing
+
+
+@njit(**_JIT)
+def motor_step_smooth(u_act_prev, u_cmd, alpha_rise, alpha_fall, smoothing):
+    """The motor model with the smoothed gain of ``motor_gain_smooth`` (planner only); (n,) [N]."""
+    out = np.empty_like(u_act_prev)
+    for i in range(u_act_prev.shape[0]):
+        e = u_cmd[i] - u_act_prev[i]
+        alpha, _ = motor_gain_smooth(e, alpha_rise, alpha_fall, smoothing)
+        out[i] = u_act_prev[i] + alpha * e
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Rigid body (paper eqs. 1-2) on SO(3)
 # --------------------------------------------------------------------------------------------
