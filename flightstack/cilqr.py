@@ -1,6 +1,6 @@
 """A general constrained iLQR solver: augmented Lagrangian around iLQR (ALTRO-style CiLQR).
 
-Vehicle-independent. A problem is six compiled functions with fixed signatures (``PROBLEM_TYPES``),
+Vehicle-independent. A problem is four compiled functions with fixed signatures (``PROBLEM_TYPES``),
 passed to the compiled kernels as numba first-class functions, so that the kernels compile once and
 are cached on disk (``cache=True``) for every problem. States may live on a manifold: the problem
 gives a ``difference`` x_a (-) x_b in the tangent space (dimension ndx), and its Jacobians are taken
@@ -32,10 +32,10 @@ from numba import njit, types
 _f8v = types.float64[::1]
 _f8m = types.float64[:, ::1]
 
-#: Signatures of the six problem functions (x, u, k, stage row, params, ...).
-DYNAMICS_SIG = _f8v(_f8v, _f8v, types.int64, _f8v, _f8v)                       # -> x_next (nx,)
-STAGE_COST_SIG = types.float64(_f8v, _f8v, types.int64, _f8v, _f8v)            # -> l
-CONSTRAINT_SIG = _f8v(_f8v, _f8v, types.int64, _f8v, _f8v)                     # -> c (nc,), feasible c <= 0
+#: Signatures of the four problem functions (x, u, k, stage row, params, ...).
+#: stage: one step -> (x_next (nx,), l); fills c_out (nc,) with the constraints, feasible c <= 0.
+#: One function for all three so that a rollout evaluates the model once per step.
+STAGE_SIG = types.Tuple((_f8v, types.float64))(_f8v, _f8v, types.int64, _f8v, _f8v, _f8v)
 # Fills fx (ndx, ndx), fu (ndx, nu), lx (ndx,), lu (nu,), lxx, luu (nu, nu), lux (nu, ndx),
 # cx (nc, ndx), cu (nc, nu) at (x, u); l's Hessians may be Gauss-Newton approximations.
 DERIVATIVES_SIG = types.none(_f8v, _f8v, types.int64, _f8v, _f8v, _f8m, _f8m, _f8v, _f8v, _f8m, _f8m,
@@ -44,8 +44,7 @@ TERMINAL_SIG = types.float64(_f8v, _f8v, _f8v, _f8m)                            
 DIFFERENCE_SIG = _f8v(_f8v, _f8v)                                               # x_a (-) x_b -> (ndx,)
 
 PROBLEM_TYPES = tuple(types.FunctionType(sig) for sig in
-                      (DYNAMICS_SIG, STAGE_COST_SIG, CONSTRAINT_SIG, DERIVATIVES_SIG, TERMINAL_SIG,
-                       DIFFERENCE_SIG))
+                      (STAGE_SIG, DERIVATIVES_SIG, TERMINAL_SIG, DIFFERENCE_SIG))
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -54,9 +53,7 @@ _JIT = dict(cache=True, nogil=True)
 class Problem:
     """A trajectory-optimization problem: compiled functions and dimensions."""
 
-    dynamics: object
-    stage_cost: object
-    constraints: object
+    stage: object
     derivatives: object
     terminal: object
     difference: object
@@ -136,22 +133,25 @@ def _al_stage(c, lam, mu):
 
 
 _f8t = types.float64[:, :, ::1]
-_DYN_T, _COST_T, _CONS_T, _DER_T, _TERM_T, _DIFF_T = PROBLEM_TYPES
+_STAGE_T, _DER_T, _TERM_T, _DIFF_T = PROBLEM_TYPES
 ROLLOUT_SIG = types.Tuple((types.float64, types.float64, types.float64, types.boolean))(
-    _DYN_T, _COST_T, _CONS_T, _TERM_T, _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8v, _f8m)
+    _STAGE_T, _TERM_T, _DIFF_T, _f8v, _f8m, _f8m, _f8v, _f8m, _f8m,      # x0 U_ref S P lam mu
+    _f8m, _f8t, _f8m, types.float64,                                     # X_ref K d alpha
+    _f8m, _f8m, _f8m, _f8v, _f8m)                                        # U X C lxT lxxT (outputs)
 ITERATE_SIG = types.Tuple((types.boolean, types.float64, types.float64, types.float64, types.float64,
                            types.float64, types.int64))(
-    _DYN_T, _COST_T, _CONS_T, _DER_T, _TERM_T, _DIFF_T,
+    _STAGE_T, _DER_T, _TERM_T, _DIFF_T,
     _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m,      # x0 U S P lam mu X C Un Xn Cn
     _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t, _f8t, _f8t,                  # fx fu lx lu lxx luu lux cx cu
     _f8t, _f8m, _f8v, _f8m, types.float64, _f8v)                           # K d lxT lxxT reg settings
 
 
 @njit(ROLLOUT_SIG, **_JIT)
-def rollout(dynamics, stage_cost, constraints, terminal, x0, U, S, P, lam, mu, X, C, lx_tmp, lxx_tmp):
-    """Simulate U from x0 into X (T+1, nx), constraints into C (T, nc).
+def rollout(stage, terminal, difference, x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, lxT, lxxT):
+    """Simulate from x0 under the policy u_k = U_ref,k + alpha d_k + K_k (x_k (-) X_ref,k).
 
-    Returns (objective, augmented objective, max violation, finite).
+    With alpha = 0 and K = 0 it is the open-loop rollout of U_ref. Writes U (T, nu), X (T+1, nx),
+    C (T, nc). Returns (objective, augmented objective, max violation, finite).
     """
     T = U.shape[0]
     X[0] = x0
@@ -159,16 +159,19 @@ def rollout(dynamics, stage_cost, constraints, terminal, x0, U, S, P, lam, mu, X
     Ja = 0.0
     vmax = -np.inf
     for k in range(T):
-        J += stage_cost(X[k], U[k], k, S[k], P)
-        c = constraints(X[k], U[k], k, S[k], P)
-        C[k] = c
-        al, _, _ = _al_stage(c, lam[k], mu[k])
+        if alpha != 0.0 or K.shape[0] > 0:
+            U[k] = U_ref[k] + alpha * d[k] + K[k] @ difference(X[k], X_ref[k])
+        else:
+            U[k] = U_ref[k]
+        x_next, l = stage(X[k], U[k], k, S[k], P, C[k])
+        X[k + 1] = x_next
+        J += l
+        al, _, _ = _al_stage(C[k], lam[k], mu[k])
         Ja += al
-        for i in range(c.shape[0]):
-            if c[i] > vmax:
-                vmax = c[i]
-        X[k + 1] = dynamics(X[k], U[k], k, S[k], P)
-    J += terminal(X[T], P, lx_tmp, lxx_tmp)
+        for i in range(C.shape[1]):
+            if C[k, i] > vmax:
+                vmax = C[k, i]
+    J += terminal(X[T], P, lxT, lxxT)
     finite = np.isfinite(J) and np.isfinite(Ja)
     if finite:
         for k in range(T + 1):
@@ -240,8 +243,7 @@ def _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, rho, K, d):
 
 
 @njit(ITERATE_SIG, **_JIT)
-def iterate(dynamics, stage_cost, constraints, derivatives, terminal, difference,
-            x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux, cx, cu,
+def iterate(stage, derivatives, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux, cx, cu,
             K, d, lxT, lxxT, reg, settings):
     """One inner iLQR iteration on the augmented Lagrangian at (X, U) (X must be U's rollout).
 
@@ -254,8 +256,10 @@ def iterate(dynamics, stage_cost, constraints, derivatives, terminal, difference
     # Current augmented objective (X is the rollout of U).
     J0 = 0.0
     Ja0 = 0.0
+    c_tmp = np.empty(C.shape[1])
     for k in range(T):
-        J0 += stage_cost(X[k], U[k], k, S[k], P)
+        _, l = stage(X[k], U[k], k, S[k], P, c_tmp)
+        J0 += l
         al, grad_w, act = _al_stage(C[k], lam[k], mu[k])
         Ja0 += al
         derivatives(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
@@ -280,13 +284,8 @@ def iterate(dynamics, stage_cost, constraints, derivatives, terminal, difference
             return False, J0, Ja0, 0.0, reg, 0.0, 3
     alpha = 1.0
     while alpha >= min_step:
-        Xn[0] = x0
-        for k in range(T):
-            dx = difference(Xn[k], X[k])
-            Un[k] = U[k] + alpha * d[k] + K[k] @ dx
-            Xn[k + 1] = dynamics(Xn[k], Un[k], k, S[k], P)
-        J, Ja, vmax, finite = rollout(dynamics, stage_cost, constraints, terminal, x0, Un, S, P, lam, mu,
-                                      Xn, Cn, lxT, lxxT)
+        J, Ja, vmax, finite = rollout(stage, terminal, difference, x0, U, S, P, lam, mu, X, K, d, alpha,
+                                      Un, Xn, Cn, lxT, lxxT)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if finite and Ja < Ja0 and (expected <= 0.0 or (Ja0 - Ja) / expected > 1e-4):
             U[:] = Un
@@ -338,6 +337,7 @@ class Solver:
         self.K, self.d = z((T, nu, ndx)), z((T, nu))
         self.lxT, self.lxxT = z(ndx), z((ndx, ndx))
         self.lam, self.mu = z((T, nc)), z((T, nc))
+        self._no_gain = z((0, nu, ndx))
 
     def solve(self, x0: np.ndarray, U0: np.ndarray, stage: np.ndarray, params: np.ndarray,
               multipliers: np.ndarray | None = None, deadline: float | None = None) -> Result:
@@ -357,9 +357,8 @@ class Solver:
         self.U[:] = U0
         self.lam[:] = 0.0 if multipliers is None else multipliers
         self.mu[:] = s.penalty_initial
-        funcs = (p.dynamics, p.stage_cost, p.constraints, p.derivatives, p.terminal, p.difference)
-        J, Ja, vmax, finite = rollout(p.dynamics, p.stage_cost, p.constraints, p.terminal, x0, self.U,
-                                      stage, params, self.lam, self.mu, self.X, self.C, self.lxT, self.lxxT)
+        funcs = (p.stage, p.derivatives, p.terminal, p.difference)
+        J, Ja, vmax, finite = self._rollout(x0, stage, params)
         if not finite:
             return self._result(J, vmax, 0, 0, STATUS_NON_FINITE, t_start)
         ls_settings = np.array([s.regularization_min, s.regularization_max, s.line_search_min_step])
@@ -394,11 +393,16 @@ class Solver:
             outer += 1
             reg = s.regularization_initial
             # The multipliers changed the augmented objective: re-evaluate it at the current iterate.
-            J, Ja, vmax, finite = rollout(p.dynamics, p.stage_cost, p.constraints, p.terminal, x0, self.U,
-                                          stage, params, self.lam, self.mu, self.X, self.C, self.lxT, self.lxxT)
+            J, Ja, vmax, finite = self._rollout(x0, stage, params)
         if status == STATUS_MAX_ITERATIONS and vmax > s.constraint_tolerance and iterations < s.max_iterations:
             status = STATUS_FAILED
         return self._result(J, vmax, iterations, outer, status, t_start)
+
+    def _rollout(self, x0, stage, params):
+        """Open-loop rollout of self.U into self.X, self.C."""
+        p = self.problem
+        return rollout(p.stage, p.terminal, p.difference, x0, self.U.copy(), stage, params, self.lam, self.mu,
+                       self.X, self._no_gain, self.d, 0.0, self.U, self.X, self.C, self.lxT, self.lxxT)
 
     def _result(self, J, vmax, iterations, outer, status, t_start) -> Result:
         return Result(self.U.copy(), self.X.copy(), float(J), float(vmax), iterations, outer, status,

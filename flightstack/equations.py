@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .smallmat import mm, mtm, mtv, mv
+
 _JIT = dict(cache=True, nogil=True, fastmath=False)
 
 
@@ -66,7 +68,7 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
         theta = np.sqrt(theta2)
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / theta2
-    return np.eye(3) + a * K + b * (K @ K)
+    return np.eye(3) + a * K + b * mm(K, K)
 
 
 @njit(**_JIT)
@@ -140,12 +142,12 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
     the reference body frame); inertia (3, 3) [kg m^2]; k_R, k_w (3,) diagonal gains.
     Returns tau_body (3,) [N m].
     """
-    Rt_Rr = R.T @ R_ref
-    e_R = 0.5 * vee(R_ref.T @ R - Rt_Rr)
-    w_d = Rt_Rr @ w_ref
+    Rt_Rr = mtm(R, R_ref)
+    e_R = 0.5 * vee(Rt_Rr.T - Rt_Rr)
+    w_d = mv(Rt_Rr, w_ref)
     e_w = w - w_d
-    Jw = inertia @ w
-    feedforward = inertia @ (cross(w, w_d) - Rt_Rr @ dw_ref)
+    Jw = mv(inertia, w)
+    feedforward = mv(inertia, cross(w, w_d) - mv(Rt_Rr, dw_ref))
     return -k_R * e_R - k_w * e_w + cross(w, Jw) - feedforward
 
 
@@ -156,7 +158,7 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
 def body_wrench_request(R, f_world, tau_body):
     """Requested body wrench [R^T f_w*; tau_b*] (6,) [N, N m] from the controller's outputs."""
     out = np.empty(6)
-    out[:3] = R.T @ f_world
+    out[:3] = mtv(R, f_world)
     out[3:] = tau_body
     return out
 
@@ -167,7 +169,7 @@ def nominal_allocation(wrench_body, allocation_pinv):
 
     allocation_pinv is A^+ (n, 6). u0 may be negative or above the bounds; the nullspace QP fixes it.
     """
-    return allocation_pinv @ wrench_body
+    return mv(allocation_pinv, wrench_body)
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,14 +246,14 @@ def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity
     R = R.copy()
     w = w.copy()
     for _ in range(substeps):
-        a = R @ f_b / mass
+        a = mv(R, f_b) / mass
         a[2] -= gravity
         p += v * h + 0.5 * h * h * a
         v += a * h
-        wdot1 = inertia_inv @ (tau_b - cross(w, inertia @ w))
+        wdot1 = mv(inertia_inv, tau_b - cross(w, mv(inertia, w)))
         w_pred = w + h * wdot1
-        wdot2 = inertia_inv @ (tau_b - cross(w_pred, inertia @ w_pred))
+        wdot2 = mv(inertia_inv, tau_b - cross(w_pred, mv(inertia, w_pred)))
         w_next = w + 0.5 * h * (wdot1 + wdot2)
-        R = R @ so3_exp(0.5 * h * (w + w_next))
+        R = mm(R, so3_exp(0.5 * h * (w + w_next)))
         w = w_next
     return p, v, R, w

@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit
 
 from .equations import cross, hat, motor_gain_smooth, so3_exp
+from .smallmat import mm, mtm, mv
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -21,11 +22,11 @@ def so3_right_jacobian(phi):
     theta2 = phi @ phi
     K = hat(phi)
     if theta2 < 1e-10:
-        return np.eye(3) - 0.5 * K + (K @ K) / 6.0
+        return np.eye(3) - 0.5 * K + mm(K, K) / 6.0
     theta = np.sqrt(theta2)
     a = (1.0 - np.cos(theta)) / theta2
     b = (theta - np.sin(theta)) / (theta2 * theta)
-    return np.eye(3) - a * K + b * (K @ K)
+    return np.eye(3) - a * K + b * mm(K, K)
 
 
 @njit(**_JIT)
@@ -55,15 +56,15 @@ def attitude_torque_jacobian(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
     With Q = R_ref^T R: de_R/dtheta = 1/2 (tr(Q) I - Q^T); dw_d/dtheta = hat(w_d);
     d(R^T R_ref dw_ref)/dtheta = hat(R^T R_ref dw_ref).
     """
-    Q = R_ref.T @ R
-    Rt_Rr = R.T @ R_ref
-    w_d = Rt_Rr @ w_ref
-    y = Rt_Rr @ dw_ref
+    Q = mtm(R_ref, R)
+    Rt_Rr = Q.T
+    w_d = mv(Rt_Rr, w_ref)
+    y = mv(Rt_Rr, dw_ref)
     deR = 0.5 * (np.trace(Q) * np.eye(3) - Q.T)
     Hwd = hat(w_d)
     Hw = hat(w)
-    dtau_dth = -(k_R.reshape(3, 1) * deR) + k_w.reshape(3, 1) * Hwd - inertia @ (Hw @ Hwd) + inertia @ hat(y)
-    dtau_dw = -np.diag(k_w) + Hw @ inertia - hat(inertia @ w) + inertia @ Hwd
+    dtau_dth = -(k_R.reshape(3, 1) * deR) + k_w.reshape(3, 1) * Hwd - mm(inertia, mm(Hw, Hwd)) + mm(inertia, hat(y))
+    dtau_dw = -np.diag(k_w) + mm(Hw, inertia) - hat(mv(inertia, w)) + mm(inertia, Hwd)
     return dtau_dth, dtau_dw
 
 
@@ -97,7 +98,7 @@ def rigid_body_step_jacobian(p, v, R, w, wrench_body, mass, inertia, inertia_inv
     tau_b = wrench_body[3:]
     out = np.zeros((12, 18))
     # Translation: a = R f_B / m - g e3; p+ = p + h v + h^2/2 a; v+ = v + h a.
-    da_dth = -(R @ hat(f_b)) / mass
+    da_dth = -mm(R, hat(f_b)) / mass
     da_df = R / mass
     for i in range(3):
         out[i, i] = 1.0
@@ -108,21 +109,21 @@ def rigid_body_step_jacobian(p, v, R, w, wrench_body, mass, inertia, inertia_inv
     out[3:6, 6:9] = h * da_dth
     out[3:6, 12:15] = h * da_df
     # Rotation, Heun: g(w) = J^-1 (tau - w x J w), G(w) = dg/dw = -J^-1 (hat(w) J - hat(J w)).
-    G0 = -inertia_inv @ (hat(w) @ inertia - hat(inertia @ w))
-    w1 = w + h * (inertia_inv @ (tau_b - cross(w, inertia @ w)))
-    G1 = -inertia_inv @ (hat(w1) @ inertia - hat(inertia @ w1))
+    G0 = -mm(inertia_inv, mm(hat(w), inertia) - hat(mv(inertia, w)))
+    wdot0 = mv(inertia_inv, tau_b - cross(w, mv(inertia, w)))
+    w1 = w + h * wdot0
+    G1 = -mm(inertia_inv, mm(hat(w1), inertia) - hat(mv(inertia, w1)))
     dw1_dw = np.eye(3) + h * G0
     dw1_dt = h * inertia_inv
-    dwn_dw = np.eye(3) + 0.5 * h * (G0 + G1 @ dw1_dw)
-    dwn_dt = 0.5 * h * (inertia_inv + G1 @ dw1_dt + inertia_inv)
-    w_next = w + 0.5 * h * (inertia_inv @ (tau_b - cross(w, inertia @ w)) +
-                            inertia_inv @ (tau_b - cross(w1, inertia @ w1)))
+    dwn_dw = np.eye(3) + 0.5 * h * (G0 + mm(G1, dw1_dw))
+    dwn_dt = 0.5 * h * (inertia_inv + mm(G1, dw1_dt) + inertia_inv)
+    w_next = w + 0.5 * h * (wdot0 + mv(inertia_inv, tau_b - cross(w1, mv(inertia, w1))))
     out[9:12, 9:12] = dwn_dw
     out[9:12, 15:18] = dwn_dt
     # R+ = R Exp(phi), phi = h/2 (w + w+): dtheta+ = Exp(phi)^T dtheta + J_r(phi) dphi.
     phi = 0.5 * h * (w + w_next)
     Jr = so3_right_jacobian(phi)
     out[6:9, 6:9] = so3_exp(phi).T
-    out[6:9, 9:12] = Jr @ (0.5 * h * (np.eye(3) + dwn_dw))
-    out[6:9, 15:18] = Jr @ (0.5 * h * dwn_dt)
+    out[6:9, 9:12] = mm(Jr, 0.5 * h * (np.eye(3) + dwn_dw))
+    out[6:9, 15:18] = mm(Jr, 0.5 * h * dwn_dt)
     return out

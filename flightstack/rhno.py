@@ -29,6 +29,7 @@ from .equations import (attitude_torque, body_wrench_request, motor_step, motor_
 from .jacobians import (attitude_torque_jacobian, motor_step_jacobian, position_force_jacobian,
                         rigid_body_step_jacobian)
 from .messages import Reference
+from .smallmat import mm, mtm, mtv, mv
 from .vehicle import VehicleParams
 
 STAGE_SIZE = 24
@@ -110,12 +111,12 @@ def closed_loop_step(x, X, s, P):
     f_w, e_int_next = position_force(p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
     tau = attitude_torque(R, w, R_r, w_r, dw_r, J, kR, kw)
     wrench_req = body_wrench_request(R, f_w, tau)
-    u_cmd = nominal_allocation(wrench_req, Apinv) + N @ X
+    u_cmd = nominal_allocation(wrench_req, Apinv) + mv(N, X)
     if smoothing > 0.0:
         u_act_next = motor_step_smooth(u_act, u_cmd, alpha_r, alpha_f, smoothing)
     else:
         u_act_next = motor_step(u_act, u_cmd, alpha_r, alpha_f)
-    p_n, v_n, R_n, w_n = rigid_body_step(p, v, R, w, A @ u_act_next, mass, J, Jinv, gravity, dt, 1)
+    p_n, v_n, R_n, w_n = rigid_body_step(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt, 1)
     x_next = np.empty_like(x)
     x_next[0:3] = p_n
     x_next[3:6] = v_n
@@ -126,33 +127,22 @@ def closed_loop_step(x, X, s, P):
     return x_next, u_cmd, u_act_next, wrench_req
 
 
-def _dynamics(x, u, k, s, P):
-    x_next, _, _, _ = closed_loop_step(x, u, s, P)
-    return x_next
-
-
-def _stage_cost(x, u, k, s, P):
+def _stage(x, u, k, s, P, c_out):
     n = int(P[0])
-    _, u_cmd, u_act_next, _ = closed_loop_step(x, u, s, P)
-    A = np.ascontiguousarray(P[HEADER + 33:HEADER + 33 + 6 * n]).reshape((6, n))
-    weights = P[P.shape[0] - n:]
-    delta = u_act_next - x[21:21 + n]
-    cost = np.sum(weights * delta * delta)
+    x_next, u_cmd, u_act_next, _ = closed_loop_step(x, u, s, P)
+    end = P.shape[0]
+    weights = P[end - n:]
+    cost = 0.0
+    for i in range(n):
+        delta = u_act_next[i] - x[21 + i]
+        cost += weights[i] * delta * delta
+        c_out[i] = P[end - 3 * n + i] - u_cmd[i]          # u_min - u_cmd <= 0
+        c_out[n + i] = u_cmd[i] - P[end - 2 * n + i]      # u_cmd - u_max <= 0
     if P[10] > 0.0:
-        miss = A @ (u_cmd - u_act_next)
+        A = np.ascontiguousarray(P[HEADER + 33:HEADER + 33 + 6 * n]).reshape((6, n))
+        miss = mv(A, u_cmd - u_act_next)
         cost += P[10] * (miss @ miss)
-    return cost
-
-
-def _constraints(x, u, k, s, P):
-    n = int(P[0])
-    _, u_cmd, _, _ = closed_loop_step(x, u, s, P)
-    lb = P[P.shape[0] - 3 * n:P.shape[0] - 2 * n]
-    ub = P[P.shape[0] - 2 * n:P.shape[0] - n]
-    c = np.empty(2 * n)
-    c[:n] = lb - u_cmd
-    c[n:] = u_cmd - ub
-    return c
+    return x_next, cost
 
 
 def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
@@ -166,17 +156,16 @@ def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     # Controller: d f_w and d tau (3, ndx); d e_int+ (3, ndx).
     df_dp, df_dv, df_di, di_dp = position_force_jacobian(p, v, p_r, v_r, kp, kd, ki, P[8], P[9], dt)
     dtau_dth, dtau_dw = attitude_torque_jacobian(R, w, R_r, w_r, dw_r, J, kR, kw)
-    Rt = R.T.copy()
     f_b = wrench_req[:3]
     dfb = np.zeros((3, ndx))            # f_b = R^T f_w
-    dfb[:, 0:3] = Rt @ df_dp
-    dfb[:, 3:6] = Rt @ df_dv
+    dfb[:, 0:3] = mtm(R, df_dp)
+    dfb[:, 3:6] = mtm(R, df_dv)
     dfb[:, 6:9] = np.array([[0.0, -f_b[2], f_b[1]], [f_b[2], 0.0, -f_b[0]], [-f_b[1], f_b[0], 0.0]])
-    dfb[:, 12:15] = Rt @ df_di
+    dfb[:, 12:15] = mtm(R, df_di)
     dtau = np.zeros((3, ndx))
     dtau[:, 6:9] = dtau_dth
     dtau[:, 9:12] = dtau_dw
-    du0 = np.ascontiguousarray(Apinv[:, 0:3]) @ dfb + np.ascontiguousarray(Apinv[:, 3:6]) @ dtau   # (n, ndx)
+    du0 = mm(Apinv[:, 0:3], dfb) + mm(Apinv[:, 3:6], dtau)   # (n, ndx)
     # Motor: e = u_cmd - u_act; u_act+ = u_act + g(e).
     gp = motor_step_jacobian(u_act, u_cmd, alpha_r, alpha_f, smoothing)
     de_dx = du0.copy()
@@ -186,15 +175,15 @@ def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     for i in range(n):
         dua_dx[i, 15 + i] += 1.0
     dua_du = gp.reshape(-1, 1) * N
-    dW_dx = A @ dua_dx
-    dW_du = A @ dua_du
+    dW_dx = mm(A, dua_dx)
+    dW_du = mm(A, dua_du)
     # Rigid body.
-    Jrb = rigid_body_step_jacobian(p, v, R, w, A @ u_act_next, mass, J, Jinv, gravity, dt)
+    Jrb = rigid_body_step_jacobian(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt)
     fx[:, :] = 0.0
     fx[0:12, 0:12] = Jrb[:, 0:12]
-    fx[0:12, :] += np.ascontiguousarray(Jrb[:, 12:18]) @ dW_dx
+    fx[0:12, :] += mm(Jrb[:, 12:18], dW_dx)
     fu[:, :] = 0.0
-    fu[0:12, :] = np.ascontiguousarray(Jrb[:, 12:18]) @ dW_du
+    fu[0:12, :] = mm(Jrb[:, 12:18], dW_du)
     fx[12:15, 0:3] = di_dp
     for i in range(3):
         fx[12 + i, 12 + i] = 1.0
@@ -205,21 +194,21 @@ def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     dr1_dx = gp.reshape(-1, 1) * de_dx
     dr1_du = dua_du
     Wr = W.reshape(-1, 1)
-    lx[:] = 2.0 * dr1_dx.T @ (W * delta)
-    lu[:] = 2.0 * dr1_du.T @ (W * delta)
-    lxx[:, :] = 2.0 * dr1_dx.T @ (Wr * dr1_dx)
-    luu[:, :] = 2.0 * dr1_du.T @ (Wr * dr1_du)
-    lux[:, :] = 2.0 * dr1_du.T @ (Wr * dr1_dx)
+    lx[:] = 2.0 * mtv(dr1_dx, W * delta)
+    lu[:] = 2.0 * mtv(dr1_du, W * delta)
+    lxx[:, :] = 2.0 * mtm(dr1_dx, Wr * dr1_dx)
+    luu[:, :] = 2.0 * mtm(dr1_du, Wr * dr1_du)
+    lux[:, :] = 2.0 * mtm(dr1_du, Wr * dr1_dx)
     if rho > 0.0:
-        miss = A @ (u_cmd - u_act_next)
+        miss = mv(A, u_cmd - u_act_next)
         one_minus = (1.0 - gp).reshape(-1, 1)
-        dr2_dx = A @ (one_minus * de_dx)
-        dr2_du = A @ (one_minus * N)
-        lx[:] += 2.0 * rho * dr2_dx.T @ miss
-        lu[:] += 2.0 * rho * dr2_du.T @ miss
-        lxx[:, :] += 2.0 * rho * dr2_dx.T @ dr2_dx
-        luu[:, :] += 2.0 * rho * dr2_du.T @ dr2_du
-        lux[:, :] += 2.0 * rho * dr2_du.T @ dr2_dx
+        dr2_dx = mm(A, one_minus * de_dx)
+        dr2_du = mm(A, one_minus * N)
+        lx[:] += 2.0 * rho * mtv(dr2_dx, miss)
+        lu[:] += 2.0 * rho * mtv(dr2_du, miss)
+        lxx[:, :] += 2.0 * rho * mtm(dr2_dx, dr2_dx)
+        luu[:, :] += 2.0 * rho * mtm(dr2_du, dr2_du)
+        lux[:, :] += 2.0 * rho * mtm(dr2_du, dr2_dx)
     # Constraints: c = [lb - u_cmd; u_cmd - ub], du_cmd/dx = du0/dx, du_cmd/dX = N.
     cx[0:n, :] = -du0
     cx[n:2 * n, :] = du0
@@ -239,15 +228,13 @@ def _difference(xa, xb):
     out[0:6] = xa[0:6] - xb[0:6]
     Ra = np.ascontiguousarray(xa[6:15]).reshape((3, 3))
     Rb = np.ascontiguousarray(xb[6:15]).reshape((3, 3))
-    out[6:9] = so3_log(Rb.T @ Ra)
+    out[6:9] = so3_log(mtm(Rb, Ra))
     out[9:15 + n] = xa[15:21 + n] - xb[15:21 + n]
     return out
 
 
 _compile = cilqr.compile_problem_function
-dynamics = _compile(_dynamics, cilqr.DYNAMICS_SIG)
-stage_cost = _compile(_stage_cost, cilqr.STAGE_COST_SIG)
-constraints = _compile(_constraints, cilqr.CONSTRAINT_SIG)
+stage = _compile(_stage, cilqr.STAGE_SIG)
 derivatives = _compile(_derivatives, cilqr.DERIVATIVES_SIG)
 terminal = _compile(_terminal, cilqr.TERMINAL_SIG)
 difference = _compile(_difference, cilqr.DIFFERENCE_SIG)
@@ -256,7 +243,7 @@ difference = _compile(_difference, cilqr.DIFFERENCE_SIG)
 def problem(vehicle: VehicleParams) -> cilqr.Problem:
     """The RHNO problem for a vehicle (dimensions only: the data travel in pack_params)."""
     n, k = vehicle.nullspace.shape
-    return cilqr.Problem(dynamics, stage_cost, constraints, derivatives, terminal, difference,
+    return cilqr.Problem(stage, derivatives, terminal, difference,
                          nx=21 + n, ndx=15 + n, nu=k, nc=2 * n)
 
 

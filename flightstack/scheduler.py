@@ -24,11 +24,13 @@ from .vehicle import VehicleParams
 class NullspaceReferenceSource(Protocol):
     """Supplies the allocator's X_ref for a tick: None means MBNO (X_ref = 0).
 
-    ``reference`` is called before allocation, ``after_tick`` with the command actually sent.
-    The CiLQR planner's handoff implements this; MBNO needs no source at all.
+    ``reference`` is called before allocation with the estimate and the controller's integrator
+    state at the start of the tick (what a prediction of the closed loop starts from);
+    ``after_tick`` with the command actually sent. The CiLQR planner implements this; MBNO needs
+    no source at all.
     """
 
-    def reference(self, tick: int, estimate: StateEstimate, wrench: WrenchRequest) -> np.ndarray | None: ...
+    def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None: ...
 
     def after_tick(self, tick: int, command: ActuatorCommand) -> None: ...
 
@@ -62,8 +64,9 @@ class FlightStack:
         k = sensors.tick
         estimate = self.estimator.update(sensors)
         reference = self.setpoint_source.update(k)
+        integral = self.controller.position_integral
         wrench = self.controller.update(estimate, reference)
-        x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, wrench)
+        x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
         command = self.allocator.update(k, wrench, x_ref)
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import numpy as np
+
 from .messages import Reference
 from .trajectory import PoseTrajectory
 
@@ -15,7 +17,9 @@ from .trajectory import PoseTrajectory
 class SetpointSource(Protocol):
     def update(self, tick: int) -> Reference: ...
 
-    def preview(self, tick: int, count: int) -> list[Reference]: ...
+    def preview(self, tick: int, count: int) -> np.ndarray:
+        """Stage rows (count, 24) of the references at ticks tick .. tick + count - 1."""
+        ...
 
 
 class TrajectorySetpoint:
@@ -30,5 +34,5 @@ class TrajectorySetpoint:
     def update(self, tick: int) -> Reference:
         return self.trajectory.sample(tick * self.dt)
 
-    def preview(self, tick: int, count: int) -> list[Reference]:
-        return [self.trajectory.sample((tick + i) * self.dt) for i in range(count)]
+    def preview(self, tick: int, count: int) -> np.ndarray:
+        return self.trajectory.sample_rows((tick + np.arange(count)) * self.dt)

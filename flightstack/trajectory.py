@@ -51,6 +51,25 @@ class PoseSegment:
             angular_acceleration=dds * self.rotation,
         )
 
+    def sample_rows(self, t: np.ndarray) -> np.ndarray:
+        """Vectorized ``sample`` at times t (T,) [s] as stage rows (T, 24):
+        [p (3), v (3), a (3), R (9, row-major), w (3), dw (3)]."""
+        tau = np.clip((t - self.t_start) / self.duration, 0.0, 1.0)
+        T = self.duration
+        t2, t3 = tau * tau, tau * tau * tau
+        s = t2 * t2 * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
+        ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3) / T
+        dds = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3) / (T * T)
+        delta = self.position_end - self.position_start
+        rows = np.empty((t.shape[0], 24))
+        rows[:, 0:3] = self.position_start + s[:, None] * delta
+        rows[:, 3:6] = ds[:, None] * delta
+        rows[:, 6:9] = dds[:, None] * delta
+        rows[:, 9:18] = (self.attitude_start @ _so3_exp_many(s[:, None] * self.rotation)).reshape(-1, 9)
+        rows[:, 18:21] = ds[:, None] * self.rotation
+        rows[:, 21:24] = dds[:, None] * self.rotation
+        return rows
+
     @property
     def attitude_end(self) -> np.ndarray:
         return self.attitude_start @ so3_exp(self.rotation)
@@ -74,6 +93,19 @@ class PoseTrajectory:
                 seg = candidate
         return seg.sample(t)
 
+    def sample_rows(self, t: np.ndarray) -> np.ndarray:
+        """Vectorized ``sample`` at times t (T,) [s] as stage rows (T, 24) (see PoseSegment)."""
+        t = np.asarray(t, float)
+        index = np.zeros(t.shape[0], dtype=int)
+        for i, seg in enumerate(self.segments):
+            index[t >= seg.t_start] = i
+        rows = np.empty((t.shape[0], 24))
+        for i, seg in enumerate(self.segments):
+            mask = index == i
+            if mask.any():
+                rows[mask] = seg.sample_rows(t[mask])
+        return rows
+
     @staticmethod
     def through(poses: list[tuple[np.ndarray, np.ndarray]], durations: list[float],
                 attitude_start: np.ndarray | None = None, t_start: float = 0.0) -> "PoseTrajectory":
@@ -96,6 +128,19 @@ class PoseTrajectory:
             R = seg.attitude_end
             t += T
         return PoseTrajectory(segments)
+
+
+def _so3_exp_many(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for rotation vectors (T, 3) -> rotations (T, 3, 3)."""
+    theta = np.linalg.norm(phi, axis=1)
+    small = theta < 1e-6
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
+    K = np.zeros((phi.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 def paper_trajectory() -> PoseTrajectory:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
@@ -19,7 +20,7 @@ from .metrics import compute_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
 
-ALLOCATORS = ("mbno",)
+ALLOCATORS = ("mbno", "cilqr")
 
 
 @dataclass
@@ -54,11 +55,19 @@ class Progress:
 
 
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
-          noise: SensorNoise | None = None, seed: int = 0) -> tuple[FlightStack, Plant]:
-    """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory."""
+          noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
+          realtime: bool = False) -> tuple[FlightStack, Plant]:
+    """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
+
+    allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
+    """
     if allocator not in ALLOCATORS:
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
-    stack = FlightStack(vehicle, TrajectorySetpoint(scenario.trajectory, vehicle.dt))
+    setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
+    source = None
+    if allocator == "cilqr":
+        source = CiLQRPlanner(vehicle, setpoints, planner or PlannerSettings(), realtime=realtime)
+    stack = FlightStack(vehicle, setpoints, reference_source=source)
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(
@@ -72,11 +81,12 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  vehicle: VehicleParams | None = None, duration: float | None = None,
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
-                 noise: SensorNoise | None = None, seed: int = 0, progress: bool = False) -> RunResult:
+                 noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
+                 planner: PlannerSettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed)
+    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
@@ -84,16 +94,20 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     perf = time.perf_counter
     wall0 = perf()
-    for k in range(ticks):
-        clock.wait_for_tick(k)
-        sensors = plant.sensors(k)
-        t0 = perf()
-        out = stack.tick(sensors)
-        t1 = perf()
-        plant.step(out.command.thrust)
-        log.record(out, plant.state.motor_thrust, t1 - t0)
-        if k % 500 == 0:
-            bar.update(k)
+    try:
+        for k in range(ticks):
+            clock.wait_for_tick(k)
+            sensors = plant.sensors(k)
+            t0 = perf()
+            out = stack.tick(sensors)
+            t1 = perf()
+            plant.step(out.command.thrust)
+            log.record(out, plant.state.motor_thrust, t1 - t0)
+            if k % 500 == 0:
+                bar.update(k)
+    finally:
+        if isinstance(stack.reference_source, CiLQRPlanner):
+            stack.reference_source.close()
     wall = perf() - wall0
     bar.update(ticks, force=True)
     arrays = log.arrays()
@@ -105,6 +119,18 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         "tick_overruns": clock.overruns,
         "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
     })
+    if isinstance(stack.reference_source, CiLQRPlanner):
+        planner_settings = stack.reference_source.settings
+        metrics.update(stack.reference_source.stats.summary())
+        metrics.update({
+            "planner_latency_mode": planner_settings.latency,
+            "planner_warm_start": planner_settings.warm_start,
+            "planner_horizon": planner_settings.horizon,
+            "planner_control_horizon": planner_settings.control_horizon,
+            "planner_max_iterations": planner_settings.max_iterations,
+            "planner_smoothing_N": planner_settings.model.smoothing,
+            "planner_wrench_weight": planner_settings.model.wrench_weight,
+        })
     return RunResult(arrays, metrics, stack, plant)
 
 

@@ -26,24 +26,21 @@ def _unpack(P):
     return A, B, Q, R, Qf, P[i], P[i + 1]
 
 
-def _dyn(x, u, k, s, P):
-    A, B, Q, R, Qf, umax, vmax = _unpack(P)
-    return A @ x + B @ u
-
-
-def _cost(x, u, k, s, P):
+def _stage_free(x, u, k, s, P, c):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
     dx = x - s
-    return 0.5 * (dx @ (Q * dx) + u @ (R * u))
+    c[0] = -1.0
+    return A @ x + B @ u, 0.5 * (dx @ (Q * dx) + u @ (R * u))
 
 
-def _cons_none(x, u, k, s, P):
-    return np.array([-1.0])
-
-
-def _cons_box(x, u, k, s, P):
+def _stage_box(x, u, k, s, P, c):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
-    return np.array([u[0] - umax, -u[0] - umax, x[1] - vmax, -x[1] - vmax])
+    dx = x - s
+    c[0] = u[0] - umax
+    c[1] = -u[0] - umax
+    c[2] = x[1] - vmax
+    c[3] = -x[1] - vmax
+    return A @ x + B @ u, 0.5 * (dx @ (Q * dx) + u @ (R * u))
 
 
 def _deriv(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
@@ -75,10 +72,9 @@ def _diff(a, b):
     return a - b
 
 
-def _compile(cons):
+def _compile(stage):
     c = cilqr.compile_problem_function
-    return (c(_dyn, cilqr.DYNAMICS_SIG), c(_cost, cilqr.STAGE_COST_SIG), c(cons, cilqr.CONSTRAINT_SIG),
-            c(_deriv, cilqr.DERIVATIVES_SIG), c(_term, cilqr.TERMINAL_SIG), c(_diff, cilqr.DIFFERENCE_SIG))
+    return (c(stage, cilqr.STAGE_SIG), c(_deriv, cilqr.DERIVATIVES_SIG), c(_term, cilqr.TERMINAL_SIG), c(_diff, cilqr.DIFFERENCE_SIG))
 
 
 DT = 0.1
@@ -115,7 +111,7 @@ def test_one_iteration_equals_riccati():
     B = rng.standard_normal((nx, nu))
     Q, R, Qf = rng.uniform(0.5, 2, nx), rng.uniform(0.1, 1, nu), rng.uniform(1, 5, nx)
     x0 = rng.standard_normal(nx)
-    funcs = _compile(_cons_none)
+    funcs = _compile(_stage_free)
     problem = cilqr.Problem(*funcs, nx=nx, ndx=nx, nu=nu, nc=1)
     settings = cilqr.Settings(max_iterations=1, regularization_initial=0.0, regularization_min=0.0)
     solver = cilqr.Solver(problem, T, settings)
@@ -150,7 +146,7 @@ def test_constrained_problem_reaches_slsqp_optimum():
     T, umax, vmax = 40, 1.0, 0.6
     x0 = np.array([-2.0, 0.0])        # must travel 2 m: both the control and the velocity bound bite
     P = _params(A_DI, B_DI, np.array([1.0, 0.1]), np.array([0.01]), np.array([50.0, 50.0]), umax, vmax)
-    funcs = _compile(_cons_box)
+    funcs = _compile(_stage_box)
     problem = cilqr.Problem(*funcs, nx=2, ndx=2, nu=1, nc=4)
     settings = cilqr.Settings(max_iterations=200, max_outer=20, constraint_tolerance=1e-6,
                               cost_tolerance=1e-10)
@@ -168,7 +164,7 @@ def test_constrained_problem_reaches_slsqp_optimum():
 def test_non_finite_rollout_is_reported():
     T = 10
     P = _params(A_DI, B_DI, np.ones(2), np.ones(1), np.ones(2))
-    problem = cilqr.Problem(*_compile(_cons_none), nx=2, ndx=2, nu=1, nc=1)
+    problem = cilqr.Problem(*_compile(_stage_free), nx=2, ndx=2, nu=1, nc=1)
     U0 = np.zeros((T, 1))
     U0[3, 0] = np.nan
     result = cilqr.Solver(problem, T).solve(np.array([1.0, 0.0]), U0, np.zeros((T, 2)), P)

@@ -17,6 +17,12 @@ def _retract(x, dx, n):
     return y
 
 
+def _eval(x, u, s, P, nc):
+    c = np.zeros(nc)
+    x_next, cost = rhno.stage(x, u, 0, s, P, c)
+    return x_next, cost, c
+
+
 def _state(vehicle, rng):
     n = vehicle.rotor_count
     R = so3_exp(rng.standard_normal(3) * 0.5)
@@ -52,16 +58,18 @@ def test_model_derivatives_match_finite_differences(vehicle, rng, options, t):
             e = np.zeros(ndx)
             e[j] = eps
             xp, xm = _retract(x, e, n), _retract(x, -e, n)
-            fx_fd[:, j] = rhno.difference(rhno.dynamics(xp, u, 0, s, P), rhno.dynamics(xm, u, 0, s, P)) / (2 * eps)
-            lx_fd[j] = (rhno.stage_cost(xp, u, 0, s, P) - rhno.stage_cost(xm, u, 0, s, P)) / (2 * eps)
-            cx_fd[:, j] = (rhno.constraints(xp, u, 0, s, P) - rhno.constraints(xm, u, 0, s, P)) / (2 * eps)
+            (fp, lp, cp), (fm, lm, cm) = _eval(xp, u, s, P, nc), _eval(xm, u, s, P, nc)
+            fx_fd[:, j] = rhno.difference(fp, fm) / (2 * eps)
+            lx_fd[j] = (lp - lm) / (2 * eps)
+            cx_fd[:, j] = (cp - cm) / (2 * eps)
         fu_fd, lu_fd, cu_fd = np.zeros_like(fu), np.zeros_like(lu), np.zeros_like(cu)
         for j in range(nu):
             e = np.zeros(nu)
             e[j] = eps
-            fu_fd[:, j] = rhno.difference(rhno.dynamics(x, u + e, 0, s, P), rhno.dynamics(x, u - e, 0, s, P)) / (2 * eps)
-            lu_fd[j] = (rhno.stage_cost(x, u + e, 0, s, P) - rhno.stage_cost(x, u - e, 0, s, P)) / (2 * eps)
-            cu_fd[:, j] = (rhno.constraints(x, u + e, 0, s, P) - rhno.constraints(x, u - e, 0, s, P)) / (2 * eps)
+            (fp, lp, cp), (fm, lm, cm) = _eval(x, u + e, s, P, nc), _eval(x, u - e, s, P, nc)
+            fu_fd[:, j] = rhno.difference(fp, fm) / (2 * eps)
+            lu_fd[j] = (lp - lm) / (2 * eps)
+            cu_fd[:, j] = (cp - cm) / (2 * eps)
         for name, analytic, fd in [("fx", fx, fx_fd), ("fu", fu, fu_fd), ("cx", cx, cx_fd), ("cu", cu, cu_fd),
                                    ("lx", lx, lx_fd), ("lu", lu, lu_fd)]:
             scale = max(1.0, np.max(np.abs(fd)))

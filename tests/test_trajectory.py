@@ -29,3 +29,12 @@ def test_reference_derivatives_match_finite_differences():
         w_fd = so3_log(b.attitude.T @ c.attitude) / h
         assert np.allclose(w_fd, b.angular_velocity, atol=1e-5)
         assert np.allclose((c.angular_velocity - a.angular_velocity) / (2 * h), b.angular_acceleration, atol=1e-7)
+
+
+def test_vectorized_rows_equal_scalar_samples():
+    from flightstack import rhno
+    traj = paper_trajectory()
+    t = np.linspace(-1.0, 61.0, 997)
+    rows = traj.sample_rows(t)
+    scalar = rhno.pack_stage([traj.sample(x) for x in t])
+    assert np.max(np.abs(rows - scalar)) < 1e-12

@@ -1,0 +1,281 @@
+"""The receding-horizon CiLQR planner as a nullspace reference source (DESIGN.md section 5).
+
+Real-time contract, handoff mode (the default). Ticks are grouped in windows of h_c ticks (40 ms).
+At the first tick k_j of window j:
+
+1. the plan solved for window j, if it arrived, is finite, did not fail and meets the constraints,
+   becomes the allocator's X_ref for ticks k_j .. k_j + h_c - 1; otherwise MBNO runs the window
+   (a *fallback window*), and a late plan is thrown away;
+2. a solve for window j + 1 starts: the prediction model carries the current state over window j
+   with the X in force (the plan, or the last applied X held where MBNO runs), and CiLQR optimizes
+   the h steps from k_j + h_c on.
+
+In lockstep the loop waits for the solve at each handoff, so runs are deterministic; in real time it
+never waits. The paper's idealized zero-latency mode solves at k_j from the state at k_j and applies
+the plan at once (lockstep only: a real vehicle cannot do this). Whatever the source of X_ref, the
+allocator's nullspace QP enforces the motor bounds on every tick.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import cilqr, rhno
+from .messages import ActuatorCommand, StateEstimate
+from .setpoint import SetpointSource
+from .vehicle import VehicleParams
+
+LATENCY_MODES = ("handoff", "zero")
+WARM_STARTS = ("paper", "shifted")
+
+
+@dataclass
+class PlannerSettings:
+    horizon: int = 300                  # h, prediction steps (0.6 s = 4 max(tau))
+    control_horizon: int = 20           # h_c, ticks per window (40 ms)
+    latency: str = "handoff"            # "handoff" (real-time contract) | "zero" (the paper's ideal)
+    warm_start: str = "paper"           # "paper": last applied X replicated + noise | "shifted"
+    warm_start_noise: float = 0.01      # sigma of the paper's warm-start noise [N]
+    seed: int = 0
+    max_iterations: int = 8             # inner iLQR iterations per solve
+    max_outer: int = 4
+    time_budget: float | None = None    # s per solve; None in lockstep keeps runs deterministic
+    violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
+    model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
+
+    def __post_init__(self) -> None:
+        if self.latency not in LATENCY_MODES:
+            raise ValueError(f"latency must be one of {LATENCY_MODES}, got {self.latency!r}")
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {WARM_STARTS}, got {self.warm_start!r}")
+        if not (1 <= self.control_horizon <= self.horizon):
+            raise ValueError("need 1 <= control_horizon <= horizon")
+
+
+@dataclass
+class PlannerStats:
+    """Counters of the planner (PX4-style perf counters)."""
+
+    windows: int = 0              # windows handed off
+    plan_windows: int = 0         # windows run from a plan
+    fallback_windows: int = 0     # windows run by MBNO (no valid plan)
+    solves: int = 0
+    late_plans: int = 0           # plans not ready at their window's handoff (real time only)
+    skipped_solves: int = 0       # solves not started because the previous one was still running
+    failed_plans: int = 0         # raised, not finite, solver failure, or constraint violation
+    solve_times: list = field(default_factory=list)     # s
+    iterations: list = field(default_factory=list)
+    errors: list = field(default_factory=list)          # messages of raised solves (bounded)
+
+    def summary(self) -> dict:
+        t = np.array(self.solve_times) * 1e3
+        it = np.array(self.iterations)
+        return {
+            "planner_windows": self.windows, "planner_plan_windows": self.plan_windows,
+            "planner_fallback_windows": self.fallback_windows, "planner_solves": self.solves,
+            "planner_late_plans": self.late_plans, "planner_failed_plans": self.failed_plans,
+            "planner_skipped_solves": self.skipped_solves,
+            "planner_solve_ms_p50": float(np.percentile(t, 50)) if t.size else None,
+            "planner_solve_ms_p99": float(np.percentile(t, 99)) if t.size else None,
+            "planner_solve_ms_max": float(t.max()) if t.size else None,
+            "planner_iterations_mean": float(it.mean()) if it.size else None,
+        }
+
+
+@dataclass
+class _Request:
+    window: int
+    start_tick: int
+    x_start: np.ndarray          # (nx,)
+    stage: np.ndarray            # (h, 24)
+    controls_init: np.ndarray    # (h, k)
+    multipliers: np.ndarray | None
+
+
+@dataclass
+class _Plan:
+    window: int
+    controls: np.ndarray         # (h, k), the whole solution (for a shifted warm start)
+    multipliers: np.ndarray
+    valid: bool
+
+
+class CiLQRPlanner:
+    """Implements ``scheduler.NullspaceReferenceSource`` with the CiLQR planner.
+
+    Args:
+        vehicle: vehicle parameters (the prediction model's data).
+        setpoint_source: the source the controller tracks (its preview feeds the prediction).
+        settings: planner settings.
+        realtime: True when the loop is paced by the wall clock (never wait for a plan).
+        report: callable(str) for messages (plan failures).
+    """
+
+    def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
+                 settings: PlannerSettings | None = None, realtime: bool = False, report=None) -> None:
+        self.vehicle = vehicle
+        self.setpoints = setpoint_source
+        self.settings = s = settings or PlannerSettings()
+        if realtime and s.latency == "zero":
+            raise ValueError("zero-latency mode needs lockstep: it stops the loop for every solve")
+        self.realtime = realtime
+        self.report = report or (lambda message: None)
+        self.params = rhno.pack_params(vehicle, s.model)
+        self.problem = rhno.problem(vehicle)
+        self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
+            max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget))
+        self.stats = PlannerStats()
+        k = vehicle.nullspace.shape[1]
+        self._last_applied = np.zeros(k)
+        self._window_controls: np.ndarray | None = None   # X_ref for the current window, or None
+        self._window_start = 0
+        self._previous: _Plan | None = None
+        # Worker thread: one request at a time, handed over under a condition variable.
+        self._cv = threading.Condition()
+        self._pending: _Request | None = None
+        self._busy = False
+        self._result: _Plan | None = None
+        self._stop = False
+        self._thread = threading.Thread(target=self._worker, name="cilqr-planner", daemon=True)
+        self._thread.start()
+
+    # -- NullspaceReferenceSource ------------------------------------------------------------
+    def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None:
+        hc = self.settings.control_horizon
+        if tick % hc == 0:
+            self._handoff(tick, estimate, controller_integral)
+        if self._window_controls is None:
+            return None
+        return self._window_controls[tick - self._window_start]
+
+    def after_tick(self, tick: int, command: ActuatorCommand) -> None:
+        self._last_applied = command.nullspace_coordinates
+
+    # -- handoff -------------------------------------------------------------------------------
+    def _handoff(self, tick: int, estimate: StateEstimate, integral: np.ndarray) -> None:
+        s = self.settings
+        hc, h = s.control_horizon, s.horizon
+        window = tick // hc
+        self.stats.windows += 1
+        x_now = rhno.pack_state(estimate.position, estimate.velocity, estimate.attitude,
+                                estimate.angular_velocity, integral, estimate.motor_thrust)
+        if s.latency == "zero":
+            stage = self.setpoints.preview(tick, h)
+            request = self._make_request(window, tick, x_now, stage, self._last_applied)
+            plan = self._solve(request)
+            self._install(tick, window, plan)
+            return
+        plan = self._collect(window)
+        self._install(tick, window, plan)
+        # Predict the start of window j + 1 with the X in force over window j, then solve from there.
+        stage = self.setpoints.preview(tick, hc + h)
+        if self._window_controls is not None:
+            gap_controls = np.ascontiguousarray(self._window_controls)
+        else:
+            gap_controls = np.tile(self._last_applied, (hc, 1))
+        states, _ = rhno.simulate(x_now, gap_controls, np.ascontiguousarray(stage[:hc]), self.params)
+        request = self._make_request(window + 1, tick + hc, states[-1], stage[hc:], gap_controls[-1])
+        self._submit(request)
+
+    def _make_request(self, window, start_tick, x_start, stage, last_x) -> _Request:
+        s = self.settings
+        h, hc = s.horizon, s.control_horizon
+        prev = self._previous
+        multipliers = None
+        if s.warm_start == "shifted" and prev is not None and prev.valid and prev.window == window - 1:
+            controls = np.vstack([prev.controls[hc:], np.tile(prev.controls[-1], (hc, 1))])
+            multipliers = np.vstack([prev.multipliers[hc:], np.tile(prev.multipliers[-1], (hc, 1))])
+        else:
+            rng = np.random.default_rng([s.seed, window])
+            controls = np.tile(last_x, (h, 1)) + rng.normal(0.0, s.warm_start_noise, (h, len(last_x)))
+        return _Request(window, start_tick, np.ascontiguousarray(x_start), np.ascontiguousarray(stage),
+                        np.ascontiguousarray(controls), multipliers)
+
+    def _install(self, tick: int, window: int, plan: _Plan | None) -> None:
+        self._window_start = tick
+        if plan is not None and plan.window == window and plan.valid:
+            self._window_controls = plan.controls[:self.settings.control_horizon]
+            self.stats.plan_windows += 1
+        else:
+            self._window_controls = None
+            if tick > 0 or self.settings.latency == "zero":
+                self.stats.fallback_windows += 1
+        if plan is not None:
+            self._previous = plan
+
+    # -- worker --------------------------------------------------------------------------------
+    def _submit(self, request: _Request) -> None:
+        with self._cv:
+            if self._busy or self._pending is not None:
+                # The previous solve is still running (it is late): skip this window's solve.
+                self.stats.skipped_solves += 1
+                return
+            self._pending = request
+            self._result = None
+            self._cv.notify_all()
+
+    def _collect(self, window: int) -> _Plan | None:
+        with self._cv:
+            if not self.realtime:
+                while self._pending is not None or self._busy:
+                    self._cv.wait()
+            result = self._result
+            if result is None or result.window != window:
+                if window >= 1 and (self._busy or self._pending is not None):
+                    self.stats.late_plans += 1
+                return None
+            self._result = None
+            return result
+
+    def _worker(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                request, self._pending = self._pending, None
+                self._busy = True
+            plan = self._solve(request)
+            with self._cv:
+                self._busy = False
+                self._result = plan
+                self._cv.notify_all()
+
+    def _solve(self, request: _Request) -> _Plan:
+        """Run CiLQR on a request; never raises (a raising solve is a failed plan)."""
+        self.stats.solves += 1
+        k = self.vehicle.nullspace.shape[1]
+        try:
+            result = self.run_solver(request)
+        except Exception as exc:                       # noqa: BLE001: any solver fault is a failed plan
+            self.stats.failed_plans += 1
+            if len(self.stats.errors) < 100:
+                self.stats.errors.append(f"window {request.window}: {type(exc).__name__}: {exc}")
+            self.report(f"planner: solve for window {request.window} raised {type(exc).__name__}: {exc}")
+            return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
+        self.stats.solve_times.append(result.solve_time)
+        self.stats.iterations.append(result.iterations)
+        valid = (result.status not in (cilqr.STATUS_FAILED, cilqr.STATUS_NON_FINITE)
+                 and bool(np.all(np.isfinite(result.controls)))
+                 and result.max_violation <= self.settings.violation_tolerance)
+        if not valid:
+            self.stats.failed_plans += 1
+            self.report(f"planner: plan for window {request.window} rejected "
+                        f"({result.status_name}, max violation {result.max_violation:.3g} N)")
+        return _Plan(request.window, result.controls, result.multipliers, valid)
+
+    def run_solver(self, request: _Request) -> cilqr.Result:
+        """The solve itself (a separate method so that tests can inject faults)."""
+        return self.solver.solve(request.x_start, request.controls_init, request.stage, self.params,
+                                 multipliers=request.multipliers)
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(timeout=5.0)

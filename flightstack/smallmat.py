@@ -1,0 +1,62 @@
+"""Products of small matrices as plain loops.
+
+numba sends every ``@`` to BLAS, whose call overhead (~100 ns) dwarfs the work for 3x3 and 8x6
+operands; these loops are 2-3 times faster there. For large operands (the 23x23 Riccati products)
+keep ``@``.
+"""
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def mv(A, x):
+    """A @ x for A (m, n), x (n,)."""
+    m, n = A.shape
+    out = np.zeros(m)
+    for i in range(m):
+        s = 0.0
+        for j in range(n):
+            s += A[i, j] * x[j]
+        out[i] = s
+    return out
+
+
+@njit(cache=True, nogil=True)
+def mtv(A, x):
+    """A.T @ x for A (m, n), x (m,)."""
+    m, n = A.shape
+    out = np.zeros(n)
+    for i in range(m):
+        xi = x[i]
+        for j in range(n):
+            out[j] += A[i, j] * xi
+    return out
+
+
+@njit(cache=True, nogil=True)
+def mm(A, B):
+    """A @ B for A (m, n), B (n, p)."""
+    m, n = A.shape
+    p = B.shape[1]
+    out = np.zeros((m, p))
+    for i in range(m):
+        for k in range(n):
+            a = A[i, k]
+            for j in range(p):
+                out[i, j] += a * B[k, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def mtm(A, B):
+    """A.T @ B for A (n, m), B (n, p)."""
+    n, m = A.shape
+    p = B.shape[1]
+    out = np.zeros((m, p))
+    for k in range(n):
+        for i in range(m):
+            a = A[k, i]
+            for j in range(p):
+                out[i, j] += a * B[k, j]
+    return out
