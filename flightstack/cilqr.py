@@ -15,8 +15,8 @@ Algorithm (Howell, Jackson, Manchester, "ALTRO", IROS 2019): the inner loop runs
 augmented Lagrangian L_A = sum l + lambda^T c + 1/2 c^T I_mu c (I_mu = mu on constraints that are
 violated or have lambda > 0), with a Levenberg-Marquardt regularized backward pass and a
 backtracking line search on the expected decrease; the outer loop updates lambda <- max(0,
-lambda + mu c) and mu <- phi mu. Each inner iteration (linearize, backward pass, line search) is one
-compiled ``nogil`` call, so a planner thread never holds the GIL for longer than the Python glue
+lambda + mu c) and mu <- phi mu. Each inner iteration is two compiled ``nogil`` calls (linearize, which
+may be split over threads; backward pass and line search), so a planner thread never holds the GIL for longer than the Python glue
 between iterations; the Python driver enforces the iteration and time budgets.
 """
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,6 +78,7 @@ class Settings:
     regularization_max: float = 1e8
     line_search_min_step: float = 1e-3
     time_budget: float | None = None    # s; the solve stops (status TIME_BUDGET) past it
+    threads: int = 1                    # threads that share the linearization
 
 
 STATUS_CONVERGED = 0         # inner converged and constraints satisfied
@@ -138,12 +140,17 @@ ROLLOUT_SIG = types.Tuple((types.float64, types.float64, types.float64, types.bo
     _STAGE_T, _TERM_T, _DIFF_T, _f8v, _f8m, _f8m, _f8v, _f8m, _f8m,      # x0 U_ref S P lam mu
     _f8m, _f8t, _f8m, types.float64,                                     # X_ref K d alpha
     _f8m, _f8m, _f8m, _f8v, _f8m)                                        # U X C lxT lxxT (outputs)
-ITERATE_SIG = types.Tuple((types.boolean, types.float64, types.float64, types.float64, types.float64,
-                           types.float64, types.int64))(
-    _STAGE_T, _DER_T, _TERM_T, _DIFF_T,
-    _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m,      # x0 U S P lam mu X C Un Xn Cn
+LINEARIZE_SIG = types.none(
+    _DER_T, _f8m, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m,                   # X U S P lam mu C
     _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t, _f8t, _f8t,                  # fx fu lx lu lxx luu lux cx cu
-    _f8t, _f8m, _f8v, _f8m, types.float64, _f8v)                           # K d lxT lxxT reg settings
+    types.int64, types.int64)                                              # k_begin k_end
+IMPROVE_SIG = types.Tuple((types.boolean, types.float64, types.float64, types.float64, types.float64,
+                           types.float64, types.int64))(
+    _STAGE_T, _TERM_T, _DIFF_T,
+    _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m,      # x0 U S P lam mu X C Un Xn Cn
+    _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t,                              # fx fu lx lu lxx luu lux
+    _f8t, _f8m, _f8v, _f8m, types.float64, _f8v,                           # K d lxT lxxT reg settings
+    types.float64, types.float64)                                          # J0 Ja0 at (X, U)
 
 
 @njit(ROLLOUT_SIG, **_JIT)
@@ -179,6 +186,42 @@ def rollout(stage, terminal, difference, x0, U_ref, S, P, lam, mu, X_ref, K, d, 
                 if not np.isfinite(X[k, j]):
                     finite = False
     return J, J + Ja, vmax, finite
+
+
+@njit(**_JIT)
+def _augment(cx, cu, grad_w, act, lx, lu, lxx, luu, lux):
+    """Add the constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
+
+    Only constraints with a non-zero weight contribute, usually a handful of the nc rows, so the
+    rank-one updates are done row by row.
+    """
+    nc, ndx = cx.shape
+    nu = cu.shape[1]
+    for i in range(nc):
+        g = grad_w[i]
+        m = act[i]
+        if g == 0.0 and m == 0.0:
+            continue
+        cxi = cx[i]
+        cui = cu[i]
+        for a in range(ndx):
+            lx[a] += cxi[a] * g
+        for a in range(nu):
+            lu[a] += cui[a] * g
+        if m == 0.0:
+            continue
+        for a in range(ndx):
+            ma = m * cxi[a]
+            if ma == 0.0:
+                continue
+            for b in range(ndx):
+                lxx[a, b] += ma * cxi[b]
+        for a in range(nu):
+            ma = m * cui[a]
+            for b in range(nu):
+                luu[a, b] += ma * cui[b]
+            for b in range(ndx):
+                lux[a, b] += ma * cxi[b]
 
 
 @njit(**_JIT)
@@ -229,23 +272,62 @@ def _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, rho, K, d):
                 for m in range(i + 1, nu):
                     s -= L[m, i] * rhs[m, col]
                 rhs[i, col] = s / L[i, i]
-        Kk = rhs[:, :-1].copy()
-        dk = rhs[:, -1].copy()
-        K[k] = Kk
-        d[k] = dk
-        dV1 += dk @ Qu
-        dV2 += 0.5 * dk @ (Quu @ dk)
-        KtQuu = Kk.T @ Quu
-        Vx = Qx + KtQuu @ dk + Kk.T @ Qu + Qux.T @ dk
-        Vxx = Qxx + KtQuu @ Kk + Kk.T @ Qux + Qux.T @ Kk
-        Vxx = 0.5 * (Vxx + Vxx.T)
+        ndx = Qx.shape[0]
+        for i in range(nu):
+            d[k, i] = rhs[i, -1]
+            for j in range(ndx):
+                K[k, i, j] = rhs[i, j]
+        Kk = K[k]
+        dk = d[k]
+        # M = Quu K + Qux and m = Quu d + Qu give V = Q + K^T m + Qux^T d and
+        # Vxx = Qxx + K^T M + Qux^T K (the standard update, grouped for small nu).
+        M = Qux.copy()
+        m = Qu.copy()
+        for i in range(nu):
+            for a in range(nu):
+                q = Quu[i, a]
+                m[i] += q * dk[a]
+                for j in range(ndx):
+                    M[i, j] += q * Kk[a, j]
+        for i in range(nu):
+            dV1 += dk[i] * Qu[i]
+            dV2 += 0.5 * dk[i] * (m[i] - Qu[i])
+        Vx = Qx.copy()
+        for i in range(nu):
+            for j in range(ndx):
+                Vx[j] += Kk[i, j] * m[i] + Qux[i, j] * dk[i]
+        Vxx = Qxx.copy()
+        for i in range(nu):
+            for a in range(ndx):
+                ka = Kk[i, a]
+                qa = Qux[i, a]
+                for b in range(ndx):
+                    Vxx[a, b] += ka * M[i, b] + qa * Kk[i, b]
+        for a in range(ndx):
+            for b in range(a + 1, ndx):
+                avg = 0.5 * (Vxx[a, b] + Vxx[b, a])
+                Vxx[a, b] = avg
+                Vxx[b, a] = avg
     return True, dV1, dV2
 
 
-@njit(ITERATE_SIG, **_JIT)
-def iterate(stage, derivatives, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux, cx, cu,
-            K, d, lxT, lxxT, reg, settings):
-    """One inner iLQR iteration on the augmented Lagrangian at (X, U) (X must be U's rollout).
+@njit(LINEARIZE_SIG, **_JIT)
+def linearize(derivatives, X, U, S, P, lam, mu, C, fx, fu, lx, lu, lxx, luu, lux, cx, cu, k_begin, k_end):
+    """Derivatives of the augmented Lagrangian at (X, U) for steps k_begin <= k < k_end.
+
+    Steps are independent, so disjoint ranges may run on several threads at once.
+    """
+    for k in range(k_begin, k_end):
+        _, grad_w, act = _al_stage(C[k], lam[k], mu[k])
+        derivatives(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
+        _augment(cx[k], cu[k], grad_w, act, lx[k], lu[k], lxx[k], luu[k], lux[k])
+
+
+@njit(IMPROVE_SIG, **_JIT)
+def improve(stage, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux,
+            K, d, lxT, lxxT, reg, settings, J0, Ja0):
+    """Backward pass and line search from a linearization at (X, U) (X is U's rollout, with
+    objective J0, augmented objective Ja0 and constraints C).
 
     settings: [reg_min, reg_max, min_step]. On an accepted step, U, X, C hold the new iterate.
     Returns (accepted, objective, augmented objective, max violation, new regularization,
@@ -253,28 +335,7 @@ def iterate(stage, derivatives, terminal, difference, x0, U, S, P, lam, mu, X, C
     """
     T = U.shape[0]
     reg_min, reg_max, min_step = settings[0], settings[1], settings[2]
-    # Current augmented objective (X is the rollout of U).
-    J0 = 0.0
-    Ja0 = 0.0
-    c_tmp = np.empty(C.shape[1])
-    for k in range(T):
-        _, l = stage(X[k], U[k], k, S[k], P, c_tmp)
-        J0 += l
-        al, grad_w, act = _al_stage(C[k], lam[k], mu[k])
-        Ja0 += al
-        derivatives(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
-        # Augment with the constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
-        cxk = cx[k]
-        cuk = cu[k]
-        lx[k] += cxk.T @ grad_w
-        lu[k] += cuk.T @ grad_w
-        Wcx = cxk * act.reshape(-1, 1)
-        Wcu = cuk * act.reshape(-1, 1)
-        lxx[k] += cxk.T @ Wcx
-        luu[k] += cuk.T @ Wcu
-        lux[k] += cuk.T @ Wcx
-    J0 += terminal(X[T], P, lxT, lxxT)
-    Ja0 += J0
+    terminal(X[T], P, lxT, lxxT)
     while True:
         ok, dV1, dV2 = _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, K, d)
         if ok:
@@ -338,6 +399,8 @@ class Solver:
         self.lxT, self.lxxT = z(ndx), z((ndx, ndx))
         self.lam, self.mu = z((T, nc)), z((T, nc))
         self._no_gain = z((0, nu, ndx))
+        self._pool = ThreadPoolExecutor(max_workers=self.settings.threads - 1,
+                                        thread_name_prefix="cilqr-linearize") if self.settings.threads > 1 else None
 
     def solve(self, x0: np.ndarray, U0: np.ndarray, stage: np.ndarray, params: np.ndarray,
               multipliers: np.ndarray | None = None, deadline: float | None = None) -> Result:
@@ -357,7 +420,6 @@ class Solver:
         self.U[:] = U0
         self.lam[:] = 0.0 if multipliers is None else multipliers
         self.mu[:] = s.penalty_initial
-        funcs = (p.stage, p.derivatives, p.terminal, p.difference)
         J, Ja, vmax, finite = self._rollout(x0, stage, params)
         if not finite:
             return self._result(J, vmax, 0, 0, STATUS_NON_FINITE, t_start)
@@ -369,10 +431,11 @@ class Solver:
             if deadline is not None and time.perf_counter() > deadline:
                 status = STATUS_TIME_BUDGET
                 break
-            accepted, J, Ja_new, vmax, reg, decrease, kstatus = iterate(
-                *funcs, x0, self.U, stage, params, self.lam, self.mu, self.X, self.C,
-                self.Un, self.Xn, self.Cn, self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu,
-                self.lux, self.cx, self.cu, self.K, self.d, self.lxT, self.lxxT, reg, ls_settings)
+            self._linearize(stage, params)
+            accepted, J_new, Ja_new, vmax, reg, decrease, kstatus = improve(
+                p.stage, p.terminal, p.difference, x0, self.U, stage, params, self.lam, self.mu, self.X,
+                self.C, self.Un, self.Xn, self.Cn, self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu,
+                self.lux, self.K, self.d, self.lxT, self.lxxT, reg, ls_settings, J, Ja)
             iterations += 1
             if kstatus != 0:
                 status = kstatus
@@ -380,8 +443,7 @@ class Solver:
             inner_done = (not accepted and reg > s.regularization_max) or \
                 (accepted and decrease <= s.cost_tolerance * max(1.0, abs(Ja_new))) or \
                 (not accepted and reg >= 1e2)
-            if accepted:
-                Ja = Ja_new
+            J, Ja = J_new, Ja_new
             if not inner_done:
                 continue
             if vmax <= s.constraint_tolerance:
@@ -397,6 +459,25 @@ class Solver:
         if status == STATUS_MAX_ITERATIONS and vmax > s.constraint_tolerance and iterations < s.max_iterations:
             status = STATUS_FAILED
         return self._result(J, vmax, iterations, outer, status, t_start)
+
+    def _linearize(self, stage, params) -> None:
+        """Linearize every step, split over ``settings.threads`` threads (all release the GIL)."""
+        T = self.horizon
+        args = (self.problem.derivatives, self.X, self.U, stage, params, self.lam, self.mu, self.C,
+                self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu, self.lux, self.cx, self.cu)
+        if self._pool is None:
+            linearize(*args, 0, T)
+            return
+        bounds = np.linspace(0, T, self.settings.threads + 1).astype(int)
+        futures = [self._pool.submit(linearize, *args, int(a), int(b)) for a, b in zip(bounds[1:-1], bounds[2:])]
+        linearize(*args, 0, int(bounds[1]))
+        for f in futures:
+            f.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def _rollout(self, x0, stage, params):
         """Open-loop rollout of self.U into self.X, self.C."""

@@ -41,9 +41,11 @@ class PlannerSettings:
     warm_start: str = "paper"           # "paper": last applied X replicated + noise | "shifted"
     warm_start_noise: float = 0.01      # sigma of the paper's warm-start noise [N]
     seed: int = 0
-    max_iterations: int = 8             # inner iLQR iterations per solve
+    max_iterations: int = 3             # inner iLQR iterations per solve (measured: 3 reach the
+                                        # smoothness of 8 on the paper scenario at a third of the time)
     max_outer: int = 4
     time_budget: float | None = None    # s per solve; None in lockstep keeps runs deterministic
+    threads: int = 2                    # threads sharing the linearization (1 leaves a core free)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
 
@@ -127,7 +129,8 @@ class CiLQRPlanner:
         self.params = rhno.pack_params(vehicle, s.model)
         self.problem = rhno.problem(vehicle)
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
-            max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget))
+            max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget,
+            threads=s.threads))
         self.stats = PlannerStats()
         k = vehicle.nullspace.shape[1]
         self._last_applied = np.zeros(k)
@@ -279,3 +282,4 @@ class CiLQRPlanner:
             self._stop = True
             self._cv.notify_all()
         self._thread.join(timeout=5.0)
+        self.solver.close()

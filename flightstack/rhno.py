@@ -64,40 +64,40 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _unpack(P):
+    # Slices of a contiguous vector are contiguous views in numba: nothing is copied.
     n = int(P[0])
     k = int(P[1])
     i = HEADER
-    kp = P[i:i + 3]; i += 3
-    kd = P[i:i + 3]; i += 3
-    ki = P[i:i + 3]; i += 3
-    kR = P[i:i + 3]; i += 3
-    kw = P[i:i + 3]; i += 3
-    J = np.ascontiguousarray(P[i:i + 9]).reshape((3, 3)); i += 9
-    Jinv = np.ascontiguousarray(P[i:i + 9]).reshape((3, 3)); i += 9
-    A = np.ascontiguousarray(P[i:i + 6 * n]).reshape((6, n)); i += 6 * n
-    Apinv = np.ascontiguousarray(P[i:i + 6 * n]).reshape((n, 6)); i += 6 * n
-    N = np.ascontiguousarray(P[i:i + n * k]).reshape((n, k)); i += n * k
-    lb = P[i:i + n]; i += n
-    ub = P[i:i + n]; i += n
-    W = P[i:i + n]
+    kp = P[i:i + 3]
+    kd = P[i + 3:i + 6]
+    ki = P[i + 6:i + 9]
+    kR = P[i + 9:i + 12]
+    kw = P[i + 12:i + 15]
+    i += 15
+    J = P[i:i + 9].reshape((3, 3))
+    Jinv = P[i + 9:i + 18].reshape((3, 3))
+    i += 18
+    A = P[i:i + 6 * n].reshape((6, n))
+    i += 6 * n
+    Apinv = P[i:i + 6 * n].reshape((n, 6))
+    i += 6 * n
+    N = P[i:i + n * k].reshape((n, k))
+    i += n * k
+    lb = P[i:i + n]
+    ub = P[i + n:i + 2 * n]
+    W = P[i + 2 * n:i + 3 * n]
     return n, k, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W
 
 
 @njit(cache=True, nogil=True)
 def _split(x, n):
-    p = x[0:3].copy()
-    v = x[3:6].copy()
-    R = np.ascontiguousarray(x[6:15]).reshape((3, 3))
-    w = x[15:18].copy()
-    e_int = x[18:21].copy()
-    u_act = x[21:21 + n].copy()
-    return p, v, R, w, e_int, u_act
+    """Views of the parts of a state (not to be written to)."""
+    return x[0:3], x[3:6], x[6:15].reshape((3, 3)), x[15:18], x[18:21], x[21:21 + n]
 
 
 @njit(cache=True, nogil=True)
 def _split_stage(s):
-    return (s[0:3].copy(), s[3:6].copy(), s[6:9].copy(), np.ascontiguousarray(s[9:18]).reshape((3, 3)),
-            s[18:21].copy(), s[21:24].copy())
+    return s[0:3], s[3:6], s[6:9], s[9:18].reshape((3, 3)), s[18:21], s[21:24]
 
 
 @njit(cache=True, nogil=True)
@@ -139,7 +139,7 @@ def _stage(x, u, k, s, P, c_out):
         c_out[i] = P[end - 3 * n + i] - u_cmd[i]          # u_min - u_cmd <= 0
         c_out[n + i] = u_cmd[i] - P[end - 2 * n + i]      # u_cmd - u_max <= 0
     if P[10] > 0.0:
-        A = np.ascontiguousarray(P[HEADER + 33:HEADER + 33 + 6 * n]).reshape((6, n))
+        A = P[HEADER + 33:HEADER + 33 + 6 * n].reshape((6, n))
         miss = mv(A, u_cmd - u_act_next)
         cost += P[10] * (miss @ miss)
     return x_next, cost
@@ -226,8 +226,8 @@ def _difference(xa, xb):
     n = xa.shape[0] - 21
     out = np.empty(15 + n)
     out[0:6] = xa[0:6] - xb[0:6]
-    Ra = np.ascontiguousarray(xa[6:15]).reshape((3, 3))
-    Rb = np.ascontiguousarray(xb[6:15]).reshape((3, 3))
+    Ra = xa[6:15].reshape((3, 3))
+    Rb = xb[6:15].reshape((3, 3))
     out[6:9] = so3_log(mtm(Rb, Ra))
     out[9:15 + n] = xa[15:21 + n] - xb[15:21 + n]
     return out
@@ -275,5 +275,5 @@ def simulate(x0, U, S, P):
     Ucmd = np.empty((T, n))
     X[0] = x0
     for t in range(T):
-        X[t + 1], Ucmd[t], _, _ = closed_loop_step(X[t], np.ascontiguousarray(U[t]), np.ascontiguousarray(S[t]), P)
+        X[t + 1], Ucmd[t], _, _ = closed_loop_step(X[t], U[t], S[t], P)
     return X, Ucmd

@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from flightstack import rhno
+from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
 from .runner import ALLOCATORS, run_scenario, write_outputs
@@ -48,7 +50,7 @@ def format_metrics(metrics: dict) -> str:
         ("tick compute p99 [ms]", metrics.get("tick_compute_ms_p99", float("nan"))),
     ]
     for key in sorted(k for k in metrics if k.startswith("planner_")):
-        rows.append((key, metrics[key]))
+        rows.append((key.replace("planner_", "planner ").replace("_", " "), metrics[key]))
     width = max(len(name) for name, _ in rows)
     lines = []
     for name, value in rows:
@@ -69,9 +71,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    try:
+        planner = PlannerSettings(
+            latency=args.latency, warm_start=args.warm_start, max_iterations=args.max_iterations,
+            threads=args.planner_threads, time_budget=args.time_budget, seed=args.seed,
+            model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight))
+        if args.realtime and args.latency == "zero":
+            raise ValueError("--latency zero needs lockstep (drop --realtime)")
+        if planner.max_iterations < 1 or planner.threads < 1:
+            raise ValueError("--max-iterations and --planner-threads must be >= 1")
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
-                          progress=not args.quiet)
+                          progress=not args.quiet, planner=planner)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -93,6 +106,18 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    cilqr = run.add_argument_group("CiLQR planner (--allocator cilqr)")
+    cilqr.add_argument("--latency", default="handoff", choices=LATENCY_MODES,
+                       help="handoff: plans solved from the predicted next handoff (real-time contract); "
+                            "zero: the paper's idealized zero-latency mode")
+    cilqr.add_argument("--warm-start", default="paper", choices=WARM_STARTS)
+    cilqr.add_argument("--max-iterations", type=int, default=PlannerSettings.max_iterations)
+    cilqr.add_argument("--wrench-weight", type=float, default=0.0,
+                       help="weight of the realized-wrench error term [1/N^2] (0: the paper's cost)")
+    cilqr.add_argument("--smoothing", type=float, default=rhno.ModelOptions.smoothing,
+                       help="eps of the smoothed motor kink in the prediction model [N] (0: exact)")
+    cilqr.add_argument("--planner-threads", type=int, default=PlannerSettings.threads)
+    cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     run.set_defaults(func=_cmd_run)
     return parser
 
