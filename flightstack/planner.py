@@ -47,6 +47,7 @@ class PlannerSettings:
     time_budget: float | None = None    # s per solve; None in lockstep keeps runs deterministic
     threads: int = 2                    # threads sharing the linearization (1 leaves a core free)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
+    snapshot_windows: tuple = ()        # windows whose OCP (start state, stage rows, initial guess) to keep
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
 
     def __post_init__(self) -> None:
@@ -132,6 +133,7 @@ class CiLQRPlanner:
             max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget,
             threads=s.threads))
         self.stats = PlannerStats()
+        self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
         k = vehicle.nullspace.shape[1]
         self._last_applied = np.zeros(k)
         self._window_controls: np.ndarray | None = None   # X_ref for the current window, or None
@@ -252,6 +254,8 @@ class CiLQRPlanner:
     def _solve(self, request: _Request) -> _Plan:
         """Run CiLQR on a request; never raises (a raising solve is a failed plan)."""
         self.stats.solves += 1
+        if request.window in self.settings.snapshot_windows:
+            self.snapshots[request.window] = request
         k = self.vehicle.nullspace.shape[1]
         try:
             result = self.run_solver(request)

@@ -96,7 +96,13 @@ class RealTimeClock:
 
     realtime = True
 
+    #: GIL switch interval while a real-time clock runs [s]. Python's default (5 ms) would let a
+    #: planner thread's Python glue keep the loop waiting for more than two ticks.
+    switch_interval = 2e-4
+
     def __init__(self, dt: float, speed: float = 1.0) -> None:
+        import sys
+        sys.setswitchinterval(self.switch_interval)
         self.dt = dt
         self.period = dt / speed
         self.overruns = 0
@@ -115,7 +121,8 @@ class RealTimeClock:
             remaining = due - time.perf_counter()
             if remaining <= 0:
                 break
-            # Sleep most of the way, spin the last 0.2 ms: sleep() overshoots by ~0.1 ms on Linux.
-            if remaining > 3e-4:
-                time.sleep(remaining - 2e-4)
+            # Sleep most of the way, spin the last 0.1 ms: sleep() overshoots by ~0.06 ms on Linux
+            # (timer slack), and spinning longer takes CPU from the planner.
+            if remaining > 1.5e-4:
+                time.sleep(remaining - 1e-4)
         self.start_jitter_max = max(self.start_jitter_max, time.perf_counter() - due)
