@@ -45,6 +45,7 @@ class Reference:
     attitude: np.ndarray              # (3, 3)
     angular_velocity: np.ndarray      # (3,) rad/s, reference body frame
     angular_acceleration: np.ndarray  # (3,) rad/s^2, reference body frame
+    idle: bool = False                # motors off (disarmed, or resting on the ground)
 
 
 @dataclass(slots=True)
@@ -71,6 +72,7 @@ class AllocationSource(enum.IntEnum):
 
     MBNO = 0        # X_ref = 0: the single-step baseline
     PLAN = 1        # a planner's X_plan for this tick
+    IDLE = 2        # motors off: disarmed or landed
 
 
 @dataclass(slots=True)

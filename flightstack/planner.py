@@ -45,7 +45,8 @@ class PlannerSettings:
                                         # smoothness of 8 on the paper scenario at a third of the time)
     max_outer: int = 4
     time_budget: float | None = None    # s per solve; None in lockstep keeps runs deterministic
-    threads: int = 2                    # threads sharing the linearization (1 leaves a core free)
+    threads: int | None = None          # threads sharing the linearization; None: 2 in lockstep
+                                        # (the loop waits anyway), 1 in real time (the loop keeps a core)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
     snapshot_windows: tuple = ()        # windows whose OCP (start state, stage rows, initial guess) to keep
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
@@ -131,7 +132,7 @@ class CiLQRPlanner:
         self.problem = rhno.problem(vehicle)
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
             max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget,
-            threads=s.threads))
+            threads=s.threads or (1 if realtime else 2)))
         self.stats = PlannerStats()
         self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
         k = vehicle.nullspace.shape[1]
@@ -145,17 +146,33 @@ class CiLQRPlanner:
         self._busy = False
         self._result: _Plan | None = None
         self._stop = False
+        self._warm_up()
         self._thread = threading.Thread(target=self._worker, name="cilqr-planner", daemon=True)
         self._thread.start()
+
+    def _warm_up(self) -> None:
+        """Load every compiled kernel (one short solve at hover) so the first real solve is not late."""
+        v, s = self.vehicle, self.settings
+        hover = self.solver.__class__(self.problem, 2 * s.control_horizon,
+                                      cilqr.Settings(max_iterations=1, threads=1))
+        u_hover = v.allocation_pinv @ v.hover_wrench_body()
+        x = rhno.pack_state(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.clip(u_hover, 0, None))
+        row = np.concatenate([np.zeros(9), np.eye(3).ravel(), np.zeros(6)])
+        stage = np.tile(row, (2 * s.control_horizon, 1))
+        k = v.nullspace.shape[1]
+        rhno.simulate(x, np.zeros((s.control_horizon, k)), np.ascontiguousarray(stage[:s.control_horizon]), self.params)
+        hover.solve(x, np.zeros((2 * s.control_horizon, k)), stage, self.params)
+        self.setpoints.preview(0, 2)
 
     # -- NullspaceReferenceSource ------------------------------------------------------------
     def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None:
         hc = self.settings.control_horizon
         if tick % hc == 0:
             self._handoff(tick, estimate, controller_integral)
-        if self._window_controls is None:
-            return None
-        return self._window_controls[tick - self._window_start]
+        offset = tick - self._window_start
+        if self._window_controls is None or not 0 <= offset < len(self._window_controls):
+            return None          # no plan, or the loop skipped a handoff (idle ticks): MBNO
+        return self._window_controls[offset]
 
     def after_tick(self, tick: int, command: ActuatorCommand) -> None:
         self._last_applied = command.nullspace_coordinates
@@ -282,7 +299,10 @@ class CiLQRPlanner:
                                  multipliers=request.multipliers)
 
     def close(self) -> None:
+        """Finish the solve in progress (so that the counters are final), then stop the worker."""
         with self._cv:
+            while self._pending is not None or self._busy:
+                self._cv.wait(timeout=1.0)
             self._stop = True
             self._cv.notify_all()
         self._thread.join(timeout=5.0)

@@ -16,7 +16,8 @@ import numpy as np
 from .allocator import AllocatorStage
 from .controller import Controller
 from .estimator import Estimator
-from .messages import ActuatorCommand, Reference, SensorData, StateEstimate, WrenchRequest
+from .messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
+                       StateEstimate, WrenchRequest)
 from .setpoint import SetpointSource
 from .vehicle import VehicleParams
 
@@ -63,7 +64,9 @@ class FlightStack:
     def tick(self, sensors: SensorData) -> TickOutput:
         k = sensors.tick
         estimate = self.estimator.update(sensors)
-        reference = self.setpoint_source.update(k)
+        reference = self.setpoint_source.update(k, estimate)
+        if reference.idle:
+            return self._idle_tick(k, estimate, reference)
         integral = self.controller.position_integral
         wrench = self.controller.update(estimate, reference)
         x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
@@ -72,6 +75,33 @@ class FlightStack:
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
         return TickOutput(estimate, reference, wrench, command)
+
+
+    def _idle_tick(self, k: int, estimate: StateEstimate, reference: Reference) -> TickOutput:
+        """Motors off: zero thrust, controller reset (a resting vehicle must not wind up its integrator)."""
+        self.controller.reset()
+        n = self.vehicle.rotor_count
+        zero = np.zeros(n)
+        wrench = WrenchRequest(np.zeros(3), np.zeros(3), np.zeros(6), self.controller.position_integral)
+        command = ActuatorCommand(k, np.maximum(zero, self.vehicle.thrust_min), np.zeros(n - 6), zero,
+                                  AllocationStatus.OK, AllocationSource.IDLE)
+        self.estimator.observe_command(command.thrust)
+        if self.reference_source is not None:
+            self.reference_source.after_tick(k, command)
+        return TickOutput(estimate, reference, wrench, command)
+
+
+def warm_up(vehicle: VehicleParams) -> None:
+    """Run a throwaway flight stack for a few ticks so that every compiled function is loaded
+    (numba's first call of a cached function costs milliseconds) before a real-time loop starts."""
+    from .setpoint import TrajectorySetpoint
+    from .trajectory import PoseTrajectory
+
+    p = np.array([0.0, 0.0, 1.0])
+    stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
+                                                    vehicle.dt))
+    for k in range(3):
+        stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
 
 
 class LockstepClock:
@@ -106,6 +136,7 @@ class RealTimeClock:
         self.dt = dt
         self.period = dt / speed
         self.overruns = 0
+        self.slip = 0.0                 # s the schedule was re-anchored by, in all
         self.start_jitter_max = 0.0
         self._t0: float | None = None
 
@@ -115,8 +146,13 @@ class RealTimeClock:
             self._t0 = now - tick * self.period
         due = self._t0 + tick * self.period
         if now > due + self.period:
-            # Started more than one period late: the tick missed its deadline.
+            # Started more than one period late: the previous tick missed its deadline. Count it
+            # once and re-anchor the schedule here (the simulation slips behind the wall clock),
+            # rather than rushing a burst of late ticks to catch up.
             self.overruns += 1
+            self.slip += now - due
+            self._t0 = now - tick * self.period
+            due = now
         while True:
             remaining = due - time.perf_counter()
             if remaining <= 0:

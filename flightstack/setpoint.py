@@ -10,12 +10,12 @@ from typing import Protocol
 
 import numpy as np
 
-from .messages import Reference
+from .messages import Reference, StateEstimate
 from .trajectory import PoseTrajectory
 
 
 class SetpointSource(Protocol):
-    def update(self, tick: int) -> Reference: ...
+    def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference: ...
 
     def preview(self, tick: int, count: int) -> np.ndarray:
         """Stage rows (count, 24) of the references at ticks tick .. tick + count - 1."""
@@ -31,7 +31,7 @@ class TrajectorySetpoint:
         self.trajectory = trajectory
         self.dt = dt
 
-    def update(self, tick: int) -> Reference:
+    def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:
         return self.trajectory.sample(tick * self.dt)
 
     def preview(self, tick: int, count: int) -> np.ndarray:

@@ -78,7 +78,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight))
         if args.realtime and args.latency == "zero":
             raise ValueError("--latency zero needs lockstep (drop --realtime)")
-        if planner.max_iterations < 1 or planner.threads < 1:
+        if planner.max_iterations < 1 or (planner.threads is not None and planner.threads < 1):
             raise ValueError("--max-iterations and --planner-threads must be >= 1")
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -116,7 +116,8 @@ def make_parser() -> argparse.ArgumentParser:
                        help="weight of the realized-wrench error term [1/N^2] (0: the paper's cost)")
     cilqr.add_argument("--smoothing", type=float, default=rhno.ModelOptions.smoothing,
                        help="eps of the smoothed motor kink in the prediction model [N] (0: exact)")
-    cilqr.add_argument("--planner-threads", type=int, default=PlannerSettings.threads)
+    cilqr.add_argument("--planner-threads", type=int, default=None,
+                       help="threads of the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     run.set_defaults(func=_cmd_run)
     return parser

@@ -46,10 +46,13 @@ class Plant:
         state: initial state.
         substeps: rigid-body sub-steps per period (1 matches the planner's prediction exactly).
         noise: sensor noise; seed: seed of its generator.
+        ground: model the ground at z = 0: the vehicle cannot pass through it, and contact is
+            inelastic with full friction (velocity and angular velocity vanish on contact).
     """
 
     def __init__(self, vehicle: VehicleParams, state: PlantState, substeps: int = 1,
-                 noise: SensorNoise | None = None, seed: int = 0) -> None:
+                 noise: SensorNoise | None = None, seed: int = 0, ground: bool = False) -> None:
+        self.ground = ground
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.vehicle = vehicle
@@ -82,3 +85,11 @@ class Plant:
         s.position, s.velocity, s.attitude, s.angular_velocity = rigid_body_step(
             s.position, s.velocity, s.attitude, s.angular_velocity, wrench,
             v.mass, v.inertia, v.inertia_inv, v.gravity, v.dt, self.substeps)
+        if self.ground and s.position[2] <= 0.0:
+            s.position[2] = 0.0
+            s.velocity = np.zeros(3)
+            s.angular_velocity = np.zeros(3)
+
+    @property
+    def on_ground(self) -> bool:
+        return self.ground and self.state.position[2] <= 0.0

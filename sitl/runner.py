@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock
+from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock, warm_up
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -89,6 +89,10 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
+    if realtime:
+        warm_up(vehicle)
+        Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3),
+                                  np.zeros(vehicle.rotor_count))).step(np.zeros(vehicle.rotor_count))
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
@@ -117,6 +121,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         "clock": "realtime" if realtime else "lockstep", "substeps": substeps,
         "wall_time_s": wall, "real_time_factor": (ticks * vehicle.dt) / wall if wall > 0 else float("inf"),
         "tick_overruns": clock.overruns,
+        "clock_slip_s": getattr(clock, "slip", 0.0),
         "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
     })
     if isinstance(stack.reference_source, CiLQRPlanner):

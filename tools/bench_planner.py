@@ -181,7 +181,7 @@ def main() -> int:
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="0 skips the real-time part")
     ap.add_argument("--snapshots", default="30,34", help="times [s] of the OCP snapshots (IPOPT: ~4 min each)")
     ap.add_argument("--no-ipopt", action="store_true")
-    ap.add_argument("--threads", type=int, default=PlannerSettings.threads)
+    ap.add_argument("--threads", type=int, default=None, help="default: 2 in lockstep, 1 in real time")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -190,7 +190,8 @@ def main() -> int:
     windows = tuple(int(round(t / (vehicle.dt * PlannerSettings.control_horizon))) for t in snap_times)
     settings = PlannerSettings(threads=args.threads, snapshot_windows=windows)
     report: dict = {"planner": {"horizon": settings.horizon, "control_horizon": settings.control_horizon,
-                                "max_iterations": settings.max_iterations, "threads": settings.threads}}
+                                "max_iterations": settings.max_iterations,
+                                "threads": settings.threads or "2 lockstep / 1 real time"}}
 
     print("lockstep: the paper scenario with CiLQR ...", flush=True)
     lock = run_scenario("paper", "cilqr", vehicle=vehicle, planner=settings, progress=True)

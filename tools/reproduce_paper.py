@@ -86,14 +86,14 @@ def make_table(metrics: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _save(fig, out: Path, name: str) -> None:
+def save_figure(fig, out: Path, name: str) -> None:
     fig.tight_layout()
     fig.savefig(out / f"{name}.png", dpi=110)
     fig.savefig(out / f"{name}.pdf")
     plt.close(fig)
 
 
-def fig_reference(out: Path, log: dict) -> None:
+def fig_reference(log: dict):
     t = log["t"]
     fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     for i, name in enumerate("xyz"):
@@ -107,10 +107,10 @@ def fig_reference(out: Path, log: dict) -> None:
     axes[1].set_xlabel("t [s]")
     axes[1].legend(loc="best")
     fig.suptitle("Fig. 2: reference trajectory")
-    _save(fig, out, "fig2_reference")
+    return fig
 
 
-def fig_u_act(out: Path, log: dict, name: str, title: str) -> None:
+def fig_u_act(log: dict, title: str):
     t, u = log["t"], log["u_act"]
     fig, ax = plt.subplots(figsize=(7, 4))
     for i in range(u.shape[1]):
@@ -120,10 +120,10 @@ def fig_u_act(out: Path, log: dict, name: str, title: str) -> None:
     ax.set_ylabel("$u_{act}$ [N]")
     ax.legend(ncol=4, fontsize=7, loc="upper left")
     ax.set_title(title)
-    _save(fig, out, name)
+    return fig
 
 
-def fig_errors(out: Path, logs: dict) -> None:
+def fig_errors(logs: dict):
     fig, axes = plt.subplots(2, 3, figsize=(11, 5), sharex=True)
     for label, log in logs.items():
         ep = log["ref_position"] - log["position"]
@@ -137,10 +137,10 @@ def fig_errors(out: Path, logs: dict) -> None:
         axes[1, i].set_xlabel("t [s]")
     axes[0, 0].legend()
     fig.suptitle("Fig. 5: position and orientation errors (Euler error wraps at t = 30 s)")
-    _save(fig, out, "fig5_errors")
+    return fig
 
 
-def fig_delta_u(out: Path, logs: dict) -> None:
+def fig_delta_u(logs: dict):
     n = next(iter(logs.values()))["u_act"].shape[1]
     fig, axes = plt.subplots(n // 2, 2, figsize=(10, 9), sharex=True)
     for label, log in logs.items():
@@ -153,7 +153,18 @@ def fig_delta_u(out: Path, logs: dict) -> None:
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle("Fig. 6: per-motor input increments")
-    _save(fig, out, "fig6_delta_u")
+    return fig
+
+
+def figures(logs: dict) -> dict:
+    """The paper's figures from the two runs' logs ({"mbno": log, "cilqr": log}), by file name."""
+    return {
+        "fig2_reference": fig_reference(logs["mbno"]),
+        "fig3_u_act_mbno": fig_u_act(logs["mbno"], "Fig. 3: $u_{act}$ under MBNO"),
+        "fig4_u_act_cilqr": fig_u_act(logs["cilqr"], "Fig. 4: $u_{act}$ under CiLQR"),
+        "fig5_errors": fig_errors({"CiLQR": logs["cilqr"], "MBNO": logs["mbno"]}),
+        "fig6_delta_u": fig_delta_u({"MBNO": logs["mbno"], "CiLQR": logs["cilqr"]}),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,11 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     }, indent=2))
     table = make_table(results)
     (out / "table.md").write_text("# Table I, reproduced\n\n" + table)
-    fig_reference(out, logs["mbno"])
-    fig_u_act(out, logs["mbno"], "fig3_u_act_mbno", "Fig. 3: $u_{act}$ under MBNO")
-    fig_u_act(out, logs["cilqr"], "fig4_u_act_cilqr", "Fig. 4: $u_{act}$ under CiLQR")
-    fig_errors(out, {"CiLQR": logs["cilqr"], "MBNO": logs["mbno"]})
-    fig_delta_u(out, {"MBNO": logs["mbno"], "CiLQR": logs["cilqr"]})
+    for name, fig in figures(logs).items():
+        save_figure(fig, out, name)
     print(table)
     print(f"wrote {out}/table.md, results.json and figures fig2..fig6 (.png, .pdf)")
     return 0
