@@ -46,6 +46,7 @@ class CommanderParams:
     offboard_loss_timeout: float = 1.0     # s      COM_OF_LOSS_T
     offboard_hold_then_land: float = 5.0   # s      hold this long after offboard loss, then land
     disarm_after_land: float = 2.0         # s      COM_DISARM_LAND
+    disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
     max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
     max_altitude: float = 50.0             # m      GF_MAX_VER_DIST
 
@@ -88,6 +89,7 @@ class Commander:
         R0 = np.eye(3) if initial_attitude is None else np.asarray(initial_attitude, float)
         self.home = p0.copy()
         self.armed = False
+        self._flew_since_arming = False
         self.mode = NavMode.POSCTL
         self.landed = True
         self._landed_since = 0.0
@@ -163,6 +165,7 @@ class Commander:
             if self.mode in (NavMode.MISSION,) and not self.mission:
                 return CommandResult(False, "Arming denied: no mission")
             self.armed = True
+            self._flew_since_arming = False
             self._landed_since = self.now
             self._hold = self._rest(self._estimate.position, self._estimate.attitude)
             self.messages.append("Armed")
@@ -392,8 +395,10 @@ class Commander:
                     if self.mode == NavMode.TAKEOFF:
                         self._set_mode_locked(NavMode.LOITER)
             ref = self._current_reference()
-            idle = self.landed and self.mode not in (NavMode.TAKEOFF, NavMode.MISSION) \
-                or (self.landed and self._trajectory is None)
+            # On the ground the motors idle until the reference asks to climb (takeoff, a mission,
+            # an offboard setpoint above the ground): no thrust pushing into the ground.
+            height = estimate.position[2] if estimate is not None else self.home[2]
+            idle = self.landed and ref.position[2] <= height + 0.02
             return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
                              ref.angular_velocity, ref.angular_acceleration, idle=idle)
 
@@ -412,9 +417,11 @@ class Commander:
                     self._set_mode_locked(NavMode.LOITER if self.mode == NavMode.MISSION else self.mode)
         elif not on_ground and self.landed and estimate.position[2] - self.home[2] > 0.1:
             self.landed = False
+            self._flew_since_arming = self.armed
+        delay = self.params.disarm_after_land if self._flew_since_arming else self.params.disarm_preflight
         if self.armed and self.landed and self.mode in (NavMode.LAND, NavMode.LOITER, NavMode.POSCTL) \
-                and self.now - self._landed_since >= self.params.disarm_after_land:
-            self._disarm_locked("Auto-disarmed after landing")
+                and self.now - self._landed_since >= delay:
+            self._disarm_locked("Auto-disarmed after landing" if self._flew_since_arming else "Auto-disarmed: no takeoff")
 
     def preview(self, tick: int, count: int) -> np.ndarray:
         """Stage rows (count, 24) for the planner: the active leg, else the held pose."""

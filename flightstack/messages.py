@@ -85,3 +85,24 @@ class ActuatorCommand:
     nominal: np.ndarray           # (n,) N, u0 = A^+ wrench
     status: AllocationStatus
     source: AllocationSource
+
+
+@dataclass(slots=True)
+class TelemetrySnapshot:
+    """What a served vehicle publishes for ground stations, at most once per tick (world ENU, body FLU)."""
+
+    tick: int
+    time_s: float                 # s since start (simulated)
+    position: np.ndarray          # (3,) m
+    velocity: np.ndarray          # (3,) m/s
+    attitude: np.ndarray          # (3, 3)
+    angular_velocity: np.ndarray  # (3,) rad/s, body
+    motor_thrust: np.ndarray      # (n,) N, u_act
+    thrust_command: np.ndarray    # (n,) N, u_cmd
+    armed: bool
+    mode: str                     # commander NavMode value, e.g. "AUTO.MISSION"
+    landed: bool
+    mission_current: int
+    mission_count: int
+    allocator: str                # "mbno" | "cilqr"
+    tick_compute_s: float         # s, the last tick's flight-stack time

@@ -93,6 +93,61 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+
+    from .serve import ALLOCATOR_NAMES, ServeConfig, SitlServer
+
+    if args.allocator not in ALLOCATOR_NAMES:
+        raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
+    if not args.speed > 0:
+        raise CliError(f"--speed must be > 0, got {args.speed}")
+    try:
+        vehicle = load_vehicle(args.vehicle)
+    except VehicleConfigError as exc:
+        raise CliError(f"vehicle: {exc}") from None
+    tlog = args.tlog
+    if tlog is None:
+        stamp = __import__("time").strftime("%Y%m%d-%H%M%S")
+        tlog = str(Path("runs") / "tlogs" / f"sitl-{stamp}.tlog")
+    config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
+                         gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
+                         api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog)
+    try:
+        server = SitlServer(vehicle, config)
+    except OSError as exc:
+        raise CliError(f"cannot open the MAVLink ports: {exc.strerror}") from None
+    if args.load_params:
+        errors = server.params.load_qgc(args.load_params)
+        for e in errors:
+            print(f"params: {e}", file=sys.stderr)
+    stop = __import__("threading").Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    server.start()
+    print(f"SITL {vehicle.name} ({args.allocator}) serving MAVLink: ground station udp:{args.host}:{args.gcs_port} "
+          f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
+          f"sysid {args.sysid}; tlog {tlog}. Ctrl-C stops.", flush=True)
+    t0 = __import__("time").monotonic()
+    while not stop.wait(1.0):
+        if args.duration is not None and server.tick * vehicle.dt >= args.duration:
+            break
+        if not args.quiet:
+            snap = server.telemetry()
+            if snap is not None:
+                p = snap.position
+                sys.stderr.write(f"\rt={snap.time_s:7.1f} s  {snap.mode:<13} {'ARMED' if snap.armed else 'disarmed':<8} "
+                                 f"p=({p[0]:+.2f}, {p[1]:+.2f}, {p[2]:+.2f}) m  overruns {server.clock.overruns}  ")
+                sys.stderr.flush()
+    server.stop()
+    if args.save_params:
+        server.params.save_qgc(args.save_params, args.sysid, args.compid)
+    wall = __import__("time").monotonic() - t0
+    print(f"\nstopped after {server.tick} ticks ({wall:.1f} s wall), tick overruns {server.clock.overruns}, "
+          f"bridge {dict(server.bridge.counters)}; tlog {tlog}")
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sitl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -120,6 +175,25 @@ def make_parser() -> argparse.ArgumentParser:
                        help="threads of the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     run.set_defaults(func=_cmd_run)
+
+    serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
+    serve.add_argument("--allocator", default="mbno", help="mbno or cilqr (switchable in flight: CA_ALLOCATOR)")
+    serve.add_argument("--vehicle", default="omniocta")
+    serve.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    serve.add_argument("--host", default="127.0.0.1", help="address of the ground station / API client")
+    serve.add_argument("--bind", default="127.0.0.1", help="address to listen on (0.0.0.0 for other machines)")
+    serve.add_argument("--gcs-port", type=int, default=14550)
+    serve.add_argument("--gcs-local-port", type=int, default=18570)
+    serve.add_argument("--api-port", type=int, default=14540)
+    serve.add_argument("--api-local-port", type=int, default=14580)
+    serve.add_argument("--sysid", type=int, default=1)
+    serve.add_argument("--compid", type=int, default=1)
+    serve.add_argument("--tlog", default=None, help="telemetry log (default runs/tlogs/sitl-<time>.tlog)")
+    serve.add_argument("--load-params", default=None, help="QGroundControl .params file to apply at start")
+    serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
+    serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
+    serve.add_argument("--quiet", action="store_true")
+    serve.set_defaults(func=_cmd_serve)
     return parser
 
 
