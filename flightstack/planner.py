@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,9 +72,10 @@ class PlannerStats:
     late_plans: int = 0           # plans not ready at their window's handoff (real time only)
     skipped_solves: int = 0       # solves not started because the previous one was still running
     failed_plans: int = 0         # raised, not finite, solver failure, or constraint violation
-    solve_times: list = field(default_factory=list)     # s
-    iterations: list = field(default_factory=list)
-    errors: list = field(default_factory=list)          # messages of raised solves (bounded)
+    # Bounded, so that a vehicle served for hours keeps flat memory: the last 100,000 solves (~67 min).
+    solve_times: deque = field(default_factory=lambda: deque(maxlen=100_000))    # s
+    iterations: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    errors: list = field(default_factory=list)          # messages of raised solves (first 100)
 
     def summary(self) -> dict:
         t = np.array(self.solve_times) * 1e3

@@ -73,6 +73,7 @@ class SitlServer:
         self._snapshot: TelemetrySnapshot | None = None
         self.tick = 0
         self.tick_compute_max = 0.0
+        self.tick_compute = np.zeros(1 << 15)        # ring of the last 32768 tick times [s] (flat memory)
         self.clock = RealTimeClock(vehicle.dt, cfg.speed)
         self._stop = threading.Event()
         self._loop_thread: threading.Thread | None = None
@@ -192,6 +193,7 @@ class SitlServer:
             out = self.stack.tick(self.plant.sensors(self.tick))
             compute = perf() - t0
             self.tick_compute_max = max(self.tick_compute_max, compute)
+            self.tick_compute[self.tick & (self.tick_compute.size - 1)] = compute
             self.plant.step(out.command.thrust)
             if self.tick % every == 0:
                 self._publish(out, compute)

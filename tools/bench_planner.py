@@ -196,7 +196,7 @@ def main() -> int:
     print("lockstep: the paper scenario with CiLQR ...", flush=True)
     lock = run_scenario("paper", "cilqr", vehicle=vehicle, planner=settings, progress=True)
     planner = lock.flight_stack.reference_source
-    solve_ms = np.array(planner.stats.solve_times[1:]) * 1e3      # the first solve compiles nothing but warms caches
+    solve_ms = np.array(list(planner.stats.solve_times)[1:]) * 1e3      # the first solve compiles nothing but warms caches
     report["lockstep"] = {"solve_ms": percentiles(solve_ms), "iterations": percentiles(planner.stats.iterations),
                           "real_time_factor": lock.metrics["real_time_factor"],
                           "fallback_windows": lock.metrics["planner_fallback_windows"]}
@@ -207,7 +207,7 @@ def main() -> int:
         rt = run_scenario("paper", "cilqr", vehicle=vehicle, duration=args.realtime_seconds, realtime=True,
                           planner=PlannerSettings(threads=args.threads), progress=True)
         rt_planner = rt.flight_stack.reference_source
-        rt_ms = np.array(rt_planner.stats.solve_times[1:]) * 1e3
+        rt_ms = np.array(list(rt_planner.stats.solve_times)[1:]) * 1e3
         compute = rt.log["tick_compute_s"] * 1e3
         report["realtime"] = {
             "seconds": args.realtime_seconds, "solve_ms": percentiles(rt_ms),
