@@ -1,8 +1,13 @@
 """A general constrained iLQR solver: augmented Lagrangian around iLQR (ALTRO-style CiLQR).
 
-Vehicle-independent. A problem is four compiled functions with fixed signatures (``PROBLEM_TYPES``),
-passed to the compiled kernels as numba first-class functions, so that the kernels compile once and
-are cached on disk (``cache=True``) for every problem. States may live on a manifold: the problem
+Vehicle-independent. A problem is four compiled functions with fixed signatures (``*_SIG``);
+:func:`make_problem` binds the kernels below (``_rollout``, ``_linearize``, ``_improve``, written
+once) to them: each kernel is re-created with the problem's functions as its globals and compiled
+under a name of its own, so calls are direct, the kernels are cached on disk per problem, and they
+run without the GIL. (Passing the functions as numba first-class function values instead makes
+every call go through a wrapper that takes the GIL, so that a planner thread stalls the 500 Hz loop;
+passing them as dispatcher arguments embeds object pointers, which cannot be cached.)
+States may live on a manifold: the problem
 gives a ``difference`` x_a (-) x_b in the tangent space (dimension ndx), and its Jacobians are taken
 in that tangent space.
 
@@ -22,8 +27,12 @@ between iterations; the Python driver enforces the iteration and time budgets.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import re
 import time
+import types as pytypes
+from pathlib import Path
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -44,20 +53,22 @@ DERIVATIVES_SIG = types.none(_f8v, _f8v, types.int64, _f8v, _f8v, _f8m, _f8m, _f
 TERMINAL_SIG = types.float64(_f8v, _f8v, _f8v, _f8m)                            # x, P, lx out, lxx out -> l_T
 DIFFERENCE_SIG = _f8v(_f8v, _f8v)                                               # x_a (-) x_b -> (ndx,)
 
-PROBLEM_TYPES = tuple(types.FunctionType(sig) for sig in
-                      (STAGE_SIG, DERIVATIVES_SIG, TERMINAL_SIG, DIFFERENCE_SIG))
+
 
 _JIT = dict(cache=True, nogil=True)
 
 
 @dataclass(frozen=True)
 class Problem:
-    """A trajectory-optimization problem: compiled functions and dimensions."""
+    """A trajectory-optimization problem: compiled functions, bound kernels and dimensions."""
 
     stage: object
     derivatives: object
     terminal: object
     difference: object
+    rollout: object      # rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, lxT, lxxT)
+    linearize: object    # linearize(X, U, S, P, lam, mu, C, fx, fu, lx, lu, lxx, luu, lux, cx, cu, k0, k1)
+    improve: object      # improve(x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, ..., reg, settings, J0, Ja0)
     nx: int       # stored state size
     ndx: int      # tangent state size
     nu: int       # control size
@@ -134,27 +145,7 @@ def _al_stage(c, lam, mu):
     return value, grad_w, act
 
 
-_f8t = types.float64[:, :, ::1]
-_STAGE_T, _DER_T, _TERM_T, _DIFF_T = PROBLEM_TYPES
-ROLLOUT_SIG = types.Tuple((types.float64, types.float64, types.float64, types.boolean))(
-    _STAGE_T, _TERM_T, _DIFF_T, _f8v, _f8m, _f8m, _f8v, _f8m, _f8m,      # x0 U_ref S P lam mu
-    _f8m, _f8t, _f8m, types.float64,                                     # X_ref K d alpha
-    _f8m, _f8m, _f8m, _f8v, _f8m)                                        # U X C lxT lxxT (outputs)
-LINEARIZE_SIG = types.none(
-    _DER_T, _f8m, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m,                   # X U S P lam mu C
-    _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t, _f8t, _f8t,                  # fx fu lx lu lxx luu lux cx cu
-    types.int64, types.int64)                                              # k_begin k_end
-IMPROVE_SIG = types.Tuple((types.boolean, types.float64, types.float64, types.float64, types.float64,
-                           types.float64, types.int64))(
-    _STAGE_T, _TERM_T, _DIFF_T,
-    _f8v, _f8m, _f8m, _f8v, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m, _f8m,      # x0 U S P lam mu X C Un Xn Cn
-    _f8t, _f8t, _f8m, _f8m, _f8t, _f8t, _f8t,                              # fx fu lx lu lxx luu lux
-    _f8t, _f8m, _f8v, _f8m, types.float64, _f8v,                           # K d lxT lxxT reg settings
-    types.float64, types.float64)                                          # J0 Ja0 at (X, U)
-
-
-@njit(ROLLOUT_SIG, **_JIT)
-def rollout(stage, terminal, difference, x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, lxT, lxxT):
+def _rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, lxT, lxxT):
     """Simulate from x0 under the policy u_k = U_ref,k + alpha d_k + K_k (x_k (-) X_ref,k).
 
     With alpha = 0 and K = 0 it is the open-loop rollout of U_ref. Writes U (T, nu), X (T+1, nx),
@@ -167,10 +158,10 @@ def rollout(stage, terminal, difference, x0, U_ref, S, P, lam, mu, X_ref, K, d, 
     vmax = -np.inf
     for k in range(T):
         if alpha != 0.0 or K.shape[0] > 0:
-            U[k] = U_ref[k] + alpha * d[k] + K[k] @ difference(X[k], X_ref[k])
+            U[k] = U_ref[k] + alpha * d[k] + K[k] @ DIFFERENCE(X[k], X_ref[k])
         else:
             U[k] = U_ref[k]
-        x_next, l = stage(X[k], U[k], k, S[k], P, C[k])
+        x_next, l = STAGE(X[k], U[k], k, S[k], P, C[k])
         X[k + 1] = x_next
         J += l
         al, _, _ = _al_stage(C[k], lam[k], mu[k])
@@ -178,7 +169,7 @@ def rollout(stage, terminal, difference, x0, U_ref, S, P, lam, mu, X_ref, K, d, 
         for i in range(C.shape[1]):
             if C[k, i] > vmax:
                 vmax = C[k, i]
-    J += terminal(X[T], P, lxT, lxxT)
+    J += TERMINAL(X[T], P, lxT, lxxT)
     finite = np.isfinite(J) and np.isfinite(Ja)
     if finite:
         for k in range(T + 1):
@@ -311,21 +302,19 @@ def _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, rho, K, d):
     return True, dV1, dV2
 
 
-@njit(LINEARIZE_SIG, **_JIT)
-def linearize(derivatives, X, U, S, P, lam, mu, C, fx, fu, lx, lu, lxx, luu, lux, cx, cu, k_begin, k_end):
+def _linearize(X, U, S, P, lam, mu, C, fx, fu, lx, lu, lxx, luu, lux, cx, cu, k_begin, k_end):
     """Derivatives of the augmented Lagrangian at (X, U) for steps k_begin <= k < k_end.
 
     Steps are independent, so disjoint ranges may run on several threads at once.
     """
     for k in range(k_begin, k_end):
         _, grad_w, act = _al_stage(C[k], lam[k], mu[k])
-        derivatives(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
+        DERIVATIVES(X[k], U[k], k, S[k], P, fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k], lux[k], cx[k], cu[k])
         _augment(cx[k], cu[k], grad_w, act, lx[k], lu[k], lxx[k], luu[k], lux[k])
 
 
-@njit(IMPROVE_SIG, **_JIT)
-def improve(stage, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux,
-            K, d, lxT, lxxT, reg, settings, J0, Ja0):
+def _improve(x0, U, S, P, lam, mu, X, C, Un, Xn, Cn, fx, fu, lx, lu, lxx, luu, lux,
+             K, d, lxT, lxxT, reg, settings, J0, Ja0):
     """Backward pass and line search from a linearization at (X, U) (X is U's rollout, with
     objective J0, augmented objective Ja0 and constraints C).
 
@@ -335,7 +324,7 @@ def improve(stage, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn,
     """
     T = U.shape[0]
     reg_min, reg_max, min_step = settings[0], settings[1], settings[2]
-    terminal(X[T], P, lxT, lxxT)
+    TERMINAL(X[T], P, lxT, lxxT)
     while True:
         ok, dV1, dV2 = _backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, K, d)
         if ok:
@@ -345,8 +334,7 @@ def improve(stage, terminal, difference, x0, U, S, P, lam, mu, X, C, Un, Xn, Cn,
             return False, J0, Ja0, 0.0, reg, 0.0, 3
     alpha = 1.0
     while alpha >= min_step:
-        J, Ja, vmax, finite = rollout(stage, terminal, difference, x0, U, S, P, lam, mu, X, K, d, alpha,
-                                      Un, Xn, Cn, lxT, lxxT)
+        J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, K, d, alpha, Un, Xn, Cn, lxT, lxxT)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if finite and Ja < Ja0 and (expected <= 0.0 or (Ja0 - Ja) / expected > 1e-4):
             U[:] = Un
@@ -432,8 +420,8 @@ class Solver:
                 status = STATUS_TIME_BUDGET
                 break
             self._linearize(stage, params)
-            accepted, J_new, Ja_new, vmax, reg, decrease, kstatus = improve(
-                p.stage, p.terminal, p.difference, x0, self.U, stage, params, self.lam, self.mu, self.X,
+            accepted, J_new, Ja_new, vmax, reg, decrease, kstatus = p.improve(
+                x0, self.U, stage, params, self.lam, self.mu, self.X,
                 self.C, self.Un, self.Xn, self.Cn, self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu,
                 self.lux, self.K, self.d, self.lxT, self.lxxT, reg, ls_settings, J, Ja)
             iterations += 1
@@ -463,14 +451,15 @@ class Solver:
     def _linearize(self, stage, params) -> None:
         """Linearize every step, split over ``settings.threads`` threads (all release the GIL)."""
         T = self.horizon
-        args = (self.problem.derivatives, self.X, self.U, stage, params, self.lam, self.mu, self.C,
+        kernel = self.problem.linearize
+        args = (self.X, self.U, stage, params, self.lam, self.mu, self.C,
                 self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu, self.lux, self.cx, self.cu)
         if self._pool is None:
-            linearize(*args, 0, T)
+            kernel(*args, 0, T)
             return
         bounds = np.linspace(0, T, self.settings.threads + 1).astype(int)
-        futures = [self._pool.submit(linearize, *args, int(a), int(b)) for a, b in zip(bounds[1:-1], bounds[2:])]
-        linearize(*args, 0, int(bounds[1]))
+        futures = [self._pool.submit(kernel, *args, int(a), int(b)) for a, b in zip(bounds[1:-1], bounds[2:])]
+        kernel(*args, 0, int(bounds[1]))
         for f in futures:
             f.result()
 
@@ -481,9 +470,8 @@ class Solver:
 
     def _rollout(self, x0, stage, params):
         """Open-loop rollout of self.U into self.X, self.C."""
-        p = self.problem
-        return rollout(p.stage, p.terminal, p.difference, x0, self.U.copy(), stage, params, self.lam, self.mu,
-                       self.X, self._no_gain, self.d, 0.0, self.U, self.X, self.C, self.lxT, self.lxxT)
+        return self.problem.rollout(x0, self.U.copy(), stage, params, self.lam, self.mu, self.X, self._no_gain,
+                                    self.d, 0.0, self.U, self.X, self.C, self.lxT, self.lxxT)
 
     def _result(self, J, vmax, iterations, outer, status, t_start) -> Result:
         return Result(self.U.copy(), self.X.copy(), float(J), float(vmax), iterations, outer, status,
@@ -493,3 +481,41 @@ class Solver:
 def compile_problem_function(py_func, signature):
     """Compile a problem function with its fixed signature (cached on disk, releases the GIL)."""
     return njit(signature, **_JIT)(py_func)
+
+
+def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, ndx: int, nu: int, nc: int,
+                 version: str = "") -> Problem:
+    """Bind the solver's kernels to a problem's compiled functions.
+
+    name: identifies the problem in the kernels' cache; version: a string that changes whenever the
+    problem's code does (numba's cache does not notice changes in called functions), e.g. a hash of
+    the problem's source files.
+    """
+    tag = re.sub(r"\W", "_", f"{name}_{version}")
+    key = (tag, stage, derivatives, terminal, difference)
+    if key not in _BOUND:
+        namespace = dict(globals())
+        namespace.update(STAGE=stage, DERIVATIVES=derivatives, TERMINAL=terminal, DIFFERENCE=difference)
+        bound = {}
+        for kernel in (_rollout, _linearize, _improve):      # _improve calls ROLLOUT: bind it first
+            fn = pytypes.FunctionType(kernel.__code__, namespace, f"{kernel.__name__}__{tag}")
+            fn.__qualname__ = fn.__name__
+            fn.__doc__ = kernel.__doc__
+            bound[kernel.__name__] = njit(**_JIT)(fn)
+            if kernel is _rollout:
+                namespace["ROLLOUT"] = bound["_rollout"]
+        _BOUND[key] = bound
+    b = _BOUND[key]
+    return Problem(stage, derivatives, terminal, difference, b["_rollout"], b["_linearize"], b["_improve"],
+                   nx=nx, ndx=ndx, nu=nu, nc=nc)
+
+
+_BOUND: dict = {}
+
+
+def source_version(*modules) -> str:
+    """A short hash of the source files of modules (for ``make_problem``'s version)."""
+    h = hashlib.sha1()
+    for module in modules:
+        h.update(Path(module.__file__).read_bytes())
+    return h.hexdigest()[:12]

@@ -76,6 +76,9 @@ class PlannerStats:
     solve_times: deque = field(default_factory=lambda: deque(maxlen=100_000))    # s
     iterations: deque = field(default_factory=lambda: deque(maxlen=100_000))
     errors: list = field(default_factory=list)          # messages of raised solves (first 100)
+    # Slack of each plan collected at its handoff: handoff time minus the time the plan was ready [s]
+    # (real time; negative would be late, and such plans are discarded instead).
+    slack: deque = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> dict:
         t = np.array(self.solve_times) * 1e3
@@ -89,6 +92,7 @@ class PlannerStats:
             "planner_solve_ms_p99": float(np.percentile(t, 99)) if t.size else None,
             "planner_solve_ms_max": float(t.max()) if t.size else None,
             "planner_iterations_mean": float(it.mean()) if it.size else None,
+            "planner_slack_ms_min": float(np.min(self.slack) * 1e3) if self.slack else None,
         }
 
 
@@ -108,6 +112,7 @@ class _Plan:
     controls: np.ndarray         # (h, k), the whole solution (for a shifted warm start)
     multipliers: np.ndarray
     valid: bool
+    ready_at: float = 0.0        # time.perf_counter() when the solve finished
 
 
 class CiLQRPlanner:
@@ -253,6 +258,7 @@ class CiLQRPlanner:
                     self.stats.late_plans += 1
                 return None
             self._result = None
+            self.stats.slack.append(time.perf_counter() - result.ready_at)
             return result
 
     def _worker(self) -> None:
@@ -265,6 +271,7 @@ class CiLQRPlanner:
                 request, self._pending = self._pending, None
                 self._busy = True
             plan = self._solve(request)
+            plan.ready_at = time.perf_counter()
             with self._cv:
                 self._busy = False
                 self._result = plan

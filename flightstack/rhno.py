@@ -234,6 +234,9 @@ def _difference(xa, xb):
 
 
 _compile = cilqr.compile_problem_function
+from . import equations as _equations, jacobians as _jacobians, smallmat as _smallmat  # noqa: E402
+import sys as _sys  # noqa: E402
+_VERSION = cilqr.source_version(_sys.modules[__name__], _equations, _jacobians, _smallmat)
 stage = _compile(_stage, cilqr.STAGE_SIG)
 derivatives = _compile(_derivatives, cilqr.DERIVATIVES_SIG)
 terminal = _compile(_terminal, cilqr.TERMINAL_SIG)
@@ -243,8 +246,8 @@ difference = _compile(_difference, cilqr.DIFFERENCE_SIG)
 def problem(vehicle: VehicleParams) -> cilqr.Problem:
     """The RHNO problem for a vehicle (dimensions only: the data travel in pack_params)."""
     n, k = vehicle.nullspace.shape
-    return cilqr.Problem(stage, derivatives, terminal, difference,
-                         nx=21 + n, ndx=15 + n, nu=k, nc=2 * n)
+    return cilqr.make_problem("rhno", stage, derivatives, terminal, difference, nx=21 + n, ndx=15 + n, nu=k,
+                              nc=2 * n, version=_VERSION)
 
 
 def pack_state(position, velocity, attitude, angular_velocity, position_integral, motor_thrust) -> np.ndarray:

@@ -16,6 +16,7 @@ import numpy as np
 from .allocator import AllocatorStage
 from .controller import Controller
 from .estimator import Estimator
+from .perf import PerfCounters
 from .messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                        StateEstimate, WrenchRequest)
 from .setpoint import SetpointSource
@@ -46,8 +47,15 @@ class TickOutput:
     command: ActuatorCommand
 
 
+#: Perf counters of one tick, in stage order ("tick" is the whole flight-stack tick).
+TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "tick")
+
+
 class FlightStack:
-    """The builder: wires estimator, setpoint source, controller and allocator in a fixed order."""
+    """The builder: wires estimator, setpoint source, controller and allocator in a fixed order.
+
+    ``perf`` holds each stage's time per tick (``TICK_STAGES``).
+    """
 
     def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
                  reference_source: NullspaceReferenceSource | None = None,
@@ -60,22 +68,38 @@ class FlightStack:
         self.setpoint_source = setpoint_source
         self.controller = Controller(vehicle)
         self.reference_source = reference_source
+        self.perf = PerfCounters(TICK_STAGES)
 
     def tick(self, sensors: SensorData) -> TickOutput:
+        clock = time.perf_counter
+        record = self.perf.record
         k = sensors.tick
+        t0 = clock()
         estimate = self.estimator.update(sensors)
+        t1 = clock()
         reference = self.setpoint_source.update(k, estimate)
+        t2 = clock()
+        record(0, t1 - t0)
+        record(1, t2 - t1)
         if reference.idle:
-            return self._idle_tick(k, estimate, reference)
+            out = self._idle_tick(k, estimate, reference)
+            record(5, clock() - t0)
+            return out
         integral = self.controller.position_integral
         wrench = self.controller.update(estimate, reference)
+        t3 = clock()
         x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
+        t4 = clock()
         command = self.allocator.update(k, wrench, x_ref)
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
+        t5 = clock()
+        record(2, t3 - t2)
+        record(3, t4 - t3)
+        record(4, t5 - t4)
+        record(5, t5 - t0)
         return TickOutput(estimate, reference, wrench, command)
-
 
     def _idle_tick(self, k: int, estimate: StateEstimate, reference: Reference) -> TickOutput:
         """Motors off: zero thrust, controller reset (a resting vehicle must not wind up its integrator)."""
@@ -138,6 +162,7 @@ class RealTimeClock:
         self.overruns = 0
         self.slip = 0.0                 # s the schedule was re-anchored by, in all
         self.start_jitter_max = 0.0
+        self.perf = PerfCounters(("start_jitter",))     # tick start minus its due time [s]
         self._t0: float | None = None
 
     def wait_for_tick(self, tick: int) -> None:
@@ -161,4 +186,6 @@ class RealTimeClock:
             # (timer slack), and spinning longer takes CPU from the planner.
             if remaining > 1.5e-4:
                 time.sleep(remaining - 1e-4)
-        self.start_jitter_max = max(self.start_jitter_max, time.perf_counter() - due)
+        jitter = time.perf_counter() - due
+        self.start_jitter_max = max(self.start_jitter_max, jitter)
+        self.perf.record(0, jitter)

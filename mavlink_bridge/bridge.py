@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.commander import Commander, NavMode
 from flightstack.messages import TelemetrySnapshot
+from flightstack.perf import PerfCounters
 
 from . import frames
 from .mission import MissionError, to_mission
@@ -106,6 +107,7 @@ class MavlinkBridge:
         self.sysid, self.compid = sysid, compid
         self.thrust_max = thrust_max
         self.counters: Counter[str] = Counter()
+        self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         self.rates = {name: rate for name, rate in DEFAULT_RATES.items()}
         self._next_due = {name: 0.0 for name in self.rates}
@@ -147,6 +149,7 @@ class MavlinkBridge:
                 readable, _, _ = select.select(socks, [], [], 0.005)
             except (OSError, ValueError):
                 break
+            work_start = time.perf_counter()
             for sock in readable:
                 self._receive(next(link for link in self.links if link.sock is sock))
             now = time.monotonic()
@@ -160,6 +163,7 @@ class MavlinkBridge:
             if self.tlog is not None and now - last_flush > 1.0:
                 self.tlog.flush()
                 last_flush = now
+            self.perf.record(0, time.perf_counter() - work_start)
 
     # -- I/O -----------------------------------------------------------------------------------
     def _send(self, link: _Link, msg) -> None:

@@ -5,6 +5,8 @@
 """
 
 import numpy as np
+import sys
+
 import scipy.optimize
 from numba import njit
 
@@ -24,13 +26,6 @@ def _unpack(P):
     R = P[i:i + nu]; i += nu
     Qf = P[i:i + nx]; i += nx
     return A, B, Q, R, Qf, P[i], P[i + 1]
-
-
-def _stage_free(x, u, k, s, P, c):
-    A, B, Q, R, Qf, umax, vmax = _unpack(P)
-    dx = x - s
-    c[0] = -1.0
-    return A @ x + B @ u, 0.5 * (dx @ (Q * dx) + u @ (R * u))
 
 
 def _stage_box(x, u, k, s, P, c):
@@ -54,11 +49,10 @@ def _deriv(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     lux[:] = 0.0
     cx[:] = 0.0
     cu[:] = 0.0
-    if cx.shape[0] == 4:
-        cu[0, 0] = 1.0
-        cu[1, 0] = -1.0
-        cx[2, 1] = 1.0
-        cx[3, 1] = -1.0
+    cu[0, 0] = 1.0
+    cu[1, 0] = -1.0
+    cx[2, 1] = 1.0
+    cx[3, 1] = -1.0
 
 
 def _term(x, P, lx, lxx):
@@ -72,9 +66,16 @@ def _diff(a, b):
     return a - b
 
 
-def _compile(stage):
-    c = cilqr.compile_problem_function
-    return (c(stage, cilqr.STAGE_SIG), c(_deriv, cilqr.DERIVATIVES_SIG), c(_term, cilqr.TERMINAL_SIG), c(_diff, cilqr.DIFFERENCE_SIG))
+_c = cilqr.compile_problem_function
+STAGE = _c(_stage_box, cilqr.STAGE_SIG)
+DERIV = _c(_deriv, cilqr.DERIVATIVES_SIG)
+TERM = _c(_term, cilqr.TERMINAL_SIG)
+DIFF = _c(_diff, cilqr.DIFFERENCE_SIG)
+
+
+def _problem(nx, nu):
+    return cilqr.make_problem("test_box_lq", STAGE, DERIV, TERM, DIFF, nx=nx, ndx=nx, nu=nu, nc=4,
+                              version=cilqr.source_version(sys.modules[__name__]))
 
 
 DT = 0.1
@@ -111,8 +112,7 @@ def test_one_iteration_equals_riccati():
     B = rng.standard_normal((nx, nu))
     Q, R, Qf = rng.uniform(0.5, 2, nx), rng.uniform(0.1, 1, nu), rng.uniform(1, 5, nx)
     x0 = rng.standard_normal(nx)
-    funcs = _compile(_stage_free)
-    problem = cilqr.Problem(*funcs, nx=nx, ndx=nx, nu=nu, nc=1)
+    problem = _problem(nx, nu)          # bounds at 1e9: inactive, so the problem is LQ
     settings = cilqr.Settings(max_iterations=1, regularization_initial=0.0, regularization_min=0.0)
     solver = cilqr.Solver(problem, T, settings)
     result = solver.solve(x0, np.zeros((T, nu)), np.zeros((T, nx)), _params(A, B, Q, R, Qf))
@@ -146,8 +146,7 @@ def test_constrained_problem_reaches_slsqp_optimum():
     T, umax, vmax = 40, 1.0, 0.6
     x0 = np.array([-2.0, 0.0])        # must travel 2 m: both the control and the velocity bound bite
     P = _params(A_DI, B_DI, np.array([1.0, 0.1]), np.array([0.01]), np.array([50.0, 50.0]), umax, vmax)
-    funcs = _compile(_stage_box)
-    problem = cilqr.Problem(*funcs, nx=2, ndx=2, nu=1, nc=4)
+    problem = _problem(2, 1)
     settings = cilqr.Settings(max_iterations=200, max_outer=20, constraint_tolerance=1e-6,
                               cost_tolerance=1e-10)
     result = cilqr.Solver(problem, T, settings).solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P)
@@ -164,7 +163,7 @@ def test_constrained_problem_reaches_slsqp_optimum():
 def test_non_finite_rollout_is_reported():
     T = 10
     P = _params(A_DI, B_DI, np.ones(2), np.ones(1), np.ones(2))
-    problem = cilqr.Problem(*_compile(_stage_free), nx=2, ndx=2, nu=1, nc=1)
+    problem = _problem(2, 1)
     U0 = np.zeros((T, 1))
     U0[3, 0] = np.nan
     result = cilqr.Solver(problem, T).solve(np.array([1.0, 0.0]), U0, np.zeros((T, 2)), P)

@@ -1,0 +1,252 @@
+#!/usr/bin/env python3
+"""Check a configuration against a real-time budget, as PX4's perf counters would tell you.
+
+    python tools/rt_budget.py --allocator {mbno,cilqr} --duration S --budget FILE [--client] [--load]
+                              [--plot FILE] [--json FILE]
+
+Runs the served vehicle (plant + flight stack + MAVLink bridge streaming telemetry) in real time:
+it arms, takes off to 2 m and flies back and forth with full-pose turns for ``--duration`` seconds.
+``--client`` attaches a pymavlink ground station that streams 6-DoF offboard setpoints at 50 Hz
+(the vehicle then flies offboard); ``--load`` keeps one core busy with a second process (a loaded
+companion computer). Prints, per stage, median / p99 / max against its budget with a verdict; tick
+overruns and start jitter; planner solve p50/p99/max against its cadence and fallback windows; the
+bridge's work per iteration. Saves a latency histogram, and exits 1 when a budget is exceeded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from flightstack.planner import CiLQRPlanner  # noqa: E402
+from flightstack.scheduler import TICK_STAGES  # noqa: E402
+from flightstack.vehicle import load_vehicle  # noqa: E402
+from sitl.serve import ServeConfig, SitlServer  # noqa: E402
+
+DEFAULT_BUDGET = ROOT / "tools" / "budgets" / "default.toml"
+
+
+def _burn(stop_at: float) -> None:
+    x = 0
+    while time.time() < stop_at:
+        x += 1
+
+
+def _free_ports(n: int) -> list[int]:
+    import socket
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+def fly(server: SitlServer, duration: float, client=None) -> None:
+    """Arm, take off, then alternate full-pose repositions (or stream offboard setpoints)."""
+    c = server.commander
+    while server.telemetry() is None:
+        time.sleep(0.01)
+    c.arm()
+    c.takeoff(2.0)
+    end = time.monotonic() + duration
+    leg = 0
+    next_leg = time.monotonic() + 5.0
+    while time.monotonic() < end:
+        if client is not None:
+            client.stream_once(leg)
+            time.sleep(0.02)
+        elif time.monotonic() >= next_leg:
+            target = np.array([0.8 if leg % 2 == 0 else -0.8, 0.0, 2.0])
+            c.reposition(target, np.array([0.0, 0.0, math.pi / 2 if leg % 2 == 0 else -math.pi / 2]))
+            next_leg = time.monotonic() + 6.0
+            leg += 1
+        else:
+            time.sleep(0.05)
+        if client is not None and time.monotonic() >= next_leg:
+            leg += 1
+            next_leg = time.monotonic() + 6.0
+
+
+class OffboardClient:
+    """A pymavlink ground station on the API link, streaming 6-DoF offboard setpoints."""
+
+    def __init__(self, server: SitlServer) -> None:
+        from pymavlink import mavutil
+        from pymavlink.dialects.v20 import common as ML
+        self.ML = ML
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{server.config.api_port}", source_system=254,
+                                               dialect="common")
+        self.server = server
+        self.mode_set = False
+
+    def stream_once(self, leg: int) -> None:
+        ML = self.ML
+        x = 0.5 if leg % 2 == 0 else -0.5
+        self.conn.mav.set_position_target_local_ned_send(0, 1, 1, ML.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                         x, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        half = 0.25 if leg % 2 == 0 else -0.25
+        self.conn.mav.set_attitude_target_send(0, 1, 1, 0b111, [math.cos(half), 0.0, math.sin(half), 0.0],
+                                               0, 0, 0, 0.5)
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+        if not self.mode_set and self.server.commander.landed is False:
+            self.conn.mav.command_long_send(1, 1, ML.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+            self.mode_set = True
+
+
+def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]:
+    """(what, measured, budget, ok) rows."""
+    rows = []
+    for stage in ("estimator", "setpoint", "controller", "handoff", "allocator"):
+        if stage in budget.get("stages", {}) and report["stages"][stage].get("count"):
+            rows.append((f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], budget["stages"][stage]))
+    tick = budget["tick"]
+    rows.append(("tick p99 [ms]", report["stages"]["tick"]["p99_ms"], tick["p99_ms"]))
+    rows.append(("tick max [ms]", report["stages"]["tick"]["max_ms"], tick["max_ms"]))
+    rows.append(("tick overrun rate", report["overrun_rate"], tick["max_overrun_rate"]))
+    rows.append(("tick start jitter p99 [ms]", report["start_jitter"]["p99_ms"], tick["start_jitter_p99_ms"]))
+    if report.get("planner"):
+        p, b = report["planner"], budget["planner"]
+        rows.append(("planner solve p99 [ms]", p["planner_solve_ms_p99"] or 0.0, b["solve_p99_ms"]))
+        rows.append(("planner solve max [ms]", p["planner_solve_ms_max"] or 0.0, b["cadence_ms"]))
+        rows.append(("planner fallback rate", p["fallback_rate"], b["max_fallback_rate"]))
+    rows.append(("bridge work p99 [ms]", report["bridge"]["p99_ms"], budget["bridge"]["work_p99_ms"]))
+    return [(what, float(v), float(lim), float(v) <= float(lim)) for what, v, lim in rows]
+
+
+def run(allocator: str, duration: float, budget_path: Path, client: bool = False, load: bool = False,
+        plot: Path | None = None) -> tuple[dict, list]:
+    budget = tomllib.loads(Path(budget_path).read_text())
+    vehicle = load_vehicle()
+    if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
+        raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
+    gcs, gcs_local, api, api_local = _free_ports(4)
+    cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
+                      api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"))
+    burner = None
+    if load:
+        burner = multiprocessing.Process(target=_burn, args=(time.time() + duration + 30,), daemon=True)
+        burner.start()
+    server = SitlServer(vehicle, cfg)
+    server.start()
+    try:
+        fly(server, duration, OffboardClient(server) if client else None)
+    finally:
+        server.stop()
+        if burner is not None:
+            burner.terminate()
+    perf = server.stack.perf
+    report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load,
+              "ticks": server.tick, "overruns": server.clock.overruns,
+              "overrun_rate": server.clock.overruns / max(1, server.tick),
+              "stages": {name: perf.summary(name) for name in TICK_STAGES},
+              "start_jitter": server.clock.perf.summary("start_jitter"),
+              "bridge": server.bridge.perf.summary("bridge_work"),
+              "bridge_counters": dict(server.bridge.counters)}
+    planner = server.stack.reference_source
+    if isinstance(planner, CiLQRPlanner):
+        summary = planner.stats.summary()
+        summary["fallback_rate"] = summary["planner_fallback_windows"] / max(1, summary["planner_windows"])
+        report["planner"] = summary
+    rows = evaluate(report, budget)
+    if plot is not None:
+        _plot(server, planner, plot, budget)
+    return report, rows
+
+
+def _plot(server, planner, path: Path, budget: dict) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    panels = 3 if isinstance(planner, CiLQRPlanner) else 2
+    fig, axes = plt.subplots(1, panels, figsize=(4.5 * panels, 3.6))
+    tick = server.stack.perf.samples("tick") * 1e3
+    axes[0].hist(tick, bins=np.logspace(-2.5, 1, 60), color="tab:blue")
+    axes[0].set_xscale("log")
+    axes[0].axvline(budget["tick"]["p99_ms"], color="r", ls=":", label="p99 budget")
+    axes[0].axvline(budget["tick"]["period_ms"], color="k", ls="--", label="period")
+    axes[0].set_xlabel("flight-stack tick [ms]")
+    axes[0].legend(fontsize=8)
+    jitter = server.clock.perf.samples("start_jitter") * 1e3
+    axes[1].hist(jitter, bins=60, color="tab:green")
+    axes[1].set_xlabel("tick start jitter [ms]")
+    if panels == 3:
+        solves = np.array(list(planner.stats.solve_times)) * 1e3
+        axes[2].hist(solves, bins=40, color="tab:orange")
+        axes[2].axvline(budget["planner"]["solve_p99_ms"], color="r", ls=":", label="p99 budget")
+        axes[2].axvline(budget["planner"]["cadence_ms"], color="k", ls="--", label="cadence")
+        axes[2].set_xlabel("CiLQR solve [ms]")
+        axes[2].legend(fontsize=8)
+    for ax in axes:
+        ax.set_ylabel("count")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def print_report(report: dict, rows: list) -> None:
+    print(f"real-time budget: allocator {report['allocator']}, {report['duration_s']:g} s, "
+          f"client {'attached' if report['client'] else 'none'}, load {'one core busy' if report['load'] else 'none'}")
+    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}")
+    for name, s in report["stages"].items():
+        if s.get("count"):
+            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}")
+    print(f"ticks {report['ticks']}, overruns {report['overruns']}; start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms")
+    if "planner" in report:
+        p = report["planner"]
+        print(f"planner: solves {p['planner_solves']}, solve p50/p99/max {p['planner_solve_ms_p50']:.1f}/"
+              f"{p['planner_solve_ms_p99']:.1f}/{p['planner_solve_ms_max']:.1f} ms, late {p['planner_late_plans']}, "
+              f"fallback windows {p['planner_fallback_windows']} of {p['planner_windows']}")
+    print(f"bridge: work p99 {report['bridge']['p99_ms']:.3f} ms, {report['bridge_counters'].get('tx_packets', 0)} packets out")
+    print(f"{'check':<30} {'measured':>10} {'budget':>10}  verdict")
+    for what, v, lim, ok in rows:
+        print(f"{what:<30} {v:10.4f} {lim:10.4f}  {'PASS' if ok else 'FAIL'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--allocator", choices=("mbno", "cilqr"), default="cilqr")
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--budget", default=str(DEFAULT_BUDGET))
+    ap.add_argument("--client", action="store_true", help="attach a pymavlink client streaming offboard setpoints")
+    ap.add_argument("--load", action="store_true", help="keep one core busy with a second process")
+    ap.add_argument("--plot", default="runs/rt_budget.png")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if not args.duration >= 10:
+        print("error: --duration must be >= 10 s (take-off takes about 5 s)", file=sys.stderr)
+        return 2
+    if not Path(args.budget).exists():
+        print(f"error: no budget file {args.budget}", file=sys.stderr)
+        return 2
+    plot = Path(args.plot) if args.plot else None
+    if plot is not None:
+        plot.parent.mkdir(parents=True, exist_ok=True)
+    report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot)
+    print_report(report, rows)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"report": report, "checks": [
+            {"check": w, "measured": v, "budget": b, "ok": ok} for w, v, b, ok in rows]}, indent=2))
+    if plot is not None:
+        print(f"histograms: {plot}")
+    return 0 if all(ok for *_, ok in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
