@@ -27,6 +27,7 @@ import numpy as np
 
 from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
+from .scheduler import pin_thread
 from .setpoint import SetpointSource
 from .vehicle import VehicleParams
 
@@ -262,6 +263,8 @@ class CiLQRPlanner:
             return result
 
     def _worker(self) -> None:
+        if self.realtime:
+            pin_thread("planner")
         while True:
             with self._cv:
                 while self._pending is None and not self._stop:

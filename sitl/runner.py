@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock, warm_up
+from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock, pin_thread, warm_up
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -90,6 +90,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     if realtime:
+        pin_thread("loop")
         warm_up(vehicle)
         Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3),
                                   np.zeros(vehicle.rotor_count))).step(np.zeros(vehicle.rotor_count))

@@ -19,7 +19,7 @@ from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.scheduler import FlightStack, RealTimeClock, warm_up
+from flightstack.scheduler import FlightStack, RealTimeClock, pin_thread, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
@@ -184,6 +184,7 @@ class SitlServer:
             c.landed, c.mission_current, len(c.mission), self.allocator, compute_s)
 
     def _loop(self) -> None:
+        pin_thread("loop")
         perf = time.perf_counter
         every = self.config.telemetry_every
         while not self._stop.is_set():
