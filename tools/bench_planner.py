@@ -175,6 +175,16 @@ def _ipopt_once(nlp: ShootingNLP, U0: np.ndarray, lbg: np.ndarray, ubg: np.ndarr
             np.array(sol["x"]).ravel())
 
 
+def _solve_snapshot(planner, request, settings: cilqr.Settings) -> cilqr.Result:
+    solver = cilqr.Solver(planner.problem, planner.settings.horizon, settings)
+    return solver.solve(request.x_start, request.controls_init, request.stage, planner.params)
+
+
+def _row(r: cilqr.Result) -> dict:
+    return {"cost": r.cost, "max_violation_N": max(r.max_violation, 0.0), "time_s": r.solve_time,
+            "iterations": r.iterations}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="runs/bench_planner")
@@ -241,18 +251,13 @@ def main() -> int:
         if request is None:
             continue
         row = {"t_s": t_snap, "window": window}
-        solver = cilqr.Solver(planner.problem, settings.horizon,
-                              cilqr.Settings(max_iterations=settings.max_iterations, max_outer=settings.max_outer))
-        r = solver.solve(request.x_start, request.controls_init, request.stage, planner.params)
-        row["cilqr_budget"] = {"cost": r.cost, "max_violation_N": max(r.max_violation, 0.0),
-                               "time_s": r.solve_time, "iterations": r.iterations}
-        solver = cilqr.Solver(planner.problem, settings.horizon,
-                              cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10,
-                                             constraint_tolerance=1e-6))
-        r = solver.solve(request.x_start, request.controls_init, request.stage, planner.params)
+        r = _solve_snapshot(planner, request, cilqr.Settings(max_iterations=settings.max_iterations,
+                                                             max_outer=settings.max_outer))
+        row["cilqr_budget"] = _row(r)
+        r = _solve_snapshot(planner, request, cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10,
+                                                             constraint_tolerance=1e-6))
         converged_controls = r.controls
-        row["cilqr_converged"] = {"cost": r.cost, "max_violation_N": max(r.max_violation, 0.0),
-                                  "time_s": r.solve_time, "iterations": r.iterations, "status": r.status_name}
+        row["cilqr_converged"] = _row(r) | {"status": r.status_name}
         nlp = ShootingNLP(vehicle, planner.params, request)
         row["initial_guess_cost"] = nlp.evaluate(request.controls_init.ravel())[0]
         if not args.no_ipopt:

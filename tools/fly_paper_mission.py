@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import time
+from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from mavlink_bridge import client  # noqa: E402  (sets MAVLINK20 before pymavlink loads)
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as ML  # noqa: E402
 
@@ -43,22 +44,18 @@ def mission(duration: float) -> list:
             for seq, (cmd, p1, p2, p3, p4, x, y, z) in enumerate(rows)]
 
 
-def wait(conn, types, condition=lambda m: True, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        msg = conn.recv_match(type=types, blocking=True, timeout=0.5)
-        if msg is not None and condition(msg):
-            return msg
-    raise SystemExit(f"error: no {types} within {timeout:g} s (is `python -m sitl serve` running?)")
-
-
 def command(conn, cmd, *params):
-    p = list(params) + [0.0] * (7 - len(params))
-    conn.mav.command_long_send(conn.target_system, conn.target_component, cmd, 0, *p)
-    ack = wait(conn, "COMMAND_ACK", lambda m: m.command == cmd)
+    ack = client.command(conn, cmd, *params, target=(conn.target_system, conn.target_component))
     if ack.result != ML.MAV_RESULT_ACCEPTED:
         text = conn.recv_match(type="STATUSTEXT", blocking=True, timeout=1.0)
         raise SystemExit(f"error: command {cmd} refused (result {ack.result}): {text.text if text else ''}")
+
+
+def wait(conn, types, condition=lambda m: True, timeout=10.0):
+    try:
+        return client.wait(conn, types, condition, timeout)
+    except AssertionError:
+        raise SystemExit(f"error: no {types} within {timeout:g} s (is `python -m sitl serve` running?)") from None
 
 
 def main() -> int:

@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 from flightstack.planner import CiLQRPlanner  # noqa: E402
 from flightstack.scheduler import TICK_STAGES  # noqa: E402
 from flightstack.vehicle import load_vehicle  # noqa: E402
+from mavlink_bridge.client import free_udp_ports  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
 
 DEFAULT_BUDGET = ROOT / "tools" / "budgets" / "default.toml"
@@ -44,17 +45,6 @@ def _burn(stop_at: float) -> None:
     x = 0
     while time.time() < stop_at:
         x += 1
-
-
-def _free_ports(n: int) -> list[int]:
-    import socket
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 def fly(server: SitlServer, duration: float, client=None) -> None:
@@ -136,7 +126,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
     vehicle = load_vehicle()
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
         raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
-    gcs, gcs_local, api, api_local = _free_ports(4)
+    gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
                       api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"))
     burner = None
