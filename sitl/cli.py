@@ -112,7 +112,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         tlog = str(Path("runs") / "tlogs" / f"sitl-{stamp}.tlog")
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
-                         api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog)
+                         api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
+                         lockstep=args.lockstep)
     try:
         server = SitlServer(vehicle, config)
     except OSError as exc:
@@ -180,6 +181,8 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--allocator", default="mbno", help="mbno or cilqr (switchable in flight: CA_ALLOCATOR)")
     serve.add_argument("--vehicle", default="omniocta")
     serve.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    serve.add_argument("--lockstep", action="store_true",
+                       help="the loop waits for every CiLQR plan (no late plans; --speed paces it when it can)")
     serve.add_argument("--host", default="127.0.0.1", help="address of the ground station / API client")
     serve.add_argument("--bind", default="127.0.0.1", help="address to listen on (0.0.0.0 for other machines)")
     serve.add_argument("--gcs-port", type=int, default=14550)

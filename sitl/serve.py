@@ -45,6 +45,8 @@ class ServeConfig:
     compid: int = 1
     tlog: str | None = None
     telemetry_every: int = 5            # ticks between telemetry snapshots (100 Hz)
+    lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
+                                        # software; ``speed`` still paces the ticks when it can)
 
 
 class SitlServer:
@@ -85,7 +87,7 @@ class SitlServer:
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
-        return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=True)
+        return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
 
     def set_allocator(self, name: str) -> None:
         """Switch MBNO <-> CiLQR in flight. The planner is built here (not in the loop) and installed

@@ -273,3 +273,26 @@ def test_clean_shutdown_writes_a_readable_tlog(tmp_path):
         types.add(msg.get_type())
     assert {"HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "ATTITUDE", "LOCAL_POSITION_NED"} <= types
     gcs.close()
+
+
+def test_takeoff_with_cilqr_in_lockstep(tmp_path):
+    server, gcs = start_sitl(tmp_path, speed=4.0, allocator="cilqr", lockstep=True)
+    try:
+        wait(gcs, "HEARTBEAT")
+        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        assert command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, frames.HOME_ALT_M + 2.0).result == \
+            ML.MAV_RESULT_ACCEPTED
+        sim_wait(server, 7.0)
+        pos = _latest(gcs, "LOCAL_POSITION_NED")
+        assert abs(pos.z + 2.0) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
+        stats = server.stack.reference_source.stats
+        # Lockstep: no plan is late. At lift-off a few plans miss the bound tolerance within the
+        # iteration budget; those windows (and only those, plus the first) run MBNO.
+        assert stats.late_plans == 0 and stats.plan_windows > 100
+        assert stats.plan_windows + stats.fallback_windows >= stats.windows - 1
+        assert stats.fallback_windows <= stats.failed_plans + 1
+        u = server.telemetry().thrust_command
+        assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
+    finally:
+        server.stop()
+        gcs.close()
