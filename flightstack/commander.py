@@ -340,12 +340,11 @@ class Commander:
     def _advance_mission_locked(self) -> None:
         item = self.mission[self.mission_current]
         if item.kind == "land" and self._trajectory is not None and self._trajectory.segments[0].position_end[2] > self.home[2]:
-            # Above the landing point: now descend.
+            # Above the landing point: now descend (still in AUTO.MISSION, as PX4); the item is
+            # reached when the landing is detected.
             p = self._current_reference().position.copy()
             p[2] = self.home[2] - 0.3
             self._leg_end = self._leg(p, speed=self.params.land_speed)
-            self._set_mode_locked(NavMode.LAND)
-            self.events.append(("reached", self.mission_current))
             return
         self.events.append(("reached", self.mission_current))
         if item.kind == "rtl":
@@ -413,8 +412,9 @@ class Commander:
                 self._trajectory = None
                 self._hold = self._rest(estimate.position, estimate.attitude)
                 self.messages.append("Landing detected")
-                if self.mode == NavMode.MISSION or self.mode == NavMode.LAND:
-                    self._set_mode_locked(NavMode.LOITER if self.mode == NavMode.MISSION else self.mode)
+                if self.mode == NavMode.MISSION:
+                    self.events.append(("reached", self.mission_current))
+                    self._set_mode_locked(NavMode.LOITER)
         elif not on_ground and self.landed and estimate.position[2] - self.home[2] > 0.1:
             self.landed = False
             self._flew_since_arming = self.armed

@@ -144,13 +144,12 @@ def test_mission_upload_download_and_execution(sitl):
     assert command(gcs, ML.MAV_CMD_MISSION_START, 0, len(items) - 1).result == ML.MAV_RESULT_ACCEPTED
     reached = set()
     deadline = time.monotonic() + 40
-    while len(reached) < len(items) - 1 and time.monotonic() < deadline:
+    while len(reached) < len(items) and time.monotonic() < deadline:
         msg = gcs.recv_match(type="MISSION_ITEM_REACHED", blocking=True, timeout=0.5)
         if msg is not None:
             reached.add(msg.seq)
-    assert reached >= {0, 1, 2}
-    # The full-pose waypoint: 1 m north, 1 m east, 2.5 m up, pitched 90 degrees.
-    # Then the land item: the vehicle lands and disarms itself.
+    assert reached == {0, 1, 2, 3}          # the land item is reached on touchdown
+    # Then the vehicle disarms itself.
     hb = wait(gcs, "HEARTBEAT", lambda m: not _armed(m), timeout=40)
     pos = _latest(gcs, "LOCAL_POSITION_NED")
     assert abs(pos.x - 1.0) < 0.1 and abs(pos.y - 1.0) < 0.1 and abs(pos.z) < 0.05
