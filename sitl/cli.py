@@ -114,6 +114,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
                          lockstep=args.lockstep)
+    print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     try:
         server = SitlServer(vehicle, config)
     except OSError as exc:

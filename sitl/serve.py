@@ -204,6 +204,10 @@ class SitlServer:
 
     def start(self) -> None:
         warm_up(self.vehicle)
+        if not isinstance(self.stack.reference_source, CiLQRPlanner):
+            # Load (or, on a first run, compile) the planner's kernels now: switching to CiLQR in
+            # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
+            self._make_planner().close()
         self.plant.step(np.zeros(self.vehicle.rotor_count))      # loads the plant's kernels; at rest on the ground
         self.bridge.start()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
