@@ -88,7 +88,7 @@ class Settings:
     regularization_min: float = 1e-8
     regularization_max: float = 1e8
     line_search_min_step: float = 1e-3
-    time_budget: float | None = None    # s; the solve stops (status TIME_BUDGET) past it
+    time_budget: float | None = None    # s; no iteration starts that would likely end past it
     threads: int = 1                    # threads that share the linearization
 
 
@@ -415,8 +415,12 @@ class Solver:
         reg = s.regularization_initial
         iterations = outer = 0
         status = STATUS_MAX_ITERATIONS
+        last_iteration = 0.0
         while iterations < s.max_iterations:
-            if deadline is not None and time.perf_counter() > deadline:
+            now = time.perf_counter()
+            # Deadline-aware: do not start an iteration that would likely end past the deadline
+            # (the last one's duration predicts the next), so the budget bounds the solve time.
+            if deadline is not None and now + last_iteration > deadline:
                 status = STATUS_TIME_BUDGET
                 break
             self._linearize(stage, params)
@@ -425,6 +429,7 @@ class Solver:
                 self.C, self.Un, self.Xn, self.Cn, self.fx, self.fu, self.lx, self.lu, self.lxx, self.luu,
                 self.lux, self.K, self.d, self.lxT, self.lxxT, reg, ls_settings, J, Ja)
             iterations += 1
+            last_iteration = time.perf_counter() - now
             if kstatus != 0:
                 status = kstatus
                 break

@@ -46,7 +46,8 @@ class PlannerSettings:
     max_iterations: int = 3             # inner iLQR iterations per solve (measured: 3 reach the
                                         # smoothness of 8 on the paper scenario at a third of the time)
     max_outer: int = 4
-    time_budget: float | None = None    # s per solve; None in lockstep keeps runs deterministic
+    time_budget: float | None = None    # s per solve; None: 0.019 s in real time (half the cadence,
+                                        # less a margin), none in lockstep (keeps runs deterministic)
     threads: int | None = None          # threads sharing the linearization; None: 2 in lockstep
                                         # (the loop waits anyway), 1 in real time (the loop keeps a core)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
@@ -139,7 +140,8 @@ class CiLQRPlanner:
         self.params = rhno.pack_params(vehicle, s.model)
         self.problem = rhno.problem(vehicle)
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
-            max_iterations=s.max_iterations, max_outer=s.max_outer, time_budget=s.time_budget,
+            max_iterations=s.max_iterations, max_outer=s.max_outer,
+            time_budget=s.time_budget if s.time_budget is not None else (0.019 if realtime else None),
             threads=s.threads or (1 if realtime else 2)))
         self.stats = PlannerStats()
         self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
