@@ -69,7 +69,9 @@ class PlannerStats:
 
     windows: int = 0              # windows handed off
     plan_windows: int = 0         # windows run from a plan
-    fallback_windows: int = 0     # windows run by MBNO (no valid plan)
+    fallback_windows: int = 0     # windows run by MBNO because their plan was late, failed or skipped
+    unplanned_windows: int = 0    # windows run by MBNO by design: no solve was due for them (the
+                                  # first window, and the first after idle ticks on the ground)
     solves: int = 0
     late_plans: int = 0           # plans not ready at their window's handoff (real time only)
     skipped_solves: int = 0       # solves not started because the previous one was still running
@@ -88,6 +90,7 @@ class PlannerStats:
         return {
             "planner_windows": self.windows, "planner_plan_windows": self.plan_windows,
             "planner_fallback_windows": self.fallback_windows, "planner_solves": self.solves,
+            "planner_unplanned_windows": self.unplanned_windows,
             "planner_late_plans": self.late_plans, "planner_failed_plans": self.failed_plans,
             "planner_skipped_solves": self.skipped_solves,
             "planner_solve_ms_p50": float(np.percentile(t, 50)) if t.size else None,
@@ -150,6 +153,7 @@ class CiLQRPlanner:
         self._window_controls: np.ndarray | None = None   # X_ref for the current window, or None
         self._window_start = 0
         self._previous: _Plan | None = None
+        self._due_windows: set[int] = set()             # windows a solve was started (or skipped) for
         # Worker thread: one request at a time, handed over under a condition variable.
         self._cv = threading.Condition()
         self._pending: _Request | None = None
@@ -234,13 +238,17 @@ class CiLQRPlanner:
             self.stats.plan_windows += 1
         else:
             self._window_controls = None
-            if tick > 0 or self.settings.latency == "zero":
+            if window in self._due_windows or self.settings.latency == "zero":
                 self.stats.fallback_windows += 1
+            else:
+                self.stats.unplanned_windows += 1
+        self._due_windows.discard(window)
         if plan is not None:
             self._previous = plan
 
     # -- worker --------------------------------------------------------------------------------
     def _submit(self, request: _Request) -> None:
+        self._due_windows.add(request.window)          # from here on, a missing plan is a fallback
         with self._cv:
             if self._busy or self._pending is not None:
                 # The previous solve is still running (it is late): skip this window's solve.

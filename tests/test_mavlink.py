@@ -288,8 +288,8 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
         # Lockstep: no plan is late. At lift-off a few plans miss the bound tolerance within the
         # iteration budget; those windows (and only those, plus the first) run MBNO.
         assert stats.late_plans == 0 and stats.plan_windows > 100
-        assert stats.plan_windows + stats.fallback_windows >= stats.windows - 1
-        assert stats.fallback_windows <= stats.failed_plans + 1
+        assert stats.plan_windows + stats.fallback_windows + stats.unplanned_windows == stats.windows
+        assert stats.fallback_windows == stats.failed_plans
         u = server.telemetry().thrust_command
         assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
     finally:

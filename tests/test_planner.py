@@ -40,6 +40,7 @@ def test_counters_account_for_every_window(short_runs):
     windows = int(SHORT * 500 / 20)
     assert m["planner_windows"] == windows
     # Window 0 runs MBNO by design (nothing was planned for it); every other one is a plan or a fallback.
+    assert m["planner_unplanned_windows"] == 1
     assert m["planner_plan_windows"] + m["planner_fallback_windows"] == windows - 1
     assert m["planner_solves"] == windows
     assert m["planner_solve_ms_p50"] > 0 and m["planner_iterations_mean"] >= 1
@@ -92,7 +93,9 @@ def test_late_plans_fall_back_in_real_time(vehicle, monkeypatch):
     assert m["ticks"] == 500
     assert np.all(log["u_cmd"] >= vehicle.thrust_min) and np.all(log["u_cmd"] <= vehicle.thrust_max)
     # No window ran a plan solved for another window.
-    assert m["planner_plan_windows"] + m["planner_fallback_windows"] == m["planner_windows"] - 1
+    assert m["planner_plan_windows"] + m["planner_fallback_windows"] + m["planner_unplanned_windows"] == \
+        m["planner_windows"]
+    assert m["planner_unplanned_windows"] == 1
 
 
 def test_zero_latency_is_refused_in_real_time(vehicle):
