@@ -286,6 +286,16 @@ class Commander:
             self._start_item_locked()
             return CommandResult(True)
 
+    def set_mission_current(self, seq: int) -> CommandResult:
+        """Make item seq the current one (restarting it if a mission is being flown)."""
+        with self._lock:
+            if not 0 <= seq < len(self.mission):
+                return CommandResult(False, f"no mission item {seq}")
+            self.mission_current = seq
+            if self.mode == NavMode.MISSION:
+                self._start_item_locked()
+            return CommandResult(True)
+
     def offboard_setpoint(self, position: np.ndarray | None = None, attitude: np.ndarray | None = None) -> CommandResult:
         """A 6-DoF offboard setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
         with self._lock:

@@ -117,6 +117,7 @@ class MavlinkBridge:
         self._mission_items: list = []           # as received, for download
         self._upload: _Upload | None = None
         self._last_mission_current = -1
+        self._last_attitude_setpoint = -math.inf      # monotonic time of the last SET_ATTITUDE_TARGET
         self.links: list[_Link] = []
         for cfg in links:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -480,8 +481,6 @@ class MavlinkBridge:
         if not outcome.accepted:
             self._reject_setpoint(link, outcome.reason)
 
-    _last_attitude_setpoint = -math.inf
-
     def _attitude_setpoint_age(self) -> float:
         return time.monotonic() - self._last_attitude_setpoint
 
@@ -622,11 +621,7 @@ class MavlinkBridge:
         self._store_mission(link, [])
 
     def _on_mission_set_current(self, link, msg) -> None:
-        c = self.commander
-        if not 0 <= msg.seq < len(c.mission):
-            return self._statustext(f"no mission item {msg.seq}", ML.MAV_SEVERITY_WARNING, link)
-        with c._lock:
-            c.mission_current = msg.seq
-            if c.mode == NavMode.MISSION:
-                c._start_item_locked()
+        outcome = self.commander.set_mission_current(msg.seq)
+        if not outcome.accepted:
+            return self._statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
         self._send(link, self._mission_current(self.telemetry()))

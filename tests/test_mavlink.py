@@ -295,3 +295,19 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
     finally:
         server.stop()
         gcs.close()
+
+
+def test_mission_clear_and_set_current(sitl):
+    server, gcs = sitl
+    assert _upload(gcs, _mission_items()).type == ML.MAV_MISSION_ACCEPTED
+    gcs.mav.mission_set_current_send(1, 1, 2)
+    assert wait(gcs, "MISSION_CURRENT", lambda m: m.seq == 2).total == 4
+    gcs.mav.mission_set_current_send(1, 1, 9)                     # no such item: refused, said why
+    assert "no mission item 9" in wait(gcs, "STATUSTEXT").text
+    gcs.mav.mission_clear_all_send(1, 1, 0)
+    assert wait(gcs, "MISSION_ACK").type == ML.MAV_MISSION_ACCEPTED
+    gcs.mav.mission_request_list_send(1, 1, 0)
+    assert wait(gcs, "MISSION_COUNT").count == 0
+    # A mission with an unsupported command is refused whole.
+    bad = [ML.MAVLink_mission_item_int_message(1, 1, 0, 6, 178, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0)]
+    assert _upload(gcs, bad).type == ML.MAV_MISSION_UNSUPPORTED
