@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .equations import so3_exp, so3_log
+from .equations import so3_log
 from .messages import Reference, StateEstimate
 from .trajectory import PoseSegment, PoseTrajectory
 
@@ -457,5 +457,4 @@ def rotation_between(R_from: np.ndarray, R_to: np.ndarray) -> np.ndarray:
     return so3_log(R_from.T @ R_to)
 
 
-__all__ = ["NavMode", "CommanderParams", "CommandResult", "MissionItem", "Commander", "rotation_between",
-           "so3_exp"]
+__all__ = ["NavMode", "CommanderParams", "CommandResult", "MissionItem", "Commander", "rotation_between"]

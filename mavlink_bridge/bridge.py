@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from flightstack.commander import Commander, NavMode
+from flightstack.commander import Commander, NavMode, rotation_between
 from flightstack.messages import TelemetrySnapshot
 from flightstack.perf import PerfCounters
 
@@ -389,9 +389,7 @@ class MavlinkBridge:
             target = frames.global_to_local(lat, lon, p[6] - frames.HOME_ALT_M)
             rotation = None
             if math.isfinite(p[3]) and snap is not None:
-                from flightstack.commander import rotation_between
-                from flightstack.equations import so3_exp
-                target_R = so3_exp(np.array([0.0, 0.0, math.pi / 2 - math.radians(p[3])]))
+                target_R = frames.level_attitude_from_ned_yaw(math.radians(p[3]))
                 rotation = rotation_between(snap.attitude, target_R)
             return self._result(link, command, c.reposition(target, rotation))
         if command == ML.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -473,8 +471,7 @@ class MavlinkBridge:
             position = frames.ned_to_enu(ned) + self.commander.home
         attitude = None
         if not mask & 1024 and math.isfinite(msg.yaw) and self._attitude_setpoint_age() > 1.0:
-            from flightstack.equations import so3_exp
-            attitude = so3_exp(np.array([0.0, 0.0, math.pi / 2 - msg.yaw]))
+            attitude = frames.level_attitude_from_ned_yaw(msg.yaw)
         elif not mask & 1024 and not math.isfinite(msg.yaw):
             return self._reject_setpoint(link, "yaw not finite")
         outcome = self.commander.offboard_setpoint(position, attitude)

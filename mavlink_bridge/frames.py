@@ -97,3 +97,14 @@ def global_to_local(lat: float, lon: float, alt_rel: float) -> np.ndarray:
     north = math.radians(lat - HOME_LAT_DEG) * EARTH_RADIUS_M
     east = math.radians(lon - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
     return np.array([east, north, alt_rel])
+
+
+def level_attitude_from_ned_yaw(yaw_ned: float) -> np.ndarray:
+    """Level body FLU -> world ENU attitude (3, 3) whose heading is a MAVLink (NED) yaw [rad].
+
+    NED yaw is measured from north towards east; in ENU that is a rotation of pi/2 - yaw about up.
+    Plain numpy (no numba), so the bridge thread never loads a compiled function mid-flight.
+    """
+    psi = math.pi / 2 - yaw_ned
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -77,7 +77,12 @@ class TickLog:
         return {k: v[: self.rows] for k, v in self.data.items()}
 
     def save(self, path: str | Path) -> None:
-        np.savez_compressed(path, **self.arrays())
+        save_log(path, self.arrays())
+
+
+def save_log(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write a log (the arrays of ``TickLog.arrays``) as a compressed .npz."""
+    np.savez_compressed(path, **arrays)
 
 
 def load_log(path: str | Path) -> dict[str, np.ndarray]:

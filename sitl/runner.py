@@ -15,7 +15,7 @@ from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock, pin
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
-from .log import TickLog
+from .log import TickLog, save_log
 from .metrics import compute_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
@@ -144,6 +144,6 @@ def write_outputs(result: RunResult, out_dir: str | Path) -> None:
     """Write log.npz and metrics.json into out_dir (created if needed)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out / "log.npz", **result.log)
+    save_log(out / "log.npz", result.log)
     with open(out / "metrics.json", "w") as fh:
         json.dump(result.metrics, fh, indent=2)
