@@ -98,3 +98,28 @@ def test_paper_reference_is_the_paper_maneuver():
     assert np.allclose(ref_mid.attitude, so3_exp(np.array([0.0, math.pi, 0.0])), atol=1e-12)
     assert np.allclose(scen.trajectory.sample(60.0).position, [1, 1, 2])
     assert np.allclose(scen.trajectory.sample(60.0).attitude, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("phi", [[0.0, 0.0, 0.0], [0.0, math.pi / 2, 0.0], [math.pi, 0.0, 0.0]])
+def test_second_vehicle_hovers_at_any_attitude(phi):
+    """Nothing is wired to the OmniOcta: the synthetic CubeOcta (geometry form of the vehicle file)."""
+    from flightstack.vehicle import load_vehicle
+    cube = load_vehicle("cube_octo")
+    assert cube.name == "CubeOcta" and cube.rotor_count == 8
+    result = run_scenario(_hold([0.0, 0.0, 2.0], so3_exp(np.array(phi)), 4.0), vehicle=cube)
+    err = np.linalg.norm(result.log["position"] - result.log["ref_position"], axis=1)
+    assert err.max() < 1e-3
+    assert np.all(result.log["alloc_status"] == 0)
+    made = result.log["u_cmd"] @ cube.allocation_matrix.T
+    assert np.max(np.abs(made - result.log["wrench_request"])) < 1e-9
+
+
+def test_second_vehicle_flies_the_paper_maneuver_with_cilqr():
+    from flightstack.planner import PlannerSettings
+    from flightstack.vehicle import load_vehicle
+    cube = load_vehicle("cube_octo")
+    result = run_scenario("paper", "cilqr", vehicle=cube, duration=4.0, planner=PlannerSettings(max_iterations=2))
+    m = result.metrics
+    assert m["pos_err_mean_m"] < 0.01 and m["planner_plan_windows"] >= 90      # of 100 windows
+    u = result.log["u_cmd"]
+    assert np.all(u >= cube.thrust_min) and np.all(u <= cube.thrust_max)
