@@ -38,6 +38,11 @@ class AllocatorStage:
         self.status_counts: Counter[AllocationStatus] = Counter()
         self.report = report or (lambda message: None)
 
+    @property
+    def last_command(self) -> ActuatorCommand:
+        """The command of the latest tick (the hover allocation before the first)."""
+        return self._last
+
     def update(self, tick: int, wrench: WrenchRequest, nullspace_reference: np.ndarray | None = None) -> ActuatorCommand:
         if nullspace_reference is not None and not np.all(np.isfinite(nullspace_reference)):
             self.status_counts[AllocationStatus.INPUT_REJECTED] += 1

@@ -167,7 +167,7 @@ class CiLQRPlanner:
     def _warm_up(self) -> None:
         """Load every compiled kernel (one short solve at hover) so the first real solve is not late."""
         v, s = self.vehicle, self.settings
-        hover = self.solver.__class__(self.problem, 2 * s.control_horizon,
+        hover = cilqr.Solver(self.problem, 2 * s.control_horizon,
                                       cilqr.Settings(max_iterations=1, threads=1))
         u_hover = v.allocation_pinv @ v.hover_wrench_body()
         x = rhno.pack_state(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.clip(u_hover, 0, None))

@@ -16,6 +16,7 @@ import numpy as np
 
 from .allocator import AllocatorStage
 from .controller import Controller
+from .equations import rigid_body_step
 from .estimator import Estimator
 from .perf import PerfCounters
 from .messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
@@ -64,7 +65,7 @@ class FlightStack:
         self.vehicle = vehicle
         self.allocator = AllocatorStage(vehicle, report=report)
         if initial_motor_thrust is None:
-            initial_motor_thrust = self.allocator._last.thrust
+            initial_motor_thrust = self.allocator.last_command.thrust
         self.estimator = Estimator(vehicle, initial_motor_thrust)
         self.setpoint_source = setpoint_source
         self.controller = Controller(vehicle)
@@ -139,8 +140,9 @@ def pin_thread(role: str) -> int | None:
 
 
 def warm_up(vehicle: VehicleParams) -> None:
-    """Run a throwaway flight stack for a few ticks so that every compiled function is loaded
-    (numba's first call of a cached function costs milliseconds) before a real-time loop starts."""
+    """Run a throwaway flight stack for a few ticks, and the rigid body once, so that every compiled
+    function of the loop and the plant is loaded (numba's first call of a cached function costs
+    milliseconds) before a real-time loop starts."""
     from .setpoint import TrajectorySetpoint
     from .trajectory import PoseTrajectory
 
@@ -149,6 +151,8 @@ def warm_up(vehicle: VehicleParams) -> None:
                                                     vehicle.dt))
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
+    rigid_body_step(p, np.zeros(3), np.eye(3), np.zeros(3), vehicle.hover_wrench_body(), vehicle.mass,
+                    vehicle.inertia, vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)
 
 
 class LockstepClock:

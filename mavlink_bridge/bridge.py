@@ -506,8 +506,13 @@ class MavlinkBridge:
         for name in self.params.names():
             self._param_value(link, name)
 
+    @staticmethod
+    def _param_name(msg) -> str:
+        raw = msg.param_id
+        return (raw if isinstance(raw, str) else raw.decode(errors="replace")).rstrip("\x00")
+
     def _on_param_request_read(self, link, msg) -> None:
-        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
+        name = self._param_name(msg)
         try:
             if msg.param_index >= 0:
                 name = self.params.by_index(msg.param_index).name
@@ -516,7 +521,7 @@ class MavlinkBridge:
             self._statustext(str(exc), ML.MAV_SEVERITY_WARNING, link)
 
     def _on_param_set(self, link, msg) -> None:
-        name = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id.decode().rstrip("\x00")
+        name = self._param_name(msg)
         try:
             p = self.params.get(name)
             self.params.set(name, decode_value(p.type, msg.param_value))

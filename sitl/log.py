@@ -76,10 +76,6 @@ class TickLog:
         """The recorded rows (a view per key)."""
         return {k: v[: self.rows] for k, v in self.data.items()}
 
-    def save(self, path: str | Path) -> None:
-        save_log(path, self.arrays())
-
-
 def save_log(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
     """Write a log (the arrays of ``TickLog.arrays``) as a compressed .npz."""
     np.savez_compressed(path, **arrays)

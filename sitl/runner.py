@@ -92,8 +92,6 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     if realtime:
         pin_thread("loop")
         warm_up(vehicle)
-        Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3),
-                                  np.zeros(vehicle.rotor_count))).step(np.zeros(vehicle.rotor_count))
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)

@@ -208,7 +208,6 @@ class SitlServer:
             # Load (or, on a first run, compile) the planner's kernels now: switching to CiLQR in
             # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
             self._make_planner().close()
-        self.plant.step(np.zeros(self.vehicle.rotor_count))      # loads the plant's kernels; at rest on the ground
         self.bridge.start()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()

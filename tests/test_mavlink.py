@@ -198,7 +198,7 @@ def test_params_file_round_trip(sitl, tmp_path):
 
 def test_hostile_inputs_are_rejected_and_the_loop_keeps_ticking(sitl):
     server, gcs = sitl
-    sock, addr = gcs.port, (gcs.last_address if hasattr(gcs, "last_address") else None)
+    sock = gcs.port
     link = server.bridge.links[0]
     target = ("127.0.0.1", link.config.local_port)
     good = ML.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(gcs.mav)

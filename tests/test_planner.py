@@ -5,7 +5,6 @@ import time
 import numpy as np
 import pytest
 
-from flightstack import cilqr
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from sitl import runner
 from sitl.runner import run_scenario

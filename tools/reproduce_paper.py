@@ -32,7 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from flightstack.planner import LATENCY_MODES, PlannerSettings  # noqa: E402
-from sitl.metrics import euler_yxz, geodesic_angle  # noqa: E402
+from sitl.metrics import euler_yxz  # noqa: E402
 from sitl.runner import run_scenario, write_outputs  # noqa: E402
 from sitl.scenarios import get_scenario  # noqa: E402
 
