@@ -57,9 +57,13 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @njit(**_JIT)
 def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues)."""
-    theta2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    K = hat(phi)
+    """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues).
+
+    R = I + a K + b K^2 with K = hat(phi), written out with K^2 = phi phi^T - |phi|^2 I so that the
+    only allocation is the result (the planner calls this 300 times per rollout).
+    """
+    x, y, z = phi[0], phi[1], phi[2]
+    theta2 = x * x + y * y + z * z
     if theta2 < 1e-12:
         # Taylor terms keep full precision near zero, where sin(t)/t and (1-cos t)/t^2 cancel.
         a = 1.0 - theta2 / 6.0
@@ -68,7 +72,19 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
         theta = np.sqrt(theta2)
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / theta2
-    return np.eye(3) + a * K + b * mm(K, K)
+    out = np.empty((3, 3))
+    d = 1.0 - b * theta2
+    out[0, 0] = d + b * x * x
+    out[1, 1] = d + b * y * y
+    out[2, 2] = d + b * z * z
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    out[0, 1] = bxy - a * z
+    out[1, 0] = bxy + a * z
+    out[0, 2] = bxz + a * y
+    out[2, 0] = bxz - a * y
+    out[1, 2] = byz - a * x
+    out[2, 1] = byz + a * x
+    return out
 
 
 @njit(**_JIT)
@@ -122,10 +138,13 @@ def position_force(p, v, e_int, p_ref, v_ref, a_ref, mass, gravity, k_p, k_d, k_
     Returns (f_world (3,) [N], e_int_next (3,) [m s]). The updated integrator enters the force, so
     the current error acts at once.
     """
-    e_p = saturate(p_ref - p, position_error_max)
-    e_v = saturate(v_ref - v, velocity_error_max)
-    e_int_next = e_int + e_p * dt
-    f = mass * a_ref + k_p * e_p + k_d * e_v + k_i * e_int_next
+    f = np.empty(3)
+    e_int_next = np.empty(3)
+    for i in range(3):
+        e_p = min(position_error_max, max(-position_error_max, p_ref[i] - p[i]))
+        e_v = min(velocity_error_max, max(-velocity_error_max, v_ref[i] - v[i]))
+        e_int_next[i] = e_int[i] + e_p * dt
+        f[i] = mass * a_ref[i] + k_p[i] * e_p + k_d[i] * e_v + k_i[i] * e_int_next[i]
     f[2] += mass * gravity
     return f, e_int_next
 
@@ -140,15 +159,35 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
     The paper prints this law with mixed signs (DESIGN.md section 4); this is the consistent one.
     Inputs: R, R_ref (3, 3); w, w_ref, dw_ref (3,) body rates [rad/s, rad/s^2] (w_ref, dw_ref in
     the reference body frame); inertia (3, 3) [kg m^2]; k_R, k_w (3,) diagonal gains.
-    Returns tau_body (3,) [N m].
+    Returns tau_body (3,) [N m]. Written with scalar temporaries: the loop and the planner's
+    prediction call it every step, and numba does not elide the small arrays of vector expressions.
     """
-    Rt_Rr = mtm(R, R_ref)
-    e_R = 0.5 * vee(Rt_Rr.T - Rt_Rr)
-    w_d = mv(Rt_Rr, w_ref)
-    e_w = w - w_d
-    Jw = mv(inertia, w)
-    feedforward = mv(inertia, cross(w, w_d) - mv(Rt_Rr, dw_ref))
-    return -k_R * e_R - k_w * e_w + cross(w, Jw) - feedforward
+    Q = mtm(R, R_ref)                                  # R^T R_ref
+    e_R0 = 0.5 * (Q[1, 2] - Q[2, 1])                   # 1/2 (Q^T - Q)^vee
+    e_R1 = 0.5 * (Q[2, 0] - Q[0, 2])
+    e_R2 = 0.5 * (Q[0, 1] - Q[1, 0])
+    wd = np.empty(3)
+    y = np.empty(3)                                    # R^T R_ref dw_ref
+    for i in range(3):
+        wd[i] = Q[i, 0] * w_ref[0] + Q[i, 1] * w_ref[1] + Q[i, 2] * w_ref[2]
+        y[i] = Q[i, 0] * dw_ref[0] + Q[i, 1] * dw_ref[1] + Q[i, 2] * dw_ref[2]
+    # z = w x w_d - y ; Jw = J w
+    z0 = w[1] * wd[2] - w[2] * wd[1] - y[0]
+    z1 = w[2] * wd[0] - w[0] * wd[2] - y[1]
+    z2 = w[0] * wd[1] - w[1] * wd[0] - y[2]
+    Jw0 = inertia[0, 0] * w[0] + inertia[0, 1] * w[1] + inertia[0, 2] * w[2]
+    Jw1 = inertia[1, 0] * w[0] + inertia[1, 1] * w[1] + inertia[1, 2] * w[2]
+    Jw2 = inertia[2, 0] * w[0] + inertia[2, 1] * w[1] + inertia[2, 2] * w[2]
+    gyro0 = w[1] * Jw2 - w[2] * Jw1
+    gyro1 = w[2] * Jw0 - w[0] * Jw2
+    gyro2 = w[0] * Jw1 - w[1] * Jw0
+    out = np.empty(3)
+    e_R = (e_R0, e_R1, e_R2)
+    gyro = (gyro0, gyro1, gyro2)
+    for i in range(3):
+        feedforward = inertia[i, 0] * z0 + inertia[i, 1] * z1 + inertia[i, 2] * z2
+        out[i] = -k_R[i] * e_R[i] - k_w[i] * (w[i] - wd[i]) + gyro[i] - feedforward
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,6 +265,31 @@ def motor_step_smooth(u_act_prev, u_cmd, alpha_rise, alpha_fall, smoothing):
 # Rigid body (paper eqs. 1-2) on SO(3)
 # --------------------------------------------------------------------------------------------
 @njit(**_JIT)
+def heun_rates(w, tau_b, inertia, inertia_inv, h):
+    """w+ of Heun's method for J dw/dt = tau - w x (J w) over h (scalar temporaries, one allocation)."""
+    w_next = np.empty(3)
+    wdot1 = np.empty(3)
+    r = np.empty(3)
+    for stage in range(2):
+        src = w if stage == 0 else w_next
+        Jw0 = inertia[0, 0] * src[0] + inertia[0, 1] * src[1] + inertia[0, 2] * src[2]
+        Jw1 = inertia[1, 0] * src[0] + inertia[1, 1] * src[1] + inertia[1, 2] * src[2]
+        Jw2 = inertia[2, 0] * src[0] + inertia[2, 1] * src[1] + inertia[2, 2] * src[2]
+        r[0] = tau_b[0] - (src[1] * Jw2 - src[2] * Jw1)
+        r[1] = tau_b[1] - (src[2] * Jw0 - src[0] * Jw2)
+        r[2] = tau_b[2] - (src[0] * Jw1 - src[1] * Jw0)
+        if stage == 0:
+            for i in range(3):
+                wdot1[i] = inertia_inv[i, 0] * r[0] + inertia_inv[i, 1] * r[1] + inertia_inv[i, 2] * r[2]
+                w_next[i] = w[i] + h * wdot1[i]            # the predictor
+        else:
+            for i in range(3):
+                wdot2 = inertia_inv[i, 0] * r[0] + inertia_inv[i, 1] * r[1] + inertia_inv[i, 2] * r[2]
+                w_next[i] = w[i] + 0.5 * h * (wdot1[i] + wdot2)
+    return w_next
+
+
+@njit(**_JIT)
 def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity, dt, substeps):
     """Advance the rigid body by dt [s] under a body wrench held constant over the step.
 
@@ -239,21 +303,22 @@ def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity
     Returns (p, v, R, w) after the step.
     """
     h = dt / substeps
-    f_b = wrench_body[:3]
     tau_b = wrench_body[3:]
     p = p.copy()
     v = v.copy()
     R = R.copy()
     w = w.copy()
+    phi = np.empty(3)
     for _ in range(substeps):
-        a = mv(R, f_b) / mass
-        a[2] -= gravity
-        p += v * h + 0.5 * h * h * a
-        v += a * h
-        wdot1 = mv(inertia_inv, tau_b - cross(w, mv(inertia, w)))
-        w_pred = w + h * wdot1
-        wdot2 = mv(inertia_inv, tau_b - cross(w_pred, mv(inertia, w_pred)))
-        w_next = w + 0.5 * h * (wdot1 + wdot2)
-        R = mm(R, so3_exp(0.5 * h * (w + w_next)))
+        for i in range(3):
+            a = (R[i, 0] * wrench_body[0] + R[i, 1] * wrench_body[1] + R[i, 2] * wrench_body[2]) / mass
+            if i == 2:
+                a -= gravity
+            p[i] += v[i] * h + 0.5 * h * h * a
+            v[i] += a * h
+        w_next = heun_rates(w, tau_b, inertia, inertia_inv, h)
+        for i in range(3):
+            phi[i] = 0.5 * h * (w[i] + w_next[i])
+        R = mm(R, so3_exp(phi))
         w = w_next
     return p, v, R, w

@@ -306,7 +306,7 @@ class CiLQRPlanner:
             return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
         self.stats.solve_times.append(result.solve_time)
         self.stats.iterations.append(result.iterations)
-        valid = (result.status not in (cilqr.STATUS_FAILED, cilqr.STATUS_NON_FINITE)
+        valid = (result.status not in (cilqr.Status.FAILED, cilqr.Status.NON_FINITE)
                  and bool(np.all(np.isfinite(result.controls)))
                  and result.max_violation <= self.settings.violation_tolerance)
         if not valid:

@@ -36,6 +36,11 @@ STAGE_SIZE = 24
 HEADER = 11
 
 
+def aux_size(n: int) -> int:
+    """Auxiliary numbers per step (stage -> derivatives): u_cmd (n), u_act,k+1 (n), body wrench (6)."""
+    return 2 * n + 6
+
+
 @dataclass(frozen=True)
 class ModelOptions:
     """Options of the prediction model and its cost."""
@@ -62,7 +67,7 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate(parts))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline='always')
 def _unpack(P):
     # Slices of a contiguous vector are contiguous views in numba: nothing is copied.
     n = int(P[0])
@@ -89,13 +94,13 @@ def _unpack(P):
     return n, k, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline='always')
 def _split(x, n):
     """Views of the parts of a state (not to be written to)."""
     return x[0:3], x[3:6], x[6:15].reshape((3, 3)), x[15:18], x[18:21], x[21:21 + n]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline='always')
 def _split_stage(s):
     return s[0:3], s[3:6], s[6:9], s[9:18].reshape((3, 3)), s[18:21], s[21:24]
 
@@ -111,25 +116,31 @@ def closed_loop_step(x, X, s, P):
     f_w, e_int_next = position_force(p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
     tau = attitude_torque(R, w, R_r, w_r, dw_r, J, kR, kw)
     wrench_req = body_wrench_request(R, f_w, tau)
-    u_cmd = nominal_allocation(wrench_req, Apinv) + mv(N, X)
+    u_cmd = nominal_allocation(wrench_req, Apinv)
+    for i in range(n):
+        for j in range(k):
+            u_cmd[i] += N[i, j] * X[j]
     if smoothing > 0.0:
         u_act_next = motor_step_smooth(u_act, u_cmd, alpha_r, alpha_f, smoothing)
     else:
         u_act_next = motor_step(u_act, u_cmd, alpha_r, alpha_f)
     p_n, v_n, R_n, w_n = rigid_body_step(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt, 1)
     x_next = np.empty_like(x)
-    x_next[0:3] = p_n
-    x_next[3:6] = v_n
-    x_next[6:15] = R_n.ravel()
-    x_next[15:18] = w_n
-    x_next[18:21] = e_int_next
-    x_next[21:21 + n] = u_act_next
+    for i in range(3):
+        x_next[i] = p_n[i]
+        x_next[3 + i] = v_n[i]
+        x_next[15 + i] = w_n[i]
+        x_next[18 + i] = e_int_next[i]
+        for j in range(3):
+            x_next[6 + 3 * i + j] = R_n[i, j]
+    for i in range(n):
+        x_next[21 + i] = u_act_next[i]
     return x_next, u_cmd, u_act_next, wrench_req
 
 
-def _stage(x, u, k, s, P, c_out):
+def _stage(x, u, k, s, P, c_out, aux_out):
     n = int(P[0])
-    x_next, u_cmd, u_act_next, _ = closed_loop_step(x, u, s, P)
+    x_next, u_cmd, u_act_next, wrench_req = closed_loop_step(x, u, s, P)
     end = P.shape[0]
     weights = P[end - n:]
     cost = 0.0
@@ -138,6 +149,10 @@ def _stage(x, u, k, s, P, c_out):
         cost += weights[i] * delta * delta
         c_out[i] = P[end - 3 * n + i] - u_cmd[i]          # u_min - u_cmd <= 0
         c_out[n + i] = u_cmd[i] - P[end - 2 * n + i]      # u_cmd - u_max <= 0
+        aux_out[i] = u_cmd[i]
+        aux_out[n + i] = u_act_next[i]
+    for i in range(6):
+        aux_out[2 * n + i] = wrench_req[i]
     if P[10] > 0.0:
         A = P[HEADER + 33:HEADER + 33 + 6 * n].reshape((6, n))
         miss = mv(A, u_cmd - u_act_next)
@@ -145,61 +160,129 @@ def _stage(x, u, k, s, P, c_out):
     return x_next, cost
 
 
-def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
+def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
+    # Written as loops into the outputs: this runs 300 times per iteration, and the small arrays of
+    # matrix expressions (numba allocates each) cost more than the arithmetic. Block structure used:
+    # the nominal command u0 depends on (p, v, theta, w, e_int) only (tangent columns 0:15), and the
+    # motor block of the tangent (columns 15:) enters only through its own diagonal.
     n, nk, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W = _unpack(P)
     mass, gravity, dt = P[2], P[3], P[4]
     alpha_r, alpha_f, smoothing, rho = P[5], P[6], P[7], P[10]
     ndx = 15 + n
     p, v, R, w, e_int, u_act = _split(x, n)
     p_r, v_r, a_r, R_r, w_r, dw_r = _split_stage(s)
-    x_next, u_cmd, u_act_next, wrench_req = closed_loop_step(x, u, s, P)
-    # Controller: d f_w and d tau (3, ndx); d e_int+ (3, ndx).
+    # What the step computed (stage's aux row): u_cmd, u_act,k+1, the requested body wrench.
+    u_cmd = aux[0:n]
+    u_act_next = aux[n:2 * n]
+    wrench_req = aux[2 * n:2 * n + 6]
+    # Controller: d f_w and d tau over the tangent columns 0:15; d e_int+ (3, 3).
     df_dp, df_dv, df_di, di_dp = position_force_jacobian(p, v, p_r, v_r, kp, kd, ki, P[8], P[9], dt)
     dtau_dth, dtau_dw = attitude_torque_jacobian(R, w, R_r, w_r, dw_r, J, kR, kw)
     f_b = wrench_req[:3]
-    dfb = np.zeros((3, ndx))            # f_b = R^T f_w
-    dfb[:, 0:3] = mtm(R, df_dp)
-    dfb[:, 3:6] = mtm(R, df_dv)
-    dfb[:, 6:9] = np.array([[0.0, -f_b[2], f_b[1]], [f_b[2], 0.0, -f_b[0]], [-f_b[1], f_b[0], 0.0]])
-    dfb[:, 12:15] = mtm(R, df_di)
-    dtau = np.zeros((3, ndx))
-    dtau[:, 6:9] = dtau_dth
-    dtau[:, 9:12] = dtau_dw
-    du0 = mm(Apinv[:, 0:3], dfb) + mm(Apinv[:, 3:6], dtau)   # (n, ndx)
-    # Motor: e = u_cmd - u_act; u_act+ = u_act + g(e).
+    dfb = np.zeros((3, 15))             # f_b = R^T f_w
+    dtau = np.zeros((3, 15))
+    for i in range(3):
+        for j in range(3):
+            a_p = 0.0
+            a_v = 0.0
+            a_i = 0.0
+            for m in range(3):
+                a_p += R[m, i] * df_dp[m, j]
+                a_v += R[m, i] * df_dv[m, j]
+                a_i += R[m, i] * df_di[m, j]
+            dfb[i, j] = a_p
+            dfb[i, 3 + j] = a_v
+            dfb[i, 12 + j] = a_i
+            dtau[i, 6 + j] = dtau_dth[i, j]
+            dtau[i, 9 + j] = dtau_dw[i, j]
+    dfb[0, 7], dfb[0, 8] = -f_b[2], f_b[1]      # d(R^T f)/dtheta = hat(R^T f)
+    dfb[1, 6], dfb[1, 8] = f_b[2], -f_b[0]
+    dfb[2, 6], dfb[2, 7] = -f_b[1], f_b[0]
+    du0 = np.zeros((n, 15))             # d u0 / d x over columns 0:15
+    for i in range(n):
+        for j in range(3):
+            af = Apinv[i, j]
+            at = Apinv[i, 3 + j]
+            for c in range(15):
+                du0[i, c] += af * dfb[j, c] + at * dtau[j, c]
+    # Motor: e = u_cmd - u_act; u_act+ = u_act + g(e); g' = gp. de/dx = [du0, -I].
     gp = motor_step_jacobian(u_act, u_cmd, alpha_r, alpha_f, smoothing)
-    de_dx = du0.copy()
-    for i in range(n):
-        de_dx[i, 15 + i] -= 1.0
-    dua_dx = gp.reshape(-1, 1) * de_dx
-    for i in range(n):
-        dua_dx[i, 15 + i] += 1.0
-    dua_du = gp.reshape(-1, 1) * N
-    dW_dx = mm(A, dua_dx)
-    dW_du = mm(A, dua_du)
-    # Rigid body.
+    # Wrench of the motors: dW/dx = A du_act+/dx (6, ndx), dW/dX = A gp N (6, nk).
+    dW_dx = np.zeros((6, ndx))
+    dW_du = np.zeros((6, nk))
+    for r in range(6):
+        for i in range(n):
+            a = A[r, i] * gp[i]
+            for c in range(15):
+                dW_dx[r, c] += a * du0[i, c]
+            dW_dx[r, 15 + i] = A[r, i] * (1.0 - gp[i])
+            for j in range(nk):
+                dW_du[r, j] += a * N[i, j]
+    # Rigid body: fx[0:12] = Jrb[:, :12] (padded) + Jrb[:, 12:18] dW/dx.
     Jrb = rigid_body_step_jacobian(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt)
     fx[:, :] = 0.0
-    fx[0:12, 0:12] = Jrb[:, 0:12]
-    fx[0:12, :] += mm(Jrb[:, 12:18], dW_dx)
     fu[:, :] = 0.0
-    fu[0:12, :] = mm(Jrb[:, 12:18], dW_du)
-    fx[12:15, 0:3] = di_dp
+    for i in range(12):
+        for c in range(12):
+            fx[i, c] = Jrb[i, c]
+        for r in range(6):
+            a = Jrb[i, 12 + r]
+            if a == 0.0:                 # translation rows see the force only, rotation the torque
+                continue
+            for c in range(ndx):
+                fx[i, c] += a * dW_dx[r, c]
+            for j in range(nk):
+                fu[i, j] += a * dW_du[r, j]
     for i in range(3):
+        for j in range(3):
+            fx[12 + i, j] = di_dp[i, j]
         fx[12 + i, 12 + i] = 1.0
-    fx[15:15 + n, :] = dua_dx
-    fu[15:15 + n, :] = dua_du
-    # Cost (Gauss-Newton): r1 = u_act+ - u_act = g(e), dr1 = g' de; r2 = A (u_cmd - u_act+) = A (e - g(e)).
-    delta = u_act_next - u_act
-    dr1_dx = gp.reshape(-1, 1) * de_dx
-    dr1_du = dua_du
-    Wr = W.reshape(-1, 1)
-    lx[:] = 2.0 * mtv(dr1_dx, W * delta)
-    lu[:] = 2.0 * mtv(dr1_du, W * delta)
-    lxx[:, :] = 2.0 * mtm(dr1_dx, Wr * dr1_dx)
-    luu[:, :] = 2.0 * mtm(dr1_du, Wr * dr1_du)
-    lux[:, :] = 2.0 * mtm(dr1_du, Wr * dr1_dx)
+    for i in range(n):
+        for c in range(15):
+            fx[15 + i, c] = gp[i] * du0[i, c]
+        fx[15 + i, 15 + i] = 1.0 - gp[i]
+        for j in range(nk):
+            fu[15 + i, j] = gp[i] * N[i, j]
+    # Cost (Gauss-Newton): r1 = u_act+ - u_act = g(e), dr1/dx = gp [du0, -I], dr1/dX = gp N.
+    lx[:] = 0.0
+    lu[:] = 0.0
+    lxx[:, :] = 0.0
+    luu[:, :] = 0.0
+    lux[:, :] = 0.0
+    for i in range(n):
+        g2w = 2.0 * W[i] * gp[i]
+        gr = g2w * (u_act_next[i] - u_act[i])        # 2 W r1 gp
+        h = g2w * gp[i]                              # 2 W gp^2
+        for c in range(15):
+            lx[c] += gr * du0[i, c]
+        lx[15 + i] -= gr
+        for a in range(15):
+            ha = h * du0[i, a]
+            if ha == 0.0:
+                continue
+            for b in range(a, 15):
+                lxx[a, b] += ha * du0[i, b]
+            lxx[a, 15 + i] -= ha
+        lxx[15 + i, 15 + i] += h
+        for j in range(nk):
+            Nij = N[i, j]
+            lu[j] += gr * Nij
+            hj = h * Nij
+            for c in range(15):
+                lux[j, c] += hj * du0[i, c]
+            lux[j, 15 + i] -= hj
+            for m in range(nk):
+                luu[j, m] += hj * N[i, m]
+    for a in range(ndx):                 # the upper triangle was accumulated: mirror it
+        for b in range(a + 1, ndx):
+            lxx[b, a] = lxx[a, b]
     if rho > 0.0:
+        # r2 = A (u_cmd - u_act+) = A (e - g(e)): dr2 = A (1 - gp) de.
+        de_dx = np.zeros((n, ndx))
+        for i in range(n):
+            for c in range(15):
+                de_dx[i, c] = du0[i, c]
+            de_dx[i, 15 + i] = -1.0
         miss = mv(A, u_cmd - u_act_next)
         one_minus = (1.0 - gp).reshape(-1, 1)
         dr2_dx = mm(A, one_minus * de_dx)
@@ -209,11 +292,15 @@ def _derivatives(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
         lxx[:, :] += 2.0 * rho * mtm(dr2_dx, dr2_dx)
         luu[:, :] += 2.0 * rho * mtm(dr2_du, dr2_du)
         lux[:, :] += 2.0 * rho * mtm(dr2_du, dr2_dx)
-    # Constraints: c = [lb - u_cmd; u_cmd - ub], du_cmd/dx = du0/dx, du_cmd/dX = N.
-    cx[0:n, :] = -du0
-    cx[n:2 * n, :] = du0
-    cu[0:n, :] = -N
-    cu[n:2 * n, :] = N
+    # Constraints: c = [lb - u_cmd; u_cmd - ub], du_cmd/dx = [du0, 0], du_cmd/dX = N.
+    cx[:, :] = 0.0
+    for i in range(n):
+        for c in range(15):
+            cx[i, c] = -du0[i, c]
+            cx[n + i, c] = du0[i, c]
+        for j in range(nk):
+            cu[i, j] = -N[i, j]
+            cu[n + i, j] = N[i, j]
 
 
 def _terminal(x, P, lx, lxx):
@@ -247,7 +334,7 @@ def problem(vehicle: VehicleParams) -> cilqr.Problem:
     """The RHNO problem for a vehicle (dimensions only: the data travel in pack_params)."""
     n, k = vehicle.nullspace.shape
     return cilqr.make_problem("rhno", stage, derivatives, terminal, difference, nx=21 + n, ndx=15 + n, nu=k,
-                              nc=2 * n, version=_VERSION)
+                              nc=2 * n, naux=aux_size(n), version=_VERSION)
 
 
 def pack_state(position, velocity, attitude, angular_velocity, position_integral, motor_thrust) -> np.ndarray:

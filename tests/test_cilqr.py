@@ -4,8 +4,12 @@
 2. Constrained double integrator (bounded control, bounded velocity): the optimum of scipy's SLSQP.
 """
 
-import numpy as np
 import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
 
 import scipy.optimize
 from numba import njit
@@ -28,7 +32,7 @@ def _unpack(P):
     return A, B, Q, R, Qf, P[i], P[i + 1]
 
 
-def _stage_box(x, u, k, s, P, c):
+def _stage_box(x, u, k, s, P, c, aux):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
     dx = x - s
     c[0] = u[0] - umax
@@ -38,7 +42,7 @@ def _stage_box(x, u, k, s, P, c):
     return A @ x + B @ u, 0.5 * (dx @ (Q * dx) + u @ (R * u))
 
 
-def _deriv(x, u, k, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
+def _deriv(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
     fx[:] = A
     fu[:] = B
@@ -151,7 +155,7 @@ def test_constrained_problem_reaches_slsqp_optimum():
                               cost_tolerance=1e-10)
     result = cilqr.Solver(problem, T, settings).solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P)
     U_ref, J_ref = _slsqp_reference(x0, T, P, umax, vmax)
-    assert result.status == cilqr.STATUS_CONVERGED, result.status_name
+    assert result.status == cilqr.Status.CONVERGED, result.status_name
     assert result.max_violation <= 1e-6
     # Both constraints are active somewhere (the test really is constrained).
     assert np.max(np.abs(result.controls)) > umax - 1e-3
@@ -167,4 +171,77 @@ def test_non_finite_rollout_is_reported():
     U0 = np.zeros((T, 1))
     U0[3, 0] = np.nan
     result = cilqr.Solver(problem, T).solve(np.array([1.0, 0.0]), U0, np.zeros((T, 2)), P)
-    assert result.status == cilqr.STATUS_NON_FINITE and not result.ok
+    assert result.status == cilqr.Status.NON_FINITE and not result.ok
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled solve against its reference path, its budget, its callback and the GIL
+# ----------------------------------------------------------------------------------------------
+def _constrained_case():
+    T, umax, vmax = 40, 1.0, 0.6
+    x0 = np.array([-2.0, 0.0])
+    P = _params(A_DI, B_DI, np.array([1.0, 0.1]), np.array([0.01]), np.array([50.0, 50.0]), umax, vmax)
+    return T, x0, P
+
+
+def test_compiled_solve_equals_python_driven_steps():
+    """One compiled call and the same named steps driven from Python (with a callback) give the
+    same iterates bit for bit: the compiled loop is the reference loop, not an approximation."""
+    T, x0, P = _constrained_case()
+    settings = cilqr.Settings(max_iterations=60, max_outer=10, constraint_tolerance=1e-6, cost_tolerance=1e-10)
+    problem = _problem(2, 1)
+    compiled = cilqr.Solver(problem, T, settings).solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P)
+    seen = []
+    stepwise = cilqr.Solver(problem, T, settings).solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P,
+                                                        callback=seen.append)
+    assert compiled.outer_iterations >= 1              # the multiplier updates were exercised
+    assert np.array_equal(compiled.controls, stepwise.controls)
+    assert np.array_equal(compiled.multipliers, stepwise.multipliers)
+    assert (compiled.cost, compiled.iterations, compiled.status) == \
+        (stepwise.cost, stepwise.iterations, stepwise.status)
+    # The callback saw every inner iteration, in order, ending at the returned iterate.
+    assert [info.iteration for info in seen] == list(range(1, compiled.iterations + 1))
+    assert seen[-1].cost == compiled.cost
+    assert all(0.0 <= info.step <= 1.0 for info in seen)
+
+
+def test_deadline_in_the_past_stops_before_the_first_iteration():
+    """The compiled solve reads the same clock as time.perf_counter (deadlines set in Python hold)."""
+    T, x0, P = _constrained_case()
+    solver = cilqr.Solver(_problem(2, 1), T, cilqr.Settings(max_iterations=50))
+    result = solver.solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P, deadline=time.perf_counter() - 1.0)
+    assert result.status == cilqr.Status.TIME_BUDGET and result.iterations == 0
+    assert abs(cilqr.clock() - time.perf_counter()) < 0.01
+    # A deadline far ahead does not bind.
+    result = solver.solve(x0, np.zeros((T, 1)), np.zeros((T, 2)), P, deadline=time.perf_counter() + 60.0)
+    assert result.status != cilqr.Status.TIME_BUDGET and result.iterations > 0
+
+
+def test_a_solve_does_not_hold_the_gil(vehicle):
+    """While a planner-sized solve runs in a thread, the main thread keeps running Python: the
+    longest pause it sees is far below the solve time (a GIL-holding solve would freeze it)."""
+    from flightstack import rhno
+
+    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    P = rhno.pack_params(vehicle, rhno.ModelOptions())
+    solver = cilqr.Solver(rhno.problem(vehicle), data["stage"].shape[0],
+                          cilqr.Settings(max_iterations=40, max_outer=10, cost_tolerance=1e-12,
+                                         constraint_tolerance=1e-9))
+    solver.solve(data["x_start"], data["controls_init"], data["stage"], P)      # load the kernels
+    done = threading.Event()
+    result = {}
+
+    def work():
+        result["r"] = solver.solve(data["x_start"], data["controls_init"], data["stage"], P)
+        done.set()
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    longest, last = 0.0, time.perf_counter()
+    while not done.is_set():
+        now = time.perf_counter()
+        longest, last = max(longest, now - last), now
+    worker.join()
+    solve_time = result["r"].solve_time
+    assert solve_time > 0.02, "the solve must be long enough for the check to mean something"
+    assert longest < 0.25 * solve_time, (longest, solve_time)

@@ -19,7 +19,8 @@ def _retract(x, dx, n):
 
 def _eval(x, u, s, P, nc):
     c = np.zeros(nc)
-    x_next, cost = rhno.stage(x, u, 0, s, P, c)
+    aux = np.zeros(rhno.aux_size(int(P[0])))
+    x_next, cost = rhno.stage(x, u, 0, s, P, c, aux)
     return x_next, cost, c
 
 
@@ -51,7 +52,9 @@ def test_model_derivatives_match_finite_differences(vehicle, rng, options, t):
         lx, lu = np.zeros(ndx), np.zeros(nu)
         lxx, luu, lux = np.zeros((ndx, ndx)), np.zeros((nu, nu)), np.zeros((nu, ndx))
         cx, cu = np.zeros((nc, ndx)), np.zeros((nc, nu))
-        rhno.derivatives(x, u, 0, s, P, fx, fu, lx, lu, lxx, luu, lux, cx, cu)
+        aux = np.zeros(rhno.aux_size(n))
+        rhno.stage(x, u, 0, s, P, np.zeros(nc), aux)       # derivatives read what the stage computed
+        rhno.derivatives(x, u, 0, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu)
         eps = 1e-6
         fx_fd, lx_fd, cx_fd = np.zeros_like(fx), np.zeros_like(lx), np.zeros_like(cx)
         for j in range(ndx):

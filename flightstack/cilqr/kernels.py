@@ -1,0 +1,482 @@
+"""The solver's named steps, compiled (numba, ``nogil``, cached), and ``solve`` composing them.
+
+Algorithm (Howell, Jackson, Manchester, "ALTRO", IROS 2019): the inner loop runs iLQR on the
+augmented Lagrangian L_A = sum l + lambda^T c + 1/2 c^T I_mu c (I_mu = mu on constraints that are
+violated or have lambda > 0), with a Levenberg-Marquardt regularized backward pass and a
+backtracking line search on the expected decrease; the outer loop updates lambda <- max(0,
+lambda + mu c) and mu <- phi mu.
+
+Kernels written in upper case (``ROLLOUT``, ``STAGE``, ...) are globals that ``make_problem``
+binds per problem (``BOUND_KERNELS``, in dependency order); the others are problem-independent.
+Settings reach the kernels as one float vector indexed by ``Cfg``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from enum import IntEnum
+
+import numpy as np
+from numba import njit, types
+
+_JIT = dict(cache=True, nogil=True)
+
+
+class Status(IntEnum):
+    """Outcome of a solve."""
+
+    CONVERGED = 0        # inner loop converged and constraints satisfied
+    MAX_ITERATIONS = 1   # iteration budget spent; the best iterate is returned
+    TIME_BUDGET = 2      # time budget or deadline reached; the best iterate is returned
+    FAILED = 3           # backward pass or line search failed beyond regularization's reach
+    NON_FINITE = 4       # a rollout produced NaN/inf
+
+
+class Cfg(IntEnum):
+    """Indices of the settings vector the compiled solve reads (built by ``Settings.vector``)."""
+
+    MAX_ITERATIONS = 0
+    MAX_OUTER = 1
+    COST_TOLERANCE = 2
+    CONSTRAINT_TOLERANCE = 3
+    PENALTY_INITIAL = 4
+    PENALTY_SCALING = 5
+    PENALTY_MAX = 6
+    REG_INITIAL = 7
+    REG_MIN = 8
+    REG_MAX = 9
+    REG_FACTOR = 10
+    REG_STALL = 11
+    STEP_MIN = 12
+    STEP_FACTOR = 13
+    ARMIJO = 14
+    MIN_PIVOT = 15
+    SIZE = 16
+
+
+class Out(IntEnum):
+    """Indices of the statistics vector a solve fills."""
+
+    COST = 0
+    AUGMENTED_COST = 1
+    MAX_VIOLATION = 2
+    ITERATIONS = 3
+    OUTER_ITERATIONS = 4
+    STATUS = 5
+    REGULARIZATION = 6
+    T_LINEARIZE = 7      # s spent in each step, summed over the solve (the profile split)
+    T_DIRECTION = 8
+    T_STEP = 9
+    T_MULTIPLIERS = 10
+    T_TOTAL = 11
+    SIZE = 12
+
+
+# Plain ints: numba freezes module globals as constants.
+_CONVERGED, _MAX_ITERATIONS, _TIME_BUDGET, _FAILED, _NON_FINITE = (int(s) for s in Status)
+(C_MAX_IT, C_MAX_OUTER, C_COST_TOL, C_CON_TOL, C_MU0, C_MU_SCALE, C_MU_MAX, C_REG0, C_REG_MIN, C_REG_MAX,
+ C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT) = range(int(Cfg.SIZE))
+(O_J, O_JA, O_VMAX, O_IT, O_OUTER, O_STATUS, O_REG, O_T_LIN, O_T_DIR, O_T_STEP, O_T_MULT,
+ O_T_TOTAL) = range(int(Out.SIZE))
+
+# The solver's clock inside compiled code: the same clock as time.perf_counter() on Linux
+# (CLOCK_MONOTONIC), so that deadlines set in Python hold inside the solve.
+_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
+_CLOCK_ID = time.CLOCK_MONOTONIC
+
+
+@njit(**_JIT)
+def clock() -> float:
+    """Seconds of the monotonic clock (time.perf_counter's), callable without the GIL."""
+    ts = np.zeros(2, dtype=np.int64)
+    _clock_gettime(_CLOCK_ID, ts.ctypes.data)
+    return ts[0] + 1e-9 * ts[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# Problem-independent steps
+# ----------------------------------------------------------------------------------------------
+@njit(**_JIT)
+def al_stage(c, lam, mu):
+    """Augmented-Lagrangian terms of one step: value, gradient weights, active penalties."""
+    value = 0.0
+    nc = c.shape[0]
+    grad_w = np.empty(nc)
+    act = np.empty(nc)
+    for i in range(nc):
+        active = c[i] > 0.0 or lam[i] > 0.0
+        m = mu[i] if active else 0.0
+        value += lam[i] * c[i] + 0.5 * m * c[i] * c[i]
+        grad_w[i] = lam[i] + m * c[i]
+        act[i] = m
+    return value, grad_w, act
+
+
+@njit(**_JIT)
+def al_value(c, lam, mu):
+    """The value of ``al_stage`` alone (no arrays: the rollout needs only this)."""
+    value = 0.0
+    for i in range(c.shape[0]):
+        m = mu[i] if (c[i] > 0.0 or lam[i] > 0.0) else 0.0
+        value += lam[i] * c[i] + 0.5 * m * c[i] * c[i]
+    return value
+
+
+@njit(**_JIT)
+def augment(cx, cu, grad_w, act, lx, lu, lxx, luu, lux):
+    """Add the constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
+
+    Only constraints with a non-zero weight contribute, usually a handful of the nc rows, so the
+    rank-one updates are done row by row.
+    """
+    nc, ndx = cx.shape
+    nu = cu.shape[1]
+    for i in range(nc):
+        g = grad_w[i]
+        m = act[i]
+        if g == 0.0 and m == 0.0:
+            continue
+        cxi = cx[i]
+        cui = cu[i]
+        for a in range(ndx):
+            lx[a] += cxi[a] * g
+        for a in range(nu):
+            lu[a] += cui[a] * g
+        if m == 0.0:
+            continue
+        for a in range(ndx):
+            ma = m * cxi[a]
+            if ma == 0.0:
+                continue
+            for b in range(ndx):
+                lxx[a, b] += ma * cxi[b]
+        for a in range(nu):
+            ma = m * cui[a]
+            for b in range(nu):
+                luu[a, b] += ma * cui[b]
+            for b in range(ndx):
+                lux[a, b] += ma * cxi[b]
+
+
+@njit(**_JIT)
+def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
+    """Riccati recursion on the quadratized augmented Lagrangian. Returns (ok, dV1, dV2).
+
+    Allocation-free per step; Vxx is built on its upper triangle and mirrored.
+    """
+    T = fx.shape[0]
+    ndx = fx.shape[1]
+    nu = fu.shape[2]
+    Vx = lxT.copy()
+    Vxx = lxxT.copy()
+    F = np.empty((ndx, ndx + nu))
+    VF = np.empty((ndx, ndx + nu))
+    Q = np.empty((ndx + nu, ndx + nu))
+    qv = np.empty(ndx + nu)
+    Qx = np.empty(ndx)
+    Qu = np.empty(nu)
+    Qxx = np.empty((ndx, ndx))
+    Quu = np.empty((nu, nu))
+    Qux = np.empty((nu, ndx))
+    L = np.empty((nu, nu))
+    rhs = np.empty((nu, ndx + 1))
+    M = np.empty((nu, ndx))
+    m = np.empty(nu)
+    dV1 = 0.0
+    dV2 = 0.0
+    for k in range(T - 1, -1, -1):
+        A = fx[k]
+        B = fu[k]
+        # Q terms from F = [A B]: [Qxx Qxu; Qux Quu] = l'' + F^T Vxx F, [Qx; Qu] = l' + F^T Vx. Two
+        # BLAS products into preallocated arrays (at this size BLAS is ~5x faster than numba loops,
+        # and one call on [A B] costs less than six on the blocks).
+        for i in range(ndx):
+            for j in range(ndx):
+                F[i, j] = A[i, j]
+            for j in range(nu):
+                F[i, ndx + j] = B[i, j]
+        np.dot(Vxx, F, VF)
+        np.dot(F.T, VF, Q)
+        np.dot(F.T, Vx, qv)
+        lxx_k = lxx[k]
+        for i in range(ndx):
+            Qx[i] = lx[k, i] + qv[i]
+            for j in range(ndx):
+                Qxx[i, j] = lxx_k[i, j] + Q[i, j]
+        for i in range(nu):
+            Qu[i] = lu[k, i] + qv[ndx + i]
+            for j in range(nu):
+                Quu[i, j] = luu[k, i, j] + Q[ndx + i, ndx + j]
+            for j in range(ndx):
+                Qux[i, j] = lux[k, i, j] + Q[ndx + i, j]
+        # Cholesky of Quu + reg I by hand (nu is tiny); a pivot below min_pivot: not positive definite.
+        for i in range(nu):
+            for j in range(i + 1):
+                s = Quu[i, j] + (reg if i == j else 0.0)
+                for c in range(j):
+                    s -= L[i, c] * L[j, c]
+                if i == j:
+                    if s <= min_pivot:
+                        return False, 0.0, 0.0
+                    L[i, i] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+        # Solve (Quu + reg I) [K d] = -[Qux Qu]
+        for i in range(nu):
+            for j in range(ndx):
+                rhs[i, j] = -Qux[i, j]
+            rhs[i, ndx] = -Qu[i]
+        for col in range(ndx + 1):
+            for i in range(nu):
+                s = rhs[i, col]
+                for c in range(i):
+                    s -= L[i, c] * rhs[c, col]
+                rhs[i, col] = s / L[i, i]
+            for i in range(nu - 1, -1, -1):
+                s = rhs[i, col]
+                for c in range(i + 1, nu):
+                    s -= L[c, i] * rhs[c, col]
+                rhs[i, col] = s / L[i, i]
+        Kk = K[k]
+        dk = d[k]
+        for i in range(nu):
+            dk[i] = rhs[i, ndx]
+            for j in range(ndx):
+                Kk[i, j] = rhs[i, j]
+        # M = Quu K + Qux and m = Quu d + Qu give Vx = Qx + K^T m + Qux^T d and
+        # Vxx = Qxx + K^T M + Qux^T K (the standard update, grouped for small nu).
+        for i in range(nu):
+            m[i] = Qu[i]
+            for j in range(ndx):
+                M[i, j] = Qux[i, j]
+            for a in range(nu):
+                q = Quu[i, a]
+                m[i] += q * dk[a]
+                for j in range(ndx):
+                    M[i, j] += q * Kk[a, j]
+        for i in range(nu):
+            dV1 += dk[i] * Qu[i]
+            dV2 += 0.5 * dk[i] * (m[i] - Qu[i])
+        for j in range(ndx):
+            Vx[j] = Qx[j]
+        for i in range(nu):
+            for j in range(ndx):
+                Vx[j] += Kk[i, j] * m[i] + Qux[i, j] * dk[i]
+        for a in range(ndx):
+            for b in range(a, ndx):
+                Vxx[a, b] = 0.5 * (Qxx[a, b] + Qxx[b, a])     # Qxx is symmetric up to rounding
+        for i in range(nu):
+            for a in range(ndx):
+                ka = Kk[i, a]
+                qa = Qux[i, a]
+                for b in range(a, ndx):
+                    Vxx[a, b] += ka * M[i, b] + qa * Kk[i, b]
+        for a in range(ndx):
+            for b in range(a + 1, ndx):
+                Vxx[b, a] = Vxx[a, b]
+    return True, dV1, dV2
+
+
+@njit(**_JIT)
+def compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d):
+    """The search direction: the backward pass, regularization raised until Quu + reg I is
+    positive definite. Returns (ok, reg, dV1, dV2); not ok when reg passed its maximum."""
+    while True:
+        ok, dV1, dV2 = backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg[C_MIN_PIVOT], K, d)
+        if ok:
+            return True, reg, dV1, dV2
+        reg = max(reg * cfg[C_REG_FACTOR], cfg[C_REG0])
+        if reg > cfg[C_REG_MAX]:
+            return False, reg, 0.0, 0.0
+
+
+@njit(**_JIT)
+def update_regularization(reg, accepted, cfg):
+    """Levenberg-Marquardt: relax after an accepted step, stiffen after a rejected one."""
+    if accepted:
+        return max(reg / cfg[C_REG_FACTOR], cfg[C_REG_MIN])
+    return min(max(reg * cfg[C_REG_FACTOR], cfg[C_REG0]), cfg[C_REG_MAX] * cfg[C_REG_FACTOR])
+
+
+@njit(**_JIT)
+def stopping_criteria(accepted, decrease, augmented_cost, reg, cfg):
+    """End of an inner (iLQR) loop: converged, or no progress within regularization's reach."""
+    if accepted:
+        return decrease <= cfg[C_COST_TOL] * max(1.0, abs(augmented_cost))
+    return reg > cfg[C_REG_MAX] or reg >= cfg[C_REG_STALL]
+
+
+@njit(**_JIT)
+def update_multipliers(C, lam, mu, scaling, mu_max):
+    """lambda <- max(0, lambda + mu c); mu <- min(phi mu, mu_max)."""
+    for k in range(C.shape[0]):
+        for i in range(C.shape[1]):
+            lam[k, i] = max(0.0, lam[k, i] + mu[k, i] * C[k, i])
+            mu[k, i] = min(mu[k, i] * scaling, mu_max)
+
+
+@njit(**_JIT)
+def max_violation(C):
+    vmax = -np.inf
+    for k in range(C.shape[0]):
+        for i in range(C.shape[1]):
+            vmax = max(vmax, C[k, i])
+    return vmax
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps bound to a problem (globals in upper case are the problem's functions or bound kernels)
+# ----------------------------------------------------------------------------------------------
+def rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, AUX, lxT, lxxT):
+    """Simulate from x0 under the policy u_k = U_ref,k + alpha d_k + K_k (x_k (-) X_ref,k).
+
+    With alpha = 0 and K empty it is the open-loop rollout of U_ref (U_ref may be U itself). Writes
+    U (T, nu), X (T+1, nx), C (T, nc), AUX (T, naux) and the terminal derivatives lxT, lxxT.
+    Returns (objective, augmented objective, max violation, finite).
+    """
+    T = U.shape[0]
+    X[0] = x0
+    J = 0.0
+    Ja = 0.0
+    vmax = -np.inf
+    closed_loop = alpha != 0.0 or K.shape[0] > 0
+    for k in range(T):
+        if closed_loop:
+            dx = DIFFERENCE(X[k], X_ref[k])  # noqa: F821
+            for i in range(U.shape[1]):
+                u = U_ref[k, i] + alpha * d[k, i]
+                for j in range(dx.shape[0]):
+                    u += K[k, i, j] * dx[j]
+                U[k, i] = u
+        else:
+            U[k] = U_ref[k]
+        x_next, l = STAGE(X[k], U[k], k, S[k], P, C[k], AUX[k])  # noqa: F821
+        X[k + 1] = x_next
+        J += l
+        Ja += al_value(C[k], lam[k], mu[k])
+        for i in range(C.shape[1]):
+            if C[k, i] > vmax:
+                vmax = C[k, i]
+    J += TERMINAL(X[T], P, lxT, lxxT)  # noqa: F821
+    finite = np.isfinite(J) and np.isfinite(Ja)
+    if finite:
+        for k in range(T + 1):
+            for j in range(X.shape[1]):
+                if not np.isfinite(X[k, j]):
+                    finite = False
+    return J, J + Ja, vmax, finite
+
+
+def linearize(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, k_begin, k_end):
+    """Derivatives of the augmented Lagrangian at (X, U) for steps k_begin <= k < k_end, and the
+    terminal ones when the range ends at T. Disjoint ranges may run on several threads at once."""
+    T = U.shape[0]
+    for k in range(k_begin, k_end):
+        _, grad_w, act = al_stage(C[k], lam[k], mu[k])
+        DERIVATIVES(X[k], U[k], k, S[k], P, AUX[k], fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k],  # noqa: F821
+                    lux[k], cx[k], cu[k])
+        augment(cx[k], cu[k], grad_w, act, lx[k], lu[k], lxx[k], luu[k], lux[k])
+    if k_end == T:
+        TERMINAL(X[T], P, lxT, lxxT)  # noqa: F821
+
+
+def try_step(x0, S, P, lam, mu, traj, trial, K, d, lxT, lxxT, dV1, dV2, J0, Ja0, cfg):
+    """Backtracking line search along the direction (K, d) on the augmented objective.
+
+    traj = (U, X, C, AUX) is the current iterate, trial the same shapes for candidates. On an
+    accepted step traj holds the new iterate. Returns (accepted, J, Ja, max violation, decrease, alpha).
+    """
+    U, X, C, AUX = traj
+    Un, Xn, Cn, AUXn = trial
+    alpha = 1.0
+    while alpha >= cfg[C_STEP_MIN]:
+        J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, K, d, alpha, Un, Xn, Cn, AUXn, lxT, lxxT)  # noqa: F821
+        expected = -(alpha * dV1 + alpha * alpha * dV2)
+        if finite and Ja < Ja0 and (expected <= 0.0 or (Ja0 - Ja) / expected > cfg[C_ARMIJO]):
+            U[:] = Un
+            X[:] = Xn
+            C[:] = Cn
+            AUX[:] = AUXn
+            return True, J, Ja, vmax, Ja0 - Ja, alpha
+        alpha *= cfg[C_STEP_FACTOR]
+    return False, J0, Ja0, max_violation(C), 0.0, 0.0
+
+
+def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, out):
+    """A whole solve, without the GIL: rollout of the initial controls in traj[0], then inner iLQR
+    iterations (linearize, compute_direction, try_step, stopping_criteria) inside outer
+    augmented-Lagrangian updates, within cfg's iteration budget and the deadline (clock() seconds;
+    inf for none): no iteration starts that the last one's duration says would end past it.
+
+    lq = (fx, fu, lx, lu, lxx, luu, lux, cx, cu). Fills out (Out); returns the status.
+    """
+    t_start = clock()
+    U, X, C, AUX = traj
+    fx, fu, lx, lu, lxx, luu, lux, cx, cu = lq
+    T = U.shape[0]
+    for i in range(out.shape[0]):
+        out[i] = 0.0
+    no_gain = np.zeros((0, K.shape[1], K.shape[2]))
+    J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, no_gain, d, 0.0, U, X, C, AUX, lxT, lxxT)  # noqa: F821
+    status = _MAX_ITERATIONS
+    reg = cfg[C_REG0]
+    iterations = 0
+    outer = 0
+    if not finite:
+        status = _NON_FINITE
+    last_iteration = 0.0
+    max_iterations = int(cfg[C_MAX_IT])
+    while finite and iterations < max_iterations:
+        t0 = clock()
+        if t0 + last_iteration > deadline:
+            status = _TIME_BUDGET
+            break
+        LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
+        t1 = clock()
+        ok, reg, dV1, dV2 = compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)
+        t2 = clock()
+        iterations += 1
+        out[O_T_LIN] += t1 - t0
+        out[O_T_DIR] += t2 - t1
+        if not ok:
+            status = _FAILED
+            last_iteration = t2 - t0
+            break
+        accepted, J_new, Ja_new, vmax, decrease, alpha = TRY_STEP(  # noqa: F821
+            x0, S, P, lam, mu, traj, trial, K, d, lxT, lxxT, dV1, dV2, J, Ja, cfg)
+        reg = update_regularization(reg, accepted, cfg)
+        t3 = clock()
+        out[O_T_STEP] += t3 - t2
+        last_iteration = t3 - t0
+        J, Ja = J_new, Ja_new
+        if not stopping_criteria(accepted, decrease, Ja, reg, cfg):
+            continue
+        if vmax <= cfg[C_CON_TOL]:
+            status = _CONVERGED
+            break
+        if outer >= int(cfg[C_MAX_OUTER]):
+            break
+        update_multipliers(C, lam, mu, cfg[C_MU_SCALE], cfg[C_MU_MAX])
+        outer += 1
+        reg = cfg[C_REG0]
+        # The multipliers changed the augmented objective: re-evaluate it at the current iterate.
+        J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, no_gain, d, 0.0, U, X, C, AUX, lxT, lxxT)  # noqa: F821
+        out[O_T_MULT] += clock() - t3
+        if not finite:
+            status = _NON_FINITE
+    if status == _MAX_ITERATIONS and vmax > cfg[C_CON_TOL] and iterations < max_iterations:
+        status = _FAILED          # the outer-loop budget ran out with the constraints violated
+    out[O_J] = J
+    out[O_JA] = Ja
+    out[O_VMAX] = vmax
+    out[O_IT] = iterations
+    out[O_OUTER] = outer
+    out[O_STATUS] = status
+    out[O_REG] = reg
+    out[O_T_TOTAL] = clock() - t_start
+    return status
+
+
+#: (global name, kernel) in dependency order, bound per problem by ``make_problem``.
+BOUND_KERNELS = (("ROLLOUT", rollout), ("LINEARIZE", linearize), ("TRY_STEP", try_step), ("SOLVE", solve))
