@@ -23,14 +23,15 @@ class AllocatorStage:
         vehicle: the vehicle's parameters.
         initial_thrust: (n,) command held if the very first request is rejected [N].
         report: callable(str) told of each rejected input (e.g. a STATUSTEXT sender).
+        thrust_margin: idle band above u_min [N] (see ``MBNOAllocator``), the same as the planner's.
     """
 
     period_ticks = 1
 
     def __init__(self, vehicle: VehicleParams, initial_thrust: np.ndarray | None = None,
-                 report: Callable[[str], None] | None = None) -> None:
+                 report: Callable[[str], None] | None = None, thrust_margin: float = 0.0) -> None:
         self.vehicle = vehicle
-        self.algorithm = MBNOAllocator(vehicle)
+        self.algorithm = MBNOAllocator(vehicle, thrust_margin)
         k = vehicle.nullspace.shape[1]
         hover = self.algorithm.allocate(vehicle.hover_wrench_body())
         self._last = ActuatorCommand(-1, hover.thrust if initial_thrust is None else np.asarray(initial_thrust, float),

@@ -19,6 +19,7 @@ import numpy as np
 
 from .equations import so3_log
 from .messages import Reference, StateEstimate
+from .setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
 from .trajectory import PoseSegment, PoseTrajectory
 
 
@@ -433,16 +434,12 @@ class Commander:
                 and self.now - self._landed_since >= delay:
             self._disarm_locked("Auto-disarmed after landing" if self._flew_since_arming else "Auto-disarmed: no takeoff")
 
-    def preview(self, tick: int, count: int) -> np.ndarray:
-        """Stage rows (count, 24) for the planner: the active leg, else the held pose."""
+    def preview_source(self, tick: int) -> ReferencePreview:
+        """For the planner: the active leg (trajectories are immutable), else the held pose."""
         with self._lock:
-            traj = self._trajectory
-            ref = self._current_reference()
-        if traj is not None:
-            return traj.sample_rows((tick + np.arange(count)) * self.dt)
-        row = np.concatenate([ref.position, ref.velocity, ref.acceleration, ref.attitude.ravel(),
-                              ref.angular_velocity, ref.angular_acceleration])
-        return np.tile(row, (count, 1))
+            if self._trajectory is not None:
+                return TrajectoryPreview(self._trajectory, self.dt)
+            return HeldPreview.of(self._current_reference())
 
     def drain(self) -> tuple[list, list]:
         """Events and messages since the last call (for the bridge)."""

@@ -65,6 +65,7 @@ class AllocationStatus(enum.IntEnum):
     WRENCH_INFEASIBLE = 1   # no thrusts in bounds make the wrench: bounded fit, attitude first
     INPUT_REJECTED = 2      # non-finite wrench request: previous command held
     SOLVER_FAILED = 3       # QP solver failed on a feasible-looking problem: bounded fit used
+    MARGIN_RELAXED = 4      # wrench made exactly, but only with a motor inside the thrust margin
 
 
 class AllocationSource(enum.IntEnum):

@@ -10,6 +10,11 @@ At the first tick k_j of window j:
    with the X in force (the plan, or the last applied X held where MBNO runs), and CiLQR optimizes
    the h steps from k_j + h_c on.
 
+On the loop thread a handoff only copies (the state, the X in force over window j, a snapshot of
+the setpoint source, the previous plan); the planner thread computes the reference rows, the
+predicted start state and the warm start, then runs the whole solve in one compiled ``nogil`` call.
+Each plan carries the id of the window it was solved for, and is applied to that window only.
+
 In lockstep the loop waits for the solve at each handoff, so runs are deterministic; in real time it
 never waits. The paper's idealized zero-latency mode solves at k_j from the state at k_j and applies
 the plan at once (lockstep only: a real vehicle cannot do this). Whatever the source of X_ref, the
@@ -28,7 +33,7 @@ import numpy as np
 from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
 from .scheduler import pin_thread
-from .setpoint import SetpointSource
+from .setpoint import ReferencePreview, SetpointSource
 from .vehicle import VehicleParams
 
 LATENCY_MODES = ("handoff", "zero")
@@ -48,8 +53,8 @@ class PlannerSettings:
     max_outer: int = 4
     time_budget: float | None = None    # s per solve; None: 0.019 s in real time (half the cadence,
                                         # less a margin), none in lockstep (keeps runs deterministic)
-    threads: int | None = None          # threads sharing the linearization; None: 2 in lockstep
-                                        # (the loop waits anyway), 1 in real time (the loop keeps a core)
+    threads: int | None = None          # threads sharing the linearization; None: 1 (the whole solve
+                                        # is one compiled call; measured faster than 2 Python-driven)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
     snapshot_windows: tuple = ()        # windows whose OCP (start state, stage rows, initial guess) to keep
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
@@ -74,7 +79,7 @@ class PlannerStats:
                                   # first window, and the first after idle ticks on the ground)
     solves: int = 0
     late_plans: int = 0           # plans not ready at their window's handoff (real time only)
-    skipped_solves: int = 0       # solves not started because the previous one was still running
+    skipped_solves: int = 0       # handoffs replaced by a newer one before their solve could start
     failed_plans: int = 0         # raised, not finite, solver failure, or constraint violation
     # Bounded, so that a vehicle served for hours keeps flat memory: the last 100,000 solves (~67 min).
     solve_times: deque = field(default_factory=lambda: deque(maxlen=100_000))    # s
@@ -83,6 +88,8 @@ class PlannerStats:
     # Slack of each plan collected at its handoff: handoff time minus the time the plan was ready [s]
     # (real time; negative would be late, and such plans are discarded instead).
     slack: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    # Time the planner thread held the GIL per window: its Python work around the compiled calls [s].
+    gil_hold: deque = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> dict:
         t = np.array(self.solve_times) * 1e3
@@ -98,7 +105,22 @@ class PlannerStats:
             "planner_solve_ms_max": float(t.max()) if t.size else None,
             "planner_iterations_mean": float(it.mean()) if it.size else None,
             "planner_slack_ms_min": float(np.min(self.slack) * 1e3) if self.slack else None,
+            "planner_gil_hold_us_p50": float(np.percentile(self.gil_hold, 50) * 1e6) if self.gil_hold else None,
+            "planner_gil_hold_us_p99": float(np.percentile(self.gil_hold, 99) * 1e6) if self.gil_hold else None,
         }
+
+
+@dataclass
+class _Handoff:
+    """What the loop thread hands over at the first tick of window j: copies and a snapshot only."""
+
+    window: int                  # the window the solve is for (j + 1; j in zero-latency mode)
+    tick: int                    # k_j
+    x_now: np.ndarray            # (nx,) prediction state at k_j
+    gap_controls: np.ndarray     # (h_c, k) X in force over window j (handoff mode)
+    last_x: np.ndarray           # (k,) the last applied X
+    preview: ReferencePreview
+    previous: "_Plan | None"     # the latest plan collected (for a shifted warm start)
 
 
 @dataclass
@@ -118,6 +140,7 @@ class _Plan:
     multipliers: np.ndarray
     valid: bool
     ready_at: float = 0.0        # time.perf_counter() when the solve finished
+    gil_time: float = 0.0        # s the planner thread ran Python (held the GIL) for this window
 
 
 class CiLQRPlanner:
@@ -145,18 +168,22 @@ class CiLQRPlanner:
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
             max_iterations=s.max_iterations, max_outer=s.max_outer,
             time_budget=s.time_budget if s.time_budget is not None else (0.019 if realtime else None),
-            threads=s.threads or (1 if realtime else 2)))
+            threads=s.threads or 1))
         self.stats = PlannerStats()
         self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
         k = vehicle.nullspace.shape[1]
         self._last_applied = np.zeros(k)
         self._window_controls: np.ndarray | None = None   # X_ref for the current window, or None
         self._window_start = 0
+        self._window_plan_id = -1
+        self.plan_window = -1        # id of the window whose plan runs this tick; -1: MBNO
+        self._last_compiled_time = 0.0
+        self._kernel_cpu = 0.0
         self._previous: _Plan | None = None
         self._due_windows: set[int] = set()             # windows a solve was started (or skipped) for
         # Worker thread: one request at a time, handed over under a condition variable.
         self._cv = threading.Condition()
-        self._pending: _Request | None = None
+        self._pending: _Handoff | None = None
         self._busy = False
         self._result: _Plan | None = None
         self._stop = False
@@ -167,16 +194,13 @@ class CiLQRPlanner:
     def _warm_up(self) -> None:
         """Load every compiled kernel (one short solve at hover) so the first real solve is not late."""
         v, s = self.vehicle, self.settings
-        hover = cilqr.Solver(self.problem, 2 * s.control_horizon,
-                                      cilqr.Settings(max_iterations=1, threads=1))
+        hover = cilqr.Solver(self.problem, 2 * s.control_horizon, cilqr.Settings(max_iterations=1, threads=1))
         u_hover = v.allocation_pinv @ v.hover_wrench_body()
         x = rhno.pack_state(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(3), np.clip(u_hover, 0, None))
-        row = np.concatenate([np.zeros(9), np.eye(3).ravel(), np.zeros(6)])
-        stage = np.tile(row, (2 * s.control_horizon, 1))
+        stage = np.ascontiguousarray(self.setpoints.preview_source(0).rows(0, 2 * s.control_horizon))
         k = v.nullspace.shape[1]
         rhno.simulate(x, np.zeros((s.control_horizon, k)), np.ascontiguousarray(stage[:s.control_horizon]), self.params)
         hover.solve(x, np.zeros((2 * s.control_horizon, k)), stage, self.params)
-        self.setpoints.preview(0, 2)
 
     # -- NullspaceReferenceSource ------------------------------------------------------------
     def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None:
@@ -185,56 +209,42 @@ class CiLQRPlanner:
             self._handoff(tick, estimate, controller_integral)
         offset = tick - self._window_start
         if self._window_controls is None or not 0 <= offset < len(self._window_controls):
+            self.plan_window = -1
             return None          # no plan, or the loop skipped a handoff (idle ticks): MBNO
+        self.plan_window = self._window_plan_id
         return self._window_controls[offset]
 
     def after_tick(self, tick: int, command: ActuatorCommand) -> None:
         self._last_applied = command.nullspace_coordinates
 
-    # -- handoff -------------------------------------------------------------------------------
+    # -- handoff (loop thread: copies only) ----------------------------------------------------
     def _handoff(self, tick: int, estimate: StateEstimate, integral: np.ndarray) -> None:
         s = self.settings
-        hc, h = s.control_horizon, s.horizon
+        hc = s.control_horizon
         window = tick // hc
         self.stats.windows += 1
         x_now = rhno.pack_state(estimate.position, estimate.velocity, estimate.attitude,
                                 estimate.angular_velocity, integral, estimate.motor_thrust)
+        preview = self.setpoints.preview_source(tick)
         if s.latency == "zero":
-            stage = self.setpoints.preview(tick, h)
-            request = self._make_request(window, tick, x_now, stage, self._last_applied)
-            plan = self._solve(request)
-            self._install(tick, window, plan)
+            handoff = _Handoff(window, tick, x_now, None, self._last_applied.copy(), preview, self._previous)
+            self._install(tick, window, self._solve(self._prepare(handoff)))
             return
-        plan = self._collect(window)
-        self._install(tick, window, plan)
-        # Predict the start of window j + 1 with the X in force over window j, then solve from there.
-        stage = self.setpoints.preview(tick, hc + h)
+        self._install(tick, window, self._collect(window))
+        # The solve for window j + 1 starts from the state predicted over window j with the X in
+        # force there: the plan's rows, or the last applied X held where MBNO runs.
         if self._window_controls is not None:
-            gap_controls = np.ascontiguousarray(self._window_controls)
+            gap_controls = self._window_controls.copy()
         else:
             gap_controls = np.tile(self._last_applied, (hc, 1))
-        states, _ = rhno.simulate(x_now, gap_controls, np.ascontiguousarray(stage[:hc]), self.params)
-        request = self._make_request(window + 1, tick + hc, states[-1], stage[hc:], gap_controls[-1])
-        self._submit(request)
-
-    def _make_request(self, window, start_tick, x_start, stage, last_x) -> _Request:
-        s = self.settings
-        h, hc = s.horizon, s.control_horizon
-        prev = self._previous
-        multipliers = None
-        if s.warm_start == "shifted" and prev is not None and prev.valid and prev.window == window - 1:
-            controls = np.vstack([prev.controls[hc:], np.tile(prev.controls[-1], (hc, 1))])
-            multipliers = np.vstack([prev.multipliers[hc:], np.tile(prev.multipliers[-1], (hc, 1))])
-        else:
-            rng = np.random.default_rng([s.seed, window])
-            controls = np.tile(last_x, (h, 1)) + rng.normal(0.0, s.warm_start_noise, (h, len(last_x)))
-        return _Request(window, start_tick, np.ascontiguousarray(x_start), np.ascontiguousarray(stage),
-                        np.ascontiguousarray(controls), multipliers)
+        self._submit(_Handoff(window + 1, tick, x_now, gap_controls, gap_controls[-1].copy(), preview,
+                              self._previous))
 
     def _install(self, tick: int, window: int, plan: _Plan | None) -> None:
         self._window_start = tick
         if plan is not None and plan.window == window and plan.valid:
             self._window_controls = plan.controls[:self.settings.control_horizon]
+            self._window_plan_id = plan.window
             self.stats.plan_windows += 1
         else:
             self._window_controls = None
@@ -246,16 +256,45 @@ class CiLQRPlanner:
         if plan is not None:
             self._previous = plan
 
-    # -- worker --------------------------------------------------------------------------------
-    def _submit(self, request: _Request) -> None:
-        self._due_windows.add(request.window)          # from here on, a missing plan is a fallback
+    # -- planner thread ------------------------------------------------------------------------
+    def _prepare(self, handoff: _Handoff) -> _Request:
+        """Reference rows over the horizon, the predicted start state and the warm start."""
+        s = self.settings
+        h, hc = s.horizon, s.control_horizon
+        cpu0 = time.thread_time()
+        if s.latency == "zero":
+            stage = handoff.preview.rows(handoff.tick, h)
+            x_start, start_tick = handoff.x_now, handoff.tick
+        else:
+            rows = handoff.preview.rows(handoff.tick, hc + h)
+            states, _ = rhno.simulate(handoff.x_now, handoff.gap_controls, np.ascontiguousarray(rows[:hc]),
+                                      self.params)
+            stage, x_start, start_tick = rows[hc:], states[-1], handoff.tick + hc
+        self._kernel_cpu = time.thread_time() - cpu0
+        return self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous)
+
+    def _make_request(self, window, start_tick, x_start, stage, last_x, prev) -> _Request:
+        s = self.settings
+        h, hc = s.horizon, s.control_horizon
+        multipliers = None
+        if s.warm_start == "shifted" and prev is not None and prev.valid and prev.window == window - 1:
+            controls = np.vstack([prev.controls[hc:], np.tile(prev.controls[-1], (hc, 1))])
+            multipliers = np.vstack([prev.multipliers[hc:], np.tile(prev.multipliers[-1], (hc, 1))])
+        else:
+            rng = np.random.default_rng([s.seed, window])
+            controls = np.tile(last_x, (h, 1)) + rng.normal(0.0, s.warm_start_noise, (h, len(last_x)))
+        return _Request(window, start_tick, np.ascontiguousarray(x_start), np.ascontiguousarray(stage),
+                        np.ascontiguousarray(controls), multipliers)
+
+    def _submit(self, handoff: _Handoff) -> None:
+        self._due_windows.add(handoff.window)          # from here on, a missing plan is a fallback
         with self._cv:
-            if self._busy or self._pending is not None:
-                # The previous solve is still running (it is late): skip this window's solve.
+            if self._pending is not None:
+                # Never started (the worker is still on a late solve): the newer handoff replaces it.
                 self.stats.skipped_solves += 1
-                return
-            self._pending = request
-            self._result = None
+            # While a late solve finishes, this one waits as pending and starts right after it, so
+            # that one late plan costs its own window only, not the next one too.
+            self._pending = handoff
             self._cv.notify_all()
 
     def _collect(self, window: int) -> _Plan | None:
@@ -264,12 +303,15 @@ class CiLQRPlanner:
                 while self._pending is not None or self._busy:
                     self._cv.wait()
             result = self._result
+            if result is not None and result.window < window:
+                self._result = result = None      # a late plan: its window is gone, never apply it
             if result is None or result.window != window:
                 if window >= 1 and (self._busy or self._pending is not None):
                     self.stats.late_plans += 1
                 return None
             self._result = None
             self.stats.slack.append(time.perf_counter() - result.ready_at)
+            self.stats.gil_hold.append(result.gil_time)
             return result
 
     def _worker(self) -> None:
@@ -281,10 +323,15 @@ class CiLQRPlanner:
                     self._cv.wait()
                 if self._stop:
                     return
-                request, self._pending = self._pending, None
+                handoff, self._pending = self._pending, None
                 self._busy = True
-            plan = self._solve(request)
+            cpu_wake = time.thread_time()
+            plan = self._solve(self._prepare(handoff))
             plan.ready_at = time.perf_counter()
+            # GIL hold of this window: the thread's CPU time outside the compiled kernels (the
+            # solve, the reference rows, the prediction), i.e. its Python work. CPU time, not wall
+            # time, so that waiting for the GIL does not count as holding it.
+            plan.gil_time = max(0.0, time.thread_time() - cpu_wake - self._last_compiled_time - self._kernel_cpu)
             with self._cv:
                 self._busy = False
                 self._result = plan
@@ -293,6 +340,7 @@ class CiLQRPlanner:
     def _solve(self, request: _Request) -> _Plan:
         """Run CiLQR on a request; never raises (a raising solve is a failed plan)."""
         self.stats.solves += 1
+        self._last_compiled_time = 0.0
         if request.window in self.settings.snapshot_windows:
             self.snapshots[request.window] = request
         k = self.vehicle.nullspace.shape[1]
@@ -304,6 +352,7 @@ class CiLQRPlanner:
                 self.stats.errors.append(f"window {request.window}: {type(exc).__name__}: {exc}")
             self.report(f"planner: solve for window {request.window} raised {type(exc).__name__}: {exc}")
             return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
+        self._last_compiled_time = result.profile.get("compiled_total", 0.0)
         self.stats.solve_times.append(result.solve_time)
         self.stats.iterations.append(result.iterations)
         valid = (result.status not in (cilqr.Status.FAILED, cilqr.Status.NON_FINITE)
@@ -319,6 +368,11 @@ class CiLQRPlanner:
         """The solve itself (a separate method so that tests can inject faults)."""
         return self.solver.solve(request.x_start, request.controls_init, request.stage, self.params,
                                  multipliers=request.multipliers)
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until no solve is pending or running (tests, and lockstep harnesses)."""
+        with self._cv:
+            return self._cv.wait_for(lambda: self._pending is None and not self._busy, timeout)
 
     def close(self) -> None:
         """Finish the solve in progress (so that the counters are final), then stop the worker."""

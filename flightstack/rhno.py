@@ -12,7 +12,8 @@ Stage row s (24): [p_r, v_r, a_r, R_r (9), w_r, dw_r] of the step's reference.
 
 Cost per step (paper): |u_act,k - u_act,k-1|^2_W, W = diag(weights); optionally
 + rho |A (u_cmd,k - u_act,k)|^2, the wrench the motors fail to deliver (default rho = 0).
-Constraints per step: u_min <= u_cmd,k <= u_max (2n rows, c <= 0).
+Constraints per step: u_min + m <= u_cmd,k <= u_max (2n rows, c <= 0), m the thrust margin
+(default 0: the paper's bounds).
 Hessians are Gauss-Newton (exact for the residual forms above up to second-order model terms).
 """
 
@@ -48,6 +49,16 @@ class ModelOptions:
     smoothing: float = 0.5          # N; eps of the smoothed motor gain; 0 = the exact kinked model
     wrench_weight: float = 0.0      # 1/N^2; rho of the realized-wrench term (0: the paper's cost)
     increment_weights: tuple | None = None   # (n,) diag of R_du [1/N^2]; None: all ones
+    thrust_margin: float = 0.0      # N; idle band above u_min the constraints keep u_cmd out of
+                                    # (u_min + margin <= u_cmd); the allocator applies the same bound
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.thrust_margin) and self.thrust_margin >= 0.0):
+            raise ValueError(f"thrust_margin must be a finite number >= 0 N, got {self.thrust_margin!r}")
+        if not (np.isfinite(self.smoothing) and self.smoothing >= 0.0):
+            raise ValueError(f"smoothing must be a finite number >= 0 N, got {self.smoothing!r}")
+        if not (np.isfinite(self.wrench_weight) and self.wrench_weight >= 0.0):
+            raise ValueError(f"wrench_weight must be a finite number >= 0, got {self.wrench_weight!r}")
 
 
 def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
@@ -62,7 +73,7 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
               g.position_error_max, g.velocity_error_max, options.wrench_weight]
     parts = [np.array(header, float), g.position_p, g.position_d, g.position_i, g.attitude_p, g.attitude_d,
              vehicle.inertia.ravel(), vehicle.inertia_inv.ravel(), vehicle.allocation_matrix.ravel(),
-             vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(), vehicle.thrust_min,
+             vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(), vehicle.thrust_min + options.thrust_margin,
              vehicle.thrust_max, weights]
     return np.ascontiguousarray(np.concatenate(parts))
 

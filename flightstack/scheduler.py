@@ -61,9 +61,10 @@ class FlightStack:
 
     def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
                  reference_source: NullspaceReferenceSource | None = None,
-                 initial_motor_thrust: np.ndarray | None = None, report=None) -> None:
+                 initial_motor_thrust: np.ndarray | None = None, report=None,
+                 thrust_margin: float = 0.0) -> None:
         self.vehicle = vehicle
-        self.allocator = AllocatorStage(vehicle, report=report)
+        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin)
         if initial_motor_thrust is None:
             initial_motor_thrust = self.allocator.last_command.thrust
         self.estimator = Estimator(vehicle, initial_motor_thrust)

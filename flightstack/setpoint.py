@@ -1,11 +1,15 @@
 """Setpoint sources: what the controller should track at a tick.
 
 A source answers ``update(tick) -> Reference`` and, for a planner that predicts ahead,
-``preview(tick, count)``. Offboard and mission sources (MAVLink) implement the same interface.
+``preview_source(tick)``: a cheap immutable snapshot, taken on the loop thread at a handoff, whose
+``rows(tick, count)`` the planner thread evaluates later (so the 320 reference rows of a window
+are never computed on the loop thread, and a setpoint that changes meanwhile cannot tear them).
+Offboard and mission sources (MAVLink) implement the same interface.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -14,12 +18,52 @@ from .messages import Reference, StateEstimate
 from .trajectory import PoseTrajectory
 
 
+class ReferencePreview(Protocol):
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        """Stage rows (count, 24) of the references at ticks tick .. tick + count - 1."""
+        ...
+
+
 class SetpointSource(Protocol):
     def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference: ...
 
-    def preview(self, tick: int, count: int) -> np.ndarray:
-        """Stage rows (count, 24) of the references at ticks tick .. tick + count - 1."""
-        ...
+    def preview_source(self, tick: int) -> ReferencePreview: ...
+
+
+@dataclass(frozen=True)
+class TrajectoryPreview:
+    """Rows of an (immutable) trajectory sampled at t = tick * dt."""
+
+    trajectory: PoseTrajectory
+    dt: float
+
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        return self.trajectory.sample_rows((tick + np.arange(count)) * self.dt)
+
+
+@dataclass(frozen=True)
+class HeldPreview:
+    """One reference held at every tick (a hover or hold setpoint)."""
+
+    row: np.ndarray     # (24,) stage row
+
+    @staticmethod
+    def of(reference: Reference) -> "HeldPreview":
+        return HeldPreview(reference_row(reference))
+
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        return np.tile(self.row, (count, 1))
+
+
+def reference_row(r: Reference) -> np.ndarray:
+    """A Reference as one stage row (24,): [p, v, a, R (row-major), w, dw]."""
+    return np.concatenate([r.position, r.velocity, r.acceleration, np.asarray(r.attitude).ravel(),
+                           r.angular_velocity, r.angular_acceleration])
+
+
+def preview(source: SetpointSource, tick: int, count: int) -> np.ndarray:
+    """Stage rows (count, 24) of a source from tick on (snapshot and evaluation at once)."""
+    return source.preview_source(tick).rows(tick, count)
 
 
 class TrajectorySetpoint:
@@ -30,9 +74,10 @@ class TrajectorySetpoint:
     def __init__(self, trajectory: PoseTrajectory, dt: float) -> None:
         self.trajectory = trajectory
         self.dt = dt
+        self._preview = TrajectoryPreview(trajectory, dt)
 
     def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:
         return self.trajectory.sample(tick * self.dt)
 
-    def preview(self, tick: int, count: int) -> np.ndarray:
-        return self.trajectory.sample_rows((tick + np.arange(count)) * self.dt)
+    def preview_source(self, tick: int) -> ReferencePreview:
+        return self._preview

@@ -12,11 +12,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from .equations import so3_exp
 from .messages import Reference
 
 
+@njit(cache=True, nogil=True)
 def rest_to_rest_profile(tau: float, duration: float) -> tuple[float, float, float]:
     """s, ds/dt [1/s], d2s/dt2 [1/s^2] of the 7th-order profile at normalized time tau in [0, 1]."""
     tau = min(1.0, max(0.0, tau))
@@ -25,6 +27,30 @@ def rest_to_rest_profile(tau: float, duration: float) -> tuple[float, float, flo
     ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3) / duration
     dds = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3) / (duration * duration)
     return s, ds, dds
+
+
+@njit(cache=True, nogil=True)
+def segment_rows(times, t_start, duration, position_start, position_end, attitude_start, rotation, out):
+    """Stage rows of one segment at times (T,) [s] into out (T, 24):
+    [p (3), v (3), a (3), R (9, row-major), w (3), dw (3)]. Compiled and GIL-free: the planner
+    thread evaluates 320 rows per window."""
+    phi = np.empty(3)
+    for i in range(times.shape[0]):
+        s, ds, dds = rest_to_rest_profile((times[i] - t_start) / duration, duration)
+        for j in range(3):
+            delta = position_end[j] - position_start[j]
+            out[i, j] = position_start[j] + s * delta
+            out[i, 3 + j] = ds * delta
+            out[i, 6 + j] = dds * delta
+            # d/dt [R0 Exp(s phi)] = R0 Exp(s phi) hat(ds phi): body rate ds*phi (phi is its own axis).
+            out[i, 18 + j] = ds * rotation[j]
+            out[i, 21 + j] = dds * rotation[j]
+            phi[j] = s * rotation[j]
+        E = so3_exp(phi)
+        for r in range(3):
+            for c in range(3):
+                out[i, 9 + 3 * r + c] = (attitude_start[r, 0] * E[0, c] + attitude_start[r, 1] * E[1, c]
+                                         + attitude_start[r, 2] * E[2, c])
 
 
 @dataclass(frozen=True)
@@ -38,36 +64,23 @@ class PoseSegment:
     attitude_start: np.ndarray    # (3, 3)
     rotation: np.ndarray          # (3,) rad, rotation vector in the start body frame
 
+    def __post_init__(self) -> None:
+        # Contiguous float64 copies: the compiled row kernel reads them, and a segment never
+        # changes once made (previews on the planner thread rely on it).
+        for name in ("position_start", "position_end", "attitude_start", "rotation"):
+            object.__setattr__(self, name, np.array(getattr(self, name), dtype=float, order="C"))
+
     def sample(self, t: float) -> Reference:
-        s, ds, dds = rest_to_rest_profile((t - self.t_start) / self.duration, self.duration)
-        delta = self.position_end - self.position_start
-        return Reference(
-            position=self.position_start + s * delta,
-            velocity=ds * delta,
-            acceleration=dds * delta,
-            attitude=self.attitude_start @ so3_exp(s * self.rotation),
-            # d/dt [R0 Exp(s phi)] = R0 Exp(s phi) hat(ds phi): body rate ds*phi (phi is its own axis).
-            angular_velocity=ds * self.rotation,
-            angular_acceleration=dds * self.rotation,
-        )
+        row = self.sample_rows(np.array([float(t)]))[0]
+        return Reference(position=row[0:3], velocity=row[3:6], acceleration=row[6:9],
+                         attitude=row[9:18].reshape(3, 3), angular_velocity=row[18:21],
+                         angular_acceleration=row[21:24])
 
     def sample_rows(self, t: np.ndarray) -> np.ndarray:
-        """Vectorized ``sample`` at times t (T,) [s] as stage rows (T, 24):
-        [p (3), v (3), a (3), R (9, row-major), w (3), dw (3)]."""
-        tau = np.clip((t - self.t_start) / self.duration, 0.0, 1.0)
-        T = self.duration
-        t2, t3 = tau * tau, tau * tau * tau
-        s = t2 * t2 * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
-        ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3) / T
-        dds = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3) / (T * T)
-        delta = self.position_end - self.position_start
+        """Vectorized ``sample`` at times t (T,) [s] as stage rows (T, 24) (see ``segment_rows``)."""
         rows = np.empty((t.shape[0], 24))
-        rows[:, 0:3] = self.position_start + s[:, None] * delta
-        rows[:, 3:6] = ds[:, None] * delta
-        rows[:, 6:9] = dds[:, None] * delta
-        rows[:, 9:18] = (self.attitude_start @ _so3_exp_many(s[:, None] * self.rotation)).reshape(-1, 9)
-        rows[:, 18:21] = ds[:, None] * self.rotation
-        rows[:, 21:24] = dds[:, None] * self.rotation
+        segment_rows(np.ascontiguousarray(t, dtype=float), self.t_start, self.duration, self.position_start,
+                     self.position_end, self.attitude_start, self.rotation, rows)
         return rows
 
     @property
@@ -128,19 +141,6 @@ class PoseTrajectory:
             R = seg.attitude_end
             t += T
         return PoseTrajectory(segments)
-
-
-def _so3_exp_many(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for rotation vectors (T, 3) -> rotations (T, 3, 3)."""
-    theta = np.linalg.norm(phi, axis=1)
-    small = theta < 1e-6
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
-    K = np.zeros((phi.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
 def paper_trajectory() -> PoseTrajectory:

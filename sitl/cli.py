@@ -66,6 +66,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATORS)}")
     if args.duration is not None and not args.duration > 0:
         raise CliError(f"--duration must be > 0, got {args.duration}")
+    if args.substeps < 1:
+        raise CliError(f"--substeps must be >= 1, got {args.substeps}")
     out = _check_out_dir(args.out) if args.out else None
     try:
         vehicle = load_vehicle(args.vehicle)
@@ -75,7 +77,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         planner = PlannerSettings(
             latency=args.latency, warm_start=args.warm_start, max_iterations=args.max_iterations,
             threads=args.planner_threads, time_budget=args.time_budget, seed=args.seed,
-            model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight))
+            model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight,
+                                   thrust_margin=args.thrust_margin))
         if args.realtime and args.latency == "zero":
             raise ValueError("--latency zero needs lockstep (drop --realtime)")
         if planner.max_iterations < 1 or (planner.threads is not None and planner.threads < 1):
@@ -173,8 +176,12 @@ def make_parser() -> argparse.ArgumentParser:
                        help="weight of the realized-wrench error term [1/N^2] (0: the paper's cost)")
     cilqr.add_argument("--smoothing", type=float, default=rhno.ModelOptions.smoothing,
                        help="eps of the smoothed motor kink in the prediction model [N] (0: exact)")
+    cilqr.add_argument("--thrust-margin", type=float, default=rhno.ModelOptions.thrust_margin,
+                       help="idle band above the lower thrust bound that planner and allocator keep "
+                            "u_cmd out of [N] (0: the paper's bounds)")
     cilqr.add_argument("--planner-threads", type=int, default=None,
-                       help="threads of the planner's linearization (default: 2 in lockstep, 1 in real time)")
+                       help="threads of the planner's linearization (default 1: the whole solve is one "
+                            "compiled call; more drives the steps from Python with a thread pool)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     run.set_defaults(func=_cmd_run)
 

@@ -65,9 +65,12 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
     setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     source = None
+    margin = 0.0
     if allocator == "cilqr":
-        source = CiLQRPlanner(vehicle, setpoints, planner or PlannerSettings(), realtime=realtime)
-    stack = FlightStack(vehicle, setpoints, reference_source=source)
+        planner = planner or PlannerSettings()
+        source = CiLQRPlanner(vehicle, setpoints, planner, realtime=realtime)
+        margin = planner.model.thrust_margin       # the plan-tracking QP keeps the planner's bound
+    stack = FlightStack(vehicle, setpoints, reference_source=source, thrust_margin=margin)
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(
@@ -134,6 +137,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
             "planner_max_iterations": planner_settings.max_iterations,
             "planner_smoothing_N": planner_settings.model.smoothing,
             "planner_wrench_weight": planner_settings.model.wrench_weight,
+            "planner_thrust_margin_N": planner_settings.model.thrust_margin,
         })
     return RunResult(arrays, metrics, stack, plant)
 

@@ -245,3 +245,19 @@ def test_a_solve_does_not_hold_the_gil(vehicle):
     solve_time = result["r"].solve_time
     assert solve_time > 0.02, "the solve must be long enough for the check to mean something"
     assert longest < 0.25 * solve_time, (longest, solve_time)
+
+
+def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
+    """The planner's problem, stored from a paper flight (tests/data/README.md): CiLQR run to
+    convergence reaches the cost IPOPT found on the same problem, to 1e-6 relative."""
+    from flightstack import rhno
+
+    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    P = rhno.pack_params(vehicle, rhno.ModelOptions())
+    settings = cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6)
+    result = cilqr.Solver(rhno.problem(vehicle), 300, settings).solve(
+        data["x_start"], data["controls_init"], data["stage"], P)
+    assert result.status == cilqr.Status.CONVERGED
+    assert result.max_violation <= 1e-6
+    ipopt = float(data["ipopt_cost"])
+    assert abs(result.cost - ipopt) <= 1e-6 * ipopt, (result.cost, ipopt)

@@ -33,11 +33,21 @@ class Allocation:
 
 
 class MBNOAllocator:
-    """Nullspace allocation for a vehicle: u_cmd = u0 + N X*, X* the QP's optimum around X_ref."""
+    """Nullspace allocation for a vehicle: u_cmd = u0 + N X*, X* the QP's optimum around X_ref.
 
-    def __init__(self, vehicle: VehicleParams) -> None:
+    thrust_margin m [N]: an idle band; the QP keeps u_cmd >= u_min + m (a motor that never rests on
+    zero does not have to rise again with the slow time constant). When no allocation outside the
+    band makes the wrench, the band is given up before the wrench is (status MARGIN_RELAXED).
+    """
+
+    def __init__(self, vehicle: VehicleParams, thrust_margin: float = 0.0) -> None:
+        if not (np.isfinite(thrust_margin) and 0.0 <= thrust_margin < float(np.min(vehicle.thrust_max - vehicle.thrust_min))):
+            raise ValueError(f"thrust margin must be >= 0 N and below the thrust range, got {thrust_margin!r}")
         self.vehicle = vehicle
-        self.qp = NullspaceQP(vehicle.nullspace, vehicle.thrust_min, vehicle.thrust_max)
+        self.thrust_margin = float(thrust_margin)
+        self.qp = NullspaceQP(vehicle.nullspace, vehicle.thrust_min + self.thrust_margin, vehicle.thrust_max)
+        self.qp_without_margin = (NullspaceQP(vehicle.nullspace, vehicle.thrust_min, vehicle.thrust_max)
+                                  if self.thrust_margin > 0.0 else None)
         self.fit = BoundedWrenchFit(vehicle.allocation_matrix, vehicle.thrust_min, vehicle.thrust_max)
         self._zero = np.zeros(vehicle.nullspace.shape[1])
 
@@ -57,6 +67,11 @@ class MBNOAllocator:
         result = self.qp.solve(u0, nullspace_reference)
         if result.feasible:
             return Allocation(result.thrust, result.coordinates, u0, AllocationStatus.OK, result.iterations)
+        if self.qp_without_margin is not None:
+            result = self.qp_without_margin.solve(u0, nullspace_reference)
+            if result.feasible:
+                return Allocation(result.thrust, result.coordinates, u0, AllocationStatus.MARGIN_RELAXED,
+                                  result.iterations)
         thrust = self.fit.solve(wrench_body)
         status = AllocationStatus.WRENCH_INFEASIBLE if result.solved else AllocationStatus.SOLVER_FAILED
         return Allocation(thrust, self.vehicle.nullspace.T @ (thrust - u0), u0, status, result.iterations)

@@ -42,17 +42,20 @@ class Settings:
     def vector(self) -> np.ndarray:
         """The settings as the compiled solve reads them (indexed by ``Cfg``)."""
         v = np.empty(int(Cfg.SIZE))
-        for name, value in (("MAX_ITERATIONS", self.max_iterations), ("MAX_OUTER", self.max_outer),
-                            ("COST_TOLERANCE", self.cost_tolerance),
-                            ("CONSTRAINT_TOLERANCE", self.constraint_tolerance),
-                            ("PENALTY_INITIAL", self.penalty_initial), ("PENALTY_SCALING", self.penalty_scaling),
-                            ("PENALTY_MAX", self.penalty_max), ("REG_INITIAL", self.regularization_initial),
-                            ("REG_MIN", self.regularization_min), ("REG_MAX", self.regularization_max),
-                            ("REG_FACTOR", self.regularization_factor), ("REG_STALL", self.regularization_stall),
-                            ("STEP_MIN", self.line_search_min_step), ("STEP_FACTOR", self.line_search_factor),
-                            ("ARMIJO", self.line_search_armijo), ("MIN_PIVOT", self.cholesky_min_pivot)):
-            v[Cfg[name]] = value
+        for index, name in _CFG_FIELDS:
+            v[index] = getattr(self, name)
         return v
+
+
+#: Cfg index -> Settings field.
+_CFG_FIELDS = tuple((int(Cfg[key]), name) for key, name in (
+    ("MAX_ITERATIONS", "max_iterations"), ("MAX_OUTER", "max_outer"), ("COST_TOLERANCE", "cost_tolerance"),
+    ("CONSTRAINT_TOLERANCE", "constraint_tolerance"), ("PENALTY_INITIAL", "penalty_initial"),
+    ("PENALTY_SCALING", "penalty_scaling"), ("PENALTY_MAX", "penalty_max"),
+    ("REG_INITIAL", "regularization_initial"), ("REG_MIN", "regularization_min"), ("REG_MAX", "regularization_max"),
+    ("REG_FACTOR", "regularization_factor"), ("REG_STALL", "regularization_stall"),
+    ("STEP_MIN", "line_search_min_step"), ("STEP_FACTOR", "line_search_factor"),
+    ("ARMIJO", "line_search_armijo"), ("MIN_PIVOT", "cholesky_min_pivot")))
 
 
 @dataclass
@@ -116,6 +119,7 @@ class Solver:
         self.lxT, self.lxxT = z(ndx), z((ndx, ndx))
         self.lam, self.mu = z((T, nc)), z((T, nc))
         self.out = z(int(Out.SIZE))
+        self._solve_entry = None
         self._pool = ThreadPoolExecutor(max_workers=self.settings.threads - 1,
                                         thread_name_prefix="cilqr-linearize") if self.settings.threads > 1 else None
 
@@ -147,11 +151,22 @@ class Solver:
         self.mu[:] = s.penalty_initial
         cfg = s.vector()
         if callback is None and self._pool is None:
-            self.problem.kernels["SOLVE"](x0, stage, params, self.lam, self.mu, self.traj, self.trial, self.lq,
-                                          self.K, self.d, self.lxT, self.lxxT, cfg, deadline, self.out)
+            self._compiled_solve(x0, stage, params, self.lam, self.mu, self.traj, self.trial, self.lq,
+                                 self.K, self.d, self.lxT, self.lxxT, cfg, float(deadline), self.out)
         else:
             self._solve_stepwise(x0, stage, params, cfg, deadline, callback)
         return self._result(clock() - t_start)
+
+    def _compiled_solve(self, *args) -> None:
+        """Call the compiled solve. After the first call, through its entry point: numba's dispatch
+        types every argument on each call (~0.1 ms here for these tuples of arrays, all of it holding
+        the GIL); the entry point only unboxes them."""
+        if self._solve_entry is None:
+            kernel = self.problem.kernels["SOLVE"]
+            kernel(*args)
+            self._solve_entry = kernel.overloads[tuple(kernel.typeof_pyval(a) for a in args)].entry_point
+            return
+        self._solve_entry(*args)
 
     # -- the reference path: the compiled steps, driven from Python ----------------------------
     def _solve_stepwise(self, x0, stage, params, cfg, deadline, callback) -> None:
