@@ -32,7 +32,7 @@ import numpy as np
 
 from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
-from .scheduler import pin_thread
+from .runtime.threads import pin_thread
 from .setpoint import ReferencePreview, SetpointSource
 from .vehicle import VehicleParams
 
@@ -144,7 +144,7 @@ class _Plan:
 
 
 class CiLQRPlanner:
-    """Implements ``scheduler.NullspaceReferenceSource`` with the CiLQR planner.
+    """Implements ``runtime.NullspaceReferenceSource`` with the CiLQR planner.
 
     Args:
         vehicle: vehicle parameters (the prediction model's data).

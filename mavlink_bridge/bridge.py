@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from flightstack.commander import Commander, NavMode, rotation_between
 from flightstack.messages import TelemetrySnapshot
-from flightstack.perf import PerfCounters
+from flightstack.runtime.perf import PerfCounters
 
 from . import frames
 from .mission import MissionError, to_mission

@@ -20,6 +20,7 @@ u_act              (T, n)       N      motor thrusts after this tick's motor ste
 nullspace_x        (T, k_ns)    -      X with u_cmd = u0 + N X
 alloc_status       (T,)         -      flightstack.messages.AllocationStatus
 alloc_source       (T,)         -      flightstack.messages.AllocationSource (0 MBNO, 1 plan)
+plan_window        (T,)         -      id of the planner window whose plan ran the tick (-1: none)
 tick_compute_s     (T,)         s      wall time of the flight-stack tick (not the plant)
 =================  ===========  =====  ===================================================
 """
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.scheduler import TickOutput
+from flightstack.runtime import TickOutput
 
 
 class TickLog:
@@ -48,10 +49,11 @@ class TickLog:
             "wrench_request": np.zeros((T, 6)), "u_cmd": np.zeros((T, rotors)),
             "u_act": np.zeros((T, rotors)), "nullspace_x": np.zeros((T, nullspace_dim)),
             "alloc_status": np.zeros(T, dtype=np.int8), "alloc_source": np.zeros(T, dtype=np.int8),
+            "plan_window": np.full(T, -1, dtype=np.int32),
             "tick_compute_s": np.zeros(T),
         }
 
-    def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float) -> None:
+    def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float, plan_window: int = -1) -> None:
         i, d = self.rows, self.data
         est, ref, cmd = out.estimate, out.reference, out.command
         d["t"][i] = est.tick * self.dt
@@ -69,6 +71,7 @@ class TickLog:
         d["nullspace_x"][i] = cmd.nullspace_coordinates
         d["alloc_status"][i] = int(cmd.status)
         d["alloc_source"][i] = int(cmd.source)
+        d["plan_window"][i] = plan_window
         d["tick_compute_s"][i] = compute_s
         self.rows += 1
 

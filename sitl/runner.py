@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.scheduler import FlightStack, LockstepClock, RealTimeClock, pin_thread, warm_up
+from flightstack.runtime import FlightStack, LockstepClock, RealTimeClock, pin_thread, request_realtime_priority, warm_up
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
 from .log import TickLog, save_log
+from .loop import SimulationLoop
 from .metrics import compute_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
@@ -92,28 +94,31 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
+    scheduling = None
     if realtime:
         pin_thread("loop")
+        scheduling = request_realtime_priority()
+        if not scheduling.granted:
+            print(scheduling.notice, file=sys.stderr)
         warm_up(vehicle)
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
+    planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
+
+    def on_tick(k, out, compute):
+        from_plan = planner is not None and out.command.source == AllocationSource.PLAN
+        log.record(out, plant.state.motor_thrust, compute, planner.plan_window if from_plan else -1)
+        if k % 500 == 0:
+            bar.update(k)
+
     perf = time.perf_counter
     wall0 = perf()
     try:
-        for k in range(ticks):
-            clock.wait_for_tick(k)
-            sensors = plant.sensors(k)
-            t0 = perf()
-            out = stack.tick(sensors)
-            t1 = perf()
-            plant.step(out.command.thrust)
-            log.record(out, plant.state.motor_thrust, t1 - t0)
-            if k % 500 == 0:
-                bar.update(k)
+        SimulationLoop(stack, plant, clock, on_tick).run(ticks)
     finally:
-        if isinstance(stack.reference_source, CiLQRPlanner):
-            stack.reference_source.close()
+        if planner is not None:
+            planner.close()
     wall = perf() - wall0
     bar.update(ticks, force=True)
     arrays = log.arrays()
@@ -123,7 +128,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         "clock": "realtime" if realtime else "lockstep", "substeps": substeps,
         "wall_time_s": wall, "real_time_factor": (ticks * vehicle.dt) / wall if wall > 0 else float("inf"),
         "tick_overruns": clock.overruns,
-        "clock_slip_s": getattr(clock, "slip", 0.0),
+        "clock_slip_s": clock.slip,
+        "loop_scheduling": None if scheduling is None else scheduling.policy,
         "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
     })
     if isinstance(stack.reference_source, CiLQRPlanner):

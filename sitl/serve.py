@@ -19,13 +19,15 @@ from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.scheduler import FlightStack, RealTimeClock, pin_thread, warm_up
+from flightstack.allocation import MBNOAllocator
+from flightstack.runtime import FlightStack, RealTimeClock, pin_thread, request_realtime_priority, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
 
+from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
 ALLOCATOR_NAMES = ("mbno", "cilqr")
@@ -70,6 +72,7 @@ class SitlServer:
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
         if cfg.allocator == "cilqr":
             self.stack.reference_source = self._make_planner()
+            self.stack.allocator.algorithm = self._make_algorithm("cilqr")
             self.allocator = "cilqr"
         self.params = self._build_params()
         self._snapshot: TelemetrySnapshot | None = None
@@ -78,6 +81,8 @@ class SitlServer:
         self.tick_compute = np.zeros(1 << 15)        # ring of the last 32768 tick times [s] (flat memory)
         self.clock = RealTimeClock(vehicle.dt, cfg.speed)
         self._stop = threading.Event()
+        self._stopped = False
+        self.scheduling = None
         self._loop_thread: threading.Thread | None = None
         self.bridge = MavlinkBridge(
             self.commander, self.params, lambda: self._snapshot,
@@ -89,19 +94,24 @@ class SitlServer:
     def _make_planner(self) -> CiLQRPlanner:
         return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
 
+    def _make_algorithm(self, name: str) -> MBNOAllocator:
+        """The allocation algorithm for an allocator: CiLQR's plan tracking keeps its thrust margin."""
+        margin = self.planner_settings.model.thrust_margin if name == "cilqr" else 0.0
+        return MBNOAllocator(self.vehicle, margin)
+
     def set_allocator(self, name: str) -> None:
-        """Switch MBNO <-> CiLQR in flight. The planner is built here (not in the loop) and installed
-        by the loop at a tick boundary."""
+        """Switch MBNO <-> CiLQR in flight. The planner and the algorithm (with its margin) are built
+        here (not in the loop) and installed by the loop at a tick boundary."""
         if name == self.allocator:
             return
-        self._pending_source = self._make_planner() if name == "cilqr" else None
+        self._pending_source = (self._make_planner() if name == "cilqr" else None, self._make_algorithm(name))
         self.allocator = name
 
-    def _install_pending_source(self) -> None:
+    def _install_pending_source(self, tick: int = 0) -> None:
         if self._pending_source is ...:
             return
         old = self.stack.reference_source
-        self.stack.reference_source = self._pending_source
+        self.stack.reference_source, self.stack.allocator.algorithm = self._pending_source
         self._pending_source = ...
         if isinstance(old, CiLQRPlanner):
             threading.Thread(target=old.close, daemon=True).start()
@@ -122,6 +132,9 @@ class SitlServer:
     def _set_model(self, **changes) -> None:
         self.planner_settings.model = dataclasses.replace(self.planner_settings.model, **changes)
         self._repack_planner()
+        if "thrust_margin" in changes and self.allocator == "cilqr":
+            # The plan-tracking QP takes the new bound at the next tick boundary, with the planner.
+            self._pending_source = (self.stack.reference_source, self._make_algorithm("cilqr"))
 
     def _set_max_iterations(self, value: float) -> None:
         self.planner_settings.max_iterations = int(value)
@@ -160,6 +173,9 @@ class SitlServer:
                     lambda v: self._set_model(smoothing=float(v))))
         t.add(Param("RHNO_WRENCH_W", REAL32, s.model.wrench_weight, 0.0, 100.0, "1/N^2", "realized-wrench error weight",
                     lambda v: self._set_model(wrench_weight=float(v))))
+        t.add(Param("RHNO_THR_MARGIN", REAL32, s.model.thrust_margin, 0.0, 10.0, "N",
+                    "idle band above the lower thrust bound kept by CiLQR and its plan tracking",
+                    lambda v: self._set_model(thrust_margin=float(v))))
         t.add(Param("COM_OF_LOSS_T", REAL32, cp.offboard_loss_timeout, 0.1, 60.0, "s", "offboard loss timeout", commander_param("offboard_loss_timeout")))
         t.add(Param("COM_OBL_LAND_T", REAL32, cp.offboard_hold_then_land, 0.0, 600.0, "s", "hold after offboard loss, then land", commander_param("offboard_hold_then_land")))
         t.add(Param("COM_DISARM_LAND", REAL32, cp.disarm_after_land, 0.0, 60.0, "s", "auto-disarm after landing", commander_param("disarm_after_land")))
@@ -185,22 +201,20 @@ class SitlServer:
             s.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
             c.landed, c.mission_current, len(c.mission), self.allocator, compute_s)
 
+    def _on_tick(self, tick: int, out, compute: float) -> None:
+        self.tick_compute_max = max(self.tick_compute_max, compute)
+        self.tick_compute[tick & (self.tick_compute.size - 1)] = compute
+        self.tick = tick + 1
+        if tick % self.config.telemetry_every == 0:
+            self._publish(out, compute)
+
     def _loop(self) -> None:
         pin_thread("loop")
-        perf = time.perf_counter
-        every = self.config.telemetry_every
-        while not self._stop.is_set():
-            self.clock.wait_for_tick(self.tick)
-            self._install_pending_source()
-            t0 = perf()
-            out = self.stack.tick(self.plant.sensors(self.tick))
-            compute = perf() - t0
-            self.tick_compute_max = max(self.tick_compute_max, compute)
-            self.tick_compute[self.tick & (self.tick_compute.size - 1)] = compute
-            self.plant.step(out.command.thrust)
-            if self.tick % every == 0:
-                self._publish(out, compute)
-            self.tick += 1
+        self.scheduling = request_realtime_priority()
+        if not self.scheduling.granted:
+            print(self.scheduling.notice, flush=True)
+        loop = SimulationLoop(self.stack, self.plant, self.clock, self._on_tick, self._install_pending_source)
+        loop.run(stop=self._stop)
 
     def start(self) -> None:
         warm_up(self.vehicle)
@@ -213,6 +227,10 @@ class SitlServer:
         self._loop_thread.start()
 
     def stop(self) -> None:
+        """Stop the loop, the bridge and the planner (idempotent)."""
+        if self._stopped:
+            return
+        self._stopped = True
         self._stop.set()
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)

@@ -84,7 +84,7 @@ def test_model_derivatives_match_finite_differences(vehicle, rng, options, t):
 
 def test_model_reproduces_the_flight_stack_step(vehicle):
     """One prediction step with the exact motor model equals one tick of stage + plant equations."""
-    from flightstack.scheduler import FlightStack
+    from flightstack.runtime import FlightStack
     from flightstack.setpoint import TrajectorySetpoint
     from sitl.plant import Plant, PlantState
 

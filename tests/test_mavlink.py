@@ -284,14 +284,15 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
         sim_wait(server, 7.0)
         pos = _latest(gcs, "LOCAL_POSITION_NED")
         assert abs(pos.z + 2.0) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
+        u = server.telemetry().thrust_command
+        assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
+        server.stop()                     # the counters are read at rest, not mid-handoff
         stats = server.stack.reference_source.stats
         # Lockstep: no plan is late. At lift-off a few plans miss the bound tolerance within the
         # iteration budget; those windows (and only those, plus the first) run MBNO.
         assert stats.late_plans == 0 and stats.plan_windows > 100
         assert stats.plan_windows + stats.fallback_windows + stats.unplanned_windows == stats.windows
         assert stats.fallback_windows == stats.failed_plans
-        u = server.telemetry().thrust_command
-        assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
     finally:
         server.stop()
         gcs.close()

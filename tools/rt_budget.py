@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from flightstack.planner import CiLQRPlanner  # noqa: E402
-from flightstack.scheduler import TICK_STAGES  # noqa: E402
+from flightstack.runtime import TICK_STAGES  # noqa: E402
 from flightstack.vehicle import load_vehicle  # noqa: E402
 from mavlink_bridge.client import free_udp_ports  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402

@@ -1,4 +1,4 @@
-"""The fixed-rate loop: one flight-stack tick, wired by a builder, and the clocks that pace it.
+"""One flight-stack tick, wired by a builder (the fixed stage order of the 500 Hz loop).
 
 One tick (DESIGN.md section 6): sensors -> estimator -> setpoint source -> controller ->
 nullspace reference source (MBNO or the planner's handoff) -> allocator -> actuator command.
@@ -7,22 +7,21 @@ Integer tick counts drive everything (t = tick * dt), so no float drift breaks d
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from .allocator import AllocatorStage
-from .controller import Controller
-from .equations import rigid_body_step
-from .estimator import Estimator
+from ..allocator import AllocatorStage
+from ..controller import Controller
+from ..equations import rigid_body_step
+from ..estimator import Estimator
+from ..messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
+                        StateEstimate, WrenchRequest)
+from ..setpoint import SetpointSource
+from ..vehicle import VehicleParams
 from .perf import PerfCounters
-from .messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
-                       StateEstimate, WrenchRequest)
-from .setpoint import SetpointSource
-from .vehicle import VehicleParams
 
 
 class NullspaceReferenceSource(Protocol):
@@ -118,34 +117,12 @@ class FlightStack:
         return TickOutput(estimate, reference, wrench, command)
 
 
-def pin_thread(role: str) -> int | None:
-    """Pin the calling thread to a core of its own: "loop" to the first allowed CPU, "planner" to
-    the last. Returns the CPU, or None where there is one CPU or no affinity API.
-
-    Measured here: unpinned, a planner thread that wakes every 40 ms sometimes lands on the loop's
-    core, and the scheduler then delays the loop's wake-up by one or two scheduler ticks (1.9 and
-    3.9 ms late starts, 1-2 % of ticks); pinned, the worst start was 2 us late.
-    """
-    try:
-        allowed = sorted(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return None
-    if len(allowed) < 2:
-        return None
-    cpu = allowed[0] if role == "loop" else allowed[-1]
-    try:
-        os.sched_setaffinity(0, {cpu})        # 0: the calling thread (Linux affinity is per thread)
-    except OSError:
-        return None
-    return cpu
-
-
 def warm_up(vehicle: VehicleParams) -> None:
     """Run a throwaway flight stack for a few ticks, and the rigid body once, so that every compiled
     function of the loop and the plant is loaded (numba's first call of a cached function costs
     milliseconds) before a real-time loop starts."""
-    from .setpoint import TrajectorySetpoint
-    from .trajectory import PoseTrajectory
+    from ..setpoint import TrajectorySetpoint
+    from ..trajectory import PoseTrajectory
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
@@ -154,66 +131,3 @@ def warm_up(vehicle: VehicleParams) -> None:
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
     rigid_body_step(p, np.zeros(3), np.eye(3), np.zeros(3), vehicle.hover_wrench_body(), vehicle.mass,
                     vehicle.inertia, vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)
-
-
-class LockstepClock:
-    """Simulated time only: each tick starts as soon as the previous one is done."""
-
-    realtime = False
-
-    def __init__(self, dt: float) -> None:
-        self.dt = dt
-        self.overruns = 0
-
-    def wait_for_tick(self, tick: int) -> None:
-        return None
-
-
-class RealTimeClock:
-    """Paces ticks by the wall clock (monotonic). A tick that starts past its deadline is an overrun.
-
-    Args:
-        dt: tick period [s]. speed: simulated seconds per wall second (1.0 = real time).
-    """
-
-    realtime = True
-
-    #: GIL switch interval while a real-time clock runs [s]. Python's default (5 ms) would let a
-    #: planner thread's Python glue keep the loop waiting for more than two ticks.
-    switch_interval = 2e-4
-
-    def __init__(self, dt: float, speed: float = 1.0) -> None:
-        import sys
-        sys.setswitchinterval(self.switch_interval)
-        self.dt = dt
-        self.period = dt / speed
-        self.overruns = 0
-        self.slip = 0.0                 # s the schedule was re-anchored by, in all
-        self.start_jitter_max = 0.0
-        self.perf = PerfCounters(("start_jitter",))     # tick start minus its due time [s]
-        self._t0: float | None = None
-
-    def wait_for_tick(self, tick: int) -> None:
-        now = time.perf_counter()
-        if self._t0 is None:
-            self._t0 = now - tick * self.period
-        due = self._t0 + tick * self.period
-        if now > due + self.period:
-            # Started more than one period late: the previous tick missed its deadline. Count it
-            # once and re-anchor the schedule here (the simulation slips behind the wall clock),
-            # rather than rushing a burst of late ticks to catch up.
-            self.overruns += 1
-            self.slip += now - due
-            self._t0 = now - tick * self.period
-            due = now
-        while True:
-            remaining = due - time.perf_counter()
-            if remaining <= 0:
-                break
-            # Sleep most of the way, spin the last 0.1 ms: sleep() overshoots by ~0.06 ms on Linux
-            # (timer slack), and spinning longer takes CPU from the planner.
-            if remaining > 1.5e-4:
-                time.sleep(remaining - 1e-4)
-        jitter = time.perf_counter() - due
-        self.start_jitter_max = max(self.start_jitter_max, jitter)
-        self.perf.record(0, jitter)

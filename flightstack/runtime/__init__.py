@@ -1,0 +1,11 @@
+"""The runtime of the flight stack: the tick and its builder (``loop``), the clocks that pace it
+(``clock``), where its threads run (``threads``: pinning, SCHED_FIFO) and the perf counters
+(``perf``)."""
+
+from .clock import LockstepClock, RealTimeClock
+from .loop import TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up
+from .perf import PerfCounters
+from .threads import SchedulingResult, pin_thread, request_realtime_priority
+
+__all__ = ["FlightStack", "LockstepClock", "NullspaceReferenceSource", "PerfCounters", "RealTimeClock",
+           "SchedulingResult", "TICK_STAGES", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]
