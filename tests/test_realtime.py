@@ -1,7 +1,8 @@
 """Opt-in real-time budget check (wall-clock dependent): ``pytest -m realtime``.
 
 Runs the served vehicle in real time with CiLQR and the MAVLink bridge for a short flight and
-checks the default budget file (tools/budgets/default.toml). Not part of the default suite:
+checks the default budget file (tools/budgets/default.toml), ratio limits included (each real-
+time tick figure against the same run's lockstep MBNO tick on this machine). Not part of the default suite:
 CI machines are noisy, and a budget is a property of the machine, not of the code.
 """
 
@@ -21,4 +22,6 @@ def test_short_flight_fits_the_default_budget(allocator):
     report, rows = rt_budget.run(allocator, 15.0, ROOT / "tools" / "budgets" / "default.toml")
     failed = [(what, measured, budget) for what, measured, budget, ok in rows if not ok]
     assert report["ticks"] > 7000
+    # The ratio budgets (against this run's own lockstep baseline) are among the checks.
+    assert any(what.startswith("tick p99 / lockstep") for what, *_ in rows)
     assert not failed, f"over budget: {failed}"

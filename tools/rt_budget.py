@@ -11,6 +11,11 @@ it arms, takes off to 2 m and flies back and forth with full-pose turns for ``--
 companion computer). Prints, per stage, median / p99 / max against its budget with a verdict; tick
 overruns and start jitter; planner solve p50/p99/max against its cadence and fallback windows; the
 bridge's work per iteration. Saves a latency histogram, and exits 1 when a budget is exceeded.
+
+Budgets that travel between machines: before the real-time run, the same process measures this
+machine's lockstep MBNO tick (the paper scenario, ``--baseline-seconds``, no pacing, no neighbours),
+and every real-time tick figure is reported also as a ratio to it. The budget's [ratios] section
+limits those ratios; the absolute 2 ms period limits stay.
 """
 
 from __future__ import annotations
@@ -100,9 +105,29 @@ class OffboardClient:
             self.mode_set = True
 
 
+def lockstep_baseline(vehicle, seconds: float) -> dict:
+    """This machine's lockstep MBNO tick [ms]: p50 / p99 / max of the flight-stack tick alone."""
+    from sitl.runner import run_scenario
+
+    result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds)
+    t = result.log["tick_compute_s"][50:] * 1e3          # the first ticks load caches
+    return {"seconds": seconds, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
+            "max_ms": float(t.max())}
+
+
 def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]:
     """(what, measured, budget, ok) rows."""
     rows = []
+    base = report.get("baseline")
+    ratios = budget.get("ratios", {})
+    if base:
+        tick = report["stages"]["tick"]
+        limit = ratios.get(f"tick_p99_{report['allocator']}")
+        if limit is not None:
+            rows.append((f"tick p99 / lockstep p99", tick["p99_ms"] / base["p99_ms"], limit))
+        limit = ratios.get(f"tick_p50_{report['allocator']}")
+        if limit is not None:
+            rows.append((f"tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit))
     for stage in ("estimator", "setpoint", "controller", "handoff", "allocator"):
         if stage in budget.get("stages", {}) and report["stages"][stage].get("count"):
             rows.append((f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], budget["stages"][stage]))
@@ -121,11 +146,12 @@ def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]
 
 
 def run(allocator: str, duration: float, budget_path: Path, client: bool = False, load: bool = False,
-        plot: Path | None = None) -> tuple[dict, list]:
+        plot: Path | None = None, baseline_seconds: float = 10.0) -> tuple[dict, list]:
     budget = tomllib.loads(Path(budget_path).read_text())
     vehicle = load_vehicle()
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
         raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
+    baseline = lockstep_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
                       api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"))
@@ -143,6 +169,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
             burner.terminate()
     perf = server.stack.perf
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load,
+              "baseline": baseline,
+              "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
               "overrun_rate": server.clock.overruns / max(1, server.tick),
               "stages": {name: perf.summary(name) for name in TICK_STAGES},
@@ -193,10 +221,17 @@ def _plot(server, planner, path: Path, budget: dict) -> None:
 def print_report(report: dict, rows: list) -> None:
     print(f"real-time budget: allocator {report['allocator']}, {report['duration_s']:g} s, "
           f"client {'attached' if report['client'] else 'none'}, load {'one core busy' if report['load'] else 'none'}")
-    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}")
+    base = report.get("baseline")
+    if base:
+        print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
+              f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
+    print(f"loop thread scheduling: {report.get('loop_scheduling')}")
+    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}" + ("   p50 / p99 x baseline" if base else ""))
     for name, s in report["stages"].items():
         if s.get("count"):
-            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}")
+            ratio = f"   {s['p50_ms'] / base['p50_ms']:5.2f} / {s['p99_ms'] / base['p99_ms']:5.2f}" \
+                if base and name == "tick" else ""
+            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}{ratio}")
     print(f"ticks {report['ticks']}, overruns {report['overruns']}; start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms")
     if "planner" in report:
         p = report["planner"]
@@ -218,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", action="store_true", help="keep one core busy with a second process")
     ap.add_argument("--plot", default="runs/rt_budget.png")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--baseline-seconds", type=float, default=10.0,
+                    help="seconds of lockstep MBNO measured first as this machine's baseline (0: skip)")
     args = ap.parse_args(argv)
     if not args.duration >= 10:
         print("error: --duration must be >= 10 s (take-off takes about 5 s)", file=sys.stderr)
@@ -228,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     plot = Path(args.plot) if args.plot else None
     if plot is not None:
         plot.parent.mkdir(parents=True, exist_ok=True)
-    report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot)
+    report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
+                       args.baseline_seconds)
     print_report(report, rows)
     if args.json:
         Path(args.json).write_text(json.dumps({"report": report, "checks": [
