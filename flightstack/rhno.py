@@ -49,8 +49,10 @@ class ModelOptions:
     smoothing: float = 0.5          # N; eps of the smoothed motor gain; 0 = the exact kinked model
     wrench_weight: float = 0.0      # 1/N^2; rho of the realized-wrench term (0: the paper's cost)
     increment_weights: tuple | None = None   # (n,) diag of R_du [1/N^2]; None: all ones
-    thrust_margin: float = 0.0      # N; idle band above u_min the constraints keep u_cmd out of
-                                    # (u_min + margin <= u_cmd); the allocator applies the same bound
+    thrust_margin: float = 0.5      # N; idle band above u_min the constraints keep u_cmd out of
+                                    # (u_min + margin <= u_cmd); the allocator applies the same bound.
+                                    # 0.5 N (0.9 % of u_max): the smallest margin of the measured
+                                    # trade-off (README) that costs no tracking; 0 = the paper's bounds
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.thrust_margin) and self.thrust_margin >= 0.0):

@@ -223,7 +223,7 @@ def test_a_solve_does_not_hold_the_gil(vehicle):
     from flightstack import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
-    P = rhno.pack_params(vehicle, rhno.ModelOptions())
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
     solver = cilqr.Solver(rhno.problem(vehicle), data["stage"].shape[0],
                           cilqr.Settings(max_iterations=40, max_outer=10, cost_tolerance=1e-12,
                                          constraint_tolerance=1e-9))
@@ -253,7 +253,7 @@ def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
     from flightstack import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
-    P = rhno.pack_params(vehicle, rhno.ModelOptions())
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
     settings = cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6)
     result = cilqr.Solver(rhno.problem(vehicle), 300, settings).solve(
         data["x_start"], data["controls_init"], data["stage"], P)

@@ -104,7 +104,7 @@ def test_a_stale_plan_is_never_applied(vehicle):
     assert np.array_equal(~from_plan, np.isin(window_of_tick, [0, 2, 3]))
 
 
-@pytest.mark.parametrize("margin", [1.0])
+@pytest.mark.parametrize("margin", [ModelOptions.thrust_margin])
 def test_thrust_margin_holds_on_every_tick_with_exact_wrench(vehicle, margin):
     """With margin m, no CiLQR tick of a paper segment (30-31 s, where motors rest on zero without
     it) commands a motor below m, and the wrench is still reproduced exactly."""
@@ -119,5 +119,6 @@ def test_thrust_margin_holds_on_every_tick_with_exact_wrench(vehicle, margin):
     made = u @ vehicle.allocation_matrix.T
     assert np.max(np.abs(made - log["wrench_request"][segment])) < 1e-8
     # Without the margin the same segment does rest a motor on zero (the test is not vacuous).
-    plain = run_scenario("paper", "cilqr", vehicle=vehicle, duration=31.0, planner=PlannerSettings())
+    plain = run_scenario("paper", "cilqr", vehicle=vehicle, duration=31.0,
+                         planner=PlannerSettings(model=ModelOptions(thrust_margin=0.0)))
     assert plain.log["u_cmd"][plain.log["t"] >= 30.0].min() <= 1e-6
