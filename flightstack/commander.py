@@ -10,6 +10,7 @@ as given (the controller's error saturation bounds the response to a step).
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 import threading
@@ -20,6 +21,7 @@ import numpy as np
 from .equations import so3_log
 from .messages import Reference, StateEstimate
 from .setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
+from .shaper import SetpointShaper, ShaperLimits
 from .trajectory import PoseSegment, PoseTrajectory
 
 
@@ -50,6 +52,7 @@ class CommanderParams:
     disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
     max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
     max_altitude: float = 50.0             # m      GF_MAX_VER_DIST
+    shaper: ShaperLimits = field(default_factory=ShaperLimits)   # offboard setpoint shaping (MPC_JERK_MAX, ...)
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,8 @@ class Commander:
         self._offboard_attitude: np.ndarray | None = None
         self._offboard_stamps: list[float] = []
         self._offboard_lost_at: float | None = None
+        # Offboard setpoints are steps; the loop tracks them through the jerk-limited shaper.
+        self._shaper = SetpointShaper(dt, self.params.shaper)
         self.mission: list[MissionItem] = []
         self.mission_current = 0
         self._leg_end = math.inf
@@ -122,7 +127,7 @@ class Commander:
         if self._trajectory is not None:
             return self._trajectory.sample(self.now)
         if self.mode == NavMode.OFFBOARD and self._offboard_position is not None:
-            return self._offboard_reference()
+            return self._shaper.current()
         return self._hold
 
     def _leg(self, position, rotation=None, duration: float = 0.0, speed: float | None = None) -> float:
@@ -196,6 +201,8 @@ class Commander:
             if mode == NavMode.OFFBOARD:
                 if not self._offboard_streaming():
                     return CommandResult(False, "Offboard denied: no setpoint stream (send setpoints first, >2 Hz)")
+                self._shaper.set_limits(self.params.shaper)
+                self._shaper.reset(self._current_reference())     # from the reference tracked so far
                 self._trajectory = None
                 self._offboard_lost_at = None
                 self._set_mode_locked(mode)
@@ -321,12 +328,20 @@ class Commander:
                 self._offboard_lost_at = None
             return CommandResult(True)
 
+    def set_shaper_limits(self, **changes) -> None:
+        """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
+        with self._lock:
+            self.params.shaper = dataclasses.replace(self.params.shaper, **changes)
+            self._shaper.set_limits(self.params.shaper)
+
     def _offboard_streaming(self) -> bool:
         recent = [t for t in self._offboard_stamps if self.now - t <= 1.0]
         return len(recent) >= 2 and self.now - recent[-1] <= self.params.offboard_loss_timeout
 
     def _offboard_reference(self) -> Reference:
-        return self._rest(self._offboard_position, self._offboard_attitude)
+        """Where offboard flight is now: the shaped reference, at rest (a hold after a loss)."""
+        shaped = self._shaper.current()
+        return self._rest(shaped.position, shaped.attitude)
 
     # -- mission execution ---------------------------------------------------------------------
     def _start_item_locked(self) -> None:
@@ -404,6 +419,9 @@ class Commander:
                     self._finish_leg()
                     if self.mode == NavMode.TAKEOFF:
                         self._set_mode_locked(NavMode.LOITER)
+            if self.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+                self._shaper.set_target(self._offboard_position, self._offboard_attitude)
+                self._shaper.step()
             ref = self._current_reference()
             # On the ground the motors idle until the reference asks to climb (takeoff, a mission,
             # an offboard setpoint above the ground): no thrust pushing into the ground.
@@ -435,10 +453,13 @@ class Commander:
             self._disarm_locked("Auto-disarmed after landing" if self._flew_since_arming else "Auto-disarmed: no takeoff")
 
     def preview_source(self, tick: int) -> ReferencePreview:
-        """For the planner: the active leg (trajectories are immutable), else the held pose."""
+        """For the planner: the active leg (trajectories are immutable), the offboard shaper's
+        future (a copy of its state run forward), else the held pose."""
         with self._lock:
             if self._trajectory is not None:
                 return TrajectoryPreview(self._trajectory, self.dt)
+            if self.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+                return self._shaper.preview()
             return HeldPreview.of(self._current_reference())
 
     def drain(self) -> tuple[list, list]:

@@ -181,7 +181,27 @@ class SitlServer:
         t.add(Param("COM_DISARM_LAND", REAL32, cp.disarm_after_land, 0.0, 60.0, "s", "auto-disarm after landing", commander_param("disarm_after_land")))
         t.add(Param("COM_DISARM_PRFLT", REAL32, cp.disarm_preflight, 0.0, 600.0, "s", "auto-disarm when armed and not taking off", commander_param("disarm_preflight")))
         t.add(Param("MIS_TAKEOFF_ALT", REAL32, cp.takeoff_altitude, 0.5, 50.0, "m", "default takeoff altitude", commander_param("takeoff_altitude")))
-        t.add(Param("MPC_Z_VEL_MAX_UP", REAL32, cp.climb_speed, 0.1, 5.0, "m/s", "climb speed", commander_param("climb_speed")))
+        def climb(v):
+            cp.climb_speed = float(v)
+            self.commander.set_shaper_limits(z_vel_max_up=float(v))
+
+        def shaper_param(attr):
+            return lambda v: self.commander.set_shaper_limits(**{attr: float(v)})
+
+        self.commander.set_shaper_limits(z_vel_max_up=cp.climb_speed)
+        t.add(Param("MPC_Z_VEL_MAX_UP", REAL32, cp.climb_speed, 0.1, 5.0, "m/s", "climb speed (legs and offboard shaping)", climb))
+        sh = cp.shaper
+        for name, attr, hi, unit, what in (
+                ("MPC_XY_VEL_MAX", "xy_vel_max", 10.0, "m/s", "offboard shaping: horizontal speed per axis"),
+                ("MPC_Z_VEL_MAX_DN", "z_vel_max_dn", 5.0, "m/s", "offboard shaping: descent speed"),
+                ("MPC_ACC_HOR_MAX", "acc_hor_max", 10.0, "m/s^2", "offboard shaping: horizontal acceleration"),
+                ("MPC_ACC_UP_MAX", "acc_up_max", 10.0, "m/s^2", "offboard shaping: upward acceleration"),
+                ("MPC_ACC_DOWN_MAX", "acc_down_max", 10.0, "m/s^2", "offboard shaping: downward acceleration"),
+                ("MPC_JERK_MAX", "jerk_max", 50.0, "m/s^3", "offboard shaping: jerk"),
+                ("SHP_ATT_RATE_MAX", "rate_max", 5.0, "rad/s", "offboard shaping: attitude rate per axis"),
+                ("SHP_ATT_ACC_MAX", "rate_acc_max", 20.0, "rad/s^2", "offboard shaping: angular acceleration"),
+                ("SHP_ATT_JERK_MAX", "rate_jerk_max", 100.0, "rad/s^3", "offboard shaping: angular jerk")):
+            t.add(Param(name, REAL32, getattr(sh, attr), 0.01, hi, unit, what, shaper_param(attr)))
         t.add(Param("MPC_LAND_SPEED", REAL32, cp.land_speed, 0.1, 3.0, "m/s", "landing speed", commander_param("land_speed")))
         t.add(Param("MPC_XY_CRUISE", REAL32, cp.cruise_speed, 0.1, 5.0, "m/s", "cruise speed", commander_param("cruise_speed")))
         t.add(Param("RTL_RETURN_ALT", REAL32, cp.rtl_altitude, 0.5, 50.0, "m", "return altitude", commander_param("rtl_altitude")))

@@ -1,0 +1,235 @@
+"""Jerk-limited setpoint shaping (PX4's PositionSmoothing / trajectory generator, in spirit).
+
+A setpoint from a ground station is a step. Tracked raw, it asks the controller for an impulse of
+force and torque: the motors saturate, the wrench cannot be made, and a plan solved for the
+reference of a moment ago is far from the new one. The shaper turns each step into a reference
+that respects velocity, acceleration and jerk limits, and it is deterministic: the planner thread
+predicts the very references the loop will track by running a copy of the shaper forward
+(``ShaperPreview``).
+
+Per axis, one tick is a cascade with a triple pole at -w (no overshoot in its linear zone):
+v_des = sign(e) min(v_lim, v_brake(|e|), w/3 |e|), a_des = w (v_des - v) within the acceleration
+limits, j = 3 w (a_des - a) within the jerk limit, with two guards that make the limits hold
+exactly: the acceleration never passes its bound (j is cut to reach it at most), and the velocity
+never passes its bound (jerk reverses when a |a| / 2 j_max of speed would still be gained).
+v_brake(d) is the speed from which a jerk-limited stop takes distance d. Integration is exact for
+the piecewise-constant jerk. Position axes are world x, y, z (z up, with separate up/down limits);
+attitude is shaped as a rotation vector phi about an anchor attitude, R = R_anchor Exp(phi), the
+anchor moving to the shaped attitude whenever the target attitude changes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .equations import so3_exp, so3_log
+from .jacobians import so3_right_jacobian
+from .messages import Reference
+
+# Limits vector layout (``ShaperLimits.vector``).
+L_VXY, L_VUP, L_VDN, L_AXY, L_AUP, L_ADN, L_JERK, L_WMAX, L_DWMAX, L_DDWMAX = range(10)
+
+
+@dataclass(frozen=True)
+class ShaperLimits:
+    """Limits of the shaped reference, with PX4's parameter names where PX4 has one."""
+
+    xy_vel_max: float = 1.0        # m/s      MPC_XY_VEL_MAX (per horizontal axis here)
+    z_vel_max_up: float = 0.5      # m/s      MPC_Z_VEL_MAX_UP
+    z_vel_max_dn: float = 0.5      # m/s      MPC_Z_VEL_MAX_DN
+    acc_hor_max: float = 1.5       # m/s^2    MPC_ACC_HOR_MAX
+    acc_up_max: float = 1.5        # m/s^2    MPC_ACC_UP_MAX
+    acc_down_max: float = 1.5      # m/s^2    MPC_ACC_DOWN_MAX
+    jerk_max: float = 4.0          # m/s^3    MPC_JERK_MAX
+    rate_max: float = 1.0          # rad/s    attitude rate per axis (this project's SHP_ATT_RATE_MAX)
+    rate_acc_max: float = 2.0      # rad/s^2  SHP_ATT_ACC_MAX
+    rate_jerk_max: float = 8.0     # rad/s^3  SHP_ATT_JERK_MAX
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"shaper limit {name} must be a finite number > 0, got {value!r}")
+
+    def vector(self) -> np.ndarray:
+        return np.array([self.xy_vel_max, self.z_vel_max_up, self.z_vel_max_dn, self.acc_hor_max, self.acc_up_max,
+                         self.acc_down_max, self.jerk_max, self.rate_max, self.rate_acc_max, self.rate_jerk_max])
+
+
+@njit(cache=True, nogil=True)
+def braking_speed(distance: float, acc: float, jerk: float) -> float:
+    """Speed [m/s] from which a stop with |a| <= acc and |j| <= jerk, starting at a = 0, takes
+    ``distance``: v sqrt(v / j) below v = acc^2 / jerk, v^2 / 2a + v a / 2j above."""
+    if distance <= 0.0:
+        return 0.0
+    if distance <= acc ** 3 / (jerk * jerk):
+        return (distance * distance * jerk) ** (1.0 / 3.0)
+    c = acc * acc / (2.0 * jerk)
+    return -c + math.sqrt(c * c + 2.0 * acc * distance)
+
+
+@njit(cache=True, nogil=True)
+def axis_step(x, v, a, target, v_pos, v_neg, a_pos, a_neg, j_max, dt):
+    """One tick of the 1-D shaper toward ``target``; limits: v in [-v_neg, v_pos], a in [-a_neg,
+    a_pos], |j| <= j_max. Returns (x, v, a, j) after the tick."""
+    w = j_max / max(a_pos, a_neg)          # bandwidth of the cascade [1/s]
+    e = target - x
+    if e >= 0.0:
+        v_des = min(v_pos, braking_speed(e, 0.5 * a_neg, 0.5 * j_max), w / 3.0 * e)
+    else:
+        v_des = -min(v_neg, braking_speed(-e, 0.5 * a_pos, 0.5 * j_max), -w / 3.0 * e)
+    a_des = min(a_pos, max(-a_neg, w * (v_des - v)))
+    j = min(j_max, max(-j_max, 3.0 * w * (a_des - a)))
+    # Velocity guard: with a > 0, v still grows by a^2 / 2 j_max while a returns to zero at full
+    # jerk. If that peak after this tick would pass the limit, reverse now: the peak from here is
+    # then at most the limit (the previous tick checked exactly this state).
+    a1 = a + j * dt
+    v1 = v + a * dt + 0.5 * j * dt * dt
+    if a1 > 0.0 and v1 + a1 * a1 / (2.0 * j_max) > v_pos:
+        j = -j_max
+    elif a1 < 0.0 and v1 - a1 * a1 / (2.0 * j_max) < -v_neg:
+        j = j_max
+    # Acceleration guard: reach the bound at most.
+    j = min(j, (a_pos - a) / dt)
+    j = max(j, (-a_neg - a) / dt)
+    x_new = x + v * dt + 0.5 * a * dt * dt + j * dt * dt * dt / 6.0
+    v_new = v + a * dt + 0.5 * j * dt * dt
+    a_new = a + j * dt
+    return x_new, v_new, a_new, j
+
+
+@njit(cache=True, nogil=True)
+def shaper_step(lin, ang, target_p, target_phi, limits, dt):
+    """Advance the shaper state by one tick in place. lin (3, 3): rows x, y, z; columns p, v, a.
+    ang (3, 3): the same for phi about the anchor. Returns the jerks (6,) of the tick."""
+    jerks = np.empty(6)
+    for i in range(3):
+        if i < 2:
+            vp, vn, ap, an = limits[L_VXY], limits[L_VXY], limits[L_AXY], limits[L_AXY]
+        else:
+            vp, vn, ap, an = limits[L_VUP], limits[L_VDN], limits[L_AUP], limits[L_ADN]
+        lin[i, 0], lin[i, 1], lin[i, 2], jerks[i] = axis_step(lin[i, 0], lin[i, 1], lin[i, 2], target_p[i],
+                                                               vp, vn, ap, an, limits[L_JERK], dt)
+        w, dw, ddw = limits[L_WMAX], limits[L_DWMAX], limits[L_DDWMAX]
+        ang[i, 0], ang[i, 1], ang[i, 2], jerks[3 + i] = axis_step(ang[i, 0], ang[i, 1], ang[i, 2], target_phi[i],
+                                                                   w, w, dw, dw, ddw, dt)
+    return jerks
+
+
+@njit(cache=True, nogil=True)
+def reference_row(lin, ang, anchor, out):
+    """The shaped reference as a stage row (24,): [p, v, a, R (row-major), w, dw] (body rates)."""
+    phi = np.empty(3)
+    for i in range(3):
+        out[i] = lin[i, 0]
+        out[3 + i] = lin[i, 1]
+        out[6 + i] = lin[i, 2]
+        phi[i] = ang[i, 0]
+    R = anchor @ so3_exp(phi)
+    Jr = so3_right_jacobian(phi)
+    for r in range(3):
+        for c in range(3):
+            out[9 + 3 * r + c] = R[r, c]
+        # w = J_r(phi) phi_dot; dw ~= J_r(phi) phi_ddot (the dJ_r/dt phi_dot term is second order
+        # in the small rates the limits allow, and only feeds the controller's feed-forward).
+        out[18 + r] = Jr[r, 0] * ang[0, 1] + Jr[r, 1] * ang[1, 1] + Jr[r, 2] * ang[2, 1]
+        out[21 + r] = Jr[r, 0] * ang[0, 2] + Jr[r, 1] * ang[1, 2] + Jr[r, 2] * ang[2, 2]
+
+
+@njit(cache=True, nogil=True)
+def shaper_rows(lin, ang, anchor, target_p, target_phi, limits, dt, count, out):
+    """Rows of ``count`` ticks into out (count, 24), row 0 the current state, each next row one
+    shaper tick later: what the loop will track if the targets stay. Works on copies."""
+    lin = lin.copy()
+    ang = ang.copy()
+    for k in range(count):
+        if k > 0:
+            shaper_step(lin, ang, target_p, target_phi, limits, dt)
+        reference_row(lin, ang, anchor, out[k])
+
+
+class SetpointShaper:
+    """The shaper of one setpoint stream. ``reset`` to a reference, ``set_target``, then ``step``
+    once per tick. Not thread-safe: its owner (the commander) holds its lock."""
+
+    def __init__(self, dt: float, limits: ShaperLimits | None = None) -> None:
+        self.dt = dt
+        self.limits = limits or ShaperLimits()
+        self._limits = self.limits.vector()
+        self.lin = np.zeros((3, 3))
+        self.ang = np.zeros((3, 3))
+        self.anchor = np.eye(3)
+        self.target_position = np.zeros(3)
+        self.target_attitude = np.eye(3)
+        self._target_phi = np.zeros(3)
+        self._row = np.empty(24)
+
+    def set_limits(self, limits: ShaperLimits) -> None:
+        self.limits = limits
+        self._limits = limits.vector()
+
+    def reset(self, reference: Reference) -> None:
+        """Start from a reference (the one tracked so far): its pose, rates and accelerations."""
+        self.lin[:, 0] = reference.position
+        self.lin[:, 1] = reference.velocity
+        self.lin[:, 2] = reference.acceleration
+        self.anchor = np.array(reference.attitude, dtype=float)
+        self.ang[:, 0] = 0.0
+        self.ang[:, 1] = reference.angular_velocity     # J_r(0) = I
+        self.ang[:, 2] = reference.angular_acceleration
+        self.target_position = self.lin[:, 0].copy()
+        self.target_attitude = self.anchor.copy()
+        self._target_phi = np.zeros(3)
+
+    def set_target(self, position: np.ndarray, attitude: np.ndarray) -> None:
+        self.target_position = np.array(position, dtype=float)
+        attitude = np.asarray(attitude, dtype=float)
+        if not np.array_equal(attitude, self.target_attitude):
+            # Re-anchor at the shaped attitude, so that phi stays small and its target is the
+            # shortest turn from where the reference is now.
+            reference_row(self.lin, self.ang, self.anchor, self._row)
+            self.anchor = self._row[9:18].reshape(3, 3).copy()
+            self.ang[:, 0] = 0.0
+            self.ang[:, 1] = self._row[18:21]
+            self.ang[:, 2] = self._row[21:24]
+            self.target_attitude = attitude.copy()
+            self._target_phi = so3_log(np.ascontiguousarray(self.anchor.T @ attitude))
+
+    def step(self) -> Reference:
+        shaper_step(self.lin, self.ang, self.target_position, self._target_phi, self._limits, self.dt)
+        return self.current()
+
+    def current(self) -> Reference:
+        row = self._row
+        reference_row(self.lin, self.ang, self.anchor, row)
+        return Reference(row[0:3].copy(), row[3:6].copy(), row[6:9].copy(), row[9:18].reshape(3, 3).copy(),
+                         row[18:21].copy(), row[21:24].copy())
+
+    def preview(self) -> "ShaperPreview":
+        """A snapshot for the planner thread (copies of the state and targets)."""
+        return ShaperPreview(self.lin.copy(), self.ang.copy(), self.anchor.copy(), self.target_position.copy(),
+                             self._target_phi.copy(), self._limits.copy(), self.dt, None)
+
+
+@dataclass(frozen=True)
+class ShaperPreview:
+    """The shaper's future output from a snapshot: ``rows(tick, count)``, row 0 at ``tick`` (the
+    tick the snapshot was taken at, its reference already computed)."""
+
+    lin: np.ndarray
+    ang: np.ndarray
+    anchor: np.ndarray
+    target_position: np.ndarray
+    target_phi: np.ndarray
+    limits: np.ndarray
+    dt: float
+    tick: int | None
+
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        out = np.empty((count, 24))
+        shaper_rows(self.lin, self.ang, self.anchor, self.target_position, self.target_phi, self.limits, self.dt,
+                    count, out)
+        return out
