@@ -1,4 +1,4 @@
-"""Every equation of DESIGN.md section 4, written once.
+"""Every equation of docs/design.md, section 2, written once.
 
 These are plain functions of float64 arrays, compiled with numba, so that the 500 Hz loop (through
 the stages in ``controller.py``, ``allocator.py``, ``sitl/plant.py``) and the planner's compiled
@@ -114,7 +114,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# Controller (paper Sec. III-B, with the consistent attitude law of DESIGN.md section 4)
+# Controller (paper Sec. III-B, with the consistent attitude law of docs/design.md, section 2.2)
 # --------------------------------------------------------------------------------------------
 @njit(**_JIT)
 def saturate(x: np.ndarray, limit: float) -> np.ndarray:
@@ -156,7 +156,7 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
     e_R = 1/2 (R_ref^T R - R^T R_ref)^vee, w_d = R^T R_ref w_ref, e_w = w - w_d,
     tau_b* = -K_R e_R - K_w e_w + w x (J w) - J (hat(w) w_d - R^T R_ref dw_ref).
 
-    The paper prints this law with mixed signs (DESIGN.md section 4); this is the consistent one.
+    The paper prints this law with mixed signs (docs/design.md, section 2.2); this is the consistent one.
     Inputs: R, R_ref (3, 3); w, w_ref, dw_ref (3,) body rates [rad/s, rad/s^2] (w_ref, dw_ref in
     the reference body frame); inertia (3, 3) [kg m^2]; k_R, k_w (3,) diagonal gains.
     Returns tau_body (3,) [N m]. Written with scalar temporaries: the loop and the planner's
@@ -191,7 +191,7 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
 
 
 # --------------------------------------------------------------------------------------------
-# Allocation (DESIGN.md section 4: the full pseudo-inverse, not the paper's block pseudo-inverses)
+# Allocation (docs/design.md, section 2.3: the full pseudo-inverse, not the paper's block pseudo-inverses)
 # --------------------------------------------------------------------------------------------
 @njit(**_JIT)
 def body_wrench_request(R, f_world, tau_body):
@@ -232,7 +232,7 @@ def motor_step(u_act_prev, u_cmd, alpha_rise, alpha_fall):
 def motor_gain_smooth(e, alpha_rise, alpha_fall, smoothing):
     """Smoothed per-direction gain alpha(e) = a_f + (a_r - a_f) sigmoid(e / eps), and d alpha/de.
 
-    For the planner's prediction model only (DESIGN.md section 5): the exact model's kink at e = 0,
+    For the planner's prediction model only (docs/design.md, section 2.4): the exact model's kink at e = 0,
     where every motor sits at steady state, stalls iLQR's line search. The sigmoid blend of the two
     gains, u+ = u + alpha(e) e, is smooth, tends to the exact model for |e| >> eps, and, unlike the
     softplus form u + a_f e + (a_r - a_f) eps log(1 + exp(e / eps)), leaves a motor at rest

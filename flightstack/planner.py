@@ -1,4 +1,4 @@
-"""The receding-horizon CiLQR planner as a nullspace reference source (DESIGN.md section 5).
+"""The receding-horizon CiLQR planner as a nullspace reference source (docs/design.md, section 3).
 
 Real-time contract, handoff mode (the default). Ticks are grouped in windows of h_c ticks (40 ms).
 At the first tick k_j of window j:

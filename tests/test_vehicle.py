@@ -16,11 +16,16 @@ def raw():
         return tomllib.load(fh)
 
 
-def test_omniocta_facts(vehicle):
+def test_omniocta_facts(vehicle, raw):
     A = vehicle.allocation_matrix
     assert A.shape == (6, 8)
     assert np.linalg.matrix_rank(A) == 6
-    assert abs(np.linalg.cond(A) - 9.85) < 0.01          # DESIGN.md section 3
+    # docs/design.md, section 1.4: A built with plain numpy from the file's columns [u_i; m_i],
+    # the loader must build exactly that; cond(A) = s_max / s_min of its singular values = 9.853.
+    A_file = np.array([rotor["thrust_axis"] + rotor["moment"] for rotor in raw["rotors"]]).T
+    assert np.array_equal(A, A_file)
+    s = np.linalg.svd(A_file, compute_uv=False)
+    assert abs(s[0] / s[-1] - 9.85) < 0.01 and abs(np.linalg.cond(A) - s[0] / s[-1]) < 1e-9
     assert vehicle.nullspace.shape == (8, 2)
     # The pseudo-inverse alone asks for negative thrust at hover: the bounds are always active.
     assert np.min(vehicle.allocation_pinv @ vehicle.hover_wrench_body()) < 0
@@ -52,7 +57,7 @@ def test_positive_internal_force_exists(vehicle):
 
 
 def test_geometry_form_matches_moment_form(vehicle, raw):
-    # r_i = u_i x m_i, kappa_i = u_i . m_i reproduces A (DESIGN.md section 3).
+    # r_i = u_i x m_i, kappa_i = u_i . m_i reproduces A (docs/design.md, section 1.2).
     data = copy.deepcopy(raw)
     for rotor in data["rotors"]:
         u, m = np.array(rotor["thrust_axis"]), np.array(rotor.pop("moment"))

@@ -1,4 +1,4 @@
-"""The nullspace QP behind MBNO and plan tracking (DESIGN.md sections 4 and 5).
+"""The nullspace QP behind MBNO and plan tracking (docs/design.md, sections 2.3 and 3.7).
 
     X* = argmin_X 1/2 |X - X_ref|^2   s.t.  u_min <= u0 + N X <= u_max,   u_cmd = u0 + N X*.
 

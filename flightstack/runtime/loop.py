@@ -1,6 +1,6 @@
 """One flight-stack tick, wired by a builder (the fixed stage order of the 500 Hz loop).
 
-One tick (DESIGN.md section 6): sensors -> estimator -> setpoint source -> controller ->
+One tick (docs/design.md, section 4): sensors -> estimator -> setpoint source -> controller ->
 nullspace reference source (MBNO or the planner's handoff) -> allocator -> actuator command.
 Integer tick counts drive everything (t = tick * dt), so no float drift breaks determinism.
 """
