@@ -59,6 +59,10 @@ class _FaultyPlanner(CiLQRPlanner):
                 raise RuntimeError("injected solver fault")
             if self.fault == "nan":
                 result.controls[7] = np.nan
+            if self.fault == "violation":
+                # The prediction says the plan's X leaves the bounds by 10 N: the plan is not a
+                # realizable allocation sequence, so tracking it would be projection, not a plan.
+                result.max_violation = 10.0
             if self.fault == "late":
                 time.sleep(self.delay)
         return result
@@ -71,7 +75,7 @@ def _run_with(fault, vehicle, monkeypatch, realtime=False, duration=0.5):
                         planner=PlannerSettings(max_iterations=2))
 
 
-@pytest.mark.parametrize("fault", ["raise", "nan"])
+@pytest.mark.parametrize("fault", ["raise", "nan", "violation"])
 def test_failed_plans_fall_back_to_mbno(fault, vehicle, monkeypatch):
     result = _run_with(fault, vehicle, monkeypatch)
     m, log = result.metrics, result.log

@@ -113,6 +113,7 @@ def test_the_planner_predicts_with_the_shaped_references(vehicle):
     stack = FlightStack(vehicle, commander, reference_source=planner, thrust_margin=planner.settings.model.thrust_margin)
     plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)), ground=True)
     references = {}
+    sources = {}
     target = (np.array([0.6, -0.4, 2.2]), so3_exp(np.array([0.0, 0.0, 0.6])))
     try:
         for k in range((window + 1) * hc + h):
@@ -126,6 +127,7 @@ def test_the_planner_predicts_with_the_shaped_references(vehicle):
             out = stack.tick(plant.sensors(k))
             plant.step(out.command.thrust)
             r = out.reference
+            sources[k] = (out.command.source, out.command.thrust.copy())
             references[k] = np.concatenate([r.position, r.velocity, r.acceleration, r.attitude.ravel(),
                                             r.angular_velocity, r.angular_acceleration])
     finally:
@@ -135,4 +137,10 @@ def test_the_planner_predicts_with_the_shaped_references(vehicle):
     tracked = np.array([references[k] for k in range(request.start_tick, request.start_tick + h)])
     assert np.abs(request.stage - tracked).max() < 1e-12
     assert np.linalg.norm(tracked[:, 3:6], axis=1).max() > 0.05    # the window saw shaped motion
-    assert out.command.source == AllocationSource.PLAN
+    # Plans solved before the setpoint step were applied as usual: no fallback from the step on
+    # (the plan-tracking QP holds the bounds on every tick whatever the reference does).
+    after_step = [k for k in sources if k * vehicle.dt >= 12.0]
+    assert all(sources[k][0] == AllocationSource.PLAN for k in after_step)
+    thrust = np.array([sources[k][1] for k in after_step])
+    assert thrust.min() >= vehicle.thrust_min[0] + planner.settings.model.thrust_margin - 1e-9
+    assert thrust.max() <= vehicle.thrust_max[0] + 1e-9
