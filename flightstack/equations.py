@@ -59,8 +59,8 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues).
 
-    R = I + a K + b K^2 with K = hat(phi), written out with K^2 = phi phi^T - |phi|^2 I so that the
-    only allocation is the result (the planner calls this 300 times per rollout).
+    R = I + a K + b K^2, K = hat(phi) (``identity_plus_hat``; the planner calls this 300 times per
+    rollout, so it allocates nothing but the result).
     """
     x, y, z = phi[0], phi[1], phi[2]
     theta2 = x * x + y * y + z * z
@@ -72,6 +72,15 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
         theta = np.sqrt(theta2)
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / theta2
+    return identity_plus_hat(phi, a, b)
+
+
+@njit(**_JIT)
+def identity_plus_hat(phi, a, b):
+    """I + a K + b K^2 (3, 3) with K = hat(phi), written out with K^2 = phi phi^T - |phi|^2 I so that
+    the only allocation is the result. so3_exp and the SO(3) Jacobians are of this form."""
+    x, y, z = phi[0], phi[1], phi[2]
+    theta2 = x * x + y * y + z * z
     out = np.empty((3, 3))
     d = 1.0 - b * theta2
     out[0, 0] = d + b * x * x

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .equations import heun_rates, hat, motor_gain_smooth, so3_exp
+from .equations import hat, heun_rates, identity_plus_hat, motor_gain_smooth, so3_exp
 from .smallmat import mm, mtm, mtv, mv
 
 _JIT = dict(cache=True, nogil=True)
@@ -20,7 +20,7 @@ _JIT = dict(cache=True, nogil=True)
 def so3_right_jacobian(phi):
     """J_r(phi) (3, 3): Exp(phi + dphi) ~= Exp(phi) Exp(J_r(phi) dphi).
 
-    J_r = I - a K + b K^2 with K = hat(phi), K^2 = phi phi^T - |phi|^2 I (one allocation).
+    J_r = I - a K + b K^2 with K = hat(phi) (``equations.identity_plus_hat``).
     """
     x, y, z = phi[0], phi[1], phi[2]
     theta2 = x * x + y * y + z * z
@@ -31,19 +31,7 @@ def so3_right_jacobian(phi):
         theta = np.sqrt(theta2)
         a = (1.0 - np.cos(theta)) / theta2
         b = (theta - np.sin(theta)) / (theta2 * theta)
-    out = np.empty((3, 3))
-    d = 1.0 - b * theta2
-    out[0, 0] = d + b * x * x
-    out[1, 1] = d + b * y * y
-    out[2, 2] = d + b * z * z
-    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    out[0, 1] = bxy + a * z
-    out[1, 0] = bxy - a * z
-    out[0, 2] = bxz - a * y
-    out[2, 0] = bxz + a * y
-    out[1, 2] = byz + a * x
-    out[2, 1] = byz - a * x
-    return out
+    return identity_plus_hat(phi, -a, b)
 
 
 @njit(**_JIT)

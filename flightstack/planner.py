@@ -90,6 +90,9 @@ class PlannerStats:
     slack: deque = field(default_factory=lambda: deque(maxlen=100_000))
     # Time the planner thread held the GIL per window: its Python work around the compiled calls [s].
     gil_hold: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    # Where the solves spent their time, summed [s] (cilqr.Result.profile), and their iterations.
+    profile: dict = field(default_factory=dict)
+    profiled_iterations: int = 0
 
     def summary(self) -> dict:
         t = np.array(self.solve_times) * 1e3
@@ -353,6 +356,9 @@ class CiLQRPlanner:
             self.report(f"planner: solve for window {request.window} raised {type(exc).__name__}: {exc}")
             return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
         self._last_compiled_time = result.profile.get("compiled_total", 0.0)
+        for step, seconds in result.profile.items():
+            self.stats.profile[step] = self.stats.profile.get(step, 0.0) + seconds
+        self.stats.profiled_iterations += result.iterations
         self.stats.solve_times.append(result.solve_time)
         self.stats.iterations.append(result.iterations)
         valid = (result.status not in (cilqr.Status.FAILED, cilqr.Status.NON_FINITE)

@@ -2,10 +2,13 @@
 """Benchmark the CiLQR planner: solve-time distribution, and optimality against IPOPT.
 
     python tools/bench_planner.py [--out DIR] [--realtime-seconds 20] [--snapshots 10,30,34,50] [--no-ipopt]
+                                  [--thrust-margin N] [--threads K]
 
 1. Solve times over the whole paper scenario in lockstep (the loop waits for each plan), and over
    ``--realtime-seconds`` of it in real time (the 500 Hz loop runs beside the planner; late plans
-   and tick overruns counted). Percentiles, iterations, and a histogram (``solve_times.png``).
+   and tick overruns counted). Percentiles, iterations, time per iteration, where the time goes
+   (linearization, backward pass, line search with its rollouts, multiplier updates, and the
+   Python around them), the planner thread's GIL hold per window, and a histogram.
 2. OCP snapshots of a few windows (start state, references, initial guess, as the planner had them)
    solved by: CiLQR with the flight budget, CiLQR to convergence, and IPOPT (CasADi; single shooting
    over the same 600 variables and 4800 bound constraints, exact first derivatives from the same
@@ -176,6 +179,18 @@ def _ipopt_once(nlp: ShootingNLP, U0: np.ndarray, lbg: np.ndarray, ubg: np.ndarr
             np.array(sol["x"]).ravel())
 
 
+def per_iteration(stats) -> dict:
+    """Mean time per inner iteration [ms], total and split by solver step (and the Python around)."""
+    it = max(1, stats.profiled_iterations)
+    p = stats.profile
+    total = sum(stats.solve_times) if len(stats.solve_times) == stats.solves else None
+    steps = {k: 1e3 * p.get(k, 0.0) / it for k in ("linearize", "direction", "step", "multipliers")}
+    out = {"total": 1e3 * p.get("compiled_total", 0.0) / it, **steps}
+    if total is not None:
+        out["python_outside_compiled"] = 1e3 * (total - p.get("compiled_total", 0.0)) / it
+    return {k: round(v, 4) for k, v in out.items()}
+
+
 def _solve_snapshot(planner, request, settings: cilqr.Settings) -> cilqr.Result:
     solver = cilqr.Solver(planner.problem, planner.settings.horizon, settings)
     return solver.solve(request.x_start, request.controls_init, request.stage, planner.params)
@@ -192,14 +207,17 @@ def main() -> int:
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="0 skips the real-time part")
     ap.add_argument("--snapshots", default="30,34", help="times [s] of the OCP snapshots (IPOPT: ~4 min each)")
     ap.add_argument("--no-ipopt", action="store_true")
-    ap.add_argument("--threads", type=int, default=None, help="default: 2 in lockstep, 1 in real time")
+    ap.add_argument("--threads", type=int, default=None, help="default 1 (one compiled call per solve)")
+    ap.add_argument("--thrust-margin", type=float, default=None,
+                    help="planner thrust margin [N] (default: the planner's; 0 compares with the paper's bounds)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     vehicle = load_vehicle()
     snap_times = [float(s) for s in args.snapshots.split(",") if s]
     windows = tuple(int(round(t / (vehicle.dt * PlannerSettings.control_horizon))) for t in snap_times)
-    settings = PlannerSettings(threads=args.threads, snapshot_windows=windows)
+    model = rhno.ModelOptions() if args.thrust_margin is None else rhno.ModelOptions(thrust_margin=args.thrust_margin)
+    settings = PlannerSettings(threads=args.threads, snapshot_windows=windows, model=model)
     report: dict = {"planner": {"horizon": settings.horizon, "control_horizon": settings.control_horizon,
                                 "max_iterations": settings.max_iterations,
                                 "threads": settings.threads or "2 lockstep / 1 real time"}}
@@ -210,8 +228,13 @@ def main() -> int:
     solve_ms = np.array(list(planner.stats.solve_times)[1:]) * 1e3      # the first solve compiles nothing but warms caches
     report["lockstep"] = {"solve_ms": percentiles(solve_ms), "iterations": percentiles(planner.stats.iterations),
                           "real_time_factor": lock.metrics["real_time_factor"],
-                          "fallback_windows": lock.metrics["planner_fallback_windows"]}
+                          "fallback_windows": lock.metrics["planner_fallback_windows"],
+                          "per_iteration_ms": per_iteration(planner.stats),
+                          "gil_hold_us": {"p50": lock.metrics["planner_gil_hold_us_p50"],
+                                          "p99": lock.metrics["planner_gil_hold_us_p99"]}}
     print(f"  solve ms: {report['lockstep']['solve_ms']}")
+    print(f"  per iteration ms: {report['lockstep']['per_iteration_ms']}")
+    print(f"  real-time factor {lock.metrics['real_time_factor']:.2f}, GIL hold per window us {report['lockstep']['gil_hold_us']}")
     rt_ms = None
     if args.realtime_seconds > 0:
         print(f"real time: {args.realtime_seconds:g} s of the paper scenario with CiLQR beside the loop ...", flush=True)
@@ -223,8 +246,11 @@ def main() -> int:
         report["realtime"] = {
             "seconds": args.realtime_seconds, "solve_ms": percentiles(rt_ms),
             "late_plans": rt.metrics["planner_late_plans"], "fallback_windows": rt.metrics["planner_fallback_windows"],
-            "tick_overruns": rt.metrics["tick_overruns"], "tick_compute_ms": percentiles(compute)}
-        print(f"  solve ms: {report['realtime']['solve_ms']}")
+            "tick_overruns": rt.metrics["tick_overruns"], "tick_compute_ms": percentiles(compute),
+            "iterations_mean": rt.metrics["planner_iterations_mean"], "per_iteration_ms": per_iteration(rt_planner.stats),
+            "gil_hold_us": {"p50": rt.metrics["planner_gil_hold_us_p50"], "p99": rt.metrics["planner_gil_hold_us_p99"]}}
+        print(f"  solve ms: {report['realtime']['solve_ms']}, iterations {rt.metrics['planner_iterations_mean']:.2f}")
+        print(f"  per iteration ms: {report['realtime']['per_iteration_ms']}, GIL hold us {report['realtime']['gil_hold_us']}")
         print(f"  late plans {report['realtime']['late_plans']}, tick overruns {report['realtime']['tick_overruns']}")
 
     try:
@@ -265,6 +291,9 @@ def main() -> int:
             try:
                 row["ipopt"] = solve_ipopt(nlp, request.controls_init, vehicle.thrust_min, vehicle.thrust_max,
                                            guesses=[converged_controls])
+                ipopt = row["ipopt"]
+                row["converged_cost_rel_diff_to_ipopt"] = abs(row["cilqr_converged"]["cost"] - ipopt["cost"]) / abs(ipopt["cost"])
+                row["ipopt_time_over_cilqr_converged_time"] = ipopt["time_s"] / row["cilqr_converged"]["time_s"]
             except ImportError:
                 row["ipopt"] = "casadi not installed (pip install casadi)"
         snapshots.append(row)
