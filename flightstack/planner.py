@@ -53,8 +53,9 @@ class PlannerSettings:
     max_outer: int = 4
     time_budget: float | None = None    # s per solve; None: 0.019 s in real time (half the cadence,
                                         # less a margin), none in lockstep (keeps runs deterministic)
-    threads: int | None = None          # threads sharing the linearization; None: 1 (the whole solve
-                                        # is one compiled call; measured faster than 2 Python-driven)
+    threads: int | None = None          # threads sharing the linearization (numba's pool, inside the
+                                        # compiled solve); None: 2 in lockstep (the loop waits anyway),
+                                        # 1 in real time (the loop keeps its core to itself)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
     snapshot_windows: tuple = ()        # windows whose OCP (start state, stage rows, initial guess) to keep
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
@@ -171,7 +172,7 @@ class CiLQRPlanner:
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
             max_iterations=s.max_iterations, max_outer=s.max_outer,
             time_budget=s.time_budget if s.time_budget is not None else (0.019 if realtime else None),
-            threads=s.threads or 1))
+            threads=s.threads or (1 if realtime else 2)))
         self.stats = PlannerStats()
         self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
         k = vehicle.nullspace.shape[1]
@@ -318,7 +319,10 @@ class CiLQRPlanner:
             return result
 
     def _worker(self) -> None:
-        if self.realtime:
+        if self.realtime and self.solver.settings.threads == 1:
+            # One solver thread: a core of its own. With more, the thread pool it launches inherits
+            # this thread's affinity, so it stays unpinned (the loop thread keeps its pin and, where
+            # granted, SCHED_FIFO priority over them).
             pin_thread("planner")
         while True:
             with self._cv:

@@ -180,8 +180,7 @@ def make_parser() -> argparse.ArgumentParser:
                        help="idle band above the lower thrust bound that planner and allocator keep "
                             "u_cmd out of [N] (0: the paper's bounds)")
     cilqr.add_argument("--planner-threads", type=int, default=None,
-                       help="threads of the planner's linearization (default 1: the whole solve is one "
-                            "compiled call; more drives the steps from Python with a thread pool)")
+                       help="threads sharing the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     run.set_defaults(func=_cmd_run)
 

@@ -261,3 +261,18 @@ def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
     assert result.max_violation <= 1e-6
     ipopt = float(data["ipopt_cost"])
     assert abs(result.cost - ipopt) <= 1e-6 * ipopt, (result.cost, ipopt)
+
+
+def test_parallel_linearization_changes_nothing_but_time(vehicle):
+    """threads = 2 shares the linearization over numba's thread pool inside the compiled solve; the
+    steps are independent, so the iterates are bit for bit those of one thread."""
+    from flightstack import rhno
+
+    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
+    results = []
+    for threads in (1, 2):
+        solver = cilqr.Solver(rhno.problem(vehicle), 300, cilqr.Settings(max_iterations=6, max_outer=4, threads=threads))
+        results.append(solver.solve(data["x_start"], data["controls_init"], data["stage"], P))
+    assert np.array_equal(results[0].controls, results[1].controls)
+    assert results[0].cost == results[1].cost and results[0].iterations == results[1].iterations

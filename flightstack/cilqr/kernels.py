@@ -18,7 +18,7 @@ import time
 from enum import IntEnum
 
 import numpy as np
-from numba import njit, types
+from numba import njit, prange, types
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -52,7 +52,8 @@ class Cfg(IntEnum):
     STEP_FACTOR = 13
     ARMIJO = 14
     MIN_PIVOT = 15
-    SIZE = 16
+    PARALLEL = 16        # > 0: linearize over numba's thread pool (numba.set_num_threads in the caller)
+    SIZE = 17
 
 
 class Out(IntEnum):
@@ -76,7 +77,7 @@ class Out(IntEnum):
 # Plain ints: numba freezes module globals as constants.
 _CONVERGED, _MAX_ITERATIONS, _TIME_BUDGET, _FAILED, _NON_FINITE = (int(s) for s in Status)
 (C_MAX_IT, C_MAX_OUTER, C_COST_TOL, C_CON_TOL, C_MU0, C_MU_SCALE, C_MU_MAX, C_REG0, C_REG_MIN, C_REG_MAX,
- C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT) = range(int(Cfg.SIZE))
+ C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT, C_PARALLEL) = range(int(Cfg.SIZE))
 (O_J, O_JA, O_VMAX, O_IT, O_OUTER, O_STATUS, O_REG, O_T_LIN, O_T_DIR, O_T_STEP, O_T_MULT,
  O_T_TOTAL) = range(int(Out.SIZE))
 
@@ -370,9 +371,11 @@ def rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, AUX, lxT, lxx
 
 def linearize(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, k_begin, k_end):
     """Derivatives of the augmented Lagrangian at (X, U) for steps k_begin <= k < k_end, and the
-    terminal ones when the range ends at T. Disjoint ranges may run on several threads at once."""
+    terminal ones when the range ends at T. Disjoint ranges may run on several threads at once.
+    Bound twice: as LINEARIZE (serial: prange is range) and LINEARIZE_PARALLEL (numba parallel=True,
+    the steps shared by the thread pool; they are independent)."""
     T = U.shape[0]
-    for k in range(k_begin, k_end):
+    for k in prange(k_begin, k_end):
         _, grad_w, act = al_stage(C[k], lam[k], mu[k])
         DERIVATIVES(X[k], U[k], k, S[k], P, AUX[k], fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k],  # noqa: F821
                     lux[k], cx[k], cu[k])
@@ -432,7 +435,11 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
         if t0 + last_iteration > deadline:
             status = _TIME_BUDGET
             break
-        LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
+        if cfg[C_PARALLEL] > 0.0:
+            LINEARIZE_PARALLEL(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                               0, T)
+        else:
+            LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
         t1 = clock()
         ok, reg, dV1, dV2 = compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)
         t2 = clock()
@@ -478,5 +485,6 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
     return status
 
 
-#: (global name, kernel) in dependency order, bound per problem by ``make_problem``.
-BOUND_KERNELS = (("ROLLOUT", rollout), ("LINEARIZE", linearize), ("TRY_STEP", try_step), ("SOLVE", solve))
+#: (global name, kernel, parallel) in dependency order, bound per problem by ``make_problem``.
+BOUND_KERNELS = (("ROLLOUT", rollout, False), ("LINEARIZE", linearize, False), ("LINEARIZE_PARALLEL", linearize, True),
+                 ("TRY_STEP", try_step, False), ("SOLVE", solve, False))

@@ -88,11 +88,11 @@ def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, n
         namespace.update(STAGE=stage, DERIVATIVES=derivatives, TERMINAL=terminal, DIFFERENCE=difference)
         bound = {}
         # In dependency order: each bound kernel becomes a global of the ones after it.
-        for global_name, kernel in kernels.BOUND_KERNELS:
-            fn = pytypes.FunctionType(kernel.__code__, namespace, f"{kernel.__name__}__{tag}")
+        for global_name, kernel, parallel in kernels.BOUND_KERNELS:
+            fn = pytypes.FunctionType(kernel.__code__, namespace, f"{global_name.lower()}__{tag}")
             fn.__qualname__ = fn.__name__
             fn.__doc__ = kernel.__doc__
-            bound[global_name] = namespace[global_name] = njit(**_JIT)(fn)
+            bound[global_name] = namespace[global_name] = njit(parallel=parallel, **_JIT)(fn)
         _BOUND[key] = bound
     return Problem(stage, derivatives, terminal, difference, _BOUND[key], nx=nx, ndx=ndx, nu=nu, nc=nc,
                    naux=max(1, naux))

@@ -7,6 +7,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numba
 import numpy as np
 
 from . import kernels
@@ -37,13 +38,15 @@ class Settings:
     line_search_armijo: float = 1e-4    # accepted when actual / expected decrease exceeds it
     cholesky_min_pivot: float = 1e-14   # a smaller pivot of Quu + reg I means not positive definite
     time_budget: float | None = None    # s; no iteration starts that would likely end past it
-    threads: int = 1                    # threads sharing the linearization (> 1: Python-driven steps)
+    threads: int = 1                    # threads sharing the linearization (numba's pool, inside the
+                                        # compiled solve; the Python-driven path uses a thread pool)
 
     def vector(self) -> np.ndarray:
         """The settings as the compiled solve reads them (indexed by ``Cfg``)."""
         v = np.empty(int(Cfg.SIZE))
         for index, name in _CFG_FIELDS:
             v[index] = getattr(self, name)
+        v[Cfg.PARALLEL] = 1.0 if self.threads > 1 else 0.0
         return v
 
 
@@ -99,12 +102,14 @@ class IterationInfo:
 class Solver:
     """Preallocated AL-iLQR solver for one problem and horizon.
 
-    ``solve`` may be called repeatedly (receding horizon). Without a callback and with one thread
-    a solve is one compiled ``nogil`` call (``kernels.solve``). With a callback, or threads > 1
-    (the linearization split over a thread pool), the same compiled steps are driven from Python:
-    the reference path, identical in result.
+    ``solve`` may be called repeatedly (receding horizon). Without a callback a solve is one
+    compiled ``nogil`` call (``kernels.solve``; with threads > 1 its linearization runs on numba's
+    thread pool). With a callback the same compiled steps are driven from Python: the reference
+    path, identical in result.
     """
 
+    # Without a callback, threads > 1 share the linearization on numba's thread pool, inside the
+    # one compiled call; with a callback, the Python-driven path splits it over a thread pool.
     def __init__(self, problem: Problem, horizon: int, settings: Settings | None = None) -> None:
         self.problem = problem
         self.horizon = T = horizon
@@ -120,8 +125,9 @@ class Solver:
         self.lam, self.mu = z((T, nc)), z((T, nc))
         self.out = z(int(Out.SIZE))
         self._solve_entry = None
-        self._pool = ThreadPoolExecutor(max_workers=self.settings.threads - 1,
-                                        thread_name_prefix="cilqr-linearize") if self.settings.threads > 1 else None
+        self._pool = None
+        if self.settings.threads > 1:
+            self._pool = ThreadPoolExecutor(max_workers=self.settings.threads - 1, thread_name_prefix="cilqr-linearize")
 
     @property
     def U(self) -> np.ndarray:
@@ -150,7 +156,9 @@ class Solver:
         self.lam[:] = 0.0 if multipliers is None else multipliers
         self.mu[:] = s.penalty_initial
         cfg = s.vector()
-        if callback is None and self._pool is None:
+        if callback is None:
+            if s.threads > 1:
+                numba.set_num_threads(min(s.threads, numba.config.NUMBA_NUM_THREADS))    # per calling thread
             self._compiled_solve(x0, stage, params, self.lam, self.mu, self.traj, self.trial, self.lq,
                                  self.K, self.d, self.lxT, self.lxxT, cfg, float(deadline), self.out)
         else:
