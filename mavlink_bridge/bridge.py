@@ -9,6 +9,11 @@ Every input is checked before it reaches the flight stack: packets that do not p
 truncated, bad CRC), messages for another system, non-finite fields and setpoints outside the flight
 envelope are rejected, counted in :attr:`MavlinkBridge.counters`, and answered with a COMMAND_ACK or
 STATUSTEXT where the protocol has one.
+
+A flood cannot starve the loop nor make the vehicle flood back: each bridge iteration parses at most
+``rx_budget`` datagrams per link and reads the excess without parsing it (``rx_dropped_budget``);
+answers (everything but the telemetry streams) go through a token bucket per link
+(``tx_answers_suppressed``), and a link has at most one PARAM_REQUEST_LIST in progress, sent paced.
 """
 
 from __future__ import annotations
@@ -45,6 +50,11 @@ DEFAULT_RATES = {
     "HOME_POSITION": 0.5, "ACTUATOR_OUTPUT_STATUS": 10.0, "MISSION_CURRENT": 1.0,
 }
 MESSAGE_IDS = {name: getattr(ML, f"MAVLINK_MSG_ID_{name}") for name in DEFAULT_RATES}
+MESSAGE_NAMES = {msg_id: name for name, msg_id in MESSAGE_IDS.items()}
+#: Stream rates a client may ask for [Hz]: REQUEST_DATA_STREAM's rate is a uint16 and must not make
+#: the telemetry a flood of its own; without heartbeats ground stations declare the link lost.
+MAX_STREAM_RATE = 250.0
+MIN_STREAM_RATES = {"HEARTBEAT": DEFAULT_RATES["HEARTBEAT"]}
 #: REQUEST_DATA_STREAM groups (MAV_DATA_STREAM_*) -> messages.
 DATA_STREAMS = {
     1: ["SYS_STATUS", "EXTENDED_SYS_STATE"],               # RAW_SENSORS (nearest PX4 has)
@@ -54,6 +64,32 @@ DATA_STREAMS = {
     10: ["ATTITUDE", "ATTITUDE_QUATERNION"],                # EXTRA1
     11: ["HOME_POSITION"],                                  # EXTRA2
 }
+
+#: Datagrams parsed per link per bridge iteration. Parsing and dispatch cost 10-50 us of Python each,
+#: holding the GIL the 500 Hz loop needs: 64 bound an iteration's work to a few ms however hard a
+#: link is flooded, and far exceed what a ground station sends in 5 ms (the idle iteration period).
+RX_BUDGET = 64
+#: Datagrams read and dropped unparsed per link per iteration beyond the budget (a recv is ~1 us);
+#: bounded too, so that a sender faster than our reads cannot keep the bridge in the drain.
+RX_DRAIN_MAX = 1024
+#: Kernel receive buffer per link [bytes]. Linux doubles it and charges a datagram its buffer's true
+#: size (~1 KiB on loopback): 100-160 datagrams fit, about two budgets, enough for a ground station's
+#: burst at connect. The default (208 KiB here, up to rmem_max elsewhere) would queue thousands of
+#: datagrams of a flood, each answered long after its sender gave up; what does not fit is dropped
+#: by the kernel at no cost to us.
+RX_SOCKET_BUFFER = 64 * 1024
+RX_MAX_DATAGRAM = 65535
+#: Answers per link (acks, parameter values, mission items, STATUSTEXTs about a request, ...):
+#: bursts of ANSWER_BURST, ANSWER_RATE per second sustained. A ground station's connect (version,
+#: parameter list, mission download) fits in the burst; a flood of requests gets at most this much
+#: back, and MAVLink's request protocols retry what was suppressed.
+ANSWER_BURST = 100
+ANSWER_RATE = 200.0
+#: PARAM_VALUEs of a list in progress sent per link per iteration: a list is paced over a few
+#: iterations rather than sent at once, and waits for answer tokens rather than losing values.
+PARAM_LIST_BATCH = 4
+#: pymavlink's names for a bad packet (MAVLink_bad_data.reason) -> counter; others: rx_undecodable.
+BAD_DATA_COUNTERS = (("Bad prefix", "rx_garbage"), ("invalid MAVLink CRC", "rx_bad_crc"))
 
 NAV_TO_FLIGHT = {nav: next(fm for fm in FlightMode if fm.px4_name == nav.value) for nav in NavMode}
 FLIGHT_TO_NAV = {fm: nav for nav, fm in NAV_TO_FLIGHT.items()}
@@ -68,13 +104,38 @@ class LinkConfig:
     bind_host: str = "127.0.0.1"
 
 
+class TokenBucket:
+    """At most ``burst`` tokens at once, refilled at ``rate`` per second."""
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst = rate, burst
+        self.tokens = float(burst)
+        self._clock = clock
+        self._last = clock()
+
+    def ready(self) -> bool:
+        """Is a token there (refilling first)?"""
+        now = self._clock()
+        self.tokens = min(self.burst, self.tokens + (now - self._last) * self.rate)
+        self._last = now
+        return self.tokens >= 1.0
+
+    def take(self) -> bool:
+        if not self.ready():
+            return False
+        self.tokens -= 1.0
+        return True
+
+
 @dataclass
 class _Link:
     config: LinkConfig
     sock: socket.socket
     mav: mavlink.MAVLink
     remote: tuple
+    answers: TokenBucket
     last_rx: float = 0.0
+    param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
 
 
 @dataclass
@@ -87,6 +148,21 @@ class _Upload:
     retries: int = 0
 
 
+def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list, bool]:
+    """The packets of one UDP datagram, and whether it ended inside a packet (truncated).
+
+    A datagram carries whole packets, so each is parsed afresh: pymavlink's parser keeps a partial
+    packet across calls, and a truncated datagram would otherwise take the start of the next (valid)
+    one as the rest of its own and lose it. The reset sets what ``MAVLink.__init__`` sets.
+    """
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+    msgs = parser.parse_buffer(data) or []
+    return msgs, parser.buf_len() > 0
+
+
 class MavlinkBridge:
     """Args:
         commander: the served vehicle's commander (thread-safe command methods).
@@ -96,16 +172,21 @@ class MavlinkBridge:
         sysid, compid: our MAVLink address.
         tlog_path: where to write the .tlog (None: no log).
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
+        rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
+        answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
     """
 
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
-                 thrust_max: float = 1.0) -> None:
+                 thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
+                 answer_burst: float = ANSWER_BURST) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
         self.sysid, self.compid = sysid, compid
         self.thrust_max = thrust_max
+        self.rx_budget = rx_budget
+        self._drain_buffer = bytearray(RX_MAX_DATAGRAM)       # excess datagrams land here, unparsed
         self.counters: Counter[str] = Counter()
         self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
@@ -122,11 +203,13 @@ class MavlinkBridge:
         for cfg in links:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RX_SOCKET_BUFFER)
             sock.bind((cfg.bind_host, cfg.local_port))
             sock.setblocking(False)
             mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
             mav.robust_parsing = True
-            self.links.append(_Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port)))
+            self.links.append(_Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port),
+                                    TokenBucket(answer_rate, answer_burst)))
 
     # -- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -156,6 +239,7 @@ class MavlinkBridge:
             now = time.monotonic()
             try:
                 self._send_due_telemetry(now)
+                self._continue_param_lists()
                 self._forward_commander_news()
                 self._upload_timeouts(now)
             except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message
@@ -182,33 +266,68 @@ class MavlinkBridge:
         for link in self.links:
             self._send(link, msg)
 
+    def _answer(self, link: _Link, msg) -> None:
+        """Send an answer to a request, if the link's answer budget allows (telemetry is not one)."""
+        if not link.answers.take():
+            self.counters["tx_answers_suppressed"] += 1
+            return
+        self.counters["tx_answers"] += 1
+        self._send(link, msg)
+
     def _receive(self, link: _Link) -> None:
-        while True:
+        """Parse up to ``rx_budget`` datagrams, then read and drop what else is queued."""
+        for _ in range(self.rx_budget):
             try:
-                data, addr = link.sock.recvfrom(65535)
+                data, addr = link.sock.recvfrom(RX_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 self.counters["rx_errors"] += 1
                 return
-            if self.tlog is not None:
-                self.tlog.write(data)
             self.counters["rx_datagrams"] += 1
-            try:
-                msgs = link.mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001: pymavlink raises on some malformed input
-                self.counters["rx_malformed"] += 1
-                continue
-            good = False
-            for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    self.counters["rx_malformed"] += 1
-                    continue
+            self._datagram(link, data, addr)
+        self._drop_excess(link)
+
+    def _drop_excess(self, link: _Link) -> None:
+        dropped = 0
+        try:
+            while dropped < RX_DRAIN_MAX:
+                link.sock.recv_into(self._drain_buffer)
+                dropped += 1
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self.counters["rx_errors"] += 1
+        self.counters["rx_dropped_budget"] += dropped
+
+    def _malformed(self, counter: str) -> None:
+        self.counters["rx_malformed"] += 1
+        self.counters[counter] += 1
+
+    def _datagram(self, link: _Link, data: bytes, addr: tuple) -> None:
+        if self.tlog is not None:
+            self.tlog.write(data)
+        try:
+            msgs, truncated = parse_datagram(link.mav, data)
+        except Exception:  # noqa: BLE001: pymavlink raises on some malformed input
+            return self._malformed("rx_undecodable")
+        good = False
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._malformed(next((c for prefix, c in BAD_DATA_COUNTERS if msg.reason.startswith(prefix)),
+                                     "rx_undecodable"))
+            elif isinstance(msg, mavlink.MAVLink_unknown):
+                # An id outside the dialect: its CRC cannot be checked, so it may well be garbage.
+                self._malformed("rx_unknown_id")
+            else:
                 good = True
                 self._dispatch(link, msg)
-            if good:
-                link.remote = addr
-                link.last_rx = time.monotonic()
+        if truncated:
+            self._malformed("rx_truncated")
+        if good:
+            link.remote = addr
+            link.last_rx = time.monotonic()
 
     def _dispatch(self, link: _Link, msg) -> None:
         self.counters["rx_messages"] += 1
@@ -227,11 +346,12 @@ class MavlinkBridge:
             self._statustext(f"rejected {msg.get_type()}: {type(exc).__name__}", ML.MAV_SEVERITY_WARNING, link)
 
     def _statustext(self, text: str, severity: int = ML.MAV_SEVERITY_INFO, link: _Link | None = None) -> None:
+        """To every link (news of the vehicle), or to one as an answer (about its request)."""
         msg = ML.MAVLink_statustext_message(severity, text[:50].encode())
         if link is None:
             self._broadcast(msg)
         else:
-            self._send(link, msg)
+            self._answer(link, msg)
 
     # -- telemetry -----------------------------------------------------------------------------
     def _time_boot_ms(self) -> int:
@@ -337,7 +457,7 @@ class MavlinkBridge:
 
     # -- commands ------------------------------------------------------------------------------
     def _ack(self, link: _Link, command: int, result: int, reason: str = "") -> None:
-        self._send(link, ML.MAVLink_command_ack_message(command, result, 0, 0, 0, 0))
+        self._answer(link, ML.MAVLink_command_ack_message(command, result, 0, 0, 0, 0))
         if reason:
             severity = ML.MAV_SEVERITY_WARNING if result != ML.MAV_RESULT_ACCEPTED else ML.MAV_SEVERITY_INFO
             self._statustext(reason, severity, link)
@@ -398,7 +518,7 @@ class MavlinkBridge:
             return self._request_message(link, command, p[0])
         if command == ML.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(link, command, ML.MAV_RESULT_ACCEPTED)
-            return self._send(link, self._autopilot_version())
+            return self._answer(link, self._autopilot_version())
         self._ack(link, command, ML.MAV_RESULT_UNSUPPORTED)
 
     def _set_custom_mode(self, link, command, custom_mode: int) -> None:
@@ -411,18 +531,20 @@ class MavlinkBridge:
     def _on_set_mode(self, link, msg) -> None:
         self._set_custom_mode(link, ML.MAV_CMD_DO_SET_MODE, int(msg.custom_mode))
 
-    def _set_interval(self, link, command, msg_id, interval_us) -> None:
-        names = {v: k for k, v in MESSAGE_IDS.items()}
-        if not math.isfinite(msg_id) or int(msg_id) not in names or not math.isfinite(interval_us):
-            return self._ack(link, command, ML.MAV_RESULT_DENIED, f"interval: message {msg_id:g} not streamed")
-        name = names[int(msg_id)]
-        if interval_us < 0:
-            self.rates[name] = 0.0
-        elif interval_us == 0:
-            self.rates[name] = DEFAULT_RATES[name]
-        else:
-            self.rates[name] = min(250.0, 1e6 / interval_us)
+    def _set_rate(self, name: str, hz: float) -> None:
+        self.rates[name] = min(MAX_STREAM_RATE, max(MIN_STREAM_RATES.get(name, 0.0), hz))
         self._next_due[name] = 0.0
+
+    def _set_interval(self, link, command, msg_id, interval_us) -> None:
+        if not math.isfinite(msg_id) or int(msg_id) not in MESSAGE_NAMES or not math.isfinite(interval_us):
+            return self._ack(link, command, ML.MAV_RESULT_DENIED, f"interval: message {msg_id:g} not streamed")
+        name = MESSAGE_NAMES[int(msg_id)]
+        if interval_us < 0:
+            self._set_rate(name, 0.0)
+        elif interval_us == 0:
+            self._set_rate(name, DEFAULT_RATES[name])
+        else:
+            self._set_rate(name, 1e6 / interval_us)
         self._ack(link, command, ML.MAV_RESULT_ACCEPTED)
 
     def _request_message(self, link, command, msg_id) -> None:
@@ -432,24 +554,22 @@ class MavlinkBridge:
         if msg_id == ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             msg = self._autopilot_version()
         else:
-            names = {v: k for k, v in MESSAGE_IDS.items()}
-            msg = self._telemetry_message(names[msg_id], self.telemetry()) if msg_id in names else None
+            msg = self._telemetry_message(MESSAGE_NAMES[msg_id], self.telemetry()) if msg_id in MESSAGE_NAMES else None
         if msg is None:
             return self._ack(link, command, ML.MAV_RESULT_UNSUPPORTED)
         self._ack(link, command, ML.MAV_RESULT_ACCEPTED)
-        self._send(link, msg)
+        self._answer(link, msg)
 
     def _on_request_data_stream(self, link, msg) -> None:
         rate = float(msg.req_message_rate) if msg.start_stop else 0.0
         groups = list(DATA_STREAMS) if msg.req_stream_id == 0 else [msg.req_stream_id]
         for group in groups:
             for name in DATA_STREAMS.get(group, []):
-                self.rates[name] = rate
-                self._next_due[name] = 0.0
+                self._set_rate(name, rate)
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
-            self._send(link, ML.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+            self._answer(link, ML.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
 
     def _on_heartbeat(self, link, msg) -> None:
         self.counters["gcs_heartbeats"] += 1
@@ -499,12 +619,28 @@ class MavlinkBridge:
     # -- parameters ----------------------------------------------------------------------------
     def _param_value(self, link, name: str) -> None:
         p = self.params.get(name)
-        self._send(link, ML.MAVLink_param_value_message(name.encode(), encode_value(p.type, p.value), p.type,
-                                                        len(self.params), self.params.index(name)))
+        self._answer(link, ML.MAVLink_param_value_message(name.encode(), encode_value(p.type, p.value), p.type,
+                                                          len(self.params), self.params.index(name)))
 
     def _on_param_request_list(self, link, msg) -> None:
-        for name in self.params.names():
-            self._param_value(link, name)
+        if link.param_list is not None:
+            # Coalesced: the list in progress will deliver every value; a flood of requests costs
+            # one list, not one per request.
+            self.counters["param_lists_coalesced"] += 1
+            return
+        link.param_list = 0
+
+    def _continue_param_lists(self) -> None:
+        names = self.params.names()
+        for link in self.links:
+            for _ in range(PARAM_LIST_BATCH):
+                if link.param_list is None or not link.answers.ready():
+                    break
+                if link.param_list < len(names):
+                    self._param_value(link, names[link.param_list])
+                link.param_list += 1
+                if link.param_list >= len(names):
+                    link.param_list = None
 
     @staticmethod
     def _param_name(msg) -> str:
@@ -535,7 +671,7 @@ class MavlinkBridge:
 
     # -- missions ------------------------------------------------------------------------------
     def _mission_ack(self, link, result: int, mission_type: int = 0) -> None:
-        self._send(link, ML.MAVLink_mission_ack_message(0, 0, result, mission_type))
+        self._answer(link, ML.MAVLink_mission_ack_message(0, 0, result, mission_type))
 
     def _on_mission_count(self, link, msg) -> None:
         mission_type = getattr(msg, "mission_type", 0)
@@ -551,7 +687,7 @@ class MavlinkBridge:
 
     def _request_item(self, up: _Upload) -> None:
         up.last_request = time.monotonic()
-        self._send(up.link, ML.MAVLink_mission_request_int_message(0, 0, up.next_seq, 0))
+        self._answer(up.link, ML.MAVLink_mission_request_int_message(0, 0, up.next_seq, 0))
 
     def _upload_timeouts(self, now: float) -> None:
         up = self._upload
@@ -596,8 +732,8 @@ class MavlinkBridge:
 
     def _on_mission_request_list(self, link, msg) -> None:
         if getattr(msg, "mission_type", 0) != ML.MAV_MISSION_TYPE_MISSION:
-            return self._send(link, ML.MAVLink_mission_count_message(0, 0, 0, msg.mission_type))
-        self._send(link, ML.MAVLink_mission_count_message(0, 0, len(self._mission_items), 0))
+            return self._answer(link, ML.MAVLink_mission_count_message(0, 0, 0, msg.mission_type))
+        self._answer(link, ML.MAVLink_mission_count_message(0, 0, len(self._mission_items), 0))
 
     def _on_mission_request_int(self, link, msg) -> None:
         if not 0 <= msg.seq < len(self._mission_items):
@@ -608,7 +744,7 @@ class MavlinkBridge:
             frame = {0: 5, 3: 6}.get(it.frame, it.frame)
         else:
             x, y, frame = it.x, it.y, it.frame
-        self._send(link, ML.MAVLink_mission_item_int_message(
+        self._answer(link, ML.MAVLink_mission_item_int_message(
             0, 0, msg.seq, frame, it.command, 0, it.autocontinue, it.param1, it.param2, it.param3,
             it.param4, x, y, it.z, 0))
 
@@ -626,4 +762,4 @@ class MavlinkBridge:
         outcome = self.commander.set_mission_current(msg.seq)
         if not outcome.accepted:
             return self._statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
-        self._send(link, self._mission_current(self.telemetry()))
+        self._answer(link, self._mission_current(self.telemetry()))
