@@ -72,6 +72,14 @@ RX_BUDGET = 64
 #: Datagrams read and dropped unparsed per link per iteration beyond the budget (a recv is ~1 us);
 #: bounded too, so that a sender faster than our reads cannot keep the bridge in the drain.
 RX_DRAIN_MAX = 1024
+#: Share of the time the bridge may work while a link is flooded (used its whole budget): it then
+#: sleeps (1 / RX_FLOOD_DUTY - 1) times as long as the iteration worked, at least RX_FLOOD_PAUSE.
+#: Otherwise a flood keeps select() returning at once and the bridge parses without pause, holding
+#: the GIL the loop needs. Measured at 16,000 datagrams/s: the bridge thread used 2.4 s of CPU in
+#: 7.5 s with the budget alone, 1.2 s with a budget of 16; the duty cycle bounds it whatever the
+#: budget, and a flooded link still gets thousands of datagrams per second parsed.
+RX_FLOOD_DUTY = 0.2
+RX_FLOOD_PAUSE = 0.004
 #: Kernel receive buffer per link [bytes]. Linux doubles it and charges a datagram its buffer's true
 #: size (~1 KiB on loopback): 100-160 datagrams fit, about two budgets, enough for a ground station's
 #: burst at connect. The default (208 KiB here, up to rmem_max elsewhere) would queue thousands of
@@ -234,8 +242,9 @@ class MavlinkBridge:
             except (OSError, ValueError):
                 break
             work_start = time.perf_counter()
+            saturated = False
             for sock in readable:
-                self._receive(next(link for link in self.links if link.sock is sock))
+                saturated |= self._receive(next(link for link in self.links if link.sock is sock))
             now = time.monotonic()
             try:
                 self._send_due_telemetry(now)
@@ -248,7 +257,10 @@ class MavlinkBridge:
             if self.tlog is not None and now - last_flush > 1.0:
                 self.tlog.flush()
                 last_flush = now
-            self.perf.record(0, time.perf_counter() - work_start)
+            work = time.perf_counter() - work_start
+            self.perf.record(0, work)
+            if saturated:
+                self._stop.wait(max(RX_FLOOD_PAUSE, work * (1.0 / RX_FLOOD_DUTY - 1.0)))
 
     # -- I/O -----------------------------------------------------------------------------------
     def _send(self, link: _Link, msg) -> None:
@@ -274,19 +286,21 @@ class MavlinkBridge:
         self.counters["tx_answers"] += 1
         self._send(link, msg)
 
-    def _receive(self, link: _Link) -> None:
-        """Parse up to ``rx_budget`` datagrams, then read and drop what else is queued."""
+    def _receive(self, link: _Link) -> bool:
+        """Parse up to ``rx_budget`` datagrams, then read and drop what else is queued. True when
+        the budget was used up (the link is flooded)."""
         for _ in range(self.rx_budget):
             try:
                 data, addr = link.sock.recvfrom(RX_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
-                return
+                return False
             except OSError:
                 self.counters["rx_errors"] += 1
-                return
+                return False
             self.counters["rx_datagrams"] += 1
             self._datagram(link, data, addr)
         self._drop_excess(link)
+        return True
 
     def _drop_excess(self, link: _Link) -> None:
         dropped = 0

@@ -332,6 +332,12 @@ class InProcessVehicle:
     def counters(self) -> dict:
         return dict(self.server.bridge.counters)
 
+    def thread_cpu(self) -> dict[str, float]:
+        """CPU seconds so far of the bridge and loop threads (Linux): the bridge's is, near enough,
+        the time it held the GIL, a number other load on the machine does not perturb."""
+        threads = {"bridge": self.server.bridge._thread, "loop": self.server._loop_thread}
+        return {name: _thread_cpu_s(t.native_id) for name, t in threads.items() if t is not None}
+
     def perf_mark(self) -> dict:
         s = self.server
         return {"ticks": s.tick, "overruns": s.clock.overruns, "tick_samples": s.stack.perf.count("tick")}
@@ -381,6 +387,9 @@ class SubprocessVehicle:
         self.code = cwd
 
     def counters(self) -> dict:
+        return {}
+
+    def thread_cpu(self) -> dict[str, float]:
         return {}
 
     def perf_mark(self) -> dict:
@@ -446,6 +455,11 @@ def cpu_mark() -> tuple[float, float]:
     return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK"), t.user + t.system
 
 
+def _thread_cpu_s(native_id: int) -> float:
+    fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")      # utime + stime
+
+
 def sender_cpu(requested: int | None) -> int | None:
     """The CPU for the sender: the last one (the loop is pinned to the first), unless told."""
     if requested is not None:
@@ -481,6 +495,7 @@ def run(args: argparse.Namespace) -> dict:
         counters0 = vehicle.counters()
         motors = []
         cpu0 = cpu_mark()
+        threads0 = vehicle.thread_cpu()
         go.set()
         while sender.is_alive() and results.empty():
             m = vehicle.motors()
@@ -493,6 +508,7 @@ def run(args: argparse.Namespace) -> dict:
         # what the kernel queued, and the answer times include that.
         summary["after_flood"] = {name: st.probe() for name, st in stations.items()}
         flood1 = vehicle.perf_mark()
+        threads1 = vehicle.thread_cpu()
         time.sleep(args.baseline)
         after1 = vehicle.perf_mark()
         counters1 = vehicle.counters()
@@ -501,6 +517,7 @@ def run(args: argparse.Namespace) -> dict:
         # the machine): a large share means the numbers are perturbed and should be repeated.
         summary["foreign_cpu_s_during_flood"] = max(0.0, (cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])
                                                     - stats["cpu_s"])
+        summary["thread_cpu_s_flood"] = {k: threads1[k] - threads0[k] for k in threads1}   # flood and probes
         summary["perf_baseline"] = vehicle.perf_window(base0, base1)
         summary["perf_flood"] = vehicle.perf_window(base1, flood1)       # flood and probes
         summary["perf_after_flood"] = vehicle.perf_window(flood1, after1)
