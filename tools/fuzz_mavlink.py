@@ -455,6 +455,27 @@ def cpu_mark() -> tuple[float, float]:
     return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK"), t.user + t.system
 
 
+class GcPauses:
+    """Garbage-collector pauses in this process: a collection stops every thread, the loop's too."""
+
+    def __init__(self) -> None:
+        import gc
+        self.pauses: list[tuple[int, float]] = []
+        self._t0 = 0.0
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append((info["generation"], time.perf_counter() - self._t0))
+
+    def summary(self, since: int) -> dict:
+        p = self.pauses[since:]
+        return {"collections": len(p), "gen2": sum(1 for g, _ in p if g == 2),
+                "max_ms": max((d for _, d in p), default=0.0) * 1e3, "total_ms": sum(d for _, d in p) * 1e3}
+
+
 def _thread_cpu_s(native_id: int) -> float:
     fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")      # utime + stime
@@ -470,6 +491,7 @@ def sender_cpu(requested: int | None) -> int | None:
 
 def run(args: argparse.Namespace) -> dict:
     ctx = multiprocessing.get_context("spawn")       # no fork of a process with a running loop thread
+    gc_pauses = GcPauses()
     vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None)
     ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
     targets = [("127.0.0.1", local) for _, local in vehicle.ports.values()]
@@ -496,6 +518,7 @@ def run(args: argparse.Namespace) -> dict:
         motors = []
         cpu0 = cpu_mark()
         threads0 = vehicle.thread_cpu()
+        gc0 = len(gc_pauses.pauses)
         go.set()
         while sender.is_alive() and results.empty():
             m = vehicle.motors()
@@ -517,6 +540,7 @@ def run(args: argparse.Namespace) -> dict:
         # the machine): a large share means the numbers are perturbed and should be repeated.
         summary["foreign_cpu_s_during_flood"] = max(0.0, (cpu1[0] - cpu0[0]) - (cpu1[1] - cpu0[1])
                                                     - stats["cpu_s"])
+        summary["gc_flood"] = gc_pauses.summary(gc0)
         summary["thread_cpu_s_flood"] = {k: threads1[k] - threads0[k] for k in threads1}   # flood and probes
         summary["perf_baseline"] = vehicle.perf_window(base0, base1)
         summary["perf_flood"] = vehicle.perf_window(base1, flood1)       # flood and probes
