@@ -3,7 +3,7 @@
 
     python tools/fuzz_mavlink.py [--count 100000] [--rate 0] [--allocator mbno] [--serve inprocess]
                                  [--mix garbage=15,truncated=15,bad_crc=15,random=30,request=25]
-                                 [--unsafe] [--seed 0] [--json FILE] [--code-root DIR]
+                                 [--unsafe] [--seed 0] [--json FILE] [--code-root DIR] [--sink | --decoy-bridge]
 
 Sends ``--count`` datagrams at ``--rate`` per second (0: as fast as one process can) to both
 ports the vehicle *receives* on (``ServeConfig.gcs_local_port`` and ``api_local_port``), from a
@@ -251,6 +251,25 @@ def _sender(args: dict, ready, go, results) -> None:
     results.put(stats)
 
 
+def _decoy_bridge(code_root: str, ports: list[int], ready, stop) -> None:
+    """Child process: a MavlinkBridge alone (no loop), on its own ports. Flooding it instead of the
+    vehicle estimates what a bridge in a process of its own would cost the loop: the same parsing
+    and answering, on the same cores, but not under the loop's GIL."""
+    sys.path.insert(0, code_root)
+    from flightstack.commander import Commander, CommanderParams
+    from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
+    from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32, Param, ParamTable
+    params = ParamTable()
+    for i in range(23):                                    # as many as the served vehicle has
+        params.add(Param(f"DECOY_{i}", MAV_PARAM_TYPE_REAL32, float(i), 0.0, 100.0, "", "decoy"))
+    bridge = MavlinkBridge(Commander(0.002, CommanderParams()), params, lambda: None,
+                           [LinkConfig(f"decoy{i}", port, port + 1) for i, port in enumerate(ports)])
+    bridge.start()
+    ready.set()
+    stop.wait()
+    bridge.stop()
+
+
 # -- the normal ground station ------------------------------------------------------------------
 class GroundStation:
     """A pymavlink ground station on one link, timing each protocol's answer."""
@@ -495,6 +514,16 @@ def run(args: argparse.Namespace) -> dict:
     vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None)
     ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
     targets = [("127.0.0.1", local) for _, local in vehicle.ports.values()]
+    decoy = None
+    if args.decoy_bridge:
+        from mavlink_bridge.client import free_udp_ports
+        decoy_ports = free_udp_ports(2)
+        decoy_ready, decoy_stop = ctx.Event(), ctx.Event()
+        decoy = ctx.Process(target=_decoy_bridge, args=(vehicle.code or str(ROOT), decoy_ports, decoy_ready, decoy_stop),
+                            daemon=True)
+        decoy.start()
+        decoy_ready.wait(timeout=120)
+        targets = [("127.0.0.1", port) for port in decoy_ports]
     sender = ctx.Process(target=_sender, args=(
         {"count": args.count, "seed": args.seed, "mix": args.mix, "unsafe": args.unsafe,
          "targets": targets, "rate": args.rate, "sink": args.sink, "cpu": sender_cpu(args.sender_cpu)},
@@ -502,6 +531,7 @@ def run(args: argparse.Namespace) -> dict:
     sender.start()
     stations = {name: GroundStation(remote, 255 - i) for i, (name, (remote, _)) in enumerate(vehicle.ports.items())}
     summary: dict = {"code": vehicle.code, "allocator": args.allocator, "serve": args.serve,
+                     "decoy_bridge": args.decoy_bridge, "sink": args.sink,
                      "count": args.count, "rate_requested": args.rate, "seed": args.seed, "unsafe": args.unsafe}
     failures = []
     try:
@@ -571,6 +601,9 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         go.set()
         sender.join(timeout=10)
+        if decoy is not None:
+            decoy_stop.set()
+            decoy.join(timeout=10)
         for st in stations.values():
             st.close()
         summary["vehicle"] = vehicle.stop()
@@ -593,6 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the summary here")
     ap.add_argument("--sink", action="store_true",
                     help="control run: send to an unread socket of the sender's instead of the vehicle")
+    ap.add_argument("--decoy-bridge", action="store_true",
+                    help="flood a bridge alone in a process of its own instead of the vehicle (what a bridge "
+                         "process would cost the loop)")
     ap.add_argument("--sender-cpu", type=int, default=None,
                     help="pin the sender to this CPU (default: the last; the loop has the first; -1: unpinned)")
     ap.add_argument("--code-root", default=None, help="import the flight stack from this checkout")
