@@ -284,6 +284,9 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
         sim_wait(server, 7.0)
         pos = _latest(gcs, "LOCAL_POSITION_NED")
         assert abs(pos.z + 2.0) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
+        # Read the counters stopped: a handoff counts its window first and its kind a little later,
+        # so a read while the loop runs can see one more window than kinds (stop() is idempotent).
+        server.stop()
         stats = server.stack.reference_source.stats
         # Lockstep: no plan is late. At lift-off a few plans miss the bound tolerance within the
         # iteration budget; those windows (and only those, plus the first) run MBNO.
