@@ -12,7 +12,8 @@ import numpy as np
 
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.runtime import FlightStack, LockstepClock, RealTimeClock, pin_thread, request_realtime_priority, warm_up
+from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, pin_thread,
+                                 request_realtime_priority, warm_up)
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -101,6 +102,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         if not scheduling.granted:
             print(scheduling.notice, file=sys.stderr)
         warm_up(vehicle)
+        freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)

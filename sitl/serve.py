@@ -20,7 +20,8 @@ from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
-from flightstack.runtime import FlightStack, RealTimeClock, pin_thread, request_realtime_priority, warm_up
+from flightstack.runtime import (FlightStack, RealTimeClock, freeze_heap, pin_thread, request_realtime_priority,
+                                 warm_up)
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
@@ -242,6 +243,7 @@ class SitlServer:
             # Load (or, on a first run, compile) the planner's kernels now: switching to CiLQR in
             # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
             self._make_planner().close()
+        freeze_heap()
         self.bridge.start()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()

@@ -105,6 +105,33 @@ class OffboardClient:
             self.mode_set = True
 
 
+class GcMonitor:
+    """Garbage collections during the run: count and longest pause per generation (a collection
+    stops every Python thread, the loop's included)."""
+
+    def __init__(self) -> None:
+        import gc
+        self._gc = gc
+        self._start = 0.0
+        self.pauses = {0: [], 1: [], 2: []}
+
+    def __enter__(self):
+        self._gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc):
+        self._gc.callbacks.remove(self._callback)
+
+    def _callback(self, phase, info):
+        if phase == "start":
+            self._start = time.perf_counter()
+        else:
+            self.pauses[info["generation"]].append(time.perf_counter() - self._start)
+
+    def summary(self) -> dict:
+        return {f"gen{g}": {"count": len(p), "max_ms": 1e3 * max(p) if p else 0.0} for g, p in self.pauses.items()}
+
+
 def lockstep_baseline(vehicle, seconds: float) -> dict:
     """This machine's lockstep MBNO tick [ms]: p50 / p99 / max of the flight-stack tick alone."""
     from sitl.runner import run_scenario
@@ -162,7 +189,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
     server = SitlServer(vehicle, cfg)
     server.start()
     try:
-        fly(server, duration, OffboardClient(server) if client else None)
+        with GcMonitor() as gc_monitor:
+            fly(server, duration, OffboardClient(server) if client else None)
     finally:
         server.stop()
         if burner is not None:
@@ -176,7 +204,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
               "stages": {name: perf.summary(name) for name in TICK_STAGES},
               "start_jitter": server.clock.perf.summary("start_jitter"),
               "bridge": server.bridge.perf.summary("bridge_work"),
-              "bridge_counters": dict(server.bridge.counters)}
+              "bridge_counters": dict(server.bridge.counters),
+              "garbage_collections": gc_monitor.summary()}
     planner = server.stack.reference_source
     if isinstance(planner, CiLQRPlanner):
         summary = planner.stats.summary()
@@ -239,6 +268,8 @@ def print_report(report: dict, rows: list) -> None:
               f"{p['planner_solve_ms_p99']:.1f}/{p['planner_solve_ms_max']:.1f} ms, late {p['planner_late_plans']}, "
               f"fallback windows {p['planner_fallback_windows']} of {p['planner_windows']}")
     print(f"bridge: work p99 {report['bridge']['p99_ms']:.3f} ms, {report['bridge_counters'].get('tx_packets', 0)} packets out")
+    print("garbage collections: " + ", ".join(f"{g} {v['count']} (max {v['max_ms']:.2f} ms)"
+                                              for g, v in report["garbage_collections"].items()))
     print(f"{'check':<30} {'measured':>10} {'budget':>10}  verdict")
     for what, v, lim, ok in rows:
         print(f"{what:<30} {v:10.4f} {lim:10.4f}  {'PASS' if ok else 'FAIL'}")

@@ -118,11 +118,22 @@ class FlightStack:
 
 
 def warm_up(vehicle: VehicleParams) -> None:
-    """Run a throwaway flight stack for a few ticks, and the rigid body once, so that every compiled
-    function of the loop and the plant is loaded (numba's first call of a cached function costs
-    milliseconds) before a real-time loop starts."""
+    """Run a throwaway flight stack for a few ticks, the rigid body once and the offboard shaper
+    (a step and its preview), so that every compiled function of the loop and the plant is loaded
+    before a real-time loop starts: numba's first call of a cached function costs milliseconds,
+    and one whose cache is stale compiles for most of a second (measured: an 825 ms tick at the
+    first offboard setpoint when the shaper was not warmed up)."""
+    from ..messages import Reference
     from ..setpoint import TrajectorySetpoint
+    from ..shaper import SetpointShaper
     from ..trajectory import PoseTrajectory
+
+    shaper = SetpointShaper(vehicle.dt)
+    z = np.zeros(3)
+    shaper.reset(Reference(z.copy(), z.copy(), z.copy(), np.eye(3), z.copy(), z.copy()))
+    shaper.set_target(np.array([0.0, 0.0, 0.1]), np.eye(3))
+    shaper.step()
+    shaper.preview().rows(0, 2)
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 from dataclasses import dataclass
 
@@ -59,3 +60,13 @@ def request_realtime_priority(priority: int = LOOP_FIFO_PRIORITY) -> SchedulingR
                                 f"real-time scheduling: SCHED_FIFO not permitted ({exc.strerror or exc}); the loop "
                                 f"runs under the default policy (run as root, or grant CAP_SYS_NICE / rtprio)")
     return SchedulingResult("SCHED_FIFO", priority, True, "")
+
+
+def freeze_heap() -> int:
+    """Collect once, then move every object alive now (modules, compiled kernels, the vehicle, the
+    stages) to the interpreter's permanent generation, so that later garbage collections, which
+    stop every thread while they walk the heap, walk only what was created since. Called after
+    warm-up, before a real-time loop starts. Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
