@@ -6,8 +6,8 @@
 
 Runs the served vehicle (plant + flight stack + MAVLink bridge streaming telemetry) in real time:
 it arms, takes off to 2 m and flies back and forth with full-pose turns for ``--duration`` seconds.
-``--client`` attaches a pymavlink ground station that streams 6-DoF offboard setpoints at 50 Hz
-(the vehicle then flies offboard); ``--load`` keeps one core busy with a second process (a loaded
+``--client`` attaches a pymavlink ground station, in a process of its own, that streams 6-DoF
+offboard setpoints at 50 Hz (the vehicle then flies offboard); ``--load`` keeps one core busy with a second process (a loaded
 companion computer). Prints, per stage, median / p99 / max against its budget with a verdict; tick
 overruns and start jitter; planner solve p50/p99/max against its cadence and fallback windows; the
 bridge's work per iteration. Saves a latency histogram, and exits 1 when a budget is exceeded.
@@ -52,57 +52,80 @@ def _burn(stop_at: float) -> None:
         x += 1
 
 
-def fly(server: SitlServer, duration: float, client=None) -> None:
-    """Arm, take off, then alternate full-pose repositions (or stream offboard setpoints)."""
+def fly(server: SitlServer, duration: float, client: "OffboardClient | None" = None) -> None:
+    """Arm, take off, then alternate full-pose repositions (or let the client fly offboard)."""
     c = server.commander
     while server.telemetry() is None:
         time.sleep(0.01)
     c.arm()
     c.takeoff(2.0)
     end = time.monotonic() + duration
+    if client is not None:
+        client.start(duration)
+        while time.monotonic() < end:
+            time.sleep(0.1)
+        client.stop()
+        return
     leg = 0
     next_leg = time.monotonic() + 5.0
     while time.monotonic() < end:
-        if client is not None:
-            client.stream_once(leg)
-            time.sleep(0.02)
-        elif time.monotonic() >= next_leg:
+        if time.monotonic() >= next_leg:
             target = np.array([0.8 if leg % 2 == 0 else -0.8, 0.0, 2.0])
             c.reposition(target, np.array([0.0, 0.0, math.pi / 2 if leg % 2 == 0 else -math.pi / 2]))
             next_leg = time.monotonic() + 6.0
             leg += 1
         else:
             time.sleep(0.05)
-        if client is not None and time.monotonic() >= next_leg:
-            leg += 1
-            next_leg = time.monotonic() + 6.0
+
+
+def _offboard_client(api_port: int, duration: float, stop) -> None:
+    """A pymavlink ground station in a process of its own (as a real one is): 6-DoF offboard
+    setpoints at 50 Hz on the API link, OFFBOARD requested once the vehicle is airborne, a step of
+    the setpoint every 6 s."""
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as ML
+
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{api_port}", source_system=254, dialect="common")
+    start = time.monotonic()
+    mode_requested = False
+    while not stop.is_set() and time.monotonic() - start < duration + 5.0:
+        t = time.monotonic() - start
+        leg = int(t // 6.0)
+        x = 0.5 if leg % 2 == 0 else -0.5
+        conn.mav.set_position_target_local_ned_send(0, 1, 1, ML.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                                    x, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0)
+        half = 0.25 if leg % 2 == 0 else -0.25
+        conn.mav.set_attitude_target_send(0, 1, 1, 0b111, [math.cos(half), 0.0, math.sin(half), 0.0], 0, 0, 0, 0.5)
+        while (msg := conn.recv_match(blocking=False)) is not None:
+            if not mode_requested and msg.get_type() == "EXTENDED_SYS_STATE" and \
+                    msg.landed_state == ML.MAV_LANDED_STATE_IN_AIR:
+                conn.mav.command_long_send(1, 1, ML.MAV_CMD_DO_SET_MODE, 0, ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                           6, 0, 0, 0, 0, 0)           # PX4 main mode 6: OFFBOARD
+                mode_requested = True
+        time.sleep(0.02)
+    conn.close()
 
 
 class OffboardClient:
-    """A pymavlink ground station on the API link, streaming 6-DoF offboard setpoints."""
+    """Runs ``_offboard_client`` in a separate process, so that the measured vehicle does not share
+    its interpreter (and GIL) with the client, as with any real ground station."""
 
     def __init__(self, server: SitlServer) -> None:
-        from pymavlink import mavutil
-        from pymavlink.dialects.v20 import common as ML
-        self.ML = ML
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{server.config.api_port}", source_system=254,
-                                               dialect="common")
-        self.server = server
-        self.mode_set = False
+        self.api_port = server.config.api_port
+        self._stop = multiprocessing.Event()
+        self._process: multiprocessing.Process | None = None
 
-    def stream_once(self, leg: int) -> None:
-        ML = self.ML
-        x = 0.5 if leg % 2 == 0 else -0.5
-        self.conn.mav.set_position_target_local_ned_send(0, 1, 1, ML.MAV_FRAME_LOCAL_NED, 0b110111111000,
-                                                         x, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0)
-        half = 0.25 if leg % 2 == 0 else -0.25
-        self.conn.mav.set_attitude_target_send(0, 1, 1, 0b111, [math.cos(half), 0.0, math.sin(half), 0.0],
-                                               0, 0, 0, 0.5)
-        while self.conn.recv_match(blocking=False) is not None:
-            pass
-        if not self.mode_set and self.server.commander.landed is False:
-            self.conn.mav.command_long_send(1, 1, ML.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
-            self.mode_set = True
+    def start(self, duration: float) -> None:
+        self._process = multiprocessing.Process(target=_offboard_client, args=(self.api_port, duration, self._stop),
+                                                daemon=True)
+        self._process.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._process is not None:
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.terminate()
 
 
 class GcMonitor:
@@ -205,7 +228,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
               "start_jitter": server.clock.perf.summary("start_jitter"),
               "bridge": server.bridge.perf.summary("bridge_work"),
               "bridge_counters": dict(server.bridge.counters),
-              "garbage_collections": gc_monitor.summary()}
+              "garbage_collections": gc_monitor.summary(),
+              "final_mode": server.commander.mode.name}
     planner = server.stack.reference_source
     if isinstance(planner, CiLQRPlanner):
         summary = planner.stats.summary()
@@ -261,7 +285,8 @@ def print_report(report: dict, rows: list) -> None:
             ratio = f"   {s['p50_ms'] / base['p50_ms']:5.2f} / {s['p99_ms'] / base['p99_ms']:5.2f}" \
                 if base and name == "tick" else ""
             print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}{ratio}")
-    print(f"ticks {report['ticks']}, overruns {report['overruns']}; start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms")
+    print(f"ticks {report['ticks']}, overruns {report['overruns']}; start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
+          f"flight mode at the end: {report.get('final_mode')}")
     if "planner" in report:
         p = report["planner"]
         print(f"planner: solves {p['planner_solves']}, solve p50/p99/max {p['planner_solve_ms_p50']:.1f}/"
