@@ -359,7 +359,7 @@ class CiLQRPlanner:
                 self.stats.errors.append(f"window {request.window}: {type(exc).__name__}: {exc}")
             self.report(f"planner: solve for window {request.window} raised {type(exc).__name__}: {exc}")
             return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
-        self._last_compiled_time = result.profile.get("compiled_total", 0.0)
+        self._last_compiled_time = result.profile.get("compiled_cpu", 0.0)
         for step, seconds in result.profile.items():
             self.stats.profile[step] = self.stats.profile.get(step, 0.0) + seconds
         self.stats.profiled_iterations += result.iterations

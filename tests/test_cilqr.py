@@ -218,8 +218,8 @@ def test_deadline_in_the_past_stops_before_the_first_iteration():
 
 
 def test_a_solve_does_not_hold_the_gil(vehicle):
-    """While a planner-sized solve runs in a thread, the main thread keeps running Python: the
-    longest pause it sees is far below the solve time (a GIL-holding solve would freeze it)."""
+    """While a planner-sized solve runs in a thread, the main thread keeps running Python (a
+    GIL-holding solve would freeze it: its CPU time would stop)."""
     from flightstack import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
@@ -236,15 +236,18 @@ def test_a_solve_does_not_hold_the_gil(vehicle):
         done.set()
 
     worker = threading.Thread(target=work)
+    cpu0, wall0 = time.thread_time(), time.perf_counter()
     worker.start()
-    longest, last = 0.0, time.perf_counter()
+    spins = 0
     while not done.is_set():
-        now = time.perf_counter()
-        longest, last = max(longest, now - last), now
+        spins += 1                     # pure Python: it needs the GIL to make any progress
+    cpu, wall = time.thread_time() - cpu0, time.perf_counter() - wall0
     worker.join()
     solve_time = result["r"].solve_time
     assert solve_time > 0.02, "the solve must be long enough for the check to mean something"
-    assert longest < 0.25 * solve_time, (longest, solve_time)
+    # A GIL-holding solve would leave this thread ~no CPU time while it runs; a GIL-free one leaves
+    # it running (on the other core, or sharing one) for a large part of the solve.
+    assert cpu > 0.3 * wall, (cpu, wall, spins)
 
 
 def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):

@@ -71,7 +71,8 @@ class Out(IntEnum):
     T_STEP = 9
     T_MULTIPLIERS = 10
     T_TOTAL = 11
-    SIZE = 12
+    CPU_TOTAL = 12       # s of this thread's CPU time in the solve (for GIL accounting by callers)
+    SIZE = 13
 
 
 # Plain ints: numba freezes module globals as constants.
@@ -79,12 +80,14 @@ _CONVERGED, _MAX_ITERATIONS, _TIME_BUDGET, _FAILED, _NON_FINITE = (int(s) for s 
 (C_MAX_IT, C_MAX_OUTER, C_COST_TOL, C_CON_TOL, C_MU0, C_MU_SCALE, C_MU_MAX, C_REG0, C_REG_MIN, C_REG_MAX,
  C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT, C_PARALLEL) = range(int(Cfg.SIZE))
 (O_J, O_JA, O_VMAX, O_IT, O_OUTER, O_STATUS, O_REG, O_T_LIN, O_T_DIR, O_T_STEP, O_T_MULT,
- O_T_TOTAL) = range(int(Out.SIZE))
+ O_T_TOTAL, O_CPU_TOTAL) = range(int(Out.SIZE))
+OUT_SIZE = int(Out.SIZE)
 
 # The solver's clock inside compiled code: the same clock as time.perf_counter() on Linux
 # (CLOCK_MONOTONIC), so that deadlines set in Python hold inside the solve.
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
 _CLOCK_ID = time.CLOCK_MONOTONIC
+_THREAD_CPU_CLOCK_ID = time.CLOCK_THREAD_CPUTIME_ID
 
 
 @njit(**_JIT)
@@ -92,6 +95,14 @@ def clock() -> float:
     """Seconds of the monotonic clock (time.perf_counter's), callable without the GIL."""
     ts = np.zeros(2, dtype=np.int64)
     _clock_gettime(_CLOCK_ID, ts.ctypes.data)
+    return ts[0] + 1e-9 * ts[1]
+
+
+@njit(**_JIT)
+def thread_cpu_clock() -> float:
+    """Seconds of CPU time of the calling thread (time.thread_time's clock)."""
+    ts = np.zeros(2, dtype=np.int64)
+    _clock_gettime(_THREAD_CPU_CLOCK_ID, ts.ctypes.data)
     return ts[0] + 1e-9 * ts[1]
 
 
@@ -326,6 +337,72 @@ def max_violation(C):
     return vmax
 
 
+@njit(**_JIT)
+def workspace_views(ws, T, nx, ndx, nu, nc, na):
+    """The solver's arrays as views of one flat buffer ws, so that a solve hands one array to the
+    compiled code instead of thirty (numba unboxes each argument, with the GIL held).
+    Returns (traj, trial, lq, K, d, lxT, lxxT, lam, mu, out), traj = trial = (U, X, C, AUX) shapes,
+    lq = (fx, fu, lx, lu, lxx, luu, lux, cx, cu). ws holds ``workspace_size`` numbers; ``Solver``
+    checks that the last view ends where the buffer does (the two are written side by side)."""
+    i = 0
+    U = ws[i:i + T * nu].reshape((T, nu))
+    i += T * nu
+    X = ws[i:i + (T + 1) * nx].reshape((T + 1, nx))
+    i += (T + 1) * nx
+    C = ws[i:i + T * nc].reshape((T, nc))
+    i += T * nc
+    AUX = ws[i:i + T * na].reshape((T, na))
+    i += T * na
+    Un = ws[i:i + T * nu].reshape((T, nu))
+    i += T * nu
+    Xn = ws[i:i + (T + 1) * nx].reshape((T + 1, nx))
+    i += (T + 1) * nx
+    Cn = ws[i:i + T * nc].reshape((T, nc))
+    i += T * nc
+    AUXn = ws[i:i + T * na].reshape((T, na))
+    i += T * na
+    fx = ws[i:i + T * ndx * ndx].reshape((T, ndx, ndx))
+    i += T * ndx * ndx
+    fu = ws[i:i + T * ndx * nu].reshape((T, ndx, nu))
+    i += T * ndx * nu
+    lx = ws[i:i + T * ndx].reshape((T, ndx))
+    i += T * ndx
+    lu = ws[i:i + T * nu].reshape((T, nu))
+    i += T * nu
+    lxx = ws[i:i + T * ndx * ndx].reshape((T, ndx, ndx))
+    i += T * ndx * ndx
+    luu = ws[i:i + T * nu * nu].reshape((T, nu, nu))
+    i += T * nu * nu
+    lux = ws[i:i + T * nu * ndx].reshape((T, nu, ndx))
+    i += T * nu * ndx
+    cx = ws[i:i + T * nc * ndx].reshape((T, nc, ndx))
+    i += T * nc * ndx
+    cu = ws[i:i + T * nc * nu].reshape((T, nc, nu))
+    i += T * nc * nu
+    K = ws[i:i + T * nu * ndx].reshape((T, nu, ndx))
+    i += T * nu * ndx
+    d = ws[i:i + T * nu].reshape((T, nu))
+    i += T * nu
+    lxT = ws[i:i + ndx]
+    i += ndx
+    lxxT = ws[i:i + ndx * ndx].reshape((ndx, ndx))
+    i += ndx * ndx
+    lam = ws[i:i + T * nc].reshape((T, nc))
+    i += T * nc
+    mu = ws[i:i + T * nc].reshape((T, nc))
+    i += T * nc
+    out = ws[i:i + OUT_SIZE]
+    return ((U, X, C, AUX), (Un, Xn, Cn, AUXn), (fx, fu, lx, lu, lxx, luu, lux, cx, cu), K, d, lxT, lxxT,
+            lam, mu, out)
+
+
+@njit(**_JIT)
+def workspace_size(T, nx, ndx, nu, nc, na):
+    """Numbers in the flat buffer of ``workspace_views``."""
+    return (2 * (T * nu + (T + 1) * nx + T * nc + T * na) + T * (2 * ndx * ndx + ndx * nu + ndx + nu + nu * nu
+            + 2 * nu * ndx + nc * ndx + nc * nu + nu + 2 * nc) + ndx + ndx * ndx + OUT_SIZE)
+
+
 # ----------------------------------------------------------------------------------------------
 # Steps bound to a problem (globals in upper case are the problem's functions or bound kernels)
 # ----------------------------------------------------------------------------------------------
@@ -415,6 +492,7 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
     lq = (fx, fu, lx, lu, lxx, luu, lux, cx, cu). Fills out (Out); returns the status.
     """
     t_start = clock()
+    cpu_start = thread_cpu_clock()
     U, X, C, AUX = traj
     fx, fu, lx, lu, lxx, luu, lux, cx, cu = lq
     T = U.shape[0]
@@ -482,9 +560,17 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
     out[O_STATUS] = status
     out[O_REG] = reg
     out[O_T_TOTAL] = clock() - t_start
+    out[O_CPU_TOTAL] = thread_cpu_clock() - cpu_start
     return status
+
+
+def solve_workspace(x0, S, P, ws, dims, cfg, deadline):
+    """``solve`` on the views of one flat workspace (dims = [T, nx, ndx, nu, nc, naux])."""
+    traj, trial, lq, K, d, lxT, lxxT, lam, mu, out = workspace_views(ws, dims[0], dims[1], dims[2], dims[3],
+                                                                     dims[4], dims[5])
+    return SOLVE(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, out)  # noqa: F821
 
 
 #: (global name, kernel, parallel) in dependency order, bound per problem by ``make_problem``.
 BOUND_KERNELS = (("ROLLOUT", rollout, False), ("LINEARIZE", linearize, False), ("LINEARIZE_PARALLEL", linearize, True),
-                 ("TRY_STEP", try_step, False), ("SOLVE", solve, False))
+                 ("TRY_STEP", try_step, False), ("SOLVE", solve, False), ("SOLVE_WORKSPACE", solve_workspace, False))

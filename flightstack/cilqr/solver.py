@@ -115,15 +115,15 @@ class Solver:
         self.horizon = T = horizon
         self.settings = settings or Settings()
         nx, ndx, nu, nc, na = problem.nx, problem.ndx, problem.nu, problem.nc, problem.naux
-        z = np.zeros
-        self.traj = (z((T, nu)), z((T + 1, nx)), z((T, nc)), z((T, na)))      # U, X, C, AUX
-        self.trial = (z((T, nu)), z((T + 1, nx)), z((T, nc)), z((T, na)))
-        self.lq = (z((T, ndx, ndx)), z((T, ndx, nu)), z((T, ndx)), z((T, nu)), z((T, ndx, ndx)),
-                   z((T, nu, nu)), z((T, nu, ndx)), z((T, nc, ndx)), z((T, nc, nu)))
-        self.K, self.d = z((T, nu, ndx)), z((T, nu))
-        self.lxT, self.lxxT = z(ndx), z((ndx, ndx))
-        self.lam, self.mu = z((T, nc)), z((T, nc))
-        self.out = z(int(Out.SIZE))
+        # One flat buffer holds every array of the solver; the attributes below are views of it, and
+        # a compiled solve receives the buffer alone (numba unboxes each argument with the GIL held).
+        self.dims = np.array([T, nx, ndx, nu, nc, na], dtype=np.int64)
+        self.ws = np.zeros(kernels.workspace_size(T, nx, ndx, nu, nc, na))
+        (self.traj, self.trial, self.lq, self.K, self.d, self.lxT, self.lxxT, self.lam, self.mu,
+         self.out) = kernels.workspace_views(self.ws, T, nx, ndx, nu, nc, na)
+        end = self.out.__array_interface__["data"][0] + self.out.nbytes
+        if end != self.ws.__array_interface__["data"][0] + self.ws.nbytes:
+            raise AssertionError("cilqr workspace layout and size disagree")
         self._solve_entry = None
         self._pool = None
         if self.settings.threads > 1:
@@ -159,18 +159,17 @@ class Solver:
         if callback is None:
             if s.threads > 1:
                 numba.set_num_threads(min(s.threads, numba.config.NUMBA_NUM_THREADS))    # per calling thread
-            self._compiled_solve(x0, stage, params, self.lam, self.mu, self.traj, self.trial, self.lq,
-                                 self.K, self.d, self.lxT, self.lxxT, cfg, float(deadline), self.out)
+            self._compiled_solve(x0, stage, params, self.ws, self.dims, cfg, float(deadline))
         else:
             self._solve_stepwise(x0, stage, params, cfg, deadline, callback)
         return self._result(clock() - t_start)
 
     def _compiled_solve(self, *args) -> None:
         """Call the compiled solve. After the first call, through its entry point: numba's dispatch
-        types every argument on each call (~0.1 ms here for these tuples of arrays, all of it holding
-        the GIL); the entry point only unboxes them."""
+        types every argument on each call (~0.1 ms for the thirty arrays a solve used to take, all
+        of it holding the GIL); the entry point only unboxes them."""
         if self._solve_entry is None:
-            kernel = self.problem.kernels["SOLVE"]
+            kernel = self.problem.kernels["SOLVE_WORKSPACE"]
             kernel(*args)
             self._solve_entry = kernel.overloads[tuple(kernel.typeof_pyval(a) for a in args)].entry_point
             return
@@ -258,7 +257,8 @@ class Solver:
     def _result(self, solve_time: float) -> Result:
         o = self.out
         profile = {"linearize": o[Out.T_LINEARIZE], "direction": o[Out.T_DIRECTION], "step": o[Out.T_STEP],
-                   "multipliers": o[Out.T_MULTIPLIERS], "compiled_total": o[Out.T_TOTAL]}
+                   "multipliers": o[Out.T_MULTIPLIERS], "compiled_total": o[Out.T_TOTAL],
+                   "compiled_cpu": o[Out.CPU_TOTAL]}
         return Result(self.traj[0].copy(), self.traj[1].copy(), float(o[Out.COST]), float(o[Out.MAX_VIOLATION]),
                       int(o[Out.ITERATIONS]), int(o[Out.OUTER_ITERATIONS]), Status(int(o[Out.STATUS])), solve_time,
                       self.lam.copy(), profile)
