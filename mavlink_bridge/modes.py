@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import enum
 
+from flightstack.commander import NavMode
+
 
 class FlightMode(enum.Enum):
     """Modes the stack flies, with PX4's (main, sub) mode numbers."""
@@ -38,3 +40,8 @@ class FlightMode(enum.Enum):
         if main == 3:
             return cls.POSCTL
         raise ValueError(f"custom_mode {custom_mode} (main {main}, sub {sub}) is not a mode this vehicle flies")
+
+
+#: The commander's navigation modes <-> PX4's flight modes (NavMode values are PX4's mode names).
+NAV_TO_FLIGHT = {nav: next(fm for fm in FlightMode if fm.px4_name == nav.value) for nav in NavMode}
+FLIGHT_TO_NAV = {fm: nav for nav, fm in NAV_TO_FLIGHT.items()}
