@@ -338,6 +338,17 @@ def max_violation(C):
 
 
 @njit(**_JIT)
+def _take2(ws, i, a, b):
+    """The (a, b) view of ws starting at i, and the offset after it."""
+    return ws[i:i + a * b].reshape((a, b)), i + a * b
+
+
+@njit(**_JIT)
+def _take3(ws, i, a, b, c):
+    return ws[i:i + a * b * c].reshape((a, b, c)), i + a * b * c
+
+
+@njit(**_JIT)
 def workspace_views(ws, T, nx, ndx, nu, nc, na):
     """The solver's arrays as views of one flat buffer ws, so that a solve hands one array to the
     compiled code instead of thirty (numba unboxes each argument, with the GIL held).
@@ -345,52 +356,30 @@ def workspace_views(ws, T, nx, ndx, nu, nc, na):
     lq = (fx, fu, lx, lu, lxx, luu, lux, cx, cu). ws holds ``workspace_size`` numbers; ``Solver``
     checks that the last view ends where the buffer does (the two are written side by side)."""
     i = 0
-    U = ws[i:i + T * nu].reshape((T, nu))
-    i += T * nu
-    X = ws[i:i + (T + 1) * nx].reshape((T + 1, nx))
-    i += (T + 1) * nx
-    C = ws[i:i + T * nc].reshape((T, nc))
-    i += T * nc
-    AUX = ws[i:i + T * na].reshape((T, na))
-    i += T * na
-    Un = ws[i:i + T * nu].reshape((T, nu))
-    i += T * nu
-    Xn = ws[i:i + (T + 1) * nx].reshape((T + 1, nx))
-    i += (T + 1) * nx
-    Cn = ws[i:i + T * nc].reshape((T, nc))
-    i += T * nc
-    AUXn = ws[i:i + T * na].reshape((T, na))
-    i += T * na
-    fx = ws[i:i + T * ndx * ndx].reshape((T, ndx, ndx))
-    i += T * ndx * ndx
-    fu = ws[i:i + T * ndx * nu].reshape((T, ndx, nu))
-    i += T * ndx * nu
-    lx = ws[i:i + T * ndx].reshape((T, ndx))
-    i += T * ndx
-    lu = ws[i:i + T * nu].reshape((T, nu))
-    i += T * nu
-    lxx = ws[i:i + T * ndx * ndx].reshape((T, ndx, ndx))
-    i += T * ndx * ndx
-    luu = ws[i:i + T * nu * nu].reshape((T, nu, nu))
-    i += T * nu * nu
-    lux = ws[i:i + T * nu * ndx].reshape((T, nu, ndx))
-    i += T * nu * ndx
-    cx = ws[i:i + T * nc * ndx].reshape((T, nc, ndx))
-    i += T * nc * ndx
-    cu = ws[i:i + T * nc * nu].reshape((T, nc, nu))
-    i += T * nc * nu
-    K = ws[i:i + T * nu * ndx].reshape((T, nu, ndx))
-    i += T * nu * ndx
-    d = ws[i:i + T * nu].reshape((T, nu))
-    i += T * nu
+    U, i = _take2(ws, i, T, nu)
+    X, i = _take2(ws, i, T + 1, nx)
+    C, i = _take2(ws, i, T, nc)
+    AUX, i = _take2(ws, i, T, na)
+    Un, i = _take2(ws, i, T, nu)
+    Xn, i = _take2(ws, i, T + 1, nx)
+    Cn, i = _take2(ws, i, T, nc)
+    AUXn, i = _take2(ws, i, T, na)
+    fx, i = _take3(ws, i, T, ndx, ndx)
+    fu, i = _take3(ws, i, T, ndx, nu)
+    lx, i = _take2(ws, i, T, ndx)
+    lu, i = _take2(ws, i, T, nu)
+    lxx, i = _take3(ws, i, T, ndx, ndx)
+    luu, i = _take3(ws, i, T, nu, nu)
+    lux, i = _take3(ws, i, T, nu, ndx)
+    cx, i = _take3(ws, i, T, nc, ndx)
+    cu, i = _take3(ws, i, T, nc, nu)
+    K, i = _take3(ws, i, T, nu, ndx)
+    d, i = _take2(ws, i, T, nu)
     lxT = ws[i:i + ndx]
     i += ndx
-    lxxT = ws[i:i + ndx * ndx].reshape((ndx, ndx))
-    i += ndx * ndx
-    lam = ws[i:i + T * nc].reshape((T, nc))
-    i += T * nc
-    mu = ws[i:i + T * nc].reshape((T, nc))
-    i += T * nc
+    lxxT, i = _take2(ws, i, ndx, ndx)
+    lam, i = _take2(ws, i, T, nc)
+    mu, i = _take2(ws, i, T, nc)
     out = ws[i:i + OUT_SIZE]
     return ((U, X, C, AUX), (Un, Xn, Cn, AUXn), (fx, fu, lx, lu, lxx, luu, lux, cx, cu), K, d, lxT, lxxT,
             lam, mu, out)
