@@ -1,0 +1,250 @@
+"""Commander: arming, flight modes and failsafes of a served vehicle (PX4's commander, no I/O).
+
+:class:`Commander` is also the facade of the navigation modules: it owns the
+:class:`~.navigator.Navigator` (missions, maneuvers, offboard setpoints) and the
+:class:`~.land_detector.LandDetector`, and one lock for all three. The bridge calls the command
+methods from its own thread (each takes the lock briefly and returns a :class:`CommandResult`
+saying why when it refuses) while the loop calls :meth:`Commander.update` once per tick.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from ..messages import Reference, StateEstimate
+from ..setpoint import ReferencePreview
+from .land_detector import LandDetector, LandingChange
+from .navigator import MissionItem, Navigator
+from .params import CommanderParams
+from .status import CommandResult, NavMode, VehicleStatus
+
+# On the ground the motors idle until the reference climbs more than this above the estimate [m]:
+# no thrust pushing into the ground.
+IDLE_CLIMB_MARGIN = 0.02
+# Modes in which a vehicle on the ground is disarmed after COM_DISARM_LAND / COM_DISARM_PRFLT.
+AUTO_DISARM_MODES = (NavMode.LAND, NavMode.LOITER, NavMode.POSCTL)
+# Modes that only hold the current reference: switching to them ends any leg.
+HOLD_MODES = (NavMode.LOITER, NavMode.POSCTL, NavMode.MANUAL)
+
+
+def _part_attribute(part: str, name: str, writable: bool = False) -> property:
+    """The attribute ``name`` of the part ``part`` (status, navigator, land_detector), as the
+    facade's own: one place holds each piece of state, and the old attribute names keep working."""
+    def get(self: Commander) -> Any:
+        return getattr(getattr(self, part), name)
+
+    def put(self: Commander, value: Any) -> None:
+        setattr(getattr(self, part), name, value)
+
+    return property(get, put if writable else None, doc=f"{part}.{name}")
+
+
+class Commander:
+    """Setpoint source of a served vehicle. Thread-safe command methods; ``update`` runs in the loop."""
+
+    period_ticks = 1
+
+    def __init__(self, dt: float, params: CommanderParams | None = None,
+                 initial_position: np.ndarray | None = None, initial_attitude: np.ndarray | None = None) -> None:
+        self.dt = dt
+        self.params = params or CommanderParams()
+        self._lock = threading.RLock()
+        p0 = np.zeros(3) if initial_position is None else np.asarray(initial_position, float)
+        self.status = VehicleStatus(dt, p0.copy())
+        self.land_detector = LandDetector(self.params.land_detector)
+        self.navigator = Navigator(self.status, self.params, self.land_detector, initial_attitude)
+        self._flew_since_arming = False
+        self._landed_since = 0.0          # s: start of the time on the ground that auto-disarm counts
+        self._estimate: StateEstimate | None = None
+        self._offboard_lost_at: float | None = None
+
+    # -- the parts' state, as the attributes the bridge, the server and the tests read ---------
+    home = _part_attribute("status", "home")
+    mode = _part_attribute("status", "mode")
+    now = _part_attribute("status", "now")
+    events = _part_attribute("status", "events")
+    messages = _part_attribute("status", "messages")
+    armed = _part_attribute("status", "armed", writable=True)
+    _tick = _part_attribute("status", "tick", writable=True)
+    landed = _part_attribute("land_detector", "landed", writable=True)
+    mission = _part_attribute("navigator", "mission")
+    mission_current = _part_attribute("navigator", "mission_current")
+
+    def _current_reference(self) -> Reference:
+        return self.navigator.current_reference()
+
+    # -- arming (any thread) ---------------------------------------------------------------------
+    def arm(self, estimate_ok: bool = True) -> CommandResult:
+        with self._lock:
+            if self.armed:
+                return CommandResult(True, "already armed")
+            if not self.landed:
+                return CommandResult(False, "Arming denied: not landed")
+            if not estimate_ok or self._estimate is None:
+                return CommandResult(False, "Arming denied: no valid state estimate yet")
+            if self.mode == NavMode.MISSION and not self.mission:
+                return CommandResult(False, "Arming denied: no mission")
+            self.status.armed = True
+            self._flew_since_arming = False
+            self._landed_since = self.now
+            self.navigator.hold_at(self._estimate)
+            self.status.messages.append("Armed")
+            return CommandResult(True)
+
+    def disarm(self, force: bool = False) -> CommandResult:
+        with self._lock:
+            if not self.armed:
+                return CommandResult(True, "already disarmed")
+            if not self.landed and not force:
+                return CommandResult(False, "Disarming denied: not landed (use force)")
+            self._disarm_locked("Disarmed")
+            return CommandResult(True)
+
+    def _disarm_locked(self, message: str) -> None:
+        self.status.armed = False
+        self.navigator.stop(self._estimate)
+        self.status.set_mode(NavMode.POSCTL)
+        self.status.messages.append(message)
+
+    # -- modes (any thread) ----------------------------------------------------------------------
+    def set_mode(self, mode: NavMode) -> CommandResult:
+        with self._lock:
+            if mode == self.mode:
+                return CommandResult(True)
+            if mode == NavMode.OFFBOARD:
+                if not self.navigator.offboard_streaming():
+                    return CommandResult(False, "Offboard denied: no setpoint stream (send setpoints first, >2 Hz)")
+                self.navigator.start_offboard()
+                self._offboard_lost_at = None
+                self.status.set_mode(mode)
+                return CommandResult(True)
+            if mode == NavMode.TAKEOFF:
+                return self.takeoff()
+            if mode == NavMode.LAND:
+                return self.land()
+            if mode == NavMode.RTL:
+                return self.rtl()
+            if mode == NavMode.MISSION:
+                return self.mission_start()
+            if mode in HOLD_MODES:
+                self.navigator.finish_leg()
+                self.status.set_mode(mode)
+                return CommandResult(True)
+            return CommandResult(False, f"mode {mode.value} not supported")
+
+    # -- navigator commands (any thread): under the one lock -------------------------------------
+    def takeoff(self, altitude: float | None = None) -> CommandResult:
+        with self._lock:
+            return self.navigator.takeoff(altitude)
+
+    def land(self) -> CommandResult:
+        with self._lock:
+            return self.navigator.land()
+
+    def rtl(self) -> CommandResult:
+        with self._lock:
+            return self.navigator.rtl()
+
+    def reposition(self, position: np.ndarray, rotation: np.ndarray | None = None) -> CommandResult:
+        with self._lock:
+            return self.navigator.reposition(position, rotation)
+
+    def set_mission(self, items: list[MissionItem]) -> CommandResult:
+        with self._lock:
+            return self.navigator.set_mission(items)
+
+    def mission_start(self, first: int = 0) -> CommandResult:
+        with self._lock:
+            return self.navigator.mission_start(first)
+
+    def set_mission_current(self, seq: int) -> CommandResult:
+        """Make item seq the current one (restarting it if a mission is being flown)."""
+        with self._lock:
+            return self.navigator.set_mission_current(seq)
+
+    def offboard_setpoint(self, position: np.ndarray | None = None, attitude: np.ndarray | None = None) -> CommandResult:
+        """A 6-DoF offboard setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
+        with self._lock:
+            result = self.navigator.offboard_setpoint(position, attitude)
+            if result.accepted and self.mode == NavMode.OFFBOARD:
+                self._offboard_lost_at = None        # the stream is back: the failsafe stands down
+            return result
+
+    def set_shaper_limits(self, **changes: float) -> None:
+        """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
+        with self._lock:
+            self.navigator.set_shaper_limits(**changes)
+
+    # -- loop side -----------------------------------------------------------------------------
+    def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:
+        """The reference for this tick. Runs the state machine: landing detection, auto-disarm,
+        leg completion, offboard-loss failsafe."""
+        with self._lock:
+            self.status.tick = tick
+            if estimate is not None:
+                self._estimate = estimate
+                self._detect_landing(estimate)
+            nav = self.navigator
+            if not self.armed:
+                if estimate is not None:
+                    nav.hold_at(estimate)
+                ref = nav.held       # disarmed, even in OFFBOARD: rest where the vehicle is
+                return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
+                                 ref.angular_velocity, ref.angular_acceleration, idle=True)
+            self._offboard_failsafe()
+            ref = nav.update()
+            height = estimate.position[2] if estimate is not None else self.home[2]
+            idle = self.landed and ref.position[2] <= height + IDLE_CLIMB_MARGIN
+            return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
+                             ref.angular_velocity, ref.angular_acceleration, idle=idle)
+
+    def _offboard_failsafe(self) -> None:
+        """Offboard setpoints lost for COM_OF_LOSS_T: hold (LOITER); still lost after
+        COM_OBL_LAND_T more: land."""
+        now = self.now
+        if self.mode == NavMode.OFFBOARD and not self.navigator.offboard_streaming():
+            if self._offboard_lost_at is None:
+                self._offboard_lost_at = now
+                self.navigator.hold_offboard()
+                self.status.set_mode(NavMode.LOITER)
+                self.status.messages.append("Failsafe: offboard setpoints lost, holding")
+        if (self.mode == NavMode.LOITER and self._offboard_lost_at is not None
+                and now - self._offboard_lost_at >= self.params.offboard_hold_then_land):
+            self._offboard_lost_at = None
+            self.status.messages.append("Failsafe: no offboard setpoints, landing")
+            self.navigator.land()
+
+    def _detect_landing(self, estimate: StateEstimate) -> None:
+        height = estimate.position[2] - self.home[2]
+        # A touchdown counts when the vehicle is meant to come down (or cannot fly: disarmed).
+        change = self.land_detector.update(
+            height, float(np.linalg.norm(estimate.velocity)),
+            lambda: self.mode == NavMode.LAND or self.navigator.leg_descending() or not self.armed)
+        if change == LandingChange.LANDED:
+            self._landed_since = self.now
+            self.status.messages.append("Landing detected")
+            self.navigator.touch_down(estimate)
+        elif change == LandingChange.TOOK_OFF:
+            self._flew_since_arming = self.armed
+        delay = self.params.disarm_after_land if self._flew_since_arming else self.params.disarm_preflight
+        if self.armed and self.landed and self.mode in AUTO_DISARM_MODES and self.now - self._landed_since >= delay:
+            self._disarm_locked("Auto-disarmed after landing" if self._flew_since_arming else "Auto-disarmed: no takeoff")
+
+    def preview_source(self, tick: int) -> ReferencePreview:
+        """For the planner: the reference the navigator will produce from ``tick`` on."""
+        with self._lock:
+            return self.navigator.preview_source()
+
+    def drain(self) -> tuple[list, list]:
+        """Events and messages since the last call (for the bridge)."""
+        with self._lock:
+            status = self.status
+            events, messages = status.events, status.messages
+            status.events, status.messages = [], []
+        return events, messages
+
+
+__all__ = ["Commander"]

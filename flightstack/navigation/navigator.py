@@ -1,0 +1,362 @@
+"""Navigator: missions, maneuvers and offboard setpoints -> the reference (PX4's navigator, no I/O).
+
+Maneuvers (takeoff, land, return, reposition, mission legs) are 7th-order rest-to-rest full-pose
+segments from the current reference, so the reference never jumps; offboard setpoints are steps,
+tracked through the jerk-limited :class:`~flightstack.shaper.SetpointShaper`. The navigator has no
+lock: the commander calls it under its own. Command methods return a :class:`CommandResult`
+saying why when they refuse.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..equations import so3_log
+from ..messages import Reference, StateEstimate
+from ..setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
+from ..shaper import SetpointShaper
+from ..trajectory import PoseSegment, PoseTrajectory
+from .land_detector import LandDetector
+from .params import CommanderParams
+from .status import CommandResult, NavMode, VehicleStatus
+
+MISSION_KINDS = ("takeoff", "waypoint", "land", "rtl")
+PROFILE_PEAK_TO_MEAN = 2.1875      # the 7th-order rest-to-rest profile peaks at this times its mean speed
+MIN_LEG_DURATION = 1.0             # s   shortest leg, so that tiny moves are not violent
+LAND_TARGET_DEPTH = 0.3            # m   a landing aims below the ground so that contact, not the profile, ends it
+MIN_TAKEOFF_ALTITUDE = 0.5         # m   lowest accepted takeoff altitude
+MIN_ENVELOPE_HEIGHT = -0.5         # m   lowest accepted setpoint height relative to home
+STREAM_WINDOW = 1.0                # s   setpoints within this window count towards a stream
+STREAM_MIN_SETPOINTS = 2           # a stream is at least this many setpoints in the window (> 2 Hz)
+STREAM_STAMPS_KEPT = 20            # setpoint stamps kept (more than a window's worth at any rate that matters)
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One mission item in the local frame (ENU, z up).
+
+    kind: "takeoff" (climb to position[2] above the current point), "waypoint" (fly to position,
+    turning by ``rotation``), "land" (descend at position[0:2]), "rtl".
+    rotation: the turn from the previous item's attitude, a rotation vector in that body frame [rad]
+    (so a full turn, as in the paper's maneuver, is expressible). hold: s to stay after arriving.
+    duration: s for the leg; 0 picks one from cruise speed and turn rate.
+    """
+
+    kind: str
+    position: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    hold: float = 0.0
+    duration: float = 0.0
+
+
+def rest(position: np.ndarray, attitude: np.ndarray) -> Reference:
+    """A reference at rest at the pose (position ENU [m], attitude (3, 3))."""
+    z = np.zeros(3)
+    return Reference(np.array(position, float), z.copy(), z.copy(), np.array(attitude, float), z.copy(), z.copy())
+
+
+def rotation_between(R_from: np.ndarray, R_to: np.ndarray) -> np.ndarray:
+    """Rotation vector phi (body frame of R_from) with R_to = R_from Exp(phi), |phi| <= pi."""
+    return so3_log(R_from.T @ R_to)
+
+
+class Navigator:
+    """The reference source: the held pose, the active leg, or the shaped offboard setpoint."""
+
+    def __init__(self, status: VehicleStatus, params: CommanderParams, land: LandDetector,
+                 initial_attitude: np.ndarray | None = None) -> None:
+        self.status = status
+        self.params = params
+        self.land_detector = land
+        R0 = np.eye(3) if initial_attitude is None else np.asarray(initial_attitude, float)
+        self._hold = rest(status.home, R0)
+        self._trajectory: PoseTrajectory | None = None
+        self._leg_end = math.inf
+        self.mission: list[MissionItem] = []
+        self.mission_current = 0
+        self._offboard_position: np.ndarray | None = None
+        self._offboard_attitude: np.ndarray | None = None
+        self._offboard_stamps: list[float] = []
+        # Offboard setpoints are steps; the loop tracks them through the jerk-limited shaper.
+        self._shaper = SetpointShaper(status.dt, params.shaper)
+
+    # -- state the commander reads -------------------------------------------------------------
+    @property
+    def landed(self) -> bool:
+        return self.land_detector.landed
+
+    @property
+    def on_leg(self) -> bool:
+        """Whether a maneuver (a leg) is being flown."""
+        return self._trajectory is not None
+
+    @property
+    def held(self) -> Reference:
+        """The pose held when no leg or offboard setpoint drives the reference."""
+        return self._hold
+
+    def current_reference(self) -> Reference:
+        if self._trajectory is not None:
+            return self._trajectory.sample(self.status.now)
+        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+            return self._shaper.current()
+        return self._hold
+
+    def leg_descending(self) -> bool:
+        """Whether the active leg is coming down now (so that a touchdown is expected)."""
+        return self._trajectory is not None and self._trajectory.sample(self.status.now).velocity[2] <= 0
+
+    def within_envelope(self, p: Any) -> bool:
+        """Whether p (3,) ENU [m] is finite and inside the geofence around home."""
+        p = np.asarray(p, float)
+        home, prm = self.status.home, self.params
+        return bool(np.all(np.isfinite(p)) and np.linalg.norm(p[:2] - home[:2]) <= prm.max_distance
+                    and MIN_ENVELOPE_HEIGHT <= p[2] - home[2] <= prm.max_altitude)
+
+    # -- holding -------------------------------------------------------------------------------
+    def hold_at(self, estimate: StateEstimate) -> None:
+        """Hold the estimated pose (arming, disarmed on the ground)."""
+        self._hold = rest(estimate.position, estimate.attitude)
+
+    def stop(self, estimate: StateEstimate | None) -> None:
+        """Abandon the active leg (disarming); hold the estimated pose if there is one."""
+        self._trajectory = None
+        if estimate is not None:
+            self.hold_at(estimate)
+
+    def finish_leg(self) -> None:
+        """Hold where the reference is now, at rest."""
+        ref = self.current_reference()
+        self._hold = rest(ref.position, ref.attitude)
+        self._trajectory = None
+
+    def touch_down(self, estimate: StateEstimate) -> None:
+        """Landing detected: hold the pose on the ground; a mission's landing item is reached."""
+        self._trajectory = None
+        self.hold_at(estimate)
+        if self.status.mode == NavMode.MISSION:
+            self.status.events.append(("reached", self.mission_current))
+            self.status.set_mode(NavMode.LOITER)
+
+    # -- maneuvers -------------------------------------------------------------------------------
+    def _leg(self, position: Any, rotation: Any = None, duration: float = 0.0, speed: float | None = None) -> float:
+        """Start a rest-to-rest leg from the current reference; returns its end time [s]."""
+        start = self.current_reference()
+        p0, R0 = start.position.copy(), start.attitude.copy()
+        phi = np.zeros(3) if rotation is None else np.asarray(rotation, float)
+        now = self.status.now
+        if duration <= 0:
+            distance = float(np.linalg.norm(np.asarray(position) - p0))
+            duration = max(MIN_LEG_DURATION, PROFILE_PEAK_TO_MEAN * distance / (speed or self.params.cruise_speed),
+                           PROFILE_PEAK_TO_MEAN * float(np.linalg.norm(phi)) / self.params.turn_rate)
+        seg = PoseSegment(now, duration, p0, np.asarray(position, float), R0, phi)
+        self._trajectory = PoseTrajectory([seg])
+        return now + duration
+
+    def _climb_to(self, altitude: float, hold: float = 0.0) -> None:
+        """A vertical leg to ``altitude`` [m] above home at the climb speed, then ``hold`` s."""
+        p = self.current_reference().position.copy()
+        p[2] = self.status.home[2] + altitude
+        self._leg_end = self._leg(p, speed=self.params.climb_speed) + hold
+
+    def _descend(self) -> None:
+        """A vertical leg down through the ground at the landing speed."""
+        p = self.current_reference().position.copy()
+        p[2] = self.status.home[2] - LAND_TARGET_DEPTH
+        self._leg_end = self._leg(p, speed=self.params.land_speed)
+
+    def _return_home(self) -> None:
+        p = self.status.home.copy()
+        p[2] += self.params.rtl_altitude
+        self._leg_end = self._leg(p)
+
+    def takeoff(self, altitude: float | None = None) -> CommandResult:
+        if not self.status.armed:
+            return CommandResult(False, "Takeoff denied: disarmed")
+        if not self.landed:
+            return CommandResult(False, "Takeoff denied: already flying")
+        alt = self.params.takeoff_altitude if altitude is None or not math.isfinite(altitude) else altitude
+        if not MIN_TAKEOFF_ALTITUDE <= alt <= self.params.max_altitude:
+            return CommandResult(False, f"Takeoff denied: altitude {alt:.1f} m outside "
+                                        f"{MIN_TAKEOFF_ALTITUDE}..{self.params.max_altitude} m")
+        self._climb_to(alt)
+        self.status.set_mode(NavMode.TAKEOFF)
+        return CommandResult(True)
+
+    def land(self) -> CommandResult:
+        if not self.status.armed:
+            return CommandResult(False, "Land denied: disarmed")
+        if self.landed:
+            return CommandResult(True, "already landed")
+        self._descend()
+        self.status.set_mode(NavMode.LAND)
+        return CommandResult(True)
+
+    def rtl(self) -> CommandResult:
+        if not self.status.armed or self.landed:
+            return CommandResult(False, "Return denied: not flying")
+        self._return_home()
+        self.status.set_mode(NavMode.RTL)
+        return CommandResult(True)
+
+    def reposition(self, position: np.ndarray, rotation: np.ndarray | None = None) -> CommandResult:
+        if not self.status.armed or self.landed:
+            return CommandResult(False, "Reposition denied: not flying")
+        if not self.within_envelope(position):
+            return CommandResult(False, "Reposition denied: target outside the flight envelope")
+        self._leg_end = self._leg(position, rotation)
+        self.status.set_mode(NavMode.LOITER)
+        return CommandResult(True)
+
+    # -- missions ------------------------------------------------------------------------------
+    def set_mission(self, items: list[MissionItem]) -> CommandResult:
+        for i, item in enumerate(items):
+            if item.kind not in MISSION_KINDS:
+                return CommandResult(False, f"Mission rejected: item {i} kind {item.kind!r}")
+            if item.kind == "waypoint" and not self.within_envelope(item.position):
+                return CommandResult(False, f"Mission rejected: item {i} outside the flight envelope")
+        if self.status.mode == NavMode.MISSION and self.status.armed:
+            return CommandResult(False, "Mission rejected: a mission is being flown")
+        self.mission = list(items)
+        self.mission_current = 0
+        return CommandResult(True)
+
+    def mission_start(self, first: int = 0) -> CommandResult:
+        if not self.mission:
+            return CommandResult(False, "Mission denied: no mission uploaded")
+        if not self.status.armed:
+            return CommandResult(False, "Mission denied: disarmed")
+        if not 0 <= first < len(self.mission):
+            return CommandResult(False, f"Mission denied: no item {first}")
+        self.mission_current = first
+        self.status.set_mode(NavMode.MISSION)
+        self._start_item()
+        return CommandResult(True)
+
+    def set_mission_current(self, seq: int) -> CommandResult:
+        """Make item seq the current one (restarting it if a mission is being flown)."""
+        if not 0 <= seq < len(self.mission):
+            return CommandResult(False, f"no mission item {seq}")
+        self.mission_current = seq
+        if self.status.mode == NavMode.MISSION:
+            self._start_item()
+        return CommandResult(True)
+
+    def _start_item(self) -> None:
+        item = self.mission[self.mission_current]
+        if item.kind == "takeoff":
+            if self.landed:
+                self._climb_to(item.position[2] if item.position[2] > 0 else self.params.takeoff_altitude, item.hold)
+            else:
+                self._leg_end = self.status.now
+        elif item.kind == "waypoint":
+            self._leg_end = self._leg(item.position, item.rotation, item.duration) + item.hold
+        elif item.kind == "land":
+            p = np.array([item.position[0], item.position[1], self.current_reference().position[2]])
+            self._leg_end = self._leg(p, duration=item.duration)
+        elif item.kind == "rtl":
+            self._return_home()
+
+    def _advance_mission(self) -> None:
+        item = self.mission[self.mission_current]
+        if (item.kind == "land" and self._trajectory is not None
+                and self._trajectory.segments[0].position_end[2] > self.status.home[2]):
+            # Above the landing point: now descend (still in AUTO.MISSION, as PX4); the item is
+            # reached when the landing is detected.
+            self._descend()
+            return
+        self.status.events.append(("reached", self.mission_current))
+        if item.kind == "rtl":
+            self.land()
+            return
+        if self.mission_current + 1 < len(self.mission):
+            self.mission_current += 1
+            self._start_item()
+        else:
+            self.finish_leg()
+            self.status.set_mode(NavMode.LOITER)
+            self.status.messages.append("Mission finished, loitering")
+
+    # -- offboard --------------------------------------------------------------------------------
+    def offboard_setpoint(self, position: np.ndarray | None = None, attitude: np.ndarray | None = None) -> CommandResult:
+        """A 6-DoF offboard setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
+        if position is not None:
+            position = np.asarray(position, float)
+            if not self.within_envelope(position):
+                return CommandResult(False, "Offboard setpoint rejected: outside the flight envelope")
+        if attitude is not None and not np.all(np.isfinite(attitude)):
+            return CommandResult(False, "Offboard setpoint rejected: attitude not finite")
+        ref = self.current_reference()
+        if position is not None:
+            self._offboard_position = position
+        elif self._offboard_position is None:
+            self._offboard_position = ref.position.copy()
+        if attitude is not None:
+            self._offboard_attitude = np.asarray(attitude, float)
+        elif self._offboard_attitude is None:
+            self._offboard_attitude = ref.attitude.copy()
+        self._offboard_stamps.append(self.status.now)
+        self._offboard_stamps = self._offboard_stamps[-STREAM_STAMPS_KEPT:]
+        return CommandResult(True)
+
+    def offboard_streaming(self) -> bool:
+        """Whether offboard setpoints arrive as a stream, the last within COM_OF_LOSS_T."""
+        now = self.status.now
+        recent = [t for t in self._offboard_stamps if now - t <= STREAM_WINDOW]
+        return len(recent) >= STREAM_MIN_SETPOINTS and now - recent[-1] <= self.params.offboard_loss_timeout
+
+    @property
+    def has_offboard_setpoint(self) -> bool:
+        return self._offboard_position is not None
+
+    def start_offboard(self) -> None:
+        """Entering OFFBOARD: shape from the reference tracked so far (no jump), leaving any leg."""
+        self._shaper.set_limits(self.params.shaper)
+        self._shaper.reset(self.current_reference())
+        self._trajectory = None
+
+    def hold_offboard(self) -> None:
+        """Offboard lost: hold where the shaped reference is (at rest), if offboard ever had a setpoint."""
+        if self._offboard_position is not None:
+            shaped = self._shaper.current()
+            self._hold = rest(shaped.position, shaped.attitude)
+
+    def set_shaper_limits(self, **changes: float) -> None:
+        """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
+        self.params.shaper = dataclasses.replace(self.params.shaper, **changes)
+        self._shaper.set_limits(self.params.shaper)
+
+    # -- loop side -----------------------------------------------------------------------------
+    def update(self) -> Reference:
+        """The reference for this tick (status.tick): ends finished legs, steps the offboard shaper."""
+        mode = self.status.mode
+        if self._trajectory is not None and self.status.now >= self._leg_end and mode != NavMode.LAND:
+            if mode == NavMode.MISSION:
+                self._advance_mission()
+            elif mode == NavMode.RTL:
+                self.land()
+            else:
+                self.finish_leg()
+                if mode == NavMode.TAKEOFF:
+                    self.status.set_mode(NavMode.LOITER)
+        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+            self._shaper.set_target(self._offboard_position, self._offboard_attitude)
+            self._shaper.step()
+        return self.current_reference()
+
+    def preview_source(self) -> ReferencePreview:
+        """For the planner: the active leg (trajectories are immutable), the offboard shaper's
+        future (a copy of its state run forward), else the held pose."""
+        if self._trajectory is not None:
+            return TrajectoryPreview(self._trajectory, self.status.dt)
+        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+            return self._shaper.preview()
+        return HeldPreview.of(self.current_reference())
+
+
+__all__ = ["MissionItem", "Navigator", "rest", "rotation_between"]

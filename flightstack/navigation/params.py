@@ -1,0 +1,35 @@
+"""Parameters of the navigation modules, with PX4's names where PX4 has one.
+
+One object shared by the commander and the navigator: the parameter protocol sets its fields in
+place (``setattr``), and both see the change from the next tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..shaper import ShaperLimits
+from .land_detector import LandDetectorParams
+
+
+@dataclass
+class CommanderParams:
+    """Parameters of the commander, with PX4's names where PX4 has one."""
+
+    takeoff_altitude: float = 2.5          # m      MIS_TAKEOFF_ALT
+    climb_speed: float = 1.0               # m/s    MPC_Z_VEL_MAX_UP (peak of the profile)
+    land_speed: float = 0.7                # m/s    MPC_LAND_SPEED
+    cruise_speed: float = 1.0              # m/s    MPC_XY_CRUISE
+    turn_rate: float = 0.5                 # rad/s  peak angular rate of maneuvers
+    rtl_altitude: float = 3.0              # m      RTL_RETURN_ALT
+    offboard_loss_timeout: float = 1.0     # s      COM_OF_LOSS_T
+    offboard_hold_then_land: float = 5.0   # s      hold this long after offboard loss, then land
+    disarm_after_land: float = 2.0         # s      COM_DISARM_LAND
+    disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
+    max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
+    max_altitude: float = 50.0             # m      GF_MAX_VER_DIST
+    shaper: ShaperLimits = field(default_factory=ShaperLimits)   # offboard setpoint shaping (MPC_JERK_MAX, ...)
+    land_detector: LandDetectorParams = field(default_factory=LandDetectorParams)   # contact thresholds
+
+
+__all__ = ["CommanderParams"]

@@ -1,0 +1,61 @@
+"""What the commander, navigator and land detector share: PX4's vehicle_status, as one object.
+
+The commander owns arming and decides modes; the navigator reads them, and requests the mode
+changes that end a maneuver (takeoff done -> LOITER) through :meth:`VehicleStatus.set_mode`, as
+PX4's navigator does with a vehicle command. Events and messages are the outbox the bridge drains.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class NavMode(enum.Enum):
+    MANUAL = "MANUAL"
+    POSCTL = "POSCTL"          # hold the current pose (no sticks in SITL)
+    OFFBOARD = "OFFBOARD"
+    TAKEOFF = "AUTO.TAKEOFF"
+    LOITER = "AUTO.LOITER"
+    MISSION = "AUTO.MISSION"
+    RTL = "AUTO.RTL"
+    LAND = "AUTO.LAND"
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    accepted: bool
+    reason: str = ""
+
+
+@dataclass
+class VehicleStatus:
+    """The shared state of one vehicle's navigation.
+
+    dt: s per tick; home: ENU [m] of the arming point's ground; tick: the loop's current tick.
+    events: ("reached", seq), ("mode", 0), drained by the bridge; messages: STATUSTEXT-worthy news.
+    """
+
+    dt: float
+    home: np.ndarray
+    tick: int = 0
+    mode: NavMode = NavMode.POSCTL
+    armed: bool = False
+    events: list[tuple[str, int]] = field(default_factory=list)
+    messages: list[str] = field(default_factory=list)
+
+    @property
+    def now(self) -> float:
+        """Time of the current tick [s]."""
+        return self.tick * self.dt
+
+    def set_mode(self, mode: NavMode) -> None:
+        """Switch to ``mode``, with a "mode" event only when it changes (the bridge sends a heartbeat)."""
+        if mode != self.mode:
+            self.mode = mode
+            self.events.append(("mode", 0))
+
+
+__all__ = ["NavMode", "CommandResult", "VehicleStatus"]
