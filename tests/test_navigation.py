@@ -177,12 +177,12 @@ def _offboard_loss_ticks(loss_timeout: float, hold_then_land: float) -> tuple[in
     return to_hold, to_land
 
 
-@pytest.mark.parametrize("loss_timeout, hold_then_land", [(0.8, 5.0), (0.3, 1.5)])
+@pytest.mark.parametrize("loss_timeout, hold_then_land", [(0.8, 5.0), (0.3, 1.5), (3.0, 2.0)])
 def test_offboard_loss_holds_after_com_of_loss_t_then_lands_after_com_obl_land_t(loss_timeout, hold_then_land):
     to_hold, to_land = _offboard_loss_ticks(loss_timeout, hold_then_land)
     # A setpoint is stamped with the last tick's time (it arrives between ticks), so the loss
-    # comes COM_OF_LOSS_T after the tick before the last setpoint. (Timeouts here stay below the
-    # 1 s stream window less a setpoint period: beyond, the window ends the stream first.)
+    # comes COM_OF_LOSS_T after the tick before the last setpoint, also for a COM_OF_LOSS_T longer
+    # than the 1 s stream window (which used to end the stream first, ignoring the parameter).
     assert to_hold + 1 == pytest.approx(loss_timeout / DT, abs=1)
     assert to_land == pytest.approx(hold_then_land / DT, abs=1)
 

@@ -305,10 +305,16 @@ class Navigator:
         return CommandResult(True)
 
     def offboard_streaming(self) -> bool:
-        """Whether offboard setpoints arrive as a stream, the last within COM_OF_LOSS_T."""
-        now = self.status.now
-        recent = [t for t in self._offboard_stamps if now - t <= STREAM_WINDOW]
-        return len(recent) >= STREAM_MIN_SETPOINTS and now - recent[-1] <= self.params.offboard_loss_timeout
+        """Whether offboard setpoints arrive as a stream (at least STREAM_MIN_SETPOINTS within the
+        window ending at the latest one) and the latest is no older than COM_OF_LOSS_T. The window
+        ends at the latest setpoint, not now, so that a COM_OF_LOSS_T longer than the window still
+        decides when the stream is lost."""
+        stamps = self._offboard_stamps
+        if len(stamps) < STREAM_MIN_SETPOINTS:
+            return False
+        last = stamps[-1]
+        in_window = sum(1 for t in stamps if last - t <= STREAM_WINDOW)
+        return in_window >= STREAM_MIN_SETPOINTS and self.status.now - last <= self.params.offboard_loss_timeout
 
     @property
     def has_offboard_setpoint(self) -> bool:
