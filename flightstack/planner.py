@@ -135,7 +135,7 @@ class _Request:
     stage: np.ndarray            # (h, 24)
     controls_init: np.ndarray    # (h, k)
     multipliers: np.ndarray | None
-
+    kernel_cpu: float = 0.0      # s of thread CPU time in the compiled row and prediction kernels
 
 @dataclass
 class _Plan:
@@ -145,6 +145,7 @@ class _Plan:
     valid: bool
     ready_at: float = 0.0        # time.perf_counter() when the solve finished
     gil_time: float = 0.0        # s the planner thread ran Python (held the GIL) for this window
+    compiled_cpu: float = 0.0    # s of thread CPU time inside the compiled solve
 
 
 class CiLQRPlanner:
@@ -181,8 +182,6 @@ class CiLQRPlanner:
         self._window_start = 0
         self._window_plan_id = -1
         self.plan_window = -1        # id of the window whose plan runs this tick; -1: MBNO
-        self._last_compiled_time = 0.0
-        self._kernel_cpu = 0.0
         self._previous: _Plan | None = None
         self._due_windows: set[int] = set()             # windows a solve was started (or skipped) for
         # Worker thread: one request at a time, handed over under a condition variable.
@@ -274,8 +273,10 @@ class CiLQRPlanner:
             states, _ = rhno.simulate(handoff.x_now, handoff.gap_controls, np.ascontiguousarray(rows[:hc]),
                                       self.params)
             stage, x_start, start_tick = rows[hc:], states[-1], handoff.tick + hc
-        self._kernel_cpu = time.thread_time() - cpu0
-        return self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous)
+        kernel_cpu = time.thread_time() - cpu0           # rows and prediction, not the warm start
+        request = self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous)
+        request.kernel_cpu = kernel_cpu
+        return request
 
     def _make_request(self, window, start_tick, x_start, stage, last_x, prev) -> _Request:
         s = self.settings
@@ -333,12 +334,13 @@ class CiLQRPlanner:
                 handoff, self._pending = self._pending, None
                 self._busy = True
             cpu_wake = time.thread_time()
-            plan = self._solve(self._prepare(handoff))
+            request = self._prepare(handoff)
+            plan = self._solve(request)
             plan.ready_at = time.perf_counter()
             # GIL hold of this window: the thread's CPU time outside the compiled kernels (the
             # solve, the reference rows, the prediction), i.e. its Python work. CPU time, not wall
             # time, so that waiting for the GIL does not count as holding it.
-            plan.gil_time = max(0.0, time.thread_time() - cpu_wake - self._last_compiled_time - self._kernel_cpu)
+            plan.gil_time = max(0.0, time.thread_time() - cpu_wake - plan.compiled_cpu - request.kernel_cpu)
             with self._cv:
                 self._busy = False
                 self._result = plan
@@ -347,7 +349,6 @@ class CiLQRPlanner:
     def _solve(self, request: _Request) -> _Plan:
         """Run CiLQR on a request; never raises (a raising solve is a failed plan)."""
         self.stats.solves += 1
-        self._last_compiled_time = 0.0
         if request.window in self.settings.snapshot_windows:
             self.snapshots[request.window] = request
         k = self.vehicle.nullspace.shape[1]
@@ -359,7 +360,6 @@ class CiLQRPlanner:
                 self.stats.errors.append(f"window {request.window}: {type(exc).__name__}: {exc}")
             self.report(f"planner: solve for window {request.window} raised {type(exc).__name__}: {exc}")
             return _Plan(request.window, np.zeros((self.settings.horizon, k)), np.zeros((1, 1)), False)
-        self._last_compiled_time = result.profile.get("compiled_cpu", 0.0)
         for step, seconds in result.profile.items():
             self.stats.profile[step] = self.stats.profile.get(step, 0.0) + seconds
         self.stats.profiled_iterations += result.iterations
@@ -372,7 +372,8 @@ class CiLQRPlanner:
             self.stats.failed_plans += 1
             self.report(f"planner: plan for window {request.window} rejected "
                         f"({result.status_name}, max violation {result.max_violation:.3g} N)")
-        return _Plan(request.window, result.controls, result.multipliers, valid)
+        return _Plan(request.window, result.controls, result.multipliers, valid,
+                     compiled_cpu=result.profile.get("compiled_cpu", 0.0))
 
     def run_solver(self, request: _Request) -> cilqr.Result:
         """The solve itself (a separate method so that tests can inject faults)."""

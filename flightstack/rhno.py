@@ -30,6 +30,7 @@ from .equations import (attitude_torque, body_wrench_request, motor_step, motor_
 from .jacobians import (attitude_torque_jacobian, motor_step_jacobian, position_force_jacobian,
                         rigid_body_step_jacobian)
 from .messages import Reference
+from .setpoint import reference_row
 from .smallmat import mm, mtm, mtv, mv
 from .vehicle import VehicleParams
 
@@ -357,16 +358,8 @@ def pack_state(position, velocity, attitude, angular_velocity, position_integral
 
 
 def pack_stage(references: list[Reference]) -> np.ndarray:
-    """Stage rows (T, 24) from a list of references."""
-    out = np.empty((len(references), STAGE_SIZE))
-    for i, r in enumerate(references):
-        out[i, 0:3] = r.position
-        out[i, 3:6] = r.velocity
-        out[i, 6:9] = r.acceleration
-        out[i, 9:18] = r.attitude.ravel()
-        out[i, 18:21] = r.angular_velocity
-        out[i, 21:24] = r.angular_acceleration
-    return out
+    """Stage rows (T, 24) from a list of references (the layout of ``setpoint.reference_row``)."""
+    return np.array([reference_row(r) for r in references], dtype=float).reshape(len(references), STAGE_SIZE)
 
 
 @njit(cache=True, nogil=True)

@@ -211,13 +211,13 @@ class SetpointShaper:
     def preview(self) -> "ShaperPreview":
         """A snapshot for the planner thread (copies of the state and targets)."""
         return ShaperPreview(self.lin.copy(), self.ang.copy(), self.anchor.copy(), self.target_position.copy(),
-                             self._target_phi.copy(), self._limits.copy(), self.dt, None)
+                             self._target_phi.copy(), self._limits.copy(), self.dt)
 
 
 @dataclass(frozen=True)
 class ShaperPreview:
-    """The shaper's future output from a snapshot: ``rows(tick, count)``, row 0 at ``tick`` (the
-    tick the snapshot was taken at, its reference already computed)."""
+    """The shaper's future output from a snapshot: ``rows(tick, count)``, row 0 the reference of the
+    tick the snapshot was taken at (already computed), each next row one shaper tick later."""
 
     lin: np.ndarray
     ang: np.ndarray
@@ -226,7 +226,6 @@ class ShaperPreview:
     target_phi: np.ndarray
     limits: np.ndarray
     dt: float
-    tick: int | None
 
     def rows(self, tick: int, count: int) -> np.ndarray:
         out = np.empty((count, 24))
