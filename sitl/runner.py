@@ -12,8 +12,8 @@ import numpy as np
 
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, pin_thread,
-                                 request_realtime_priority, warm_up)
+from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
+                                 warm_up)
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -97,10 +97,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
     if realtime:
-        pin_thread("loop")
-        scheduling = request_realtime_priority()
-        if not scheduling.granted:
-            print(scheduling.notice, file=sys.stderr)
+        scheduling = become_loop_thread()
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)

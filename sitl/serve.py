@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +19,7 @@ from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
-from flightstack.runtime import (FlightStack, RealTimeClock, freeze_heap, pin_thread, request_realtime_priority,
-                                 warm_up)
+from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
@@ -225,15 +223,12 @@ class SitlServer:
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)
         self.tick_compute[tick & (self.tick_compute.size - 1)] = compute
-        self.tick = tick + 1
         if tick % self.config.telemetry_every == 0:
-            self._publish(out, compute)
+            self._publish(out, compute)      # stamped with this tick, as before the loop was shared
+        self.tick = tick + 1
 
     def _loop(self) -> None:
-        pin_thread("loop")
-        self.scheduling = request_realtime_priority()
-        if not self.scheduling.granted:
-            print(self.scheduling.notice, flush=True)
+        self.scheduling = become_loop_thread()
         loop = SimulationLoop(self.stack, self.plant, self.clock, self._on_tick, self._install_pending_source)
         loop.run(stop=self._stop)
 

@@ -284,8 +284,11 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
         sim_wait(server, 7.0)
         pos = _latest(gcs, "LOCAL_POSITION_NED")
         assert abs(pos.z + 2.0) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
-        u = server.telemetry().thrust_command
+        snap = server.telemetry()
+        u = snap.thrust_command
         assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
+        # A snapshot is stamped with the tick it was taken at (every telemetry_every-th tick).
+        assert snap.tick % server.config.telemetry_every == 0
         server.stop()                     # the counters are read at rest, not mid-handoff
         stats = server.stack.reference_source.stats
         # Lockstep: no plan is late. At lift-off a few plans miss the bound tolerance within the

@@ -174,10 +174,10 @@ def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]
         tick = report["stages"]["tick"]
         limit = ratios.get(f"tick_p99_{report['allocator']}")
         if limit is not None:
-            rows.append((f"tick p99 / lockstep p99", tick["p99_ms"] / base["p99_ms"], limit))
+            rows.append(("tick p99 / lockstep p99", tick["p99_ms"] / base["p99_ms"], limit))
         limit = ratios.get(f"tick_p50_{report['allocator']}")
         if limit is not None:
-            rows.append((f"tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit))
+            rows.append(("tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit))
     for stage in ("estimator", "setpoint", "controller", "handoff", "allocator"):
         if stage in budget.get("stages", {}) and report["stages"][stage].get("count"):
             rows.append((f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], budget["stages"][stage]))

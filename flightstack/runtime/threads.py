@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import os
+import sys
 from dataclasses import dataclass
 
 #: SCHED_FIFO priority of the 500 Hz loop thread (1..99). Above the default of kernel threads that
@@ -60,6 +61,16 @@ def request_realtime_priority(priority: int = LOOP_FIFO_PRIORITY) -> SchedulingR
                                 f"real-time scheduling: SCHED_FIFO not permitted ({exc.strerror or exc}); the loop "
                                 f"runs under the default policy (run as root, or grant CAP_SYS_NICE / rtprio)")
     return SchedulingResult("SCHED_FIFO", priority, True, "")
+
+
+def become_loop_thread() -> SchedulingResult:
+    """Make the calling thread the real-time loop thread: pinned to its core, under SCHED_FIFO
+    where permitted, and a one-line notice on stderr where not. Returns what was granted."""
+    pin_thread("loop")
+    scheduling = request_realtime_priority()
+    if not scheduling.granted:
+        print(scheduling.notice, file=sys.stderr, flush=True)
+    return scheduling
 
 
 def freeze_heap() -> int:
