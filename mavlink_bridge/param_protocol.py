@@ -57,6 +57,8 @@ class ParamProtocol:
 
     def continue_lists(self, links: list[_Link]) -> None:
         """Send the next batch of each link's list in progress (once per bridge iteration)."""
+        if all(link.param_list is None for link in links):
+            return
         names = self.params.names()
         for link in links:
             for _ in range(PARAM_LIST_BATCH):

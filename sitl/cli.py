@@ -116,7 +116,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
-                         lockstep=args.lockstep)
+                         lockstep=args.lockstep, bridge=args.bridge)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     try:
         server = SitlServer(vehicle, config)
@@ -190,6 +190,9 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     serve.add_argument("--lockstep", action="store_true",
                        help="the loop waits for every CiLQR plan (no late plans; --speed paces it when it can)")
+    serve.add_argument("--bridge", default="thread", choices=("thread", "process"),
+                       help="run the MAVLink bridge in a thread of the flight-stack process, or in a process "
+                            "of its own (never holding the loop's GIL)")
     serve.add_argument("--host", default="127.0.0.1", help="address of the ground station / API client")
     serve.add_argument("--bind", default="127.0.0.1", help="address to listen on (0.0.0.0 for other machines)")
     serve.add_argument("--gcs-port", type=int, default=14550)

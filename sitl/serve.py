@@ -22,6 +22,7 @@ from flightstack.allocation import MBNOAllocator
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
+from mavlink_bridge.process import BridgeProcess
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
@@ -30,6 +31,9 @@ from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
 ALLOCATOR_NAMES = ("mbno", "cilqr")
+#: Where the MAVLink bridge runs: a thread of this process, or a process of its own (its Python
+#: then never holds the loop's GIL; see mavlink_bridge/process.py).
+BRIDGE_KINDS = {"thread": MavlinkBridge, "process": BridgeProcess}
 
 
 @dataclasses.dataclass
@@ -48,6 +52,7 @@ class ServeConfig:
     telemetry_every: int = 5            # ticks between telemetry snapshots (100 Hz)
     lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
                                         # software; ``speed`` still paces the ticks when it can)
+    bridge: str = "thread"              # BRIDGE_KINDS: "thread" or "process"
 
 
 class SitlServer:
@@ -61,6 +66,8 @@ class SitlServer:
             raise ValueError(f"unknown allocator {cfg.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
         if not cfg.speed > 0:
             raise ValueError(f"speed must be > 0, got {cfg.speed}")
+        if cfg.bridge not in BRIDGE_KINDS:
+            raise ValueError(f"unknown bridge {cfg.bridge!r}; choose from {', '.join(BRIDGE_KINDS)}")
         n = vehicle.rotor_count
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
@@ -83,7 +90,7 @@ class SitlServer:
         self._stopped = False
         self.scheduling = None
         self._loop_thread: threading.Thread | None = None
-        self.bridge = MavlinkBridge(
+        self.bridge = BRIDGE_KINDS[cfg.bridge](
             self.commander, self.params, lambda: self._snapshot,
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],

@@ -335,14 +335,15 @@ def probes_ok(probes: dict) -> bool:
 class InProcessVehicle:
     """SitlServer in this process: perf counters and motor commands are read directly."""
 
-    def __init__(self, allocator: str, code_root: Path | None) -> None:
+    def __init__(self, allocator: str, code_root: Path | None, bridge: str = "thread") -> None:
         from flightstack.vehicle import load_vehicle
         from mavlink_bridge.client import free_udp_ports
         from sitl.serve import ServeConfig, SitlServer
         gcs, gcs_local, api, api_local = free_udp_ports(4)
         self.tmp = tempfile.mkdtemp(prefix="fuzz_mavlink_")
         cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
-                          api_local_port=api_local, tlog=str(Path(self.tmp) / "fuzz.tlog"))
+                          api_local_port=api_local, tlog=str(Path(self.tmp) / "fuzz.tlog"),
+                          **({} if bridge == "thread" else {"bridge": bridge}))   # older checkouts: no bridge field
         self.server = SitlServer(load_vehicle(), cfg)
         self.server.start()
         self.ports = {"gcs": (gcs, gcs_local), "api": (api, api_local)}
@@ -354,7 +355,7 @@ class InProcessVehicle:
     def thread_cpu(self) -> dict[str, float]:
         """CPU seconds so far of the bridge and loop threads (Linux): the bridge's is, near enough,
         the time it held the GIL, a number other load on the machine does not perturb."""
-        threads = {"bridge": self.server.bridge._thread, "loop": self.server._loop_thread}
+        threads = {"bridge": getattr(self.server.bridge, "_thread", None), "loop": self.server._loop_thread}
         return {name: _thread_cpu_s(t.native_id) for name, t in threads.items() if t is not None}
 
     def perf_mark(self) -> dict:
@@ -391,14 +392,14 @@ class InProcessVehicle:
 class SubprocessVehicle:
     """``python -m sitl serve`` in a child process: overruns come from its exit line."""
 
-    def __init__(self, allocator: str, code_root: Path | None) -> None:
+    def __init__(self, allocator: str, code_root: Path | None, bridge: str = "thread") -> None:
         from mavlink_bridge.client import free_udp_ports
         gcs, gcs_local, api, api_local = free_udp_ports(4)
         self.tmp = tempfile.mkdtemp(prefix="fuzz_mavlink_")
         cwd = str(code_root or ROOT)
         env = dict(os.environ, PYTHONPATH=cwd)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl", "serve", "--allocator", allocator, "--quiet",
+            [sys.executable, "-m", "sitl", "serve", "--allocator", allocator, "--quiet", "--bridge", bridge,
              "--gcs-port", str(gcs), "--gcs-local-port", str(gcs_local), "--api-port", str(api),
              "--api-local-port", str(api_local), "--tlog", str(Path(self.tmp) / "fuzz.tlog")],
             cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -432,7 +433,7 @@ class SubprocessVehicle:
 class ExternalVehicle(SubprocessVehicle):
     """A vehicle already serving on the default ports (``python -m sitl serve``)."""
 
-    def __init__(self, allocator: str, code_root: Path | None) -> None:
+    def __init__(self, allocator: str, code_root: Path | None, bridge: str = "thread") -> None:
         self.ports = {"gcs": (14550, 18570), "api": (14540, 14580)}
         self.code = None
 
@@ -511,7 +512,7 @@ def sender_cpu(requested: int | None) -> int | None:
 def run(args: argparse.Namespace) -> dict:
     ctx = multiprocessing.get_context("spawn")       # no fork of a process with a running loop thread
     gc_pauses = GcPauses()
-    vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None)
+    vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None, args.bridge)
     ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
     targets = [("127.0.0.1", local) for _, local in vehicle.ports.values()]
     decoy = None
@@ -618,6 +619,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=0.0, help="datagrams per second (0: as fast as possible)")
     ap.add_argument("--allocator", choices=("mbno", "cilqr"), default="mbno")
     ap.add_argument("--serve", choices=tuple(VEHICLES), default="inprocess")
+    ap.add_argument("--bridge", choices=("thread", "process"), default="thread",
+                    help="the served vehicle's MAVLink bridge: a thread of its process, or a process of its own")
     ap.add_argument("--mix", default=",".join(f"{k}={v}" for k, v in DEFAULT_MIX.items()))
     ap.add_argument("--unsafe", action="store_true", help="also send state-changing messages to the vehicle")
     ap.add_argument("--seed", type=int, default=0)

@@ -196,7 +196,7 @@ def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]
 
 
 def run(allocator: str, duration: float, budget_path: Path, client: bool = False, load: bool = False,
-        plot: Path | None = None, baseline_seconds: float = 10.0) -> tuple[dict, list]:
+        plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread") -> tuple[dict, list]:
     budget = tomllib.loads(Path(budget_path).read_text())
     vehicle = load_vehicle()
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
@@ -204,7 +204,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
     baseline = lockstep_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
-                      api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"))
+                      api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"), bridge=bridge)
     burner = None
     if load:
         burner = multiprocessing.Process(target=_burn, args=(time.time() + duration + 30,), daemon=True)
@@ -219,7 +219,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
         if burner is not None:
             burner.terminate()
     perf = server.stack.perf
-    report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load,
+    report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
               "baseline": baseline,
               "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
@@ -292,7 +292,7 @@ def print_report(report: dict, rows: list) -> None:
         print(f"planner: solves {p['planner_solves']}, solve p50/p99/max {p['planner_solve_ms_p50']:.1f}/"
               f"{p['planner_solve_ms_p99']:.1f}/{p['planner_solve_ms_max']:.1f} ms, late {p['planner_late_plans']}, "
               f"fallback windows {p['planner_fallback_windows']} of {p['planner_windows']}")
-    print(f"bridge: work p99 {report['bridge']['p99_ms']:.3f} ms, {report['bridge_counters'].get('tx_packets', 0)} packets out")
+    print(f"bridge ({report['bridge_kind']}): work p99 {report['bridge']['p99_ms']:.3f} ms, {report['bridge_counters'].get('tx_packets', 0)} packets out")
     print("garbage collections: " + ", ".join(f"{g} {v['count']} (max {v['max_ms']:.2f} ms)"
                                               for g, v in report["garbage_collections"].items()))
     print(f"{'check':<30} {'measured':>10} {'budget':>10}  verdict")
@@ -307,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", default=str(DEFAULT_BUDGET))
     ap.add_argument("--client", action="store_true", help="attach a pymavlink client streaming offboard setpoints")
     ap.add_argument("--load", action="store_true", help="keep one core busy with a second process")
+    ap.add_argument("--bridge", choices=("thread", "process"), default="thread",
+                    help="the MAVLink bridge in a thread of the flight-stack process or in its own process")
     ap.add_argument("--plot", default="runs/rt_budget.png")
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
@@ -322,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     if plot is not None:
         plot.parent.mkdir(parents=True, exist_ok=True)
     report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
-                       args.baseline_seconds)
+                       args.baseline_seconds, args.bridge)
     print_report(report, rows)
     if args.json:
         Path(args.json).write_text(json.dumps({"report": report, "checks": [
