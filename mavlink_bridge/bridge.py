@@ -45,6 +45,7 @@ from .mission_protocol import MissionProtocol
 from .offboard import Offboard
 from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
 from .params import ParamTable
+from .signing import SetupSigning, Signing
 from .receiver import BAD_DATA_COUNTERS, RX_BUDGET, RX_DRAIN_MAX, RX_MAX_DATAGRAM, Receiver, parse_datagram  # noqa: F401
 from .streams import DATA_STREAMS, DEFAULT_RATES, MAX_STREAM_RATE, MESSAGE_IDS, MESSAGE_NAMES, Streams  # noqa: F401
 from .timesync import Timesync
@@ -113,6 +114,8 @@ class _Link:
     answers: TokenBucket
     last_rx: float = 0.0
     param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
+    link_id: int = 0                       # MAVLink 2 signing's link id (the link's index)
+    parser: ML.MAVLink | None = None       # when signing, a parser apart from the signing packer
 
 
 class MavlinkBridge:
@@ -126,18 +129,20 @@ class MavlinkBridge:
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
+        signing: MAVLink 2 signing (None: packets go out unsigned, signatures in are not checked).
     """
 
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST) -> None:
+                 answer_burst: float = ANSWER_BURST, signing: Signing | None = None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
         self.sysid, self.compid = sysid, compid
         self.thrust_max = thrust_max
         self.counters: Counter[str] = Counter()
+        self.signing = signing
         self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         self._stop = threading.Event()
@@ -149,7 +154,8 @@ class MavlinkBridge:
         self.commands = Commands(self)
         self.missions = MissionProtocol(self)
         self.param_protocol = ParamProtocol(self, params)
-        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self)):
+        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self),
+                     SetupSigning(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
         self.links: list[_Link] = []
@@ -161,8 +167,15 @@ class MavlinkBridge:
             sock.setblocking(False)
             mav = ML.MAVLink(None, srcSystem=sysid, srcComponent=compid)
             mav.robust_parsing = True
-            self.links.append(_Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port),
-                                    TokenBucket(answer_rate, answer_burst)))
+            link = _Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port), TokenBucket(answer_rate, answer_burst),
+                         link_id=len(self.links))
+            if signing is not None:
+                # pymavlink's parser would check signatures itself once its packer has a key (and
+                # would let a forged timestamp lock a stream out): a parser of its own, no key.
+                signing.configure(mav, link.link_id)
+                link.parser = ML.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+                link.parser.robust_parsing = True
+            self.links.append(link)
 
     @property
     def rates(self) -> dict[str, float]:
@@ -237,6 +250,8 @@ class MavlinkBridge:
 
     def send(self, link: _Link, msg) -> None:
         try:
+            if self.signing is not None:
+                self.signing.stamp(link.mav)
             buf = msg.pack(link.mav)
             link.sock.sendto(buf, link.remote)
         except OSError:

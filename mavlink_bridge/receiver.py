@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING, Callable
 
 from pymavlink.dialects.v20 import common as ML
 
+from .signing import AUTH_COUNTERS, Authentication, Signing
+
 if TYPE_CHECKING:
     from .bridge import MavlinkBridge, _Link
 
@@ -98,10 +100,11 @@ class Receiver:
     def _datagram(self, link: _Link, data: bytes, addr: tuple) -> None:
         self.module.log(data)
         try:
-            msgs, truncated = parse_datagram(link.mav, data)
+            msgs, truncated = parse_datagram(link.parser or link.mav, data)
         except Exception:  # noqa: BLE001: pymavlink raises on some malformed input
             return self._malformed("rx_undecodable")
         good = False
+        signing = self.module.signing
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
                 self._malformed(next((c for prefix, c in BAD_DATA_COUNTERS if msg.reason.startswith(prefix)),
@@ -109,8 +112,10 @@ class Receiver:
             elif isinstance(msg, ML.MAVLink_unknown):
                 # An id outside the dialect: its CRC cannot be checked, so it may well be garbage.
                 self._malformed("rx_unknown_id")
-            else:
-                good = True
+            elif signing is None or self._authenticated(signing, msg):
+                # With signing required, only a signed message may move the link's peer: an
+                # unsigned heartbeat (allowed through) must not redirect the telemetry.
+                good |= signing is None or not signing.signed_only or msg.get_signed()
                 self._dispatch(link, msg)
         if truncated:
             self._malformed("rx_truncated")
@@ -118,6 +123,16 @@ class Receiver:
             # Answer whoever last wrote valid MAVLink to this link, as PX4 SITL does.
             link.remote = addr
             link.last_rx = time.monotonic()
+
+    def _authenticated(self, signing: Signing, msg) -> bool:
+        """Count the signature check's outcome; marks a validly signed message (get_signed())."""
+        auth = signing.authenticate(msg)
+        self.module.counters[AUTH_COUNTERS[auth]] += 1
+        msg._signed = auth == Authentication.SIGNED     # pymavlink's flag: its parser has no key here
+        if signing.admits(auth, msg.get_msgId()):
+            return True
+        self.module.counters["rx_rejected_unsigned"] += 1
+        return False
 
     def _dispatch(self, link: _Link, msg) -> None:
         counters = self.module.counters

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import socket
 import sys
 from pathlib import Path
+from typing import Callable
 
 from flightstack import rhno
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
@@ -116,12 +119,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
-                         lockstep=args.lockstep)
+                         lockstep=args.lockstep, signing_key=args.signing_key, signed_only=args.signed_only)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     try:
         server = SitlServer(vehicle, config)
     except OSError as exc:
-        raise CliError(f"cannot open the MAVLink ports: {exc.strerror}") from None
+        raise CliError(f"cannot open {exc.filename or 'the MAVLink ports'}: {exc.strerror}") from None
     if args.load_params:
         errors = server.params.load_qgc(args.load_params)
         for e in errors:
@@ -153,8 +156,120 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- security: option validation, signing keys -------------------------------------------------
+#: A check of one option: (dest, predicate over a non-None value, what the value must be).
+OptionCheck = tuple[str, Callable[[object], bool], str]
+MAX_PORT = 65535
+MAX_MAVLINK_ID = 255
+
+
+def _finite_at_least(low: float, strict: bool = False):
+    return lambda v: math.isfinite(v) and (v > low if strict else v >= low)
+
+
+def _in_range(low: int, high: int):
+    return lambda v: low <= v <= high
+
+
+def _is_address(text: str) -> bool:
+    try:
+        socket.getaddrinfo(text, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError):
+        return False
+    return True
+
+
+def _writable_parent(path: str) -> bool:
+    parent = Path(path).resolve().parent
+    while not parent.exists():               # created on demand (e.g. runs/tlogs)
+        parent = parent.parent
+    return parent.is_dir() and os.access(parent, os.W_OK) and not Path(path).is_dir()
+
+
+_PORT = (_in_range(1, MAX_PORT), f"a UDP port in 1..{MAX_PORT}")
+_ID = (_in_range(1, MAX_MAVLINK_ID), f"a MAVLink id in 1..{MAX_MAVLINK_ID}")
+_POSITIVE = (_finite_at_least(0.0, strict=True), "finite and > 0")
+_NON_NEGATIVE = (_finite_at_least(0.0), "finite and >= 0")
+_AT_LEAST_ONE = (_in_range(1, 1 << 31), ">= 1")
+#: Every option that can hold a bad value, per subcommand (choices are argparse's own check).
+OPTION_CHECKS: dict[str, list[OptionCheck]] = {
+    "run": [
+        ("duration", *_POSITIVE), ("substeps", *_AT_LEAST_ONE), ("seed", _in_range(0, 2**32 - 1), "in 0..2^32-1"),
+        ("max_iterations", *_AT_LEAST_ONE), ("wrench_weight", *_NON_NEGATIVE), ("smoothing", *_NON_NEGATIVE),
+        ("thrust_margin", *_NON_NEGATIVE), ("planner_threads", *_AT_LEAST_ONE), ("time_budget", *_POSITIVE),
+    ],
+    "serve": [
+        ("speed", *_POSITIVE), ("duration", *_POSITIVE),
+        ("gcs_port", *_PORT), ("gcs_local_port", *_PORT), ("api_port", *_PORT), ("api_local_port", *_PORT),
+        ("sysid", *_ID), ("compid", *_ID),
+        ("host", _is_address, "an IPv4 address or host name"), ("bind", _is_address, "an IPv4 address or host name"),
+        ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
+        ("save_params", _writable_parent, "a file in a writable directory"),
+        ("tlog", _writable_parent, "a file in a writable directory"),
+    ],
+}
+
+
+def validate_options(args: argparse.Namespace) -> None:
+    """CliError naming the first option with a bad value (and what it must be)."""
+    for dest, ok, requirement in OPTION_CHECKS.get(args.command, ()):
+        value = getattr(args, dest, None)
+        if value is not None and not ok(value):
+            raise CliError(f"--{dest.replace('_', '-')} must be {requirement}, got {value!r}")
+    if args.command == "serve":
+        if args.gcs_local_port == args.api_local_port:
+            raise CliError(f"--gcs-local-port and --api-local-port must differ, both are {args.gcs_local_port}")
+        if args.signed_only and args.signing_key is None:
+            raise CliError("--signed-only needs --signing-key FILE")
+        if args.signing_key is not None:
+            _load_signing_key(args.signing_key)
+
+
+def _load_signing_key(path: str) -> None:
+    from mavlink_bridge.signing import SigningKeyError, load_key_file
+    try:
+        load_key_file(path)
+    except SigningKeyError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from mavlink_bridge.signing import SigningKeyError, generate_key_file
+    try:
+        generate_key_file(args.file, args.passphrase, overwrite=args.force)
+    except SigningKeyError as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote a 32-byte MAVLink signing key to {args.file} (mode 0600); "
+          f"serve with: python -m sitl serve --signing-key {args.file} [--signed-only]")
+    return 0
+
+
+def _add_security_options(sub, serve: argparse.ArgumentParser) -> None:
+    signing = serve.add_argument_group("MAVLink 2 signing (docs/security.md)")
+    signing.add_argument("--signing-key", default=None, metavar="FILE",
+                         help="sign outgoing packets and check incoming signatures with this key file "
+                              "(python -m sitl keygen FILE)")
+    signing.add_argument("--signed-only", action="store_true",
+                         help="reject unsigned packets (but HEARTBEAT and radio status): commands, setpoints, "
+                              "parameter and mission traffic must be signed")
+    keygen = sub.add_parser("keygen", help="make a MAVLink 2 signing key file (32 bytes, mode 0600)")
+    keygen.add_argument("file")
+    keygen.add_argument("--passphrase", default=None,
+                        help="derive the key as MAVProxy's 'signing setup PASSPHRASE' does (SHA-256) "
+                             "instead of drawing it at random")
+    keygen.add_argument("--force", action="store_true", help="replace an existing file")
+    keygen.set_defaults(func=_cmd_keygen)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse's errors as one line (not usage + error), exit code 2 as before."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m sitl", description=__doc__)
+    parser = OneLineParser(prog="python -m sitl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in lockstep and write its log and metrics")
     run.add_argument("--scenario", default="paper", help=f"one of: {', '.join(sorted(SCENARIOS))}")
@@ -204,6 +319,7 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
     serve.set_defaults(func=_cmd_serve)
+    _add_security_options(sub, serve)
     return parser
 
 
@@ -211,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
     try:
+        validate_options(args)
         return args.func(args)
     except CliError as exc:
         print(f"error: {exc}", file=sys.stderr)

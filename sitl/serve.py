@@ -25,6 +25,7 @@ from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
+from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
@@ -48,6 +49,9 @@ class ServeConfig:
     telemetry_every: int = 5            # ticks between telemetry snapshots (100 Hz)
     lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
                                         # software; ``speed`` still paces the ticks when it can)
+    # --- security ---
+    signing_key: str | None = None      # MAVLink 2 signing key file (32 bytes, mode 0600; None: no signing)
+    signed_only: bool = False           # reject unsigned packets but HEARTBEAT and radio status
 
 
 class SitlServer:
@@ -87,7 +91,18 @@ class SitlServer:
             self.commander, self.params, lambda: self._snapshot,
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
-            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]))
+            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
+            signing=self._make_signing())
+
+    def _make_signing(self) -> Signing | None:
+        """The signing state from the key file (SigningKeyError if it is unusable)."""
+        cfg = self.config
+        if cfg.signing_key is None:
+            if cfg.signed_only:
+                raise SigningKeyError("signed-only needs a signing key")
+            return None
+        key, stamp = load_key_file(cfg.signing_key)
+        return Signing(key, cfg.signed_only, cfg.signing_key, stamp)
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
