@@ -180,8 +180,9 @@ def _is_address(text: str) -> bool:
 
 
 def _writable_parent(path: str) -> bool:
-    parent = Path(path).resolve().parent
-    while not parent.exists():               # created on demand (e.g. runs/tlogs)
+    """A file we can create: not a directory, under a writable directory (missing ones are made)."""
+    parent = Path(path).absolute().parent
+    while not parent.exists():
         parent = parent.parent
     return parent.is_dir() and os.access(parent, os.W_OK) and not Path(path).is_dir()
 

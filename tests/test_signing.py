@@ -292,11 +292,13 @@ def test_mavproxy_signing_module_interop(tmp_path):
         env={**os.environ, "HOME": str(home)})
     try:
         deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and not any(s[0] == 255 for s in server.bridge.signing.streams):
-            time.sleep(0.2)
         counters = server.bridge.counters
+        # MAVProxy requests parameters only once it has verified a heartbeat of ours.
+        while time.monotonic() < deadline and not counters["tx_answers"]:
+            time.sleep(0.2)
         assert any(s[0] == 255 for s in server.bridge.signing.streams), dict(counters)
-        assert counters["rx_signed"] > 0 and counters["rx_bad_signature"] == 0
+        assert counters["rx_signed"] > 0 and counters["rx_bad_signature"] == 0, dict(counters)
+        assert counters["tx_answers"] > 0 and counters["rx_rejected_unsigned"] == 0, dict(counters)
     finally:
         proc.terminate()
         try:

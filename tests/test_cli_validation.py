@@ -1,0 +1,77 @@
+"""Every option of ``python -m sitl run|serve`` with a bad value: one line on stderr, exit code 2, and
+nothing started (the run/serve functions are never reached)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from sitl import cli
+
+BAD_VALUES = [
+    # (subcommand, arguments, words the one-line error must contain)
+    ("run", ["--substeps", "0"], "--substeps"),
+    ("run", ["--substeps", "abc"], "--substeps"),
+    ("run", ["--smoothing", "-1"], "--smoothing"),
+    ("run", ["--smoothing", "nan"], "--smoothing"),
+    ("run", ["--wrench-weight", "-0.5"], "--wrench-weight"),
+    ("run", ["--thrust-margin", "inf"], "--thrust-margin"),
+    ("run", ["--duration", "0"], "--duration"),
+    ("run", ["--duration", "inf"], "--duration"),
+    ("run", ["--seed", "-1"], "--seed"),
+    ("run", ["--max-iterations", "0"], "--max-iterations"),
+    ("run", ["--planner-threads", "0"], "--planner-threads"),
+    ("run", ["--time-budget", "-0.01"], "--time-budget"),
+    ("run", ["--latency", "sometimes"], "--latency"),
+    ("run", ["--warm-start", "cold"], "--warm-start"),
+    ("run", ["--scenario", "nope"], "unknown scenario"),
+    ("run", ["--allocator", "nope"], "unknown allocator"),
+    ("run", ["--vehicle", "/nonexistent.toml"], "no such vehicle file"),
+    ("serve", ["--speed", "-1"], "--speed"),
+    ("serve", ["--speed", "0"], "--speed"),
+    ("serve", ["--speed", "nan"], "--speed"),
+    ("serve", ["--duration", "-5"], "--duration"),
+    ("serve", ["--gcs-port", "0"], "--gcs-port"),
+    ("serve", ["--gcs-port", "70000"], "--gcs-port"),
+    ("serve", ["--gcs-local-port", "-1"], "--gcs-local-port"),
+    ("serve", ["--api-port", "65536"], "--api-port"),
+    ("serve", ["--api-local-port", "100000"], "--api-local-port"),
+    ("serve", ["--gcs-local-port", "15000", "--api-local-port", "15000"], "must differ"),
+    ("serve", ["--sysid", "0"], "--sysid"),
+    ("serve", ["--sysid", "256"], "--sysid"),
+    ("serve", ["--compid", "0"], "--compid"),
+    ("serve", ["--host", "not a host!"], "--host"),
+    ("serve", ["--bind", "300.1.1.1"], "--bind"),
+    ("serve", ["--load-params", "/nonexistent.params"], "--load-params"),
+    ("serve", ["--save-params", "/etc/passwd/x.params"], "--save-params"),     # under a file
+    ("serve", ["--tlog", "/etc/passwd/x.tlog"], "--tlog"),
+    ("serve", ["--allocator", "nope"], "unknown allocator"),
+    ("serve", ["--vehicle", "/nonexistent.toml"], "no such vehicle file"),
+    ("serve", ["--signed-only"], "--signing-key"),
+    ("serve", ["--signing-key", "/nonexistent.key"], "cannot read signing key"),
+    ("serve", ["--unknown-option"], "unrecognized"),
+]
+
+
+def run_cli(argv: list[str]) -> int:
+    try:
+        return cli.main(argv)
+    except SystemExit as exc:            # argparse's own errors (types, choices, unknown options)
+        return exc.code
+
+
+@pytest.mark.parametrize("command, args, words", BAD_VALUES, ids=[" ".join([c, *a]) for c, a, _ in BAD_VALUES])
+def test_bad_value_one_line_exit_2(command, args, words, capsys, monkeypatch):
+    started = []
+    monkeypatch.setattr("sitl.serve.SitlServer", lambda *a, **k: started.append(a))
+    monkeypatch.setattr(cli, "run_scenario", lambda *a, **k: started.append(a))
+    code = run_cli([command, "--quiet", *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert words in err and len(err.splitlines()) == 1, err
+    assert started == []
+
+
+def test_argparse_errors_are_one_line_in_a_real_process():
+    proc = subprocess.run([sys.executable, "-m", "sitl", "serve", "--sysid", "x"], capture_output=True, text=True)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
