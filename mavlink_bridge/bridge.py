@@ -71,6 +71,10 @@ RX_SOCKET_BUFFER = 64 * 1024
 #: back, and MAVLink's request protocols retry what was suppressed.
 ANSWER_BURST = 100
 ANSWER_RATE = 200.0
+#: A link that has been quiet this long [s] is lost (PX4's COM_DL_LOSS_T default). The vehicle
+#: carries on (PX4's NAV_DLL_ACT 0: a mission in progress is flown to its end); the loss is
+#: counted and announced, and so is the link's return.
+LINK_LOSS_S = 10.0
 
 
 @dataclass
@@ -115,6 +119,7 @@ class _Link:
     last_rx: float = 0.0
     param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
     link_id: int = 0                       # MAVLink 2 signing's link id (the link's index)
+    lost: bool = False                     # quiet for LINK_LOSS_S after having talked
     parser: ML.MAVLink | None = None       # when signing, a parser apart from the signing packer
 
 
@@ -143,6 +148,7 @@ class MavlinkBridge:
         self.thrust_max = thrust_max
         self.counters: Counter[str] = Counter()
         self.signing = signing
+        self.link_loss_s = LINK_LOSS_S
         self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         self._stop = threading.Event()
@@ -218,6 +224,7 @@ class MavlinkBridge:
                 self._continue_param_lists()
                 self._forward_commander_news()
                 self.missions.upload_timeouts(now)
+                self._check_link_loss(now)
             except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message
                 self.counters["bridge_errors"] += 1
                 self.statustext(f"bridge error: {type(exc).__name__}", ML.MAV_SEVERITY_ERROR)
@@ -232,6 +239,15 @@ class MavlinkBridge:
     # The steps of an iteration, callable one at a time by tests on an unstarted bridge.
     def _receive(self, link: _Link) -> bool:
         return self.receiver.receive(link)
+
+    def _check_link_loss(self, now: float) -> None:
+        for link in self.links:
+            quiet = link.last_rx > 0 and now - link.last_rx > self.link_loss_s
+            if quiet != link.lost:
+                link.lost = quiet
+                self.counters["link_lost" if quiet else "link_regained"] += 1
+                self.statustext(f"{link.config.name} link {'lost' if quiet else 'regained'}",
+                                ML.MAV_SEVERITY_WARNING if quiet else ML.MAV_SEVERITY_INFO)
 
     def _continue_param_lists(self) -> None:
         self.param_protocol.continue_lists(self.links)

@@ -79,7 +79,12 @@ class MissionProtocol:
         if msg.count == 0:
             return self._store(link, [])
         if msg.count > MAX_MISSION_ITEMS:
+            self.module.counters["mission_count_too_large"] += 1
             return self._ack(link, ML.MAV_MISSION_NO_SPACE)
+        if self.upload is not None and self.upload.link is not link:
+            # Another ground station's upload is in progress: it is not taken over (PX4 answers so).
+            self.module.counters["mission_upload_busy"] += 1
+            return self._ack(link, ML.MAV_MISSION_DENIED)
         self.upload = _Upload(link, msg.count)
         self._request_item(self.upload)
 
@@ -96,6 +101,7 @@ class MissionProtocol:
         up.retries += 1
         if up.retries > UPLOAD_RETRIES:
             self.upload = None
+            self.module.counters["mission_upload_timeouts"] += 1
             self._ack(up.link, ML.MAV_MISSION_OPERATION_CANCELLED)
             self.module.statustext("mission upload timed out", ML.MAV_SEVERITY_WARNING, up.link)
             return
@@ -105,8 +111,10 @@ class MissionProtocol:
         """MISSION_ITEM_INT, or MISSION_ITEM (float lat/lon) from older ground stations."""
         up = self.upload
         if up is None or link is not up.link:
+            self.module.counters["mission_item_unexpected"] += 1
             return self._ack(link, ML.MAV_MISSION_DENIED)
         if msg.seq != up.next_seq:
+            self.module.counters["mission_item_out_of_sequence"] += 1
             return self._request_item(up)
         up.items.append(msg)
         up.next_seq += 1

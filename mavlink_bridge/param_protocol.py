@@ -81,6 +81,9 @@ class ParamProtocol:
         name = param_name(msg)
         try:
             p = self.params.get(name)
+            if msg.param_type != p.type:
+                # A value of another type is another bit pattern: decoding it as ours would set garbage.
+                raise ParamError(f"{name}: type {msg.param_type}, expected {p.type}")
             self.params.set(name, decode_value(p.type, msg.param_value))
         except ParamError as exc:
             self.module.counters["param_set_rejected"] += 1
