@@ -51,10 +51,16 @@ def rss_mb() -> float:
     return math.nan
 
 
-def reposition(conn, east: float, north: float, up: float) -> None:
-    lat, lon, alt = frames.local_to_global(np.array([east, north, up]))
+def reposition(conn, east: float, north: float, up: float) -> bool:
+    """DO_REPOSITION to a local ENU point; whether it was accepted (within 1 s)."""
+    lat, lon, alt_amsl = frames.local_to_global(np.array([east, north, up]))
     conn.mav.command_int_send(1, 1, ML.MAV_FRAME_GLOBAL, ML.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, math.nan,
-                              int(lat * 1e7), int(lon * 1e7), alt + frames.HOME_ALT_M)
+                              int(lat * 1e7), int(lon * 1e7), alt_amsl)
+    try:
+        ack = wait(conn, "COMMAND_ACK", lambda m: m.command == ML.MAV_CMD_DO_REPOSITION, timeout=1.0)
+    except AssertionError:
+        return False
+    return ack.result == ML.MAV_RESULT_ACCEPTED
 
 
 def tlog_check(path: Path, expected: int) -> dict:
@@ -76,7 +82,7 @@ def soak(duration: float, warmup: float, sample: float, allocator: str, leg: flo
                                                      api_port=api, api_local_port=api_local, tlog=str(tlog)))
     server.start()
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
-    samples, reads, unanswered = [], 0, 0
+    samples, reads, unanswered, legs_refused = [], 0, 0, 0
     try:
         wait(conn, "HEARTBEAT", timeout=60)
         command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -90,7 +96,7 @@ def soak(duration: float, warmup: float, sample: float, allocator: str, leg: flo
                 conn.mav.heartbeat_send(ML.MAV_TYPE_GCS, ML.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 next_beat += HEARTBEAT_EVERY_S
             if now >= next_leg and now - t0 > 10.0:          # after the take-off
-                reposition(conn, *LEG_POINTS[leg_index % 2])
+                legs_refused += not reposition(conn, *LEG_POINTS[leg_index % 2])
                 leg_index += 1
                 next_leg = now + leg
             if now >= next_read:
@@ -121,7 +127,7 @@ def soak(duration: float, warmup: float, sample: float, allocator: str, leg: flo
         "overruns_total": server.clock.overruns,
         "overruns_after_warmup": server.clock.overruns - (overruns_at_warmup or 0),
         "ticks": server.tick, "param_reads": reads, "param_reads_unanswered": unanswered,
-        "legs": leg_index, "final_position_enu_m": [round(float(v), 3) for v in snap.position] if snap else None,
+        "legs": leg_index, "legs_refused": legs_refused, "final_position_enu_m": [round(float(v), 3) for v in snap.position] if snap else None,
         "tlog": tlog_check(tlog, server.bridge.tlog.packets) | {"bridge_packets": c["tx_packets"] + c["rx_datagrams"]},
     }
 
@@ -148,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(text)
     ok = (report["rss_growth_after_warmup_mb"] < MAX_GROWTH_MB and report["overruns_after_warmup"] == 0
-          and report["tlog"]["complete"] and report["param_reads_unanswered"] == 0)
+          and report["tlog"]["complete"] and report["param_reads_unanswered"] == 0 and report["legs_refused"] == 0)
     return 0 if ok else 1
 
 
