@@ -9,6 +9,7 @@ import stat
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -329,3 +330,34 @@ def test_unsigned_datagram_cannot_redirect_telemetry(signed_only):
         rogue.close()
     finally:
         conn.close()
+
+
+def test_unsafe_fuzz_burst_against_signed_only_changes_nothing_and_every_protocol_answers(signed_only):
+    """10,000 fuzz datagrams with state-changing messages addressed to the vehicle (--unsafe), none
+    signed: nothing reaches a handler but HEARTBEAT and radio status, nothing changes, and a signed
+    ground station gets every protocol's answer within 1 s after."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import fuzz_mavlink
+    server, key = signed_only
+    station = fuzz_mavlink.GroundStation(server.config.gcs_port, 255, key)
+    try:
+        wait(station.conn, "HEARTBEAT")
+        c = server.bridge.counters
+        params = {name: server.params.get(name).value for name in server.params.names()}
+        mission = list(server.bridge.missions.items)
+        before = dict(c)
+        datagrams = [d for _, d in fuzz_mavlink.generate(10_000, seed=5, unsafe=True)]
+        links = [("127.0.0.1", link.config.local_port) for link in server.bridge.links]
+        sent = fuzz_mavlink.blast(datagrams, links, 10_000.0)
+        assert sent["sent"] == 10_000
+        time.sleep(0.2)
+        probes = station.probe()
+        assert all(v is not None and v < 1.0 for v in probes.values()), probes
+        delta = {k: c[k] - before.get(k, 0) for k in c}
+        assert delta["rx_rejected_unsigned"] > 0, delta
+        assert delta.get("rx_handler_errors", 0) == 0 and delta.get("setpoints_rejected", 0) == 0, delta
+        assert delta.get("commands_refused", 0) == 0 and delta.get("param_set_rejected", 0) == 0, delta
+        assert not server.commander.armed and server.bridge.missions.items == mission
+        assert {name: server.params.get(name).value for name in server.params.names()} == params
+    finally:
+        station.close()

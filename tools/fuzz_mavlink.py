@@ -274,11 +274,13 @@ def _decoy_bridge(code_root: str, ports: list[int], ready, stop) -> None:
 class GroundStation:
     """A pymavlink ground station on one link, timing each protocol's answer."""
 
-    def __init__(self, port: int, source_system: int = 255) -> None:
+    def __init__(self, port: int, source_system: int = 255, signing_key: bytes | None = None) -> None:
         from pymavlink import mavutil
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=source_system,
                                                dialect="common")
         self.conn.target_system, self.conn.target_component = VEHICLE_SYSID, 1
+        if signing_key is not None:      # sign, and take only the vehicle's verified packets
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
 
     def drain(self) -> None:
         while self.conn.recv_match(blocking=False) is not None:
@@ -335,14 +337,16 @@ def probes_ok(probes: dict) -> bool:
 class InProcessVehicle:
     """SitlServer in this process: perf counters and motor commands are read directly."""
 
-    def __init__(self, allocator: str, code_root: Path | None) -> None:
+    def __init__(self, allocator: str, code_root: Path | None, signing_key: str | None = None,
+                 signed_only: bool = False) -> None:
         from flightstack.vehicle import load_vehicle
         from mavlink_bridge.client import free_udp_ports
         from sitl.serve import ServeConfig, SitlServer
         gcs, gcs_local, api, api_local = free_udp_ports(4)
         self.tmp = tempfile.mkdtemp(prefix="fuzz_mavlink_")
         cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
-                          api_local_port=api_local, tlog=str(Path(self.tmp) / "fuzz.tlog"))
+                          api_local_port=api_local, tlog=str(Path(self.tmp) / "fuzz.tlog"),
+                          signing_key=signing_key, signed_only=signed_only)
         self.server = SitlServer(load_vehicle(), cfg)
         self.server.start()
         self.ports = {"gcs": (gcs, gcs_local), "api": (api, api_local)}
@@ -511,7 +515,9 @@ def sender_cpu(requested: int | None) -> int | None:
 def run(args: argparse.Namespace) -> dict:
     ctx = multiprocessing.get_context("spawn")       # no fork of a process with a running loop thread
     gc_pauses = GcPauses()
-    vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None)
+    signing = {"signing_key": args.signing_key, "signed_only": args.signed_only} if args.signing_key else {}
+    vehicle = VEHICLES[args.serve](args.allocator, Path(args.code_root) if args.code_root else None, **signing)
+    key = Path(args.signing_key).read_bytes()[:32] if args.signing_key else None
     ready, go, results = ctx.Event(), ctx.Event(), ctx.Queue()
     targets = [("127.0.0.1", local) for _, local in vehicle.ports.values()]
     decoy = None
@@ -529,7 +535,7 @@ def run(args: argparse.Namespace) -> dict:
          "targets": targets, "rate": args.rate, "sink": args.sink, "cpu": sender_cpu(args.sender_cpu)},
         ready, go, results), daemon=True)
     sender.start()
-    stations = {name: GroundStation(remote, 255 - i) for i, (name, (remote, _)) in enumerate(vehicle.ports.items())}
+    stations = {name: GroundStation(remote, 255 - i, key) for i, (name, (remote, _)) in enumerate(vehicle.ports.items())}
     summary: dict = {"code": vehicle.code, "allocator": args.allocator, "serve": args.serve,
                      "decoy_bridge": args.decoy_bridge, "sink": args.sink,
                      "count": args.count, "rate_requested": args.rate, "seed": args.seed, "unsafe": args.unsafe}
@@ -632,6 +638,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sender-cpu", type=int, default=None,
                     help="pin the sender to this CPU (default: the last; the loop has the first; -1: unpinned)")
     ap.add_argument("--code-root", default=None, help="import the flight stack from this checkout")
+    ap.add_argument("--signing-key", default=None, metavar="FILE",
+                    help="serve with MAVLink 2 signing (--serve inprocess); the ground stations sign, the fuzz does not")
+    ap.add_argument("--signed-only", action="store_true", help="with --signing-key: reject unsigned packets")
     args = ap.parse_args(argv)
     try:
         args.mix = parse_mix(args.mix)
@@ -640,6 +649,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.count < 1 or args.rate < 0:
         print("error: --count must be >= 1 and --rate >= 0", file=sys.stderr)
+        return 2
+    if (args.signing_key or args.signed_only) and (args.serve != "inprocess" or not args.signing_key):
+        print("error: --signing-key works with --serve inprocess; --signed-only needs it", file=sys.stderr)
         return 2
     sys.path.insert(0, str(Path(args.code_root).resolve() if args.code_root else ROOT))
     summary = run(args)
