@@ -45,9 +45,9 @@ from .mission_protocol import MissionProtocol
 from .offboard import Offboard
 from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
 from .params import ParamTable
-from .signing import SetupSigning, Signing
 from .receiver import BAD_DATA_COUNTERS, RX_BUDGET, RX_DRAIN_MAX, RX_MAX_DATAGRAM, Receiver, parse_datagram  # noqa: F401
 from .streams import DATA_STREAMS, DEFAULT_RATES, MAX_STREAM_RATE, MESSAGE_IDS, MESSAGE_NAMES, Streams  # noqa: F401
+from .signing import SetupSigning, Signing
 from .timesync import Timesync
 from .tlog import TlogWriter
 

@@ -121,8 +121,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
                          lockstep=args.lockstep, signing_key=args.signing_key, signed_only=args.signed_only)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
+    from mavlink_bridge.signing import SigningKeyError
     try:
         server = SitlServer(vehicle, config)
+    except SigningKeyError as exc:
+        raise CliError(str(exc)) from None
     except OSError as exc:
         raise CliError(f"cannot open {exc.filename or 'the MAVLink ports'}: {exc.strerror}") from None
     if args.load_params:
@@ -135,7 +138,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     server.start()
     print(f"SITL {vehicle.name} ({args.allocator}) serving MAVLink: ground station udp:{args.host}:{args.gcs_port} "
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
-          f"sysid {args.sysid}; tlog {tlog}. Ctrl-C stops.", flush=True)
+          f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}. Ctrl-C stops.", flush=True)
     t0 = __import__("time").monotonic()
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
@@ -232,6 +235,10 @@ def _load_signing_key(path: str) -> None:
         load_key_file(path)
     except SigningKeyError as exc:
         raise CliError(str(exc)) from None
+
+
+def _signing_mode(args: argparse.Namespace) -> str:
+    return "required" if args.signed_only else ("on" if args.signing_key else "off")
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
