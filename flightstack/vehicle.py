@@ -114,8 +114,37 @@ def _vector(table: dict, key: str, where: str, length: int, positive: bool = Fal
     return arr
 
 
+#: Every table and key a vehicle file may have: a misspelt key ("tau_rsie") must not be ignored in
+#: favour of a default. [[rotors]] entries share one key set (moment, or position + drag_coefficient).
+VEHICLE_KEYS = {
+    "vehicle": {"name"},
+    "rigid_body": {"mass", "inertia", "gravity"},
+    "motors": {"thrust_min", "thrust_max", "tau_rise", "tau_fall", "discretization"},
+    "loop": {"rate_hz"},
+    "rotors": {"thrust_axis", "moment", "position", "drag_coefficient"},
+    "controller": {"position_p", "position_d", "position_i", "position_error_max", "velocity_error_max",
+                   "attitude_p", "attitude_d"},
+}
+
+
+def _check_keys(data: dict) -> None:
+    for table, value in data.items():
+        if table not in VEHICLE_KEYS:
+            raise VehicleConfigError(f"unknown table [{table}]; known: {', '.join(VEHICLE_KEYS)}")
+        entries = value if isinstance(value, list) else [value]
+        for i, entry in enumerate(entries):
+            if not isinstance(entry, dict):
+                raise VehicleConfigError(f"{table}: expected a table, got {entry!r}")
+            where = f"{table}[{i}]" if isinstance(value, list) else table
+            unknown = sorted(set(entry) - VEHICLE_KEYS[table])
+            if unknown:
+                raise VehicleConfigError(f"{where}: unknown key {unknown[0]!r}; known: "
+                                         f"{', '.join(sorted(VEHICLE_KEYS[table]))}")
+
+
 def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
     """Validate a parsed vehicle TOML document and build :class:`VehicleParams`."""
+    _check_keys(data)
     body = _get(data, "rigid_body", "")
     mass = _number(body, "mass", "rigid_body")
     gravity = _number(body, "gravity", "rigid_body")

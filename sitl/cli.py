@@ -129,9 +129,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"cannot open {exc.filename or 'the MAVLink ports'}: {exc.strerror}") from None
     if args.load_params:
-        errors = server.params.load_qgc(args.load_params)
-        for e in errors:
-            print(f"params: {e}", file=sys.stderr)
+        try:
+            errors = server.params.load_qgc(args.load_params)
+        except (OSError, UnicodeDecodeError) as exc:
+            errors = [f"cannot read it: {exc}"]
+        if errors:                           # a config file with a bad entry is not half-applied silently
+            server.stop()
+            raise CliError(f"--load-params {args.load_params}: {len(errors)} bad entries, first: {errors[0]}")
     stop = __import__("threading").Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

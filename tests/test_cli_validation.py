@@ -75,3 +75,45 @@ def test_bad_value_one_line_exit_2(command, args, words, capsys, monkeypatch):
 def test_argparse_errors_are_one_line_in_a_real_process():
     proc = subprocess.run([sys.executable, "-m", "sitl", "serve", "--sysid", "x"], capture_output=True, text=True)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+VEHICLE_EDITS = [
+    # (edit of omniocta.toml, words of the one-line error)
+    (("mass = 3.2", "mass = -1"), "rigid_body.mass"),
+    (("tau_rise = 0.15", 'tau_rise = "fast"'), "motors.tau_rise"),
+    (("[motors]", '[motors]\ncolour = "red"'), "unknown key 'colour'"),
+    (("gravity = 9.81", "gravity = 9.81\ngravitee = 9.81"), "unknown key 'gravitee'"),
+    (("[vehicle]", "[wings]\nspan = 1.0\n[vehicle]"), "unknown table [wings]"),
+    (("thrust_max = 57.03", "thrust_max = nan"), "motors.thrust_max"),
+    (("[vehicle]", "[vehicle"), "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("edit, words", VEHICLE_EDITS, ids=[w for _, w in VEHICLE_EDITS])
+@pytest.mark.parametrize("command", ["run", "serve"])
+def test_bad_vehicle_file_one_line_exit_2(tmp_path, capsys, monkeypatch, command, edit, words):
+    from flightstack.vehicle import VEHICLE_DIR
+    text = (VEHICLE_DIR / "omniocta.toml").read_text()
+    assert edit[0] in text
+    path = tmp_path / "vehicle.toml"
+    path.write_text(text.replace(edit[0], edit[1], 1))
+    started = []
+    monkeypatch.setattr("sitl.serve.SitlServer", lambda *a, **k: started.append(a))
+    monkeypatch.setattr(cli, "run_scenario", lambda *a, **k: started.append(a))
+    assert run_cli([command, "--quiet", "--vehicle", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and len(err.splitlines()) == 1, err
+    assert started == []
+
+
+def test_params_file_with_bad_entries_exits_2_before_serving(tmp_path, capsys):
+    from mavlink_bridge.client import free_udp_ports
+    path = tmp_path / "bad.params"
+    path.write_text("1\t1\tMPC_XY_CRUISE\t2.0\t9\n1\t1\tNO_SUCH_PARAM\t1.0\t9\n1\t1\tCTL_POS_P\tnan\t9\n")
+    ports = free_udp_ports(4)
+    argv = ["serve", "--quiet", "--load-params", str(path), "--tlog", str(tmp_path / "x.tlog")]
+    for flag, port in zip(("--gcs-port", "--gcs-local-port", "--api-port", "--api-local-port"), ports):
+        argv += [flag, str(port)]
+    assert run_cli(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "2 bad entries" in err and "NO_SUCH_PARAM" in err and len(err.splitlines()) == 1, err
