@@ -96,3 +96,37 @@ def test_a_bridge_that_cannot_bind_raises_oserror():
     commander = Commander(load_vehicle().dt, CommanderParams())
     with pytest.raises(OSError):
         BridgeProcess(commander, ParamTable(), lambda: None, [LinkConfig("gcs", 0, 14550, "127.0.0.1", "256.1.1.1")])
+
+
+def test_signing_works_in_the_bridge_process(tmp_path):
+    """Signed-only with the bridge in its own process: the signing state crossed over (pickled)."""
+    from mavlink_bridge.client import free_udp_ports, wait
+    from pymavlink import mavutil
+    from sitl.cli import main
+    from sitl.serve import ServeConfig, SitlServer
+
+    assert main(["keygen", str(tmp_path / "key.bin")]) == 0
+    key = (tmp_path / "key.bin").read_bytes()
+    gcs, gcs_local, api, api_local = free_udp_ports(4)
+    server = SitlServer(load_vehicle(), ServeConfig(
+        speed=4.0, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api, api_local_port=api_local,
+        tlog=str(tmp_path / "sitl.tlog"), signing_key=str(tmp_path / "key.bin"), signed_only=True, bridge="process"))
+    server.start()
+    try:
+        unsigned = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
+        wait(unsigned, "HEARTBEAT")
+        unsigned.mav.command_long_send(1, 1, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        assert unsigned.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.5) is None
+        assert not server.commander.armed
+        unsigned.close()
+        signed = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
+        signed.setup_signing(key, sign_outgoing=True)
+        assert wait(signed, "HEARTBEAT").get_signed()
+        signed.mav.param_set_send(1, 1, b"MPC_XY_CRUISE", 1.25, ML.MAV_PARAM_TYPE_REAL32)
+        echo = wait(signed, "PARAM_VALUE", lambda m: m.param_id == "MPC_XY_CRUISE", timeout=3.0)
+        assert echo.get_signed() and echo.param_value == pytest.approx(1.25)
+        assert server.commander.params.cruise_speed == pytest.approx(1.25)
+        signed.close()
+    finally:
+        server.stop()
+    assert server.bridge.counters["rx_rejected_unsigned"] >= 1
