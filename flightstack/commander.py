@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from .navigation.commander import Commander
 from .navigation.land_detector import LandDetector, LandDetectorParams
-from .navigation.navigator import MissionItem, Navigator, rotation_between
+from .navigation.navigator import MissionItem, MissionKind, Navigator, level_attitude, rotation_between
 from .navigation.params import CommanderParams
-from .navigation.status import CommandResult, NavMode, VehicleStatus
+from .navigation.status import CommandResult, MissionState, NavMode, VehicleStatus
 
-__all__ = ["NavMode", "CommanderParams", "CommandResult", "MissionItem", "Commander", "rotation_between",
+__all__ = ["MissionKind", "MissionState", "level_attitude", "NavMode", "CommanderParams", "CommandResult", "MissionItem", "Commander", "rotation_between",
            "Navigator", "LandDetector", "LandDetectorParams", "VehicleStatus"]

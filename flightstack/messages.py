@@ -107,3 +107,4 @@ class TelemetrySnapshot:
     mission_count: int
     allocator: str                # "mbno" | "cilqr"
     tick_compute_s: float         # s, the last tick's flight-stack time
+    mission_state: int = 0        # navigation.status.MissionState (MAVLink's MISSION_STATE)

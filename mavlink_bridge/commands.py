@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import rotation_between
+from flightstack.commander import MissionState, NavMode, rotation_between
 
 from . import frames
 from .modes import FLIGHT_TO_NAV, FlightMode
@@ -25,6 +25,8 @@ if TYPE_CHECKING:
 
 #: MAV_CMD_COMPONENT_ARM_DISARM's param2 that forces a disarm in flight (PX4's and ArduPilot's value).
 FORCE_MAGIC = 21196
+#: MAV_CMD_DO_PAUSE_CONTINUE's param1.
+PAUSE, CONTINUE = 0.0, 1.0
 
 
 @dataclass(frozen=True)
@@ -35,11 +37,15 @@ class Ack:
     result: int
     reason: str = ""
     reply: object | None = None
+    warning: bool = False          # an accepted command's reason is a warning (else it is info)
 
     @classmethod
     def of(cls, outcome) -> Ack:
-        """The ACK of a commander outcome (``accepted``, ``reason``): refusals are DENIED."""
-        return cls(ML.MAV_RESULT_ACCEPTED) if outcome.accepted else cls(ML.MAV_RESULT_DENIED, outcome.reason)
+        """The ACK of a commander outcome (``accepted``, ``reason``, ``warning``): refusals are
+        DENIED; an acceptance says its reason too (PX4's "Using minimum takeoff altitude")."""
+        if outcome.accepted:
+            return cls(ML.MAV_RESULT_ACCEPTED, outcome.reason, warning=outcome.warning)
+        return cls(ML.MAV_RESULT_DENIED, outcome.reason)
 
 
 #: (link, param1..param7, is COMMAND_INT) -> the answer. COMMAND_INT's x, y are lat, lon * 1e7.
@@ -63,6 +69,7 @@ class Commands:
             ML.MAV_CMD_MISSION_START: self._mission_start,
             ML.MAV_CMD_DO_SET_MODE: self._do_set_mode,
             ML.MAV_CMD_DO_REPOSITION: self._reposition,
+            ML.MAV_CMD_DO_PAUSE_CONTINUE: self._pause_continue,
         }
 
     def add(self, handlers: dict[int, CommandHandler]) -> None:
@@ -98,8 +105,8 @@ class Commands:
         """The COMMAND_ACK, then the reason, then the reply (the order a ground station expects)."""
         self.module.answer(link, ML.MAVLink_command_ack_message(command, ack.result, 0, 0, 0, 0))
         if ack.reason:
-            accepted = ack.result == ML.MAV_RESULT_ACCEPTED
-            self.module.statustext(ack.reason, ML.MAV_SEVERITY_INFO if accepted else ML.MAV_SEVERITY_WARNING, link)
+            info = ack.result == ML.MAV_RESULT_ACCEPTED and not ack.warning
+            self.module.statustext(ack.reason, ML.MAV_SEVERITY_INFO if info else ML.MAV_SEVERITY_WARNING, link)
         if ack.result != ML.MAV_RESULT_ACCEPTED:
             self.module.counters["commands_refused"] += 1
         if ack.reply is not None:
@@ -120,8 +127,24 @@ class Commands:
         return Ack.of(self.module.commander.takeoff(alt))
 
     def _mission_start(self, link, p: list, is_int: bool) -> Ack:
-        first = int(p[0]) if math.isfinite(p[0]) else 0
-        return Ack.of(self.module.commander.mission_start(first))
+        """param1: the first item. A paused mission continues from its current item when param1 is
+        0 (what ground stations send to start), -1 or NaN; another item is jumped to."""
+        commander = self.module.commander
+        first = int(p[0]) if math.isfinite(p[0]) and p[0] >= 0 else None
+        if first == 0 and commander.mission_state == MissionState.PAUSED:
+            first = None
+        return Ack.of(commander.mission_start(first))
+
+    def _pause_continue(self, link, p: list, is_int: bool) -> Ack:
+        """MAV_CMD_DO_PAUSE_CONTINUE: param1 0 holds where the vehicle is (AUTO.LOITER, as PX4),
+        1 continues the mission from its current item."""
+        if p[0] == PAUSE:
+            if self.module.commander.mode != NavMode.MISSION:
+                return Ack(ML.MAV_RESULT_DENIED, "pause: no mission being flown")
+            return Ack.of(self.module.commander.set_mode(NavMode.LOITER))
+        if p[0] == CONTINUE:
+            return Ack.of(self.module.commander.mission_start(None))
+        return Ack(ML.MAV_RESULT_DENIED, "pause/continue: param1 must be 0 or 1")
 
     def _do_set_mode(self, link, p: list, is_int: bool) -> Ack:
         if not _all_finite(p[:3]):

@@ -52,7 +52,7 @@ class MissionProtocol:
         self.module = module
         self.items: list = []                    # as received, for download
         self.upload: _Upload | None = None
-        self._last_mission_current = -1
+        self._last_progress: tuple[int, int, int] | None = None    # (seq, total, state) last broadcast
 
     def message_handlers(self) -> dict[int, MessageHandler]:
         return {
@@ -120,7 +120,7 @@ class MissionProtocol:
         try:
             mission = to_mission(items)
         except MissionError as exc:
-            self.module.statustext(f"mission rejected: {exc}"[:50], ML.MAV_SEVERITY_WARNING, link)
+            self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
             return self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
         outcome = self.module.commander.set_mission(mission)
         if not outcome.accepted:
@@ -164,11 +164,15 @@ class MissionProtocol:
         self.module.answer(link, mission_current(self.module.telemetry()))
 
     def forward_progress(self, events: list) -> None:
-        """Broadcast the commander's mission events (items reached) and a change of current item."""
+        """Broadcast the commander's mission events (every item reached, the last one too) and a
+        change of current item or mission state (MISSION_CURRENT), as PX4 does."""
         for kind, seq in events:
             if kind == "reached":
                 self.module.broadcast(ML.MAVLink_mission_item_reached_message(seq))
         snap = self.module.telemetry()
-        if snap is not None and snap.mission_current != self._last_mission_current:
-            self._last_mission_current = snap.mission_current
+        if snap is None:
+            return
+        progress = (snap.mission_current, snap.mission_count, snap.mission_state)
+        if progress != self._last_progress:
+            self._last_progress = progress
             self.module.broadcast(mission_current(snap))

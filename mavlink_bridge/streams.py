@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import NavMode
+from flightstack.commander import MissionState, NavMode
 from flightstack.messages import TelemetrySnapshot
 
 from . import frames
@@ -56,13 +56,25 @@ MAVLINK_VERSION = 3          # HEARTBEAT.mavlink_version, as every MAVLink 1/2 s
 Encoder = Callable[[TelemetrySnapshot | None], object]
 
 
+#: MISSION_CURRENT.mission_mode (MAVLink has no enum for it): in a mission mode, or suspended.
+MISSION_MODE_ACTIVE, MISSION_MODE_SUSPENDED = 1, 2
+#: The navigator's mission states -> MAVLink's MISSION_STATE.
+MISSION_STATES = {
+    MissionState.UNKNOWN: ML.MISSION_STATE_UNKNOWN, MissionState.NO_MISSION: ML.MISSION_STATE_NO_MISSION,
+    MissionState.NOT_STARTED: ML.MISSION_STATE_NOT_STARTED, MissionState.ACTIVE: ML.MISSION_STATE_ACTIVE,
+    MissionState.PAUSED: ML.MISSION_STATE_PAUSED, MissionState.COMPLETE: ML.MISSION_STATE_COMPLETE,
+}
+
+
 def mission_current(snap: TelemetrySnapshot | None):
-    """MISSION_CURRENT: a stream, an answer to MISSION_SET_CURRENT and news when the item changes."""
+    """MISSION_CURRENT: a stream, an answer to MISSION_SET_CURRENT and news when the item or the
+    mission state changes. MAVSDK's is_mission_finished turns true on MISSION_STATE_COMPLETE."""
     seq = snap.mission_current if snap else 0
     total = snap.mission_count if snap else 0
-    state = ML.MISSION_STATE_NO_MISSION if total == 0 else (
-        ML.MISSION_STATE_ACTIVE if snap.mode == NavMode.MISSION.value else ML.MISSION_STATE_NOT_STARTED)
-    return ML.MAVLink_mission_current_message(seq, total, state, 0)
+    state = MISSION_STATES[MissionState(snap.mission_state)] if snap else ML.MISSION_STATE_NO_MISSION
+    # mission_mode: 1 in a mission mode, 2 suspended (outside one), as the MAVLink field says.
+    mode = (MISSION_MODE_ACTIVE if snap.mode == NavMode.MISSION.value else MISSION_MODE_SUSPENDED) if snap else 0
+    return ML.MAVLink_mission_current_message(seq, total, state, mode)
 
 
 def autopilot_version():

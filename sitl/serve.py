@@ -218,7 +218,8 @@ class SitlServer:
         self._snapshot = TelemetrySnapshot(
             self.tick, self.tick * self.vehicle.dt, s.position.copy(), s.velocity.copy(), s.attitude.copy(),
             s.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
-            c.landed, c.mission_current, len(c.mission), self.allocator, compute_s)
+            c.landed, c.mission_current, len(c.mission), self.allocator, compute_s,
+            mission_state=int(c.mission_state))
 
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)

@@ -84,14 +84,15 @@ def test_arming_refused_when_not_landed():
 def test_takeoff_climbs_to_the_altitude_then_loiters():
     c = Commander(DT)
     f = Follower(c)
-    assert not c.takeoff(2.0).accepted                    # disarmed
-    assert c.arm().accepted and c.takeoff(2.0).accepted and c.mode == NavMode.TAKEOFF
+    assert not c.takeoff(3.0).accepted                    # disarmed
+    result = c.takeoff(3.0) if c.arm().accepted else None
+    assert result.accepted and not result.reason and c.mode == NavMode.TAKEOFF   # above MIS_TAKEOFF_ALT: as asked
     ticks = f.until(lambda: c.mode != NavMode.TAKEOFF, 5000)
     assert c.mode == NavMode.LOITER and not c.landed
-    assert f.ref.position[2] == pytest.approx(2.0, abs=1e-9)
+    assert f.ref.position[2] == pytest.approx(3.0, abs=1e-9)
     assert np.linalg.norm(f.ref.velocity) < 1e-9
-    # The 7th-order leg peaks at 2.1875 times its mean speed: 2 m at 1 m/s peak take 4.375 s.
-    assert ticks == pytest.approx(2.1875 * 2.0 / c.params.climb_speed / DT, abs=1)
+    # The 7th-order leg peaks at 2.1875 times its mean speed: 3 m at 1 m/s peak take 6.5625 s.
+    assert ticks == pytest.approx(2.1875 * 3.0 / c.params.climb_speed / DT, abs=1)
 
 
 def test_land_detects_touchdown_then_auto_disarms_after_com_disarm_land():

@@ -72,6 +72,7 @@ class Commander:
     landed = _part_attribute("land_detector", "landed", writable=True)
     mission = _part_attribute("navigator", "mission")
     mission_current = _part_attribute("navigator", "mission_current")
+    mission_state = _part_attribute("navigator", "mission_state")
 
     def _current_reference(self) -> Reference:
         return self.navigator.current_reference()
@@ -156,7 +157,8 @@ class Commander:
         with self._lock:
             return self.navigator.set_mission(items)
 
-    def mission_start(self, first: int = 0) -> CommandResult:
+    def mission_start(self, first: int | None = None) -> CommandResult:
+        """Fly the mission from item ``first`` (None: continue a paused mission, else from 0)."""
         with self._lock:
             return self.navigator.mission_start(first)
 
@@ -195,7 +197,7 @@ class Commander:
                 return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
                                  ref.angular_velocity, ref.angular_acceleration, idle=True)
             self._offboard_failsafe()
-            ref = nav.update()
+            ref = nav.update(estimate)
             height = estimate.position[2] if estimate is not None else self.home[2]
             idle = self.landed and ref.position[2] <= height + IDLE_CLIMB_MARGIN
             return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,

@@ -28,6 +28,8 @@ class CommanderParams:
     disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
     max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
     max_altitude: float = 50.0             # m      GF_MAX_VER_DIST
+    acceptance_radius: float = 2.0         # m      NAV_ACC_RAD (PX4's multicopter default): waypoint reached
+    altitude_acceptance: float = 0.8       # m      NAV_MC_ALT_RAD: vertical acceptance of a waypoint
     shaper: ShaperLimits = field(default_factory=ShaperLimits)   # offboard setpoint shaping (MPC_JERK_MAX, ...)
     land_detector: LandDetectorParams = field(default_factory=LandDetectorParams)   # contact thresholds
 

@@ -13,6 +13,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+class MissionState(enum.IntEnum):
+    """Where the mission stands (MAVLink's MISSION_STATE, the values MISSION_CURRENT carries)."""
+
+    UNKNOWN = 0
+    NO_MISSION = 1
+    NOT_STARTED = 2      # uploaded, never started (or restarted by an upload)
+    ACTIVE = 3           # being flown (AUTO.MISSION)
+    PAUSED = 4           # started, then left for another mode before its end
+    COMPLETE = 5         # every item done
+
+
 class NavMode(enum.Enum):
     MANUAL = "MANUAL"
     POSCTL = "POSCTL"          # hold the current pose (no sticks in SITL)
@@ -26,8 +37,12 @@ class NavMode(enum.Enum):
 
 @dataclass(frozen=True)
 class CommandResult:
+    """accepted; reason: why (a refusal) or what changed (an acceptance); warning: the reason is a
+    warning although the command was accepted (PX4's "Using minimum takeoff altitude")."""
+
     accepted: bool
     reason: str = ""
+    warning: bool = False
 
 
 @dataclass
@@ -58,4 +73,4 @@ class VehicleStatus:
             self.events.append(("mode", 0))
 
 
-__all__ = ["NavMode", "CommandResult", "VehicleStatus"]
+__all__ = ["MissionState", "NavMode", "CommandResult", "VehicleStatus"]
