@@ -25,7 +25,7 @@ from flightstack.vehicle import load_vehicle
 from mavlink_bridge import frames
 from sitl.serve import ServeConfig, SitlServer
 
-SPEED = 2.0                  # simulated seconds per wall second (MAVSDK's timeouts are wall time)
+SPEED = 4.0                  # simulated seconds per wall second (MAVSDK's timeouts are wall time)
 TAKEOFF_ALT = 2.5            # m, MIS_TAKEOFF_ALT's default: MAVSDK's takeoff sends no altitude
 OFFBOARD_TARGET_NED = (1.0, 0.0, -2.5)
 MISSION_SPEED = 0.8          # m/s, MissionItem.speed_m_s -> DO_CHANGE_SPEED after the first waypoint
@@ -37,12 +37,17 @@ def _latlon(north: float, east: float) -> tuple[float, float]:
     return lat, lon
 
 
+PHASES: list[tuple[str, float]] = []      # (what, wall s), printed with -s
+
+
 async def _until(predicate, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
+    start = deadline = time.monotonic()
+    deadline += timeout
     while not await predicate():
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         await asyncio.sleep(0.05)
+    PHASES.append((what, time.monotonic() - start))
 
 
 def _true_ned(server) -> np.ndarray:
@@ -146,10 +151,12 @@ def test_mavsdk_flies_takeoff_offboard_mission_with_speed_land(tmp_path):
                       tlog=str(tmp_path / "sitl.tlog"))
     server = SitlServer(load_vehicle(), cfg)
     server.start()
+    t0 = time.monotonic()
     try:
         r = asyncio.run(asyncio.wait_for(_fly(server, api), timeout=150))
     finally:
         server.stop()
+    print(PHASES, f"sim/wall {server.tick * server.vehicle.dt / (time.monotonic() - t0):.2f}")
     assert r["in_air"] and r["offboard_mode"] == "OFFBOARD"
     # MAVSDK puts DO_CHANGE_SPEED after the waypoint that has the speed.
     assert r["uploaded"] == [16, 178, 16, 16]
