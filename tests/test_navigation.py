@@ -7,11 +7,14 @@ modules see of a vehicle, so each test checks their logic alone, as PX4 tests it
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 from flightstack.commander import (Commander, CommanderParams, LandDetector, LandDetectorParams, MissionItem,
-                                   Navigator, NavMode, VehicleStatus)
+                                   MissionState, Navigator, NavMode, VehicleStatus)
 from flightstack.messages import Reference, StateEstimate
 from flightstack.navigation.land_detector import LandingChange
 
@@ -230,3 +233,248 @@ def test_commander_uses_the_land_detector_parameters():
     assert c.landed                                 # 0.5 m is below this detector's takeoff height
     c.update(1, estimate_at(1, [0.0, 0.0, 1.5]))
     assert not c.landed
+
+
+# -- navigator: the mission items PX4 flies (DO_CHANGE_SPEED, loiters, delay, DO_JUMP, ROI, ...) --
+# Independent answers: the rest-to-rest profile s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7
+# written out here (numpy's polynomial, scipy's root finder), not taken from flightstack.trajectory.
+PROFILE = np.polynomial.Polynomial([0, 0, 0, 0, 35, -84, 70, -20])
+PEAK_TO_MEAN = float(max(PROFILE.deriv()(np.linspace(0, 1, 100001))))     # 2.1875
+
+
+def _tau_at_fraction(fraction: float) -> float:
+    """Normalized time at which the profile has covered ``fraction`` of the leg."""
+    return brentq(lambda tau: PROFILE(tau) - fraction, 0.0, 1.0, xtol=1e-12)
+
+
+def _fly_mission(f: Follower, items, limit: int = 40000, until=None):
+    """Upload and start items; step until the mission ends (or until()); returns [(tick, seq)] reached."""
+    c = f.c
+    assert c.set_mission(items).accepted
+    c.drain()
+    start = f.tick
+    assert c.mission_start().accepted and c.mission_state == MissionState.ACTIVE
+    reached = []
+
+    def done() -> bool:
+        for kind, seq in c.drain()[0]:
+            if kind == "reached":
+                reached.append((f.tick - start, seq))
+        return until() if until is not None else c.mode != NavMode.MISSION
+
+    f.until(done, limit)
+    return reached
+
+
+def _yaw(R) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+def test_every_item_is_reached_including_the_last_and_the_mission_completes():
+    f = airborne()
+    c = f.c
+    assert c.mission_state == MissionState.NO_MISSION
+    items = [MissionItem("waypoint", np.array([1.0, 0.0, 2.5])), MissionItem("change_speed", np.zeros(3), speed=0.5),
+             MissionItem("delay", np.zeros(3), hold=0.2), MissionItem("waypoint", np.array([0.0, 0.0, 2.5]))]
+    assert c.set_mission(items).accepted and c.mission_state == MissionState.NOT_STARTED
+    reached = _fly_mission(f, items)
+    assert [seq for _, seq in reached] == [0, 1, 2, 3]
+    assert c.mission_state == MissionState.COMPLETE and c.mode == NavMode.LOITER
+
+
+def test_loiter_time_counts_from_entering_the_acceptance_radius():
+    """4 m at 1 m/s peak: T = 8.75 s; NAV_ACC_RAD 2 m is entered half-way (the profile is symmetric),
+    so a 5 s loiter ends at T/2 + 5 s, not T + 5 s."""
+    f = airborne()
+    params = f.c.params
+    assert params.acceptance_radius == 2.0
+    leg = PEAK_TO_MEAN * 4.0 / params.cruise_speed
+    reached = _fly_mission(f, [MissionItem("loiter_time", np.array([4.0, 0.0, 2.5]), hold=5.0)])
+    assert reached[0][1] == 0
+    assert reached[0][0] == pytest.approx((leg / 2 + 5.0) / DT, abs=2)
+    # A loiter shorter than the rest of the leg: reached when the leg arrives (rest-to-rest).
+    f2 = airborne()
+    reached = _fly_mission(f2, [MissionItem("loiter_time", np.array([4.0, 0.0, 2.5]), hold=1.0)])
+    assert reached[0][0] == pytest.approx(leg / DT, abs=2)
+
+
+@pytest.mark.parametrize("radius", [0.5, 1.0])
+def test_waypoint_acceptance_radius_param2_starts_the_hold(radius):
+    f = airborne()
+    hold, distance = 4.0, 4.0
+    leg = PEAK_TO_MEAN * distance / f.c.params.cruise_speed
+    inside = leg * _tau_at_fraction(1.0 - radius / distance)
+    reached = _fly_mission(f, [MissionItem("waypoint", np.array([distance, 0.0, 2.5]), hold=hold,
+                                           acceptance_radius=radius)])
+    assert reached[0][0] == pytest.approx(max(leg, inside + hold) / DT, abs=2)
+
+
+class OffsetFollower(Follower):
+    """A follower that sits ``offset`` m north of the reference, across the leg (a vehicle that
+    never quite gets there, and never passes through the waypoint)."""
+
+    offset = np.array([0.0, 0.3, 0.0])
+
+    def _estimate(self) -> StateEstimate:
+        e = super()._estimate()
+        return estimate_at(e.tick, e.position + (0 if self.c.landed else self.offset), e.velocity, e.attitude)
+
+
+@pytest.mark.parametrize("radius, reaches", [(0.2, False), (0.5, True)])
+def test_a_waypoint_is_not_reached_outside_its_acceptance_radius(radius, reaches):
+    c = Commander(DT)
+    f = OffsetFollower(c)
+    assert c.arm().accepted and c.takeoff(3.0).accepted
+    f.until(lambda: c.mode == NavMode.LOITER, 10000)
+    assert c.set_mission([MissionItem("waypoint", np.array([1.0, 0.0, 3.0]), acceptance_radius=radius)]).accepted
+    c.drain()
+    assert c.mission_start().accepted
+    for _ in range(int(3 * PEAK_TO_MEAN / DT)):          # three times the leg
+        f.step()
+    reached = [seq for kind, seq in c.drain()[0] if kind == "reached"]
+    assert reached == ([0] if reaches else [])
+    assert c.mission_state == (MissionState.COMPLETE if reaches else MissionState.ACTIVE)
+
+
+def test_delay_holds_for_its_time_in_ticks():
+    f = airborne()
+    reached = _fly_mission(f, [MissionItem("delay", np.zeros(3), hold=1.5)])
+    assert reached == [(round(1.5 / DT), 0)]
+    assert np.linalg.norm(f.ref.velocity) == 0.0
+
+
+def test_loiter_unlimited_stays_until_moved_on():
+    f = airborne()
+    c = f.c
+    target = np.array([1.0, 1.0, 2.5])
+    items = [MissionItem("loiter_unlim", target), MissionItem("waypoint", np.array([0.0, 0.0, 2.5]))]
+    reached = _fly_mission(f, items, limit=20000, until=lambda: f.tick > 20000)
+    assert reached == [] and c.mode == NavMode.MISSION and np.allclose(f.ref.position, target, atol=1e-9)
+    assert c.set_mission_current(1).accepted
+    f.until(lambda: c.mode != NavMode.MISSION, 20000)
+    assert c.mission_state == MissionState.COMPLETE
+
+
+def test_change_speed_sets_the_peak_speed_of_the_next_legs():
+    f = airborne()
+    speed = 0.4
+    items = [MissionItem("change_speed", np.zeros(3), speed=speed), MissionItem("waypoint", np.array([2.0, 0.0, 2.5])),
+             MissionItem("change_speed", np.zeros(3), speed=-1.0),          # -1: no change (MAVLink)
+             MissionItem("waypoint", np.array([2.0, 1.0, 2.5]))]
+    c = f.c
+    assert c.set_mission(items).accepted
+    assert c.mission_start().accepted
+    peak = {1: 0.0, 3: 0.0}
+    while c.mode == NavMode.MISSION:
+        f.step()
+        if c.mission_current in peak:
+            peak[c.mission_current] = max(peak[c.mission_current], float(np.linalg.norm(f.ref.velocity)))
+    assert peak[1] == pytest.approx(speed, rel=1e-3) and peak[3] == pytest.approx(speed, rel=1e-3)
+    assert c.params.cruise_speed == 1.0 and speed < c.params.cruise_speed
+
+
+@pytest.mark.parametrize("repeat", [0, 1, 3])
+def test_do_jump_repeats_the_loop_its_repeat_count_times(repeat):
+    """PX4's MissionBase: a DO_JUMP jumps while its count is below the repeat count, then goes on:
+    the loop is flown 1 + repeat times."""
+    f = airborne()
+    a, b, end = np.array([1.0, 0.0, 2.5]), np.array([1.0, 1.0, 2.5]), np.array([0.0, 0.0, 2.5])
+    items = [MissionItem("waypoint", a), MissionItem("waypoint", b),
+             MissionItem("jump", np.zeros(3), jump_target=0, repeat=repeat), MissionItem("waypoint", end)]
+    reached = [seq for _, seq in _fly_mission(f, items, limit=200000)]
+    assert reached == [0, 1, 2] * (1 + repeat) + [3]
+    assert np.allclose(f.ref.position, end, atol=1e-9)
+    # Started again after completion: the counters start again too.
+    reached_again = [seq for _, seq in _fly_mission(f, items, limit=200000)]
+    assert reached_again == reached
+
+
+def test_roi_turns_the_vehicle_to_face_it_and_roi_none_releases_it():
+    f = airborne()
+    c = f.c
+    roi = np.array([5.0, 3.0, 0.0])
+    wp = np.array([1.0, -1.0, 2.5])
+    items = [MissionItem("set_roi", roi), MissionItem("waypoint", wp),
+             MissionItem("roi_none", np.zeros(3)), MissionItem("waypoint", np.array([1.0, 0.0, 2.5]))]
+    assert c.set_mission(items).accepted and c.mission_start().accepted
+    yaws = {}
+    while c.mode == NavMode.MISSION:
+        seq = c.mission_current
+        f.step()
+        for kind, s in c.drain()[0]:
+            if kind == "reached":
+                yaws[s] = (_yaw(f.ref.attitude), f.ref.attitude.copy())
+    # Facing the ROI from the takeoff point, then from the waypoint, level both times.
+    assert yaws[0][0] == pytest.approx(math.atan2(3.0, 5.0), abs=1e-6)
+    assert yaws[1][0] == pytest.approx(math.atan2(roi[1] - wp[1], roi[0] - wp[0]), abs=1e-6)
+    assert yaws[1][1][2, 2] == pytest.approx(1.0, abs=1e-9)
+    # After DO_SET_ROI_NONE a waypoint without a yaw keeps the attitude.
+    assert yaws[3][0] == pytest.approx(yaws[1][0], abs=1e-9)
+    del seq
+
+
+def test_pause_holds_the_position_and_resume_continues_the_current_item():
+    f = airborne()
+    c = f.c
+    far, home_wp = np.array([4.0, 0.0, 2.5]), np.array([0.0, 0.0, 2.5])
+    assert c.set_mission([MissionItem("waypoint", far), MissionItem("waypoint", home_wp)]).accepted
+    assert c.mission_start().accepted
+    for _ in range(2000):                                  # 4 s into the 8.75 s leg
+        f.step()
+    assert c.set_mode(NavMode.LOITER).accepted and c.mission_state == MissionState.PAUSED
+    paused_at = f.ref.position.copy()
+    assert 0.5 < paused_at[0] < 3.5
+    for _ in range(2500):
+        f.step()
+        assert np.array_equal(f.ref.position, paused_at) and not np.any(f.ref.velocity)
+    assert [e for e in c.drain()[0] if e[0] == "reached"] == []
+    assert c.mission_start().accepted and c.mission_current == 0 and c.mission_state == MissionState.ACTIVE
+    reached = []
+    while c.mode == NavMode.MISSION:
+        f.step()
+        reached += [(s, f.ref.position.copy()) for kind, s in c.drain()[0] if kind == "reached"]
+    assert [s for s, _ in reached] == [0, 1]
+    assert np.allclose(reached[0][1], far, atol=1e-9) and np.allclose(reached[1][1], home_wp, atol=1e-9)
+
+
+def test_mode_change_to_mission_resumes_a_paused_mission():
+    f = airborne()
+    c = f.c
+    assert c.set_mission([MissionItem("waypoint", np.array([1.0, 0.0, 2.5])),
+                          MissionItem("waypoint", np.array([2.0, 0.0, 2.5]))]).accepted
+    assert c.mission_start().accepted
+    f.until(lambda: c.mission_current == 1, 20000)
+    assert c.set_mode(NavMode.POSCTL).accepted and c.mission_state == MissionState.PAUSED
+    assert c.set_mode(NavMode.MISSION).accepted and c.mission_current == 1
+
+
+@pytest.mark.parametrize("item, why", [
+    (MissionItem("jump", np.zeros(3), jump_target=5, repeat=1), "jump to 5"),
+    (MissionItem("loiter_time", np.array([500.0, 0.0, 2.0]), hold=1.0), "outside the flight envelope"),
+    (MissionItem("delay", np.zeros(3), hold=float("nan")), "hold time"),
+])
+def test_infeasible_items_are_rejected_naming_the_item(item, why):
+    c = Commander(DT)
+    result = c.set_mission([MissionItem("waypoint", np.array([1.0, 0.0, 2.0])), item])
+    assert not result.accepted and "item 1" in result.reason and why in result.reason
+
+
+# -- navigator: takeoff altitude as PX4's Takeoff::set_takeoff_position ------------------------
+@pytest.mark.parametrize("asked, warned", [(0.5, True), (-486.0, True), (float("nan"), False), (None, False)])
+def test_takeoff_below_mis_takeoff_alt_climbs_to_it(asked, warned):
+    c = Commander(DT)
+    f = Follower(c)
+    assert c.arm().accepted
+    result = c.takeoff(asked)
+    assert result.accepted and result.reason == "Using minimum takeoff altitude: 2.50 m" and result.warning == warned
+    f.until(lambda: c.mode == NavMode.LOITER, 10000)
+    assert f.ref.position[2] == pytest.approx(c.params.takeoff_altitude, abs=1e-9)
+
+
+def test_takeoff_within_10_cm_below_the_minimum_is_raised_silently_and_above_the_envelope_denied():
+    c = Commander(DT)
+    Follower(c)
+    assert c.arm().accepted
+    assert not c.takeoff(60.0).accepted
+    result = c.takeoff(2.45)
+    assert result.accepted and not result.reason
