@@ -117,15 +117,16 @@ class MissionProtocol:
         self._store(link, up.items)
 
     def _store(self, link, items: list) -> None:
+        # The ACK first, then why (the order of COMMAND_ACK and its reason).
         try:
             mission = to_mission(items)
         except MissionError as exc:
-            self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
-            return self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
+            self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
+            return self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
         outcome = self.module.commander.set_mission(mission)
         if not outcome.accepted:
-            self.module.statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
-            return self._ack(link, ML.MAV_MISSION_DENIED)
+            self._ack(link, ML.MAV_MISSION_DENIED)
+            return self.module.statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
         self.items = list(items)
         self._ack(link, ML.MAV_MISSION_ACCEPTED)
 

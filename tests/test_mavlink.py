@@ -279,11 +279,11 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
     try:
         wait(gcs, "HEARTBEAT")
         assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
-        assert command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, frames.HOME_ALT_M + 2.0).result == \
-            ML.MAV_RESULT_ACCEPTED
+        assert command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, frames.HOME_ALT_M + 2.5).result == \
+            ML.MAV_RESULT_ACCEPTED             # MIS_TAKEOFF_ALT: lower ones are raised to it (PX4)
         sim_wait(server, 7.0)
         pos = _latest(gcs, "LOCAL_POSITION_NED")
-        assert abs(pos.z + 2.0) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
+        assert abs(pos.z + 2.5) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
         snap = server.telemetry()
         u = snap.thrust_command
         assert np.all(u >= 0) and np.all(u <= server.vehicle.thrust_max)
@@ -313,5 +313,6 @@ def test_mission_clear_and_set_current(sitl):
     gcs.mav.mission_request_list_send(1, 1, 0)
     assert wait(gcs, "MISSION_COUNT").count == 0
     # A mission with an unsupported command is refused whole.
-    bad = [ML.MAVLink_mission_item_int_message(1, 1, 0, 6, 178, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0)]
+    bad = [ML.MAVLink_mission_item_int_message(1, 1, 0, 6, ML.MAV_CMD_DO_SET_SERVO, 0, 1, 0, 0, 0, 0, 0, 0, 0, 0)]
     assert _upload(gcs, bad).type == ML.MAV_MISSION_UNSUPPORTED
+    assert wait(gcs, "STATUSTEXT").text == "mission rejected: item 0 DO_SET_SERVO unsupported"
