@@ -179,7 +179,7 @@ class SitlServer:
         t.add(Param("COM_OBL_LAND_T", REAL32, cp.offboard_hold_then_land, 0.0, 600.0, "s", "hold after offboard loss, then land", commander_param("offboard_hold_then_land")))
         t.add(Param("COM_DISARM_LAND", REAL32, cp.disarm_after_land, 0.0, 60.0, "s", "auto-disarm after landing", commander_param("disarm_after_land")))
         t.add(Param("COM_DISARM_PRFLT", REAL32, cp.disarm_preflight, 0.0, 600.0, "s", "auto-disarm when armed and not taking off", commander_param("disarm_preflight")))
-        t.add(Param("MIS_TAKEOFF_ALT", REAL32, cp.takeoff_altitude, 0.5, 50.0, "m", "default takeoff altitude", commander_param("takeoff_altitude")))
+        t.add(Param("MIS_TAKEOFF_ALT", REAL32, cp.takeoff_altitude, 0.5, 50.0, "m", "takeoff altitude, also the lowest (PX4)", commander_param("takeoff_altitude")))
         def climb(v):
             cp.climb_speed = float(v)
             self.commander.set_shaper_limits(z_vel_max_up=float(v))
@@ -207,6 +207,11 @@ class SitlServer:
         t.add(Param("GF_MAX_HOR_DIST", REAL32, cp.max_distance, 1.0, 1000.0, "m", "flight envelope radius", commander_param("max_distance")))
         t.add(Param("GF_MAX_VER_DIST", REAL32, cp.max_altitude, 1.0, 500.0, "m", "flight envelope height", commander_param("max_altitude")))
         t.add(Param("MAV_SYS_ID", INT32, self.config.sysid, self.config.sysid, self.config.sysid, "", "system id (read only)"))
+        # --- mission parameters ---
+        t.add(Param("NAV_ACC_RAD", REAL32, cp.acceptance_radius, 0.05, 200.0, "m",
+                    "waypoint acceptance radius (when the item's param2 is 0)", commander_param("acceptance_radius")))
+        t.add(Param("NAV_MC_ALT_RAD", REAL32, cp.altitude_acceptance, 0.05, 200.0, "m",
+                    "vertical acceptance of a waypoint", commander_param("altitude_acceptance")))
         return t
 
     # -- loop ----------------------------------------------------------------------------------

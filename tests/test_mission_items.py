@@ -175,3 +175,27 @@ def test_every_new_mission_item_flown_in_sitl(tmp_path):
     assert rec.yaw_by_item[5] == pytest.approx(heading, abs=0.02)
     assert rec.yaw_by_item[7] == pytest.approx(heading, abs=0.02)
     assert abs(heading - math.pi / 2) > 0.5                 # not the heading it took off with (east)
+
+
+def test_takeoff_below_home_plus_mis_takeoff_alt_is_raised_with_a_warning(tmp_path):
+    """PX4's Takeoff::set_takeoff_position: param7 = 2 m AMSL (below home) climbs to home +
+    MIS_TAKEOFF_ALT, with the warning PX4 prints; the minimum is read back over MAVLink."""
+    server, gcs = start_sitl(tmp_path, speed=4.0)
+    try:
+        wait(gcs, "HEARTBEAT")
+        gcs.target_system, gcs.target_component = 1, 1
+        gcs.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)
+        minimum = wait(gcs, "PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value
+        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        assert 2.0 < frames.HOME_ALT_M + minimum
+        ack = command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 2.0)
+        assert ack.result == ML.MAV_RESULT_ACCEPTED
+        text = wait(gcs, "STATUSTEXT", lambda m: "takeoff" in m.text)
+        assert text.text == f"Using minimum takeoff altitude: {minimum:.2f} m"
+        assert text.severity == ML.MAV_SEVERITY_WARNING
+        wait(gcs, "HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "LOITER", timeout=30)
+        pos = wait(gcs, "LOCAL_POSITION_NED")
+        assert pos.z == pytest.approx(-minimum, abs=0.05)
+    finally:
+        server.stop()
+        gcs.close()
