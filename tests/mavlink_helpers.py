@@ -29,3 +29,13 @@ def sim_wait(server, seconds: float, timeout: float = 60.0) -> None:
         if time.monotonic() > deadline:
             raise AssertionError("simulation stalled")
         time.sleep(0.01)
+
+
+def upload_mission(gcs, items):
+    """Upload MISSION_ITEM_INTs as a ground station does: COUNT, then each item asked for; the ACK."""
+    gcs.mav.mission_count_send(1, 1, len(items), 0)
+    while True:
+        msg = wait(gcs, ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
+        if msg.get_type() == "MISSION_ACK":
+            return msg
+        gcs.mav.send(items[msg.seq])

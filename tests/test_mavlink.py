@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_helpers import command, sim_wait, start_sitl, wait  # sets MAVLINK20 first
+from mavlink_helpers import command, sim_wait, start_sitl, upload_mission as _upload, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
@@ -115,15 +115,6 @@ def _mission_items(home_lat=frames.HOME_LAT_DEG, home_lon=frames.HOME_LON_DEG):
     ]
     return [ML.MAVLink_mission_item_int_message(1, 1, seq, f, cmd, 0, 1, p1, p2, p3, p4, x, y, z, 0)
             for seq, (cmd, p1, p2, p3, p4, x, y, z) in enumerate(items)]
-
-
-def _upload(gcs, items):
-    gcs.mav.mission_count_send(1, 1, len(items), 0)
-    while True:
-        msg = wait(gcs, ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
-        if msg.get_type() == "MISSION_ACK":
-            return msg
-        gcs.mav.send(items[msg.seq])
 
 
 def test_mission_upload_download_and_execution(sitl):

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_helpers import command, start_sitl, wait  # sets MAVLINK20 first
+from mavlink_helpers import command, start_sitl, upload_mission, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
@@ -51,15 +51,6 @@ def _items():
     ]
     return [ML.MAVLink_mission_item_int_message(1, 1, seq, f, cmd, 0, 1, p1, p2, p3, p4, x, y, z, 0)
             for seq, (f, cmd, p1, p2, p3, p4, x, y, z) in enumerate(rows)]
-
-
-def _upload(gcs, items):
-    gcs.mav.mission_count_send(1, 1, len(items), 0)
-    while True:
-        msg = wait(gcs, ["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"])
-        if msg.get_type() == "MISSION_ACK":
-            return msg
-        gcs.mav.send(items[msg.seq])
 
 
 class Recorder:
@@ -116,7 +107,7 @@ def test_every_new_mission_item_flown_in_sitl(tmp_path):
         for name in ("LOCAL_POSITION_NED", "ATTITUDE"):
             command(gcs, ML.MAV_CMD_SET_MESSAGE_INTERVAL, getattr(ML, f"MAVLINK_MSG_ID_{name}"), 1e6 / TELEMETRY_HZ)
         items = _items()
-        assert _upload(gcs, items).type == ML.MAV_MISSION_ACCEPTED
+        assert upload_mission(gcs, items).type == ML.MAV_MISSION_ACCEPTED
         rec = Recorder(server, gcs)
         assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
         assert command(gcs, ML.MAV_CMD_MISSION_START, 0, 0).result == ML.MAV_RESULT_ACCEPTED
