@@ -373,6 +373,22 @@ def test_change_speed_sets_the_peak_speed_of_the_next_legs():
     assert c.params.cruise_speed == 1.0 and speed < c.params.cruise_speed
 
 
+@pytest.mark.parametrize("asked, expected", [(100.0, 5.0), (3.0, 3.0), (0.0, 1.0), (-2.0, 1.0)])
+def test_change_speed_is_limited_to_5_m_s_and_reset_to_mpc_xy_cruise_by_zero_or_minus_two(asked, expected):
+    """5 m/s: MPC_XY_CRUISE's upper bound; 1 m/s: MPC_XY_CRUISE's default (the test's own numbers)."""
+    f = airborne()
+    c = f.c
+    items = [MissionItem("change_speed", np.zeros(3), speed=0.4), MissionItem("change_speed", np.zeros(3), speed=asked),
+             MissionItem("waypoint", np.array([12.0, 0.0, 2.5]))]
+    assert c.set_mission(items).accepted and c.mission_start().accepted
+    peak = 0.0
+    while c.mode == NavMode.MISSION:
+        f.step()
+        peak = max(peak, float(np.linalg.norm(f.ref.velocity)))
+    assert c.params.cruise_speed == 1.0
+    assert peak == pytest.approx(expected, rel=1e-3)
+
+
 @pytest.mark.parametrize("repeat", [0, 1, 3])
 def test_do_jump_repeats_the_loop_its_repeat_count_times(repeat):
     """PX4's MissionBase: a DO_JUMP jumps while its count is below the repeat count, then goes on:

@@ -23,7 +23,7 @@ from ..setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
 from ..shaper import SetpointShaper
 from ..trajectory import PoseSegment, PoseTrajectory
 from .land_detector import LandDetector
-from .params import CommanderParams
+from .params import MAX_CRUISE_SPEED, CommanderParams
 from .status import CommandResult, MissionState, NavMode, VehicleStatus
 
 PROFILE_PEAK_TO_MEAN = 2.1875      # the 7th-order rest-to-rest profile peaks at this times its mean speed
@@ -389,7 +389,8 @@ class Navigator:
 
     def _start_change_speed(self, item: MissionItem) -> None:
         if math.isfinite(item.speed) and item.speed != -1.0:          # NaN, -1: no change (MAVLink)
-            self._mission_speed = item.speed if item.speed > 0 else None
+            # Limited as MPC_XY_CRUISE is (PX4 limits a mission's speed to its maximum speed).
+            self._mission_speed = min(item.speed, MAX_CRUISE_SPEED) if item.speed > 0 else None
 
     def _start_set_roi(self, item: MissionItem) -> None:
         """Face the ROI now (a turn in place), and at the end of every later leg."""

@@ -12,6 +12,10 @@ from ..shaper import ShaperLimits
 from .land_detector import LandDetectorParams
 
 
+#: m/s, the highest mission speed (DO_CHANGE_SPEED is limited to it; MPC_XY_CRUISE's upper bound).
+MAX_CRUISE_SPEED = 5.0
+
+
 @dataclass
 class CommanderParams:
     """Parameters of the commander, with PX4's names where PX4 has one."""
@@ -34,4 +38,4 @@ class CommanderParams:
     land_detector: LandDetectorParams = field(default_factory=LandDetectorParams)   # contact thresholds
 
 
-__all__ = ["CommanderParams"]
+__all__ = ["CommanderParams", "MAX_CRUISE_SPEED"]
