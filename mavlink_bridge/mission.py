@@ -18,7 +18,7 @@ metres from home. Items without a position (DO_*, NAV_DELAY) ignore x, y, z and 
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from pymavlink.dialects.v20 import common as ML

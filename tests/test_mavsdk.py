@@ -14,9 +14,9 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_helpers import free_udp_ports  # noqa: F401 (sets MAVLINK20 first)
+from mavlink_helpers import free_udp_ports  # sets MAVLINK20 first
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
@@ -135,7 +135,7 @@ async def _fly(server, api_port: int) -> dict:
         await _until(landed, 20, "landing")
         try:
             await action.disarm()               # PX4 may have auto-disarmed already (COM_DISARM_LAND)
-        except Exception as exc:                # noqa: BLE001: then MAVSDK says so; armed is checked below
+        except ActionError as exc:              # then MAVSDK says so; armed is checked below
             results["disarm_error"] = str(exc)
 
         async def disarmed():
@@ -156,7 +156,7 @@ def test_mavsdk_flies_takeoff_offboard_mission_with_speed_land(tmp_path):
         r = asyncio.run(asyncio.wait_for(_fly(server, api), timeout=150))
     finally:
         server.stop()
-    print(PHASES, f"sim/wall {server.tick * server.vehicle.dt / (time.monotonic() - t0):.2f}")
+    print(PHASES, r.get("disarm_error"), f"sim/wall {server.tick * server.vehicle.dt / (time.monotonic() - t0):.2f}")
     assert r["in_air"] and r["offboard_mode"] == "OFFBOARD"
     # MAVSDK puts DO_CHANGE_SPEED after the waypoint that has the speed.
     assert r["uploaded"] == [16, 178, 16, 16]

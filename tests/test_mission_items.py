@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
 import pytest
 
 from mavlink_helpers import command, start_sitl, upload_mission, wait  # sets MAVLINK20 first
@@ -31,7 +30,7 @@ TELEMETRY_HZ = 50.0
 def _ll(north: float, east: float) -> tuple[int, int]:
     lat = frames.HOME_LAT_DEG + math.degrees(north / frames.EARTH_RADIUS_M)
     lon = frames.HOME_LON_DEG + math.degrees(east / (frames.EARTH_RADIUS_M * math.cos(math.radians(frames.HOME_LAT_DEG))))
-    return int(round(lat * 1e7)), int(round(lon * 1e7))
+    return round(lat * 1e7), round(lon * 1e7)
 
 
 def _items():
