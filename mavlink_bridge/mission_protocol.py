@@ -121,10 +121,12 @@ class MissionProtocol:
         try:
             mission = to_mission(items)
         except MissionError as exc:
+            self.module.counters["missions_rejected"] += 1
             self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
             return self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
         outcome = self.module.commander.set_mission(mission)
         if not outcome.accepted:
+            self.module.counters["missions_rejected"] += 1
             self._ack(link, ML.MAV_MISSION_DENIED)
             return self.module.statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
         self.items = list(items)

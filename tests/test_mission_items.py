@@ -189,3 +189,33 @@ def test_takeoff_below_home_plus_mis_takeoff_alt_is_raised_with_a_warning(tmp_pa
     finally:
         server.stop()
         gcs.close()
+
+
+@pytest.mark.parametrize("row, result, text", [
+    ((ML.MAV_FRAME_MISSION, ML.MAV_CMD_DO_JUMP, NAN, 1, 0, 0, 0, 0, 0), ML.MAV_MISSION_UNSUPPORTED,
+     "mission rejected: item 1: DO_JUMP to nan x1.0"),
+    ((ML.MAV_FRAME_MISSION, ML.MAV_CMD_DO_JUMP, 7, 1, 0, 0, 0, 0, 0), ML.MAV_MISSION_DENIED,
+     "Mission rejected: item 1 jump to 7 x1"),
+    ((ML.MAV_FRAME_MISSION, ML.MAV_CMD_NAV_DELAY, -1, 12, 30, 0, 0, 0, 0), ML.MAV_MISSION_UNSUPPORTED,
+     "mission rejected: item 1: NAV_DELAY until a time of day unsupported"),
+    ((ML.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, ML.MAV_CMD_NAV_LOITER_TIME, float("inf"), 0, 0, 0, 0, 0, 2.0),
+     ML.MAV_MISSION_UNSUPPORTED, "mission rejected: item 1: loiter time inf s"),
+    ((ML.MAV_FRAME_MISSION, ML.MAV_CMD_DO_SET_CAM_TRIGG_DIST, 1, 0, 0, 0, 0, 0, 0), ML.MAV_MISSION_UNSUPPORTED,
+     "mission rejected: item 1 DO_SET_CAM_TRIGG_DIST unsupported"),
+])
+def test_bad_mission_items_are_refused_naming_the_item_and_counted(tmp_path, row, result, text):
+    server, gcs = start_sitl(tmp_path, speed=4.0)
+    try:
+        wait(gcs, "HEARTBEAT")
+        first = _items()[0]                                   # NAV_TAKEOFF, seq 0
+        f, cmd, p1, p2, p3, p4, x, y, z = row
+        bad = ML.MAVLink_mission_item_int_message(1, 1, 1, f, cmd, 0, 1, p1, p2, p3, p4, x, y, z, 0)
+        assert upload_mission(gcs, [first, bad]).type == result
+        assert wait(gcs, "STATUSTEXT").text == text[:50]
+        assert server.bridge.counters["missions_rejected"] == 1
+        tick = server.tick
+        wait(gcs, "HEARTBEAT")
+        assert server.tick > tick and server.commander.mission == []
+    finally:
+        server.stop()
+        gcs.close()
