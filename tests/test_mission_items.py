@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from mavlink_helpers import command, start_sitl, upload_mission, wait  # sets MAVLINK20 first
+from mavlink_helpers import command, sim_wait, start_sitl, upload_mission, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
@@ -184,6 +184,9 @@ def test_takeoff_below_home_plus_mis_takeoff_alt_is_raised_with_a_warning(tmp_pa
         assert text.text == f"Using minimum takeoff altitude: {minimum:.2f} m"
         assert text.severity == ML.MAV_SEVERITY_WARNING
         wait(gcs, "HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "LOITER", timeout=30)
+        sim_wait(server, 1.0)                                 # settled at the leg's end
+        while gcs.recv_match(type="LOCAL_POSITION_NED", blocking=False) is not None:
+            pass                                              # what queued while waiting is old
         pos = wait(gcs, "LOCAL_POSITION_NED")
         assert pos.z == pytest.approx(-minimum, abs=0.05)
     finally:
