@@ -52,6 +52,15 @@ def _items():
             for seq, (f, cmd, p1, p2, p3, p4, x, y, z) in enumerate(rows)]
 
 
+def _arm(gcs) -> None:
+    """Arm once the vehicle streams its state (a snapshot exists, so the commander has an
+    estimate); a refusal fails with the vehicle's reason."""
+    wait(gcs, "LOCAL_POSITION_NED")
+    ack = command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    reason = "" if ack.result == ML.MAV_RESULT_ACCEPTED else wait(gcs, "STATUSTEXT").text
+    assert ack.result == ML.MAV_RESULT_ACCEPTED, reason
+
+
 class Recorder:
     """Pumps the ground station's messages, noting each with the simulated time it arrived at."""
 
@@ -108,7 +117,7 @@ def test_every_new_mission_item_flown_in_sitl(tmp_path):
         items = _items()
         assert upload_mission(gcs, items).type == ML.MAV_MISSION_ACCEPTED
         rec = Recorder(server, gcs)
-        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        _arm(gcs)
         assert command(gcs, ML.MAV_CMD_MISSION_START, 0, 0).result == ML.MAV_RESULT_ACCEPTED
 
         # Pause on the way to item 3 (DO_PAUSE_CONTINUE 0): AUTO.LOITER, MISSION_STATE_PAUSED, held still.
@@ -176,7 +185,7 @@ def test_takeoff_below_home_plus_mis_takeoff_alt_is_raised_with_a_warning(tmp_pa
         gcs.target_system, gcs.target_component = 1, 1
         gcs.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)
         minimum = wait(gcs, "PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT").param_value
-        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        _arm(gcs)
         assert 2.0 < frames.HOME_ALT_M + minimum
         ack = command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, 2.0)
         assert ack.result == ML.MAV_RESULT_ACCEPTED
