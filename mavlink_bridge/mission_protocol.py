@@ -52,7 +52,7 @@ class MissionProtocol:
         self.module = module
         self.items: list = []                    # as received, for download
         self.upload: _Upload | None = None
-        self._last_mission_current = -1
+        self._last_progress: tuple[int, int, int] | None = None    # (seq, total, state) last broadcast
 
     def message_handlers(self) -> dict[int, MessageHandler]:
         return {
@@ -125,15 +125,18 @@ class MissionProtocol:
         self._store(link, up.items)
 
     def _store(self, link, items: list) -> None:
+        # The ACK first, then why (the order of COMMAND_ACK and its reason).
         try:
             mission = to_mission(items)
         except MissionError as exc:
-            self.module.statustext(f"mission rejected: {exc}"[:50], ML.MAV_SEVERITY_WARNING, link)
-            return self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
+            self.module.counters["missions_rejected"] += 1
+            self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
+            return self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
         outcome = self.module.commander.set_mission(mission)
         if not outcome.accepted:
-            self.module.statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
-            return self._ack(link, ML.MAV_MISSION_DENIED)
+            self.module.counters["missions_rejected"] += 1
+            self._ack(link, ML.MAV_MISSION_DENIED)
+            return self.module.statustext(outcome.reason, ML.MAV_SEVERITY_WARNING, link)
         self.items = list(items)
         self._ack(link, ML.MAV_MISSION_ACCEPTED)
 
@@ -172,11 +175,15 @@ class MissionProtocol:
         self.module.answer(link, mission_current(self.module.telemetry()))
 
     def forward_progress(self, events: list) -> None:
-        """Broadcast the commander's mission events (items reached) and a change of current item."""
+        """Broadcast the commander's mission events (every item reached, the last one too) and a
+        change of current item or mission state (MISSION_CURRENT), as PX4 does."""
         for kind, seq in events:
             if kind == "reached":
                 self.module.broadcast(ML.MAVLink_mission_item_reached_message(seq))
         snap = self.module.telemetry()
-        if snap is not None and snap.mission_current != self._last_mission_current:
-            self._last_mission_current = snap.mission_current
+        if snap is None:
+            return
+        progress = (snap.mission_current, snap.mission_count, snap.mission_state)
+        if progress != self._last_progress:
+            self._last_progress = progress
             self.module.broadcast(mission_current(snap))
