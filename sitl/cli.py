@@ -11,6 +11,8 @@ from flightstack import rhno
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
+from .mismatch import FIELDS as MISMATCH_FIELDS
+from .mismatch import MismatchError, load_mismatch, realize
 from .runner import ALLOCATORS, run_scenario, write_outputs
 from .scenarios import SCENARIOS
 
@@ -73,6 +75,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    # --- model mismatch: the plant flies a perturbed truth vehicle (sitl.mismatch) ---
+    mismatch = None
+    if args.mismatch is not None:
+        try:
+            mismatch = realize(load_mismatch(args.mismatch), vehicle, args.seed)
+        except MismatchError as exc:
+            raise CliError(str(exc)) from None
     try:
         planner = PlannerSettings(
             latency=args.latency, warm_start=args.warm_start, max_iterations=args.max_iterations,
@@ -87,7 +96,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
-                          progress=not args.quiet, planner=planner)
+                          progress=not args.quiet, planner=planner, mismatch=mismatch)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -166,6 +175,10 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--mismatch", default=None, metavar="FILE|SPEC",
+                     help="fly a perturbed truth vehicle in the plant (the stack keeps the nominal one): a TOML "
+                          "file or an inline table body, e.g. 'mass = 0.1, thrust_gain = {uniform = [-0.05, 0.05]}'; "
+                          "--seed draws it. Fields: " + ", ".join(MISMATCH_FIELDS))
     cilqr = run.add_argument_group("CiLQR planner (--allocator cilqr)")
     cilqr.add_argument("--latency", default="handoff", choices=LATENCY_MODES,
                        help="handoff: plans solved from the predicted next handoff (real-time contract); "

@@ -20,6 +20,7 @@ from flightstack.vehicle import VehicleParams, load_vehicle
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .metrics import compute_metrics
+from .mismatch import Mismatch
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
 
@@ -59,10 +60,11 @@ class Progress:
 
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
-          realtime: bool = False) -> tuple[FlightStack, Plant]:
+          realtime: bool = False, truth: VehicleParams | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
+    truth: the vehicle the plant flies (model mismatch, sitl.mismatch); default the stack's own.
     """
     if allocator not in ALLOCATORS:
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
@@ -81,18 +83,21 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     stack.estimator.motor_thrust = hover.thrust.copy()
     state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
                        hover.thrust.copy())
-    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed)
+    return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed)
 
 
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  vehicle: VehicleParams | None = None, duration: float | None = None,
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
-                 planner: PlannerSettings | None = None) -> RunResult:
-    """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
+                 planner: PlannerSettings | None = None, mismatch: Mismatch | None = None) -> RunResult:
+    """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
+
+    mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics)."""
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
+    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
+                         truth=None if mismatch is None else mismatch.truth)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
@@ -131,6 +136,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         "loop_scheduling": None if scheduling is None else scheduling.policy,
         "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
     })
+    if mismatch is not None:
+        metrics["mismatch"] = mismatch.record()
     if isinstance(stack.reference_source, CiLQRPlanner):
         planner_settings = stack.reference_source.settings
         metrics.update(stack.reference_source.stats.summary())
