@@ -217,6 +217,10 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
     serve.set_defaults(func=_cmd_serve)
+
+    # --- sweep: campaigns over scenarios, conditions, seeds and allocators (sitl/sweep) ---
+    from .sweep.cli import add_sweep_parser
+    add_sweep_parser(sub)
     return parser
 
 
