@@ -61,10 +61,9 @@ class Progress:
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
           realtime: bool = False, truth: VehicleParams | None = None) -> tuple[FlightStack, Plant]:
-    """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
+    """Wire a plant (flying ``truth``, default ``vehicle``: sitl.mismatch) and a flight stack tracking the trajectory.
 
     allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
-    truth: the vehicle the plant flies (model mismatch, sitl.mismatch); default the stack's own.
     """
     if allocator not in ALLOCATORS:
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
