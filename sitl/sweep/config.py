@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.vehicle import VehicleConfigError, load_vehicle
+from flightstack.vehicle import VEHICLE_DIR, VehicleConfigError, load_vehicle
 
 from ..log import TickLog
 from ..metrics import compute_metrics
@@ -58,7 +58,7 @@ class RunSpec:
     seed: int
     allocator: str
     duration: float | None        # s; None: the scenario's
-    vehicle: str                  # path of the vehicle file
+    vehicle: str                  # a built-in vehicle's name, or the path of a vehicle file
     vehicle_sha256: str           # content of that file (a changed vehicle is a new run)
     substeps: int
     planner_threads: int
@@ -178,6 +178,9 @@ def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] 
     except VehicleConfigError as exc:
         raise SweepConfigError(f"sweep.vehicle: {exc}") from None
     vehicle_sha = hashlib.sha256(Path(vehicle.source).read_bytes()).hexdigest()
+    # A built-in vehicle by name (it resolves in any checkout or cluster node), a file by its path.
+    source_path = Path(vehicle.source).resolve()
+    vehicle_ref = source_path.stem if source_path.parent == VEHICLE_DIR else str(source_path)
 
     scenarios = _names(sweep, "scenarios", "sweep")
     for i, name in enumerate(scenarios):
@@ -228,12 +231,12 @@ def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] 
 
     name = sweep.get("name", Path(source).stem)
     runs = tuple(
-        RunSpec(i, scenario, condition, conditions[condition], seed, allocator, duration, vehicle.source,
+        RunSpec(i, scenario, condition, conditions[condition], seed, allocator, duration, vehicle_ref,
                 vehicle_sha, substeps, planner_threads)
         for i, (scenario, condition, seed, allocator) in
         enumerate(itertools.product(scenarios, conditions, seeds, chosen)))
     return SweepConfig(str(name), source, tuple(scenarios), tuple(chosen), conditions, seeds, tuple(metrics),
-                       baseline, duration, vehicle.source, vehicle_sha, substeps, planner_threads, runs)
+                       baseline, duration, vehicle_ref, vehicle_sha, substeps, planner_threads, runs)
 
 
 def load_sweep(path: str | Path, allocators: tuple[str, ...] = ALLOCATORS) -> SweepConfig:
