@@ -233,3 +233,21 @@ def test_parse_sweep_defaults_to_one_nominal_condition():
     config = parse_sweep({"sweep": {"scenarios": ["hover"], "allocators": ["mbno"], "seeds": {"start": 3, "count": 2}}})
     assert list(config.conditions) == ["nominal"] and config.seeds == (3, 4) and len(config.runs) == 2
     assert config.runs[0].key != config.runs[1].key
+
+
+def test_progress_bar_counts_and_eta():
+    import io
+
+    from sitl.sweep.campaign import SweepProgress
+
+    stream = io.StringIO()
+    bar = SweepProgress(total=10, done=4, stream=stream)      # 4 already in the store
+    bar.draw()
+    assert "4/10 runs" in stream.getvalue() and "ETA ?" in stream.getvalue()
+    time.sleep(0.2)
+    bar.update("ok")
+    bar.update("failed")
+    line = stream.getvalue().split("\r")[-1]
+    assert "6/10 runs" in line and "1 failed" in line
+    eta = float(line.split("ETA ")[1].split(" s")[0])
+    assert 0.4 <= eta < 2.0                                  # 2 runs in ~0.2 s: 4 more need ~0.4 s

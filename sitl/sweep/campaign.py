@@ -36,7 +36,8 @@ class SweepProgress:
             return
         elapsed = time.perf_counter() - self._t0
         ran = self.done - self.started_done
-        eta = f"{elapsed / ran * (self.total - self.done):.0f} s" if ran else "?"
+        remaining = elapsed / ran * (self.total - self.done) if ran else None
+        eta = "?" if remaining is None else f"{remaining:.0f} s" if remaining >= 10 else f"{remaining:.1f} s"
         frac = self.done / max(1, self.total)
         self.stream.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} runs  {self.failed} failed  "
                           f"elapsed {elapsed:.0f} s  ETA {eta}   " + ("\n" if final else ""))

@@ -51,10 +51,15 @@ def run_local(runs: Iterable[RunSpec], workers: int, on_record: OnRecord, addres
             futures = {pool.submit(execute, run): run for run in pending}
             try:
                 for future in cf.as_completed(futures):
+                    run = futures[future]
                     try:
-                        on_record(future.result())
+                        record = future.result()
                     except cf.process.BrokenProcessPool:
-                        broken.append(futures[future])
+                        broken.append(run)
+                        continue
+                    except Exception as exc:             # e.g. a result that does not unpickle
+                        record = base_record(run, RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
+                    on_record(record)
             except BaseException:
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise

@@ -165,7 +165,8 @@ def box_plots(config: SweepConfig, rows: list[dict], out_dir: Path) -> list[Path
                 for allocator in config.allocators:
                     data.append(list(_values(groups.get((scenario, condition, allocator), []), metric).values()))
                     labels.append(f"{allocator}\n{condition}")
-            ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels)
+            ax.boxplot([d if d else [math.nan] for d in data])
+            ax.set_xticks(range(1, len(labels) + 1), labels)
             ax.set_title(scenario)
             ax.set_ylabel(metric)
             ax.tick_params(axis="x", labelsize=7)
