@@ -57,6 +57,8 @@ class ParamProtocol:
 
     def continue_lists(self, links: list[_Link]) -> None:
         """Send the next batch of each link's list in progress (once per bridge iteration)."""
+        if all(link.param_list is None for link in links):
+            return
         names = self.params.names()
         for link in links:
             for _ in range(PARAM_LIST_BATCH):
@@ -81,6 +83,9 @@ class ParamProtocol:
         name = param_name(msg)
         try:
             p = self.params.get(name)
+            if msg.param_type != p.type:
+                # A value of another type is another bit pattern: decoding it as ours would set garbage.
+                raise ParamError(f"{name}: type {msg.param_type}, expected {p.type}")
             self.params.set(name, decode_value(p.type, msg.param_value))
         except ParamError as exc:
             self.module.counters["param_set_rejected"] += 1

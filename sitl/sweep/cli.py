@@ -12,6 +12,8 @@ from .engines import Engine, EngineError
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+#: (option dest, predicate over a given value, what the value must be)
+OPTION_CHECKS = (("workers", lambda v: v >= 1, ">= 1"), ("limit", lambda v: v >= 1, ">= 1"))
 
 
 def _fail(message: str) -> int:
@@ -21,10 +23,10 @@ def _fail(message: str) -> int:
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     engine = Engine[args.engine.upper()]
-    if args.workers is not None and args.workers < 1:
-        return _fail(f"--workers must be >= 1, got {args.workers}")
-    if args.limit is not None and args.limit < 1:
-        return _fail(f"--limit must be >= 1, got {args.limit}")
+    for dest, ok, requirement in OPTION_CHECKS:
+        value = getattr(args, dest)
+        if value is not None and not ok(value):
+            return _fail(f"--{dest} must be {requirement}, got {value!r}")
     if args.address is not None and engine != Engine.RAY:
         return _fail("--address needs --engine ray")
     try:
