@@ -93,7 +93,9 @@ def run_ray(runs: Iterable[RunSpec], workers: int, on_record: OnRecord, address:
     started = not ray.is_initialized()
     if started:
         try:
-            ray.init(address=address, num_cpus=workers if address is None else None, include_dashboard=False,
+            # "local": always a new instance, never one found on the machine (a `ray start` cluster)
+            ray.init(address=address or "local", num_cpus=workers if address is None else None,
+                     include_dashboard=False,
                      runtime_env=_ray_runtime_env(address), log_to_driver=False, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             raise EngineError(f"cannot start or reach Ray at {address or 'a new local instance'}: {exc}") from None
