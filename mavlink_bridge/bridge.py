@@ -11,7 +11,7 @@ answer budget and the thread, and wires the parts:
 * :mod:`.receiver`: socket reading within a budget, parsing, malformed counters, dispatch;
 * :mod:`.streams`: telemetry streams and their rates;
 * :mod:`.commands`: COMMAND_LONG / COMMAND_INT and their ACKs;
-* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.offboard`, :mod:`.timesync`.
+* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.log_protocol`, :mod:`.offboard`, :mod:`.timesync`.
 
 Every input is checked before it reaches the flight stack: packets that do not parse (garbage,
 truncated, bad CRC), messages for another system, non-finite fields and setpoints outside the flight
@@ -41,6 +41,7 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
 
 from .commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
+from .log_protocol import LogProtocol, LogSource
 from .mission_protocol import MissionProtocol
 from .offboard import Offboard
 from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
@@ -126,12 +127,13 @@ class MavlinkBridge:
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
+        logs: the flight logger whose files LOG_REQUEST_LIST / LOG_REQUEST_DATA serve (None: no logs).
     """
 
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST) -> None:
+                 answer_burst: float = ANSWER_BURST, logs: LogSource | None = None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
@@ -149,7 +151,12 @@ class MavlinkBridge:
         self.commands = Commands(self)
         self.missions = MissionProtocol(self)
         self.param_protocol = ParamProtocol(self, params)
-        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self)):
+        self.log_protocol = LogProtocol(self, logs)
+        #: Told of every STATUSTEXT broadcast (news, not answers), as (text, severity): the flight
+        #: log records them.
+        self.statustext_listeners: list[Callable[[str, int], None]] = []
+        for part in (self.streams, self.commands, self.missions, self.param_protocol, self.log_protocol,
+                     Offboard(self), Timesync(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
         self.links: list[_Link] = []
@@ -205,6 +212,7 @@ class MavlinkBridge:
                 self._continue_param_lists()
                 self._forward_commander_news()
                 self.missions.upload_timeouts(now)
+                self.log_protocol.send_due()
             except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message
                 self.counters["bridge_errors"] += 1
                 self.statustext(f"bridge error: {type(exc).__name__}", ML.MAV_SEVERITY_ERROR)
@@ -261,6 +269,8 @@ class MavlinkBridge:
         """To every link (news of the vehicle), or to one as an answer (about its request)."""
         msg = ML.MAVLink_statustext_message(severity, text[:50].encode())
         if link is None:
+            for listener in self.statustext_listeners:
+                listener(text, severity)
             self.broadcast(msg)
         else:
             self.answer(link, msg)

@@ -11,6 +11,7 @@ from flightstack import rhno
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
+from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError
 from .runner import ALLOCATORS, run_scenario, write_outputs
 from .scenarios import SCENARIOS
 
@@ -87,12 +88,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
-                          progress=not args.quiet, planner=planner)
+                          progress=not args.quiet, planner=planner,
+                          ulog_path=None if out is None else out / "log.ulg",
+                          log_profile=PROFILE_NAMES[args.log_profile])
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
         write_outputs(result, out)
-        print(f"wrote {out / 'log.npz'} and {out / 'metrics.json'}")
+        print(f"wrote {out / 'log.npz'}, {out / 'log.ulg'} and {out / 'metrics.json'}")
+        if result.flight_log is not None and result.flight_log.error:
+            print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
 
 
@@ -116,10 +121,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
-                         lockstep=args.lockstep)
+                         lockstep=args.lockstep, log_dir=args.log_dir or None, log_profile=args.log_profile)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     try:
         server = SitlServer(vehicle, config)
+    except LogDirError as exc:
+        raise CliError(str(exc)) from None
     except OSError as exc:
         raise CliError(f"cannot open the MAVLink ports: {exc.strerror}") from None
     if args.load_params:
@@ -132,7 +139,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     server.start()
     print(f"SITL {vehicle.name} ({args.allocator}) serving MAVLink: ground station udp:{args.host}:{args.gcs_port} "
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
-          f"sysid {args.sysid}; tlog {tlog}. Ctrl-C stops.", flush=True)
+          f"sysid {args.sysid}; tlog {tlog}; flight logs {args.log_dir or 'off'}. Ctrl-C stops.", flush=True)
     t0 = __import__("time").monotonic()
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
@@ -182,6 +189,7 @@ def make_parser() -> argparse.ArgumentParser:
     cilqr.add_argument("--planner-threads", type=int, default=None,
                        help="threads sharing the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
+    _add_log_options(run, serve=False)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
@@ -203,8 +211,21 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
+    _add_log_options(serve, serve=True)
     serve.set_defaults(func=_cmd_serve)
     return parser
+
+
+# --- ULog flight logs (docs/logging.md) ---
+def _add_log_options(parser: argparse.ArgumentParser, serve: bool) -> None:
+    group = parser.add_argument_group("flight log (ULog, PX4's format)")
+    group.add_argument("--log-profile", default="default", choices=tuple(PROFILE_NAMES),
+                       help="default: PX4's default topics and rates; high-rate: also attitude, rates, "
+                            "allocator command and status every tick (500 Hz). Serve: also SDLOG_PROFILE")
+    if serve:
+        group.add_argument("--log-dir", default=DEFAULT_LOG_DIR,
+                           help=f"one ULog per flight (arm to disarm) as DIR/YYYY-MM-DD/HH_MM_SS.ulg, "
+                                f"downloadable over MAVLink (default {DEFAULT_LOG_DIR}; '' turns logging off)")
 
 
 def main(argv: list[str] | None = None) -> int:

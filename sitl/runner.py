@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.logging import LogLevel
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
@@ -17,6 +18,7 @@ from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, beco
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
+from .flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .metrics import compute_metrics
@@ -32,6 +34,7 @@ class RunResult:
     metrics: dict
     flight_stack: FlightStack
     plant: Plant
+    flight_log: FlightLogger | None = None     # the ULog writer, when the run wrote one
 
 
 class Progress:
@@ -88,8 +91,12 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  vehicle: VehicleParams | None = None, duration: float | None = None,
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
-                 planner: PlannerSettings | None = None) -> RunResult:
-    """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
+                 planner: PlannerSettings | None = None, ulog_path: str | Path | None = None,
+                 log_profile: LogProfile = LogProfile.DEFAULT) -> RunResult:
+    """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
+
+    ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
+    """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
@@ -104,10 +111,15 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
+    ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
+                                                              scenario.name, allocator)
 
     def on_tick(k, out, compute):
         from_plan = planner is not None and out.command.source == AllocationSource.PLAN
-        log.record(out, plant.state.motor_thrust, compute, planner.plan_window if from_plan else -1)
+        window = planner.plan_window if from_plan else -1
+        log.record(out, plant.state.motor_thrust, compute, window)
+        if ulog is not None:
+            ulog.record(k, out, True, SCENARIO_MODE, False, compute, window)
         if k % 500 == 0:
             bar.update(k)
 
@@ -118,6 +130,9 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     finally:
         if planner is not None:
             planner.close()
+        if ulog is not None:
+            ulog.log_message(f"scenario {scenario.name} ended after {clock.overruns} tick overruns")
+            ulog.stop()
     wall = perf() - wall0
     bar.update(ticks, force=True)
     arrays = log.arrays()
@@ -144,7 +159,30 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
             "planner_wrench_weight": planner_settings.model.wrench_weight,
             "planner_thrust_margin_N": planner_settings.model.thrust_margin,
         })
-    return RunResult(arrays, metrics, stack, plant)
+    if ulog is not None:
+        metrics.update({"ulog_records": ulog.records_written, "ulog_rows_dropped": ulog.rows_dropped,
+                        "ulog_error": ulog.error})
+    return RunResult(arrays, metrics, stack, plant, ulog)
+
+
+def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path: Path, profile: LogProfile,
+                         scenario: str, allocator: str) -> FlightLogger:
+    """A started ULog writer for a scenario run: one file, the allocator's and planner's reports as
+    logged warnings, and the run's settings as parameters (PX4 names where PX4 has one)."""
+    params: list[tuple[str, int | float]] = [
+        ("CA_ALLOCATOR", ALLOCATORS.index(allocator)), ("SDLOG_MODE", int(LogMode.ALWAYS)),
+        ("SDLOG_PROFILE", sdlog_from_profile(profile))]
+    if planner is not None:
+        params.append(("RHNO_MAX_ITER", planner.settings.max_iterations))
+    ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),
+                        params=lambda: params, planner=lambda: planner)
+    warn = lambda message: ulog.log_message(message, LogLevel.WARNING)  # noqa: E731
+    stack.allocator.report = warn
+    if planner is not None:
+        planner.report = warn
+    ulog.log_message(f"scenario {scenario} started: allocator {allocator}, vehicle {stack.vehicle.name}")
+    ulog.start()
+    return ulog
 
 
 def write_outputs(result: RunResult, out_dir: str | Path) -> None:

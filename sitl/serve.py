@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack import rhno
+from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -26,6 +27,8 @@ from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
 
+from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir, profile_from_sdlog,
+                         sdlog_from_profile)
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
@@ -48,6 +51,8 @@ class ServeConfig:
     telemetry_every: int = 5            # ticks between telemetry snapshots (100 Hz)
     lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
                                         # software; ``speed`` still paces the ticks when it can)
+    log_dir: str | None = None          # ULog per flight (arm to disarm) under it; None: no flight logs
+    log_profile: str = "default"        # "default" | "high-rate" (SDLOG_PROFILE in flight)
 
 
 class SitlServer:
@@ -73,7 +78,15 @@ class SitlServer:
             self.stack.reference_source = self._make_planner()
             self.stack.allocator.algorithm = self._make_algorithm("cilqr")
             self.allocator = "cilqr"
+        if cfg.log_profile not in PROFILE_NAMES:
+            raise ValueError(f"unknown log profile {cfg.log_profile!r}; choose from {', '.join(PROFILE_NAMES)}")
+        self.flight_log: FlightLogger | None = None
         self.params = self._build_params()
+        if cfg.log_dir is not None:
+            self.flight_log = FlightLogger(
+                FlightLogConfig(vehicle, LogMode.WHILE_ARMED, PROFILE_NAMES[cfg.log_profile],
+                                log_dir=check_log_dir(cfg.log_dir), sysid=cfg.sysid, compid=cfg.compid),
+                params=self._param_values, planner=self._planner)
         self._snapshot: TelemetrySnapshot | None = None
         self.tick = 0
         self.tick_compute_max = 0.0
@@ -87,7 +100,11 @@ class SitlServer:
             self.commander, self.params, lambda: self._snapshot,
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
-            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]))
+            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
+            logs=self.flight_log)
+        if self.flight_log is not None:
+            log = self.flight_log
+            self.bridge.statustext_listeners.append(lambda text, severity: log.log_message(text, LogLevel(severity)))
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
@@ -207,7 +224,27 @@ class SitlServer:
         t.add(Param("GF_MAX_HOR_DIST", REAL32, cp.max_distance, 1.0, 1000.0, "m", "flight envelope radius", commander_param("max_distance")))
         t.add(Param("GF_MAX_VER_DIST", REAL32, cp.max_altitude, 1.0, 500.0, "m", "flight envelope height", commander_param("max_altitude")))
         t.add(Param("MAV_SYS_ID", INT32, self.config.sysid, self.config.sysid, self.config.sysid, "", "system id (read only)"))
+        # --- ulog parameters ---
+        t.add(Param("SDLOG_PROFILE", INT32, sdlog_from_profile(PROFILE_NAMES[self.config.log_profile]), 0, 4095, "",
+                    "flight log topics: bit 0 default set, bit 4 high rate (500 Hz allocator); next arming",
+                    self._set_log_profile))
         return t
+
+    def _set_log_profile(self, value: float) -> None:
+        if self.flight_log is not None:
+            self.flight_log.profile = profile_from_sdlog(int(value))
+
+    def _param_values(self) -> list[tuple[str, int | float]]:
+        """The parameters as a flight log's start records them (writer thread)."""
+        values = []
+        for name in self.params.names():
+            p = self.params.get(name)
+            values.append((name, int(p.value) if p.type == INT32 else float(p.value)))
+        return values
+
+    def _planner(self) -> CiLQRPlanner | None:
+        source = self.stack.reference_source
+        return source if isinstance(source, CiLQRPlanner) else None
 
     # -- loop ----------------------------------------------------------------------------------
     def telemetry(self) -> TelemetrySnapshot | None:
@@ -225,6 +262,9 @@ class SitlServer:
         self.tick_compute[tick & (self.tick_compute.size - 1)] = compute
         if tick % self.config.telemetry_every == 0:
             self._publish(out, compute)      # stamped with this tick, as before the loop was shared
+        if self.flight_log is not None:
+            c = self.commander
+            self.flight_log.record(tick, out, c.armed, c.mode, c.landed, compute)
         self.tick = tick + 1
 
     def _loop(self) -> None:
@@ -239,6 +279,8 @@ class SitlServer:
             # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
             self._make_planner().close()
         freeze_heap()
+        if self.flight_log is not None:
+            self.flight_log.start()
         self.bridge.start()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()
@@ -251,6 +293,8 @@ class SitlServer:
         self._stop.set()
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)
+        if self.flight_log is not None:
+            self.flight_log.stop()
         self.bridge.stop()
         source = self.stack.reference_source
         if isinstance(source, CiLQRPlanner):

@@ -37,6 +37,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import BinaryIO
 
+import numpy as np
+
 HEADER_MAGIC = b"ULog\x01\x12\x35"
 FILE_VERSION = 1
 HEADER = struct.Struct("<7sBQ")  # magic, version, start timestamp (us)
@@ -90,6 +92,12 @@ FIELD_TYPES: dict[str, str] = {
     "bool": "?", "char": "s",
 }
 FLOAT_TYPES = frozenset({"float", "double"})
+# ULog type name -> numpy scalar type, little endian (for writing DATA records in blocks).
+NUMPY_TYPES: dict[str, str] = {
+    "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2", "uint16_t": "<u2",
+    "int32_t": "<i4", "uint32_t": "<u4", "int64_t": "<i8", "uint64_t": "<u8",
+    "float": "<f4", "double": "<f8", "bool": "?", "char": "S1",
+}
 # Short spellings accepted by add_format: "uint8" means "uint8_t", and so on.
 TYPE_ALIASES: dict[str, str] = {
     name.removesuffix("_t"): name for name in FIELD_TYPES if name.endswith("_t")
@@ -230,6 +238,25 @@ class Format:
         body = "".join(f"{field.ulog_type} {field.name};" for field in self.fields)
         return f"{self.name}:{body}".encode("ascii")
 
+    def record_dtype(self) -> np.dtype:
+        """numpy dtype of one whole DATA record of this format: record header, msg_id, fields.
+
+        Packed (no padding), so that ``array.tobytes()`` of such records is what :meth:`pack`
+        writes record by record; fill ``msg_size``, ``msg_type`` and ``msg_id`` with
+        :meth:`ULogWriter.data_block`.
+        """
+        fields: list[tuple] = [("msg_size", "<u2"), ("msg_type", "u1"), ("msg_id", "<u2")]
+        for field in self.fields:
+            if field.type_name == "char":
+                fields.append((field.name, f"S{field.array_size}"))
+            elif field.array_size:
+                fields.append((field.name, NUMPY_TYPES[field.type_name], (field.array_size,)))
+            else:
+                fields.append((field.name, NUMPY_TYPES[field.type_name]))
+        dtype = np.dtype(fields)
+        assert dtype.itemsize == RECORD_HEADER.size + DATA_HEAD.size + self.layout.size
+        return dtype
+
     def pack(self, timestamp_us: int, values: Mapping[str, object] | Sequence[object]) -> bytes:
         fields = self.value_fields
         if isinstance(values, Mapping):
@@ -348,6 +375,35 @@ class ULogWriter:
         payload = subscription.format.pack(timestamp_us, values)
         self._record(MsgType.DATA, DATA_HEAD.pack(msg_id) + payload)
 
+    def data_block(self, msg_id: int, count: int) -> np.ndarray:
+        """``count`` DATA records of subscription ``msg_id`` as a numpy array to fill field by
+        field (headers already set); write them with :meth:`write_block`. For high-rate topics:
+        no per-value checks, so the caller owns the values (a float array cast to float32)."""
+        subscription = self._subscriptions.get(msg_id)
+        if subscription is None:
+            raise ULogError(f"unknown msg_id {msg_id}: call subscribe first")
+        dtype = subscription.format.record_dtype()
+        block = np.zeros(count, dtype)
+        block["msg_size"] = dtype.itemsize - RECORD_HEADER.size
+        block["msg_type"] = MsgType.DATA
+        block["msg_id"] = msg_id
+        return block
+
+    def write_block(self, records: bytes | bytearray | memoryview) -> None:
+        """Whole records, already serialized (e.g. ``data_block(...)`` arrays, interleaved), in
+        one ``write`` call. The caller guarantees they are whole DATA/LOGGING records."""
+        if not self._in_data_section:
+            raise ULogError("write_block needs the data section (subscribe first)")
+        self._write_raw(records)
+
+    def logging_record(self, level: LogLevel | int, text: str, timestamp_us: int) -> bytes:
+        """The bytes of a LOGGING record (for :meth:`write_block`), checked as :meth:`log`."""
+        head = LOGGING_HEAD.pack(ord("0") + LogLevel(level), self._timestamp(timestamp_us))
+        payload = head + text.encode("utf-8")
+        if len(payload) > MAX_RECORD_PAYLOAD:
+            raise ULogError(f"LOGGING record of {len(payload)} bytes exceeds {MAX_RECORD_PAYLOAD}")
+        return RECORD_HEADER.pack(len(payload), MsgType.LOGGING) + payload
+
     def log(self, level: LogLevel | int | str, text: str, timestamp_us: int) -> None:
         """A logged text message (PX4's mavlink_log / PX4_INFO output)."""
         if isinstance(level, str):
@@ -410,7 +466,7 @@ class ULogWriter:
                             f"{MAX_RECORD_PAYLOAD}")
         self._write_raw(RECORD_HEADER.pack(len(payload), msg_type) + payload)
 
-    def _write_raw(self, data: bytes) -> None:
+    def _write_raw(self, data: bytes | bytearray | memoryview) -> None:
         if self._closed:
             raise ULogError("the log is closed")
         self._file.write(data)  # one call per record: a cut file ends at a record boundary

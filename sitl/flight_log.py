@@ -1,0 +1,730 @@
+"""ULog flight logs of ``sitl run`` and ``sitl serve``: PX4's topics, at PX4's logger rates.
+
+Two threads, as PX4's logger has (docs/logging.md):
+
+* the 500 Hz loop calls :meth:`FlightLogger.record` on every tick. On the ticks a topic is due (every
+  5th tick in the default profile, every tick in the high-rate one) it copies the tick's numbers
+  into one row of a preallocated ring (a single ``np.concatenate(..., out=row)``); on the other
+  ticks it returns at once. Nothing else: no allocation of note, no lock, no I/O.
+* the writer thread wakes every :data:`WRITE_PERIOD_S`, takes the new rows, converts them to PX4's
+  frames (world NED, body FRD, with :mod:`mavlink_bridge.frames`), packs each topic's due rows as
+  ULog DATA records with numpy, interleaves them by timestamp with the logged messages, and writes
+  and flushes the block: a process killed with SIGKILL loses at most the last block, and the file
+  ends at a record boundary (a block is written in one ``write`` call).
+
+Files: :class:`LogMode.WHILE_ARMED` (PX4's SDLOG_MODE 0, ``sitl serve``) starts a file at arming,
+``<log_dir>/YYYY-MM-DD/HH_MM_SS.ulg`` (UTC), and closes it at disarming; :class:`LogMode.ALWAYS`
+(``sitl run``) writes one file from the first tick to the end.
+
+Failure: any ``OSError`` of the writer (a full disk: ENOSPC) stops logging for good, closes what it
+can, and posts one message on :attr:`FlightLogger.news` (the bridge sends it as a STATUSTEXT); the
+loop is never told and keeps ticking.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import errno
+import math
+import os
+import socket
+import subprocess
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO, Callable, Iterable
+
+import numpy as np
+
+from flightstack.logging.ulog import LogLevel, ULogWriter
+from flightstack.navigation.status import NavMode
+from flightstack.runtime import TickOutput
+from flightstack.vehicle import VehicleParams
+from mavlink_bridge.frames import (attitude_to_ned, enu_to_ned, euler_zyx, flu_to_frd, HOME_ALT_M, HOME_LAT_DEG,
+                                   HOME_LON_DEG, rotation_to_quaternion)
+
+#: Where ``sitl serve`` puts its flight logs (PX4: the SD card's log/ directory).
+DEFAULT_LOG_DIR = "runs/logs"
+#: The writer thread's period [s]: a SIGKILL loses at most this much of the flight.
+WRITE_PERIOD_S = 0.1
+#: Ring rows: 8 s of ticks at 500 Hz, far more than the writer needs between two wake-ups.
+RING_ROWS = 4096
+#: After disarming, the file stays open this long [s wall] for the messages the bridge is still
+#: forwarding ("Disarmed", "Landed"), then closes.
+CLOSE_LINGER_S = 0.3
+#: Messages kept while no file is open (they go into the next file's start).
+PENDING_MESSAGES = 50
+#: Wrench error below which control_allocator_status says a setpoint was achieved [N, N m].
+ACHIEVED_TOLERANCE = 1e-3
+#: actuator_motors.control has PX4's 12 entries (unused ones NaN); saturation flags 16.
+PX4_MAX_MOTORS = 12
+PX4_MAX_ACTUATORS = 16
+#: estimator_states.states has PX4 EKF2's 24 entries; we fill quaternion, velocity, position.
+PX4_ESTIMATOR_STATES = 24
+
+
+class LogProfile(enum.IntEnum):
+    """Which topics at which rates (PX4's SDLOG_PROFILE sets)."""
+
+    DEFAULT = 0      # PX4's default set, at its default intervals
+    HIGH_RATE = 1    # + PX4's high-rate set at full rate, and the allocator's command/status every tick
+
+
+PROFILE_NAMES = {"default": LogProfile.DEFAULT, "high-rate": LogProfile.HIGH_RATE}
+
+#: SDLOG_PROFILE bits, as PX4's (bit 0: default set, bit 4: high rate); other bits are ignored.
+SDLOG_PROFILE_DEFAULT = 1 << 0
+SDLOG_PROFILE_HIGH_RATE = 1 << 4
+
+
+def profile_from_sdlog(value: int) -> LogProfile:
+    return LogProfile.HIGH_RATE if int(value) & SDLOG_PROFILE_HIGH_RATE else LogProfile.DEFAULT
+
+
+def sdlog_from_profile(profile: LogProfile) -> int:
+    return SDLOG_PROFILE_DEFAULT | (SDLOG_PROFILE_HIGH_RATE if profile == LogProfile.HIGH_RATE else 0)
+
+
+class LogMode(enum.IntEnum):
+    """When files are written (PX4's SDLOG_MODE values)."""
+
+    WHILE_ARMED = 0  # one file per flight: arming to disarming
+    ALWAYS = 2       # one file from the first tick to the end
+
+
+class LoggerState(enum.IntEnum):
+    IDLE = 0         # no file open (disarmed)
+    LOGGING = 1
+    FAILED = 2       # a write failed: logging stopped for good
+
+
+# PX4 vehicle_status constants (msg/VehicleStatus.msg).
+ARMING_STATE_DISARMED = 1
+ARMING_STATE_ARMED = 2
+VEHICLE_TYPE_ROTARY_WING = 1
+MAV_TYPE_OCTOROTOR = 14
+#: NavMode -> PX4 vehicle_status.nav_state (NAVIGATION_STATE_*).
+NAV_STATE = {NavMode.MANUAL: 0, NavMode.POSCTL: 2, NavMode.MISSION: 3, NavMode.LOITER: 4, NavMode.RTL: 5,
+             NavMode.OFFBOARD: 14, NavMode.TAKEOFF: 17, NavMode.LAND: 18}
+#: ``sitl run`` has no commander: its trajectory comes from outside the navigator, as OFFBOARD's.
+SCENARIO_MODE = NavMode.OFFBOARD
+# PX4 control_allocator_status.actuator_saturation values.
+SATURATION_UPPER = 2
+SATURATION_LOWER = -2
+
+
+class LogDirError(Exception):
+    """A log directory that cannot be written (one line)."""
+
+
+def check_log_dir(path: str | os.PathLike[str]) -> Path:
+    """Create ``path`` if needed and prove it writable with a probe file; LogDirError if not.
+
+    A probe, not ``os.access``: root passes every access check, and a read-only mount fails only
+    on the write.
+    """
+    log_dir = Path(path)
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        probe = log_dir / f".write_probe_{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise LogDirError(f"log directory {log_dir} is not writable: {exc.strerror or exc}") from None
+    return log_dir
+
+
+def flight_log_path(log_dir: Path, wall_time: float) -> Path:
+    """``log_dir/YYYY-MM-DD/HH_MM_SS.ulg`` (UTC) as PX4 names its logs; ``_1``, ``_2`` if taken."""
+    stamp = time.gmtime(wall_time)
+    day = log_dir / time.strftime("%Y-%m-%d", stamp)
+    base = time.strftime("%H_%M_%S", stamp)
+    path, n = day / f"{base}.ulg", 0
+    while path.exists():
+        n += 1
+        path = day / f"{base}_{n}.ulg"
+    return path
+
+
+# -- what a ring row holds ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RowLayout:
+    """Column slices of a ring row, in the order :meth:`FlightLogger.record` concatenates."""
+
+    rotors: int
+    nullspace: int
+    slices: dict[str, slice] = field(default_factory=dict)
+
+    SCALARS = ("tick", "armed", "nav_state", "landed", "compute_s", "alloc_status", "alloc_source", "plan_window")
+
+    @classmethod
+    def build(cls, rotors: int, nullspace: int) -> RowLayout:
+        sizes = [(name, 1) for name in cls.SCALARS] + [
+            ("position", 3), ("velocity", 3), ("attitude", 9), ("angular_velocity", 3), ("motor_thrust", rotors),
+            ("ref_position", 3), ("ref_velocity", 3), ("ref_acceleration", 3), ("ref_attitude", 9),
+            ("ref_angular_velocity", 3), ("wrench_request", 6), ("u_cmd", rotors), ("nullspace_x", nullspace)]
+        slices, start = {}, 0
+        for name, size in sizes:
+            slices[name] = slice(start, start + size)
+            start += size
+        return cls(rotors, nullspace, slices)
+
+    @property
+    def width(self) -> int:
+        return max(s.stop for s in self.slices.values())
+
+
+class Rows:
+    """A block of ring rows with named, reshaped columns (what the topic builders read)."""
+
+    def __init__(self, block: np.ndarray, layout: RowLayout, dt_us: int) -> None:
+        self.block, self.layout = block, layout
+        self.tick = block[:, 0].astype(np.int64)
+        self.timestamp = (self.tick * dt_us).astype(np.uint64)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        col = self.block[:, self.layout.slices[name]]
+        if name in ("attitude", "ref_attitude"):
+            return col.reshape(-1, 3, 3)
+        return col[:, 0] if col.shape[1] == 1 and name in RowLayout.SCALARS else col
+
+    def select(self, mask: np.ndarray) -> Rows:
+        out = object.__new__(Rows)
+        out.block, out.layout = self.block[mask], self.layout
+        out.tick, out.timestamp = self.tick[mask], self.timestamp[mask]
+        return out
+
+    def __len__(self) -> int:
+        return len(self.tick)
+
+
+def _ned(v: np.ndarray) -> np.ndarray:
+    """(m, 3) world ENU -> NED."""
+    return enu_to_ned(v.T).T
+
+
+def _frd(v: np.ndarray) -> np.ndarray:
+    """(m, 3) body FLU -> FRD."""
+    return flu_to_frd(v.T).T
+
+
+def _quaternions(R_enu_flu: np.ndarray) -> np.ndarray:
+    return np.array([rotation_to_quaternion(R) for R in attitude_to_ned(R_enu_flu)]).reshape(-1, 4)
+
+
+def _yaw(R_enu_flu: np.ndarray) -> np.ndarray:
+    return np.array([euler_zyx(R)[2] for R in attitude_to_ned(R_enu_flu)])
+
+
+# -- topics: PX4's names and fields; each builder maps rows to field arrays -------------------------
+
+Builder = Callable[[Rows, "TopicContext"], dict[str, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class TopicContext:
+    """What builders need besides the rows: the vehicle's constants."""
+
+    vehicle: VehicleParams
+    sysid: int
+    compid: int
+
+
+@dataclass(frozen=True)
+class Topic:
+    """A logged topic: PX4 name, ULog fields (timestamp implied), build function, and its interval
+    per profile [ms] (0: every row, i.e. every tick in the high-rate profile). ``on_change``: row
+    columns whose change also makes a sample due (vehicle_status is published on change)."""
+
+    name: str
+    fields: tuple[tuple[str, str], ...]
+    build: Builder
+    interval_ms: dict[LogProfile, int]
+    on_change: tuple[str, ...] = ()
+
+
+def _rates(default: int, high_rate: int | None = None) -> dict[LogProfile, int]:
+    return {LogProfile.DEFAULT: default, LogProfile.HIGH_RATE: default if high_rate is None else high_rate}
+
+
+def _local_position(r: Rows, c: TopicContext) -> dict:
+    p, v = _ned(r["position"]), _ned(r["velocity"])
+    ones = np.ones(len(r), bool)
+    return {"timestamp_sample": r.timestamp, "xy_valid": ones, "z_valid": ones, "v_xy_valid": ones,
+            "v_z_valid": ones, "x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "vx": v[:, 0], "vy": v[:, 1],
+            "vz": v[:, 2], "heading": _yaw(r["attitude"]), "xy_global": ones, "z_global": ones,
+            "ref_lat": np.full(len(r), HOME_LAT_DEG), "ref_lon": np.full(len(r), HOME_LON_DEG),
+            "ref_alt": np.full(len(r), HOME_ALT_M)}
+
+
+def _local_position_setpoint(r: Rows, c: TopicContext) -> dict:
+    p, v, a = _ned(r["ref_position"]), _ned(r["ref_velocity"]), _ned(r["ref_acceleration"])
+    return {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "yaw": _yaw(r["ref_attitude"]),
+            "vx": v[:, 0], "vy": v[:, 1], "vz": v[:, 2], "acceleration": a}
+
+
+def _attitude(r: Rows, c: TopicContext) -> dict:
+    return {"timestamp_sample": r.timestamp, "q": _quaternions(r["attitude"])}
+
+
+def _attitude_setpoint(r: Rows, c: TopicContext) -> dict:
+    return {"q_d": _quaternions(r["ref_attitude"]), "thrust_body": _frd(r["wrench_request"][:, :3])}
+
+
+def _angular_velocity(r: Rows, c: TopicContext) -> dict:
+    return {"timestamp_sample": r.timestamp, "xyz": _frd(r["angular_velocity"])}
+
+
+def _rates_setpoint(r: Rows, c: TopicContext) -> dict:
+    w = _frd(r["ref_angular_velocity"])
+    return {"roll": w[:, 0], "pitch": w[:, 1], "yaw": w[:, 2], "thrust_body": _frd(r["wrench_request"][:, :3])}
+
+
+def _thrust_setpoint(r: Rows, c: TopicContext) -> dict:
+    return {"timestamp_sample": r.timestamp, "xyz": _frd(r["wrench_request"][:, :3])}
+
+
+def _torque_setpoint(r: Rows, c: TopicContext) -> dict:
+    return {"timestamp_sample": r.timestamp, "xyz": _frd(r["wrench_request"][:, 3:])}
+
+
+def _actuator_motors(r: Rows, c: TopicContext) -> dict:
+    control = np.full((len(r), PX4_MAX_MOTORS), np.nan)
+    control[:, :c.vehicle.rotor_count] = r["u_cmd"] / c.vehicle.thrust_max
+    return {"timestamp_sample": r.timestamp, "reversible_flags": np.zeros(len(r), np.uint16), "control": control}
+
+
+def _allocator_status(r: Rows, c: TopicContext) -> dict:
+    u = r["u_cmd"]
+    allocated = u @ c.vehicle.allocation_matrix.T                # (m, 6) body FLU [force; torque]
+    unallocated = r["wrench_request"] - allocated
+    saturation = np.zeros((len(r), PX4_MAX_ACTUATORS), np.int8)
+    n = c.vehicle.rotor_count
+    saturation[:, :n][u >= c.vehicle.thrust_max - ACHIEVED_TOLERANCE] = SATURATION_UPPER
+    saturation[:, :n][u <= c.vehicle.thrust_min + ACHIEVED_TOLERANCE] = SATURATION_LOWER
+    return {"torque_setpoint_achieved": np.linalg.norm(unallocated[:, 3:], axis=1) < ACHIEVED_TOLERANCE,
+            "unallocated_torque": _frd(unallocated[:, 3:]),
+            "thrust_setpoint_achieved": np.linalg.norm(unallocated[:, :3], axis=1) < ACHIEVED_TOLERANCE,
+            "unallocated_thrust": _frd(unallocated[:, :3]),
+            "actuator_saturation": saturation, "handled_motor_failure_mask": np.zeros(len(r), np.uint16),
+            "allocated_torque": _frd(allocated[:, 3:]), "allocated_thrust": _frd(allocated[:, :3]),
+            "allocation_status": r["alloc_status"], "allocation_source": r["alloc_source"],
+            "nullspace_x": r["nullspace_x"]}
+
+
+def _vehicle_status(r: Rows, c: TopicContext) -> dict:
+    m = len(r)
+    return {"arming_state": np.where(r["armed"] > 0, ARMING_STATE_ARMED, ARMING_STATE_DISARMED),
+            "nav_state": r["nav_state"], "vehicle_type": np.full(m, VEHICLE_TYPE_ROTARY_WING),
+            "system_type": np.full(m, MAV_TYPE_OCTOROTOR), "system_id": np.full(m, c.sysid),
+            "component_id": np.full(m, c.compid), "failsafe": np.zeros(m, bool)}
+
+
+def _land_detected(r: Rows, c: TopicContext) -> dict:
+    return {"landed": r["landed"] > 0, "maybe_landed": r["landed"] > 0, "ground_contact": r["landed"] > 0}
+
+
+def _estimator_states(r: Rows, c: TopicContext) -> dict:
+    # EKF2's state order: quaternion (0-3), velocity NED (4-6), position NED (7-9), then biases
+    # this estimator does not have (NaN).
+    states = np.full((len(r), PX4_ESTIMATOR_STATES), np.nan)
+    states[:, 0:4] = _quaternions(r["attitude"])
+    states[:, 4:7] = _ned(r["velocity"])
+    states[:, 7:10] = _ned(r["position"])
+    return {"states": states, "n_states": np.full(len(r), 10)}
+
+
+def _motor_observer(r: Rows, c: TopicContext) -> dict:
+    return {"thrust": r["motor_thrust"]}
+
+
+def _fields(*pairs: str) -> tuple[tuple[str, str], ...]:
+    """'type name' strings -> (type, name) pairs."""
+    return tuple(tuple(p.split()) for p in pairs)  # type: ignore[misc]
+
+
+def topics_for(vehicle: VehicleParams) -> tuple[Topic, ...]:
+    """The logged topics, with PX4's default intervals (src/modules/logger/logged_topics.cpp,
+    add_default_topics) and its high-rate set (add_high_rate_topics) at 0."""
+    n, k = vehicle.rotor_count, vehicle.nullspace.shape[1]
+    return (
+        Topic("vehicle_local_position", _fields(
+            "uint64_t timestamp_sample", "bool xy_valid", "bool z_valid", "bool v_xy_valid", "bool v_z_valid",
+            "float x", "float y", "float z", "float vx", "float vy", "float vz", "float heading", "bool xy_global",
+            "bool z_global", "double ref_lat", "double ref_lon", "float ref_alt"), _local_position, _rates(100)),
+        Topic("vehicle_local_position_setpoint", _fields(
+            "float x", "float y", "float z", "float yaw", "float vx", "float vy", "float vz", "float[3] acceleration"),
+            _local_position_setpoint, _rates(100)),
+        Topic("vehicle_attitude", _fields("uint64_t timestamp_sample", "float[4] q"), _attitude, _rates(50, 0)),
+        Topic("vehicle_attitude_setpoint", _fields("float[4] q_d", "float[3] thrust_body"), _attitude_setpoint,
+              _rates(50, 0)),
+        Topic("vehicle_angular_velocity", _fields("uint64_t timestamp_sample", "float[3] xyz"), _angular_velocity,
+              _rates(20, 0)),
+        Topic("vehicle_rates_setpoint", _fields("float roll", "float pitch", "float yaw", "float[3] thrust_body"),
+              _rates_setpoint, _rates(20, 0)),
+        Topic("vehicle_thrust_setpoint", _fields("uint64_t timestamp_sample", "float[3] xyz"), _thrust_setpoint,
+              _rates(20, 0)),
+        Topic("vehicle_torque_setpoint", _fields("uint64_t timestamp_sample", "float[3] xyz"), _torque_setpoint,
+              _rates(20, 0)),
+        Topic("actuator_motors", _fields("uint64_t timestamp_sample", "uint16_t reversible_flags",
+                                         f"float[{PX4_MAX_MOTORS}] control"), _actuator_motors, _rates(100, 0)),
+        Topic("control_allocator_status", _fields(
+            "bool torque_setpoint_achieved", "float[3] unallocated_torque", "bool thrust_setpoint_achieved",
+            "float[3] unallocated_thrust", f"int8_t[{PX4_MAX_ACTUATORS}] actuator_saturation",
+            "uint16_t handled_motor_failure_mask", "float[3] allocated_torque", "float[3] allocated_thrust",
+            "uint8_t allocation_status", "uint8_t allocation_source", f"float[{k}] nullspace_x"),
+            _allocator_status, _rates(200, 0)),
+        Topic("vehicle_status", _fields("uint8_t arming_state", "uint8_t nav_state", "uint8_t vehicle_type",
+                                        "uint8_t system_type", "uint8_t system_id", "uint8_t component_id",
+                                        "bool failsafe"),
+              _vehicle_status, _rates(1000), on_change=("armed", "nav_state")),
+        Topic("vehicle_land_detected", _fields("bool landed", "bool maybe_landed", "bool ground_contact"),
+              _land_detected, _rates(1000), on_change=("landed",)),
+        Topic("estimator_states", _fields(f"float[{PX4_ESTIMATOR_STATES}] states", "uint8_t n_states"),
+              _estimator_states, _rates(500)),
+        Topic("estimator_motor_thrust", _fields(f"float[{n}] thrust"), _motor_observer, _rates(500)),
+    )
+
+
+#: The planner's statistics, this project's own topic (sampled once per writer block).
+PLANNER_TOPIC = "rhno_planner_status"
+PLANNER_FIELDS = _fields(
+    "uint32_t windows", "uint32_t plan_windows", "uint32_t fallback_windows", "uint32_t unplanned_windows",
+    "uint32_t solves", "uint32_t late_plans", "uint32_t skipped_solves", "uint32_t failed_plans",
+    "float last_solve_ms", "uint16_t last_iterations", "float last_slack_ms", "int32_t plan_window")
+
+
+def _interval_ticks(interval_ms: int, dt: float) -> int:
+    return max(1, int(round(interval_ms * 1e-3 / dt))) if interval_ms else 1
+
+
+def row_period(topics: Iterable[Topic], profile: LogProfile, dt: float) -> int:
+    """Ticks between ring rows: the gcd of the topics' intervals (every due sample has a row)."""
+    return math.gcd(*(_interval_ticks(t.interval_ms[profile], dt) for t in topics))
+
+
+def software_version() -> tuple[str, str]:
+    """(git commit, branch) of this checkout, or ("unknown", "") (read once, at start)."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=5, check=True).stdout.strip()
+        branch = subprocess.run(["git", "-C", str(root), "rev-parse", "--abbrev-ref", "HEAD"], capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+        return commit or "unknown", branch
+    except (OSError, subprocess.SubprocessError):
+        return "unknown", ""
+
+
+@dataclass
+class FlightLogConfig:
+    vehicle: VehicleParams
+    mode: LogMode
+    profile: LogProfile = LogProfile.DEFAULT
+    log_dir: Path | None = None          # WHILE_ARMED: where the per-flight files go
+    path: Path | None = None             # ALWAYS: the one file
+    sysid: int = 1
+    compid: int = 1
+    sys_name: str = "OmniOcta flightstack"
+    ver_hw: str = "OMNIOCTA_SITL"
+
+
+@dataclass(frozen=True)
+class LogNews:
+    """Something the ground station should hear about (sent as a STATUSTEXT)."""
+
+    severity: LogLevel
+    text: str
+
+
+class FlightLogger:
+    """The loop side (:meth:`record`, :meth:`log_message`) and the writer thread of ULog logging.
+
+    params: called by the writer at each file's start: [(name, int | float)] (a ParamTable's values).
+    planner: called by the writer once per block: the CiLQR planner, or None (MBNO).
+    opener: opens a file for writing (injectable: tests simulate a full disk).
+    """
+
+    def __init__(self, config: FlightLogConfig, params: Callable[[], list[tuple[str, int | float]]] = list,
+                 planner: Callable[[], object | None] = lambda: None,
+                 opener: Callable[[Path], BinaryIO] = lambda p: open(p, "wb", buffering=1 << 16)) -> None:
+        if config.mode == LogMode.WHILE_ARMED and config.log_dir is None:
+            raise ValueError("LogMode.WHILE_ARMED needs a log_dir")
+        if config.mode == LogMode.ALWAYS and config.path is None:
+            raise ValueError("LogMode.ALWAYS needs a path")
+        self.config = config
+        v = config.vehicle
+        self.layout = RowLayout.build(v.rotor_count, v.nullspace.shape[1])
+        self.topics = topics_for(v)
+        self.context = TopicContext(v, config.sysid, config.compid)
+        self.dt_us = int(round(v.dt * 1e6))
+        self._params, self._planner, self._opener = params, planner, opener
+        self.profile = config.profile              # takes effect at the next file
+        # ring (loop writes, writer reads): rows [tail, head) are new
+        self._ring = np.zeros((RING_ROWS, self.layout.width))
+        self._mask = RING_ROWS - 1
+        self._head = 0
+        self._tail = 0
+        self._row_every = row_period(self.topics, self.profile, v.dt)
+        self._last_armed = config.mode == LogMode.ALWAYS     # ALWAYS: as if armed from the start
+        self._always = config.mode == LogMode.ALWAYS
+        self._tick = 0
+        self._messages: collections.deque = collections.deque(maxlen=10_000)
+        # writer state
+        self.state = LoggerState.IDLE
+        self.news: collections.deque[LogNews] = collections.deque(maxlen=100)
+        self.files: list[Path] = []                   # files written, in order
+        self.active_path: Path | None = None          # the file being written (not downloadable)
+        self.rows_dropped = 0                         # rows the writer fell too far behind for
+        self.records_written = 0
+        self.error: str | None = None
+        self._writer: ULogWriter | None = None
+        self._file: BinaryIO | None = None
+        self._file_profile = self.profile
+        self._msg_ids: dict[str, int] = {}
+        self._last_change: dict[str, np.ndarray] = {}
+        self._close_at: float | None = None
+        self._pending: collections.deque = collections.deque(maxlen=PENDING_MESSAGES)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ver_sw, self._ver_branch = software_version()
+
+    @property
+    def log_dir(self) -> Path | None:
+        return self.config.log_dir
+
+    # -- loop thread ---------------------------------------------------------------------------
+    def record(self, tick: int, out: TickOutput, armed: bool, mode: NavMode, landed: bool, compute_s: float,
+               plan_window: int = -1) -> None:
+        """Copy tick ``tick``'s numbers into the ring if a topic is due (the loop thread's whole cost)."""
+        self._tick = tick
+        if armed != self._last_armed:
+            self._last_armed = armed             # an arming edge always gets its row: files start/stop there
+        elif not armed or tick % self._row_every or self.state == LoggerState.FAILED:
+            return
+        est, ref, cmd = out.estimate, out.reference, out.command
+        np.concatenate((
+            (tick, armed, NAV_STATE[mode], landed, compute_s, cmd.status, cmd.source, plan_window),
+            est.position, est.velocity, est.attitude, est.angular_velocity, est.motor_thrust,
+            ref.position, ref.velocity, ref.acceleration, ref.attitude, ref.angular_velocity,
+            out.wrench.wrench_body, cmd.thrust, cmd.nullspace_coordinates),
+            axis=None, out=self._ring[self._head & self._mask])
+        self._head += 1
+
+    def log_message(self, text: str, level: LogLevel = LogLevel.INFO) -> None:
+        """A logged message (PX4's mavlink_log): any thread, stamped with the latest tick."""
+        self._messages.append((self._tick, LogLevel(level), text))
+
+    # -- writer thread -------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="ulog-writer", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Write what is left and close the file (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+        else:
+            self.drain()
+        self._close_file()
+
+    def _run(self) -> None:
+        while not self._stop.wait(WRITE_PERIOD_S):
+            self.drain()
+        self.drain()
+
+    def drain(self) -> None:
+        """Write the rows and messages recorded since the last call (the writer thread's step)."""
+        if self.state == LoggerState.FAILED:
+            self._messages.clear()
+            return
+        try:
+            block = self._take_rows()
+            start = 0
+            if block is not None:
+                armed = block[:, self.layout.slices["armed"].start] > 0
+                edges = np.flatnonzero(armed[1:] != armed[:-1]) + 1
+                for end in [*edges, len(block)]:
+                    self._write_segment(block[start:end], bool(armed[start]))
+                    start = end
+            if self.state == LoggerState.LOGGING:
+                self._write_messages(None)
+                if self._close_at is not None and time.monotonic() >= self._close_at:
+                    self._close_file()
+            else:
+                self._pending.extend(self._take_messages())
+        except OSError as exc:
+            self._fail(exc)
+
+    def _take_rows(self) -> np.ndarray | None:
+        head = self._head
+        tail = self._tail
+        if head == tail:
+            return None
+        if head - tail > RING_ROWS - 1:
+            self.rows_dropped += head - tail - (RING_ROWS - 1)
+            tail = head - (RING_ROWS - 1)
+        idx = np.arange(tail, head) & self._mask
+        block = self._ring[idx]                       # a copy
+        overwritten = self._head - RING_ROWS          # rows below this may have been rewritten meanwhile
+        if overwritten >= tail:
+            keep = overwritten - tail + 1
+            self.rows_dropped += keep
+            block = block[keep:]
+        self._tail = head
+        return block if len(block) else None
+
+    def _take_messages(self) -> list[tuple[int, LogLevel, str]]:
+        taken = []
+        while self._messages:
+            taken.append(self._messages.popleft())
+        return taken
+
+    def _write_segment(self, block: np.ndarray, armed: bool) -> None:
+        if not len(block):
+            return
+        if armed or self._always:
+            if self.state != LoggerState.LOGGING or self._close_at is not None:
+                self._close_file()
+                self._open_file(int(block[0, 0]))
+            self._write_rows(Rows(block, self.layout, self.dt_us))
+        elif self.state == LoggerState.LOGGING:
+            # the disarming row: its vehicle_status (disarmed) ends the flight, then the file closes
+            self._write_rows(Rows(block[:1], self.layout, self.dt_us), final=True)
+            self._close_at = time.monotonic() + CLOSE_LINGER_S
+
+    def _open_file(self, first_tick: int) -> None:
+        cfg = self.config
+        path = cfg.path if self._always else flight_log_path(cfg.log_dir, time.time())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self._opener(path)
+        self.active_path = path
+        self.files.append(path)
+        self.state = LoggerState.LOGGING
+        self._close_at = None
+        self._file_profile = self.profile
+        self._row_every = row_period(self.topics, self.profile, cfg.vehicle.dt)
+        self._last_change = {}
+        log = self._writer = ULogWriter(self._file, start_timestamp_us=first_tick * self.dt_us)
+        for topic in self.topics:
+            log.add_format(topic.name, topic.fields)
+        log.add_format(PLANNER_TOPIC, PLANNER_FIELDS)
+        for key, value in (("sys_name", cfg.sys_name), ("ver_hw", cfg.ver_hw), ("ver_sw", self._ver_sw),
+                           ("ver_sw_branch", self._ver_branch), ("sys_os_name", os.uname().sysname),
+                           ("sys_uuid", self.sys_uuid()), ("sys_toolchain", "CPython"),
+                           ("sys_mcu", f"{cfg.vehicle.name}, {cfg.vehicle.rotor_count} rotors"),
+                           ("time_ref_utc", 0), ("log_profile", self._file_profile.name.lower())):
+            log.info(key, value)
+        for name, value in self._params():
+            log.param(name, value)
+        self._msg_ids = {topic.name: log.subscribe(topic.name) for topic in self.topics}
+        self._msg_ids[PLANNER_TOPIC] = log.subscribe(PLANNER_TOPIC)
+        self._write_messages(list(self._pending))
+        self._pending.clear()
+
+    def sys_uuid(self) -> str:
+        """Stable per machine and system id (Flight Review groups logs by it)."""
+        return uuid.uuid5(uuid.NAMESPACE_DNS, f"{socket.gethostname()}-{uuid.getnode()}-{self.config.sysid}").hex
+
+    def _due(self, topic: Topic, rows: Rows, final: bool) -> np.ndarray:
+        interval = _interval_ticks(topic.interval_ms[self._file_profile], self.config.vehicle.dt)
+        due = rows.tick % interval == 0
+        for column in topic.on_change:
+            values = rows[column]
+            previous = self._last_change.get(column)
+            before = np.concatenate(([np.nan if previous is None else previous], values[:-1]))
+            due |= values != before
+        if final and topic.on_change:
+            due[:] = True
+        return due
+
+    def _write_rows(self, rows: Rows, final: bool = False) -> None:
+        """Pack each topic's due rows, interleave all records by tick, write them in one call."""
+        chunks: list[bytes] = []
+        ticks: list[np.ndarray] = []
+        for topic in self.topics:
+            due = self._due(topic, rows, final)
+            if not due.any():
+                continue
+            sel = rows.select(due)
+            block = self._writer.data_block(self._msg_ids[topic.name], len(sel))
+            block["timestamp"] = sel.timestamp
+            for name, values in topic.build(sel, self.context).items():
+                block[name] = values
+            size = block.dtype.itemsize
+            raw = block.tobytes()
+            chunks.extend(raw[i:i + size] for i in range(0, len(raw), size))
+            ticks.append(sel.tick)
+        for column in {c for t in self.topics for c in t.on_change}:
+            self._last_change[column] = rows[column][-1]
+        planner = self._planner_record(int(rows.tick[-1]))
+        if planner is not None:
+            chunks.append(planner)
+            ticks.append(rows.tick[-1:])
+        if chunks:
+            order = np.argsort(np.concatenate(ticks), kind="stable")
+            self._writer.write_block(b"".join([chunks[i] for i in order]))
+            self.records_written += len(chunks)
+        self._file.flush()
+
+    def _planner_record(self, tick: int) -> bytes | None:
+        planner = self._planner()
+        stats = getattr(planner, "stats", None)
+        if stats is None:
+            return None
+        rec = self._writer.data_block(self._msg_ids[PLANNER_TOPIC], 1)
+        rec["timestamp"] = tick * self.dt_us
+        for name in ("windows", "plan_windows", "fallback_windows", "unplanned_windows", "solves", "late_plans",
+                     "skipped_solves", "failed_plans"):
+            rec[name] = getattr(stats, name)
+        rec["last_solve_ms"] = stats.solve_times[-1] * 1e3 if stats.solve_times else np.nan
+        rec["last_iterations"] = stats.iterations[-1] if stats.iterations else 0
+        rec["last_slack_ms"] = stats.slack[-1] * 1e3 if stats.slack else np.nan
+        rec["plan_window"] = getattr(planner, "plan_window", -1)
+        return rec.tobytes()
+
+    def _write_messages(self, messages: list | None) -> None:
+        messages = self._take_messages() if messages is None else messages
+        if not messages:
+            return
+        self._writer.write_block(b"".join(self._writer.logging_record(level, text, tick * self.dt_us)
+                                          for tick, level, text in messages))
+        self._file.flush()
+
+    def _close_file(self) -> None:
+        if self._file is None:
+            return
+        file, self._file, self._writer = self._file, None, None
+        self.active_path = None
+        self._close_at = None
+        if self.state == LoggerState.LOGGING:
+            self.state = LoggerState.IDLE
+        try:
+            file.close()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        """Stop logging for good: the flight goes on without a log."""
+        reason = exc.strerror or errno.errorcode.get(exc.errno or 0, str(exc))
+        self.error = f"Logging stopped: {reason}"
+        self.state = LoggerState.FAILED
+        self.news.append(LogNews(LogLevel.CRITICAL, self.error))
+        file, self._file, self._writer = self._file, None, None
+        self.active_path = None
+        if file is not None:
+            try:
+                file.close()
+            except OSError:
+                pass                          # the buffer that did not fit is lost with the disk
+
+
+__all__ = ["FlightLogConfig", "FlightLogger", "LogDirError", "LogMode", "LogNews", "LogProfile", "LoggerState",
+           "NAV_STATE", "SCENARIO_MODE", "PLANNER_TOPIC", "PROFILE_NAMES", "check_log_dir", "flight_log_path",
+           "profile_from_sdlog", "row_period", "sdlog_from_profile", "topics_for"]
