@@ -11,7 +11,7 @@ from flightstack import rhno
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
-from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError
+from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
 from .runner import ALLOCATORS, run_scenario, write_outputs
 from .scenarios import SCENARIOS
 
@@ -70,6 +70,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.substeps < 1:
         raise CliError(f"--substeps must be >= 1, got {args.substeps}")
     out = _check_out_dir(args.out) if args.out else None
+    if out is not None:
+        try:
+            check_log_dir(out)                   # log.ulg goes there: a probe write, as root passes os.access
+        except LogDirError as exc:
+            raise CliError(str(exc)) from None
     try:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
@@ -114,6 +119,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    if args.log_dir:
+        try:
+            check_log_dir(args.log_dir)         # at start, before the slow warm-up
+        except LogDirError as exc:
+            raise CliError(str(exc)) from None
     tlog = args.tlog
     if tlog is None:
         stamp = __import__("time").strftime("%Y%m%d-%H%M%S")

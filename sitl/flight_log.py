@@ -462,7 +462,8 @@ class FlightLogger:
         self.topics = topics_for(v)
         self.context = TopicContext(v, config.sysid, config.compid)
         self.dt_us = int(round(v.dt * 1e6))
-        self._params, self._planner, self._opener = params, planner, opener
+        self._params, self._planner = params, planner
+        self.opener = opener                        # public: tests inject a full disk
         self.profile = config.profile              # takes effect at the next file
         # ring (loop writes, writer reads): rows [tail, head) are new
         self._ring = np.zeros((RING_ROWS, self.layout.width))
@@ -603,7 +604,7 @@ class FlightLogger:
         cfg = self.config
         path = cfg.path if self._always else flight_log_path(cfg.log_dir, time.time())
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = self._opener(path)
+        self._file = self.opener(path)
         self.active_path = path
         self.files.append(path)
         self.state = LoggerState.LOGGING

@@ -3,7 +3,7 @@
 Plant (with ground contact) + flight stack (commander as setpoint source, MBNO or CiLQR) in a
 500 Hz loop paced by the wall clock (``speed`` > 1 runs faster than real time, still paced), and the
 MAVLink bridge in its own thread. The vehicle starts disarmed, resting on the ground at home.
-Memory stays flat over hours: nothing is logged per tick except the .tlog, which streams to disk.
+Memory stays flat over hours: the .tlog and the per-flight ULog (sitl/flight_log.py) stream to disk.
 """
 
 from __future__ import annotations

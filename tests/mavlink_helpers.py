@@ -11,10 +11,11 @@ from flightstack.vehicle import load_vehicle
 from sitl.serve import ServeConfig, SitlServer
 
 
-def start_sitl(tmp_path, speed: float = 4.0, allocator: str = "mbno", lockstep: bool = False):
+def start_sitl(tmp_path, speed: float = 4.0, allocator: str = "mbno", lockstep: bool = False, **config):
+    """``config``: further ServeConfig fields (e.g. log_dir)."""
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, speed=speed, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
-                      api_local_port=api_local, tlog=str(tmp_path / "sitl.tlog"), lockstep=lockstep)
+                      api_local_port=api_local, tlog=str(tmp_path / "sitl.tlog"), lockstep=lockstep, **config)
     server = SitlServer(load_vehicle(), cfg)
     server.start()
     gcs_conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
