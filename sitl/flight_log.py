@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import BinaryIO, Callable, Iterable
 
 import numpy as np
+from pymavlink.dialects.v20 import common as ML
 
 from flightstack.logging.ulog import LogLevel, ULogWriter
 from flightstack.navigation.status import NavMode
@@ -105,7 +106,7 @@ class LoggerState(enum.IntEnum):
 ARMING_STATE_DISARMED = 1
 ARMING_STATE_ARMED = 2
 VEHICLE_TYPE_ROTARY_WING = 1
-MAV_TYPE_OCTOROTOR = 14
+MAV_TYPE_OCTOROTOR = ML.MAV_TYPE_OCTOROTOR
 #: NavMode -> PX4 vehicle_status.nav_state (NAVIGATION_STATE_*).
 NAV_STATE = {NavMode.MANUAL: 0, NavMode.POSCTL: 2, NavMode.MISSION: 3, NavMode.LOITER: 4, NavMode.RTL: 5,
              NavMode.OFFBOARD: 14, NavMode.TAKEOFF: 17, NavMode.LAND: 18}

@@ -18,7 +18,7 @@ from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, beco
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
-from .flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
+from .flight_log import MAV_TYPE_OCTOROTOR, SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .metrics import compute_metrics
@@ -171,7 +171,7 @@ def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path:
     logged warnings, and the run's settings as parameters (PX4 names where PX4 has one)."""
     params: list[tuple[str, int | float]] = [
         ("CA_ALLOCATOR", ALLOCATORS.index(allocator)), ("SDLOG_MODE", int(LogMode.ALWAYS)),
-        ("SDLOG_PROFILE", sdlog_from_profile(profile))]
+        ("SDLOG_PROFILE", sdlog_from_profile(profile)), ("MAV_TYPE", MAV_TYPE_OCTOROTOR)]
     if planner is not None:
         params.append(("RHNO_MAX_ITER", planner.settings.max_iterations))
     ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),

@@ -27,7 +27,7 @@ from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
 
-from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir, profile_from_sdlog,
+from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir, profile_from_sdlog,
                          sdlog_from_profile)
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
@@ -228,6 +228,8 @@ class SitlServer:
         t.add(Param("SDLOG_PROFILE", INT32, sdlog_from_profile(PROFILE_NAMES[self.config.log_profile]), 0, 4095, "",
                     "flight log topics: bit 0 default set, bit 4 high rate (500 Hz allocator); next arming",
                     self._set_log_profile))
+        t.add(Param("MAV_TYPE", INT32, MAV_TYPE_OCTOROTOR, MAV_TYPE_OCTOROTOR, MAV_TYPE_OCTOROTOR, "",
+                    "vehicle type (read only), as log viewers read it from a flight log"))
         return t
 
     def _set_log_profile(self, value: float) -> None:
