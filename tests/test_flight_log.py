@@ -292,7 +292,14 @@ def served_logs(tmp_path_factory):
     gcs.close()
 
 
+def _drain(conn) -> None:
+    """Read what queued while the test looked elsewhere: a full socket buffer drops the answers."""
+    while conn.recv_match(blocking=False) is not None:
+        pass
+
+
 def _list(conn) -> list:
+    _drain(conn)
     conn.mav.log_request_list_send(1, 1, 0, 0xFFFF)
     first = wait(conn, "LOG_ENTRY", timeout=5)
     entries = {first.id: first}
@@ -305,6 +312,7 @@ def _list(conn) -> list:
 def _download_pymavlink(conn, entry) -> bytes:
     """As QGroundControl does: ask for the whole file, then re-request the gaps."""
     data: dict[int, bytes] = {}
+    _drain(conn)
     conn.mav.log_request_data_send(1, 1, entry.id, 0, 0xFFFFFFFF)
     while True:
         msg = conn.recv_match(type="LOG_DATA", blocking=True, timeout=0.5)
@@ -393,6 +401,7 @@ def test_log_erase_empties_the_list(served_logs):
 def test_bad_log_request_is_rejected_and_counted(served_logs):
     server, gcs, _ = served_logs
     before = server.bridge.counters["log_requests_rejected"]
+    _drain(gcs)
     gcs.mav.log_request_data_send(1, 1, 999, 0, 90)
     text = wait(gcs, "STATUSTEXT", lambda m: "log 999" in m.text, timeout=5)
     assert text.severity == ML.MAV_SEVERITY_WARNING
