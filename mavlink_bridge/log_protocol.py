@@ -16,7 +16,6 @@ is how QGroundControl and MAVSDK re-request the gaps of a lossy link.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO, Protocol

@@ -33,9 +33,10 @@ import subprocess
 import threading
 import time
 import uuid
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterable
+from typing import BinaryIO
 
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
@@ -44,8 +45,16 @@ from flightstack.logging.ulog import LogLevel, ULogWriter
 from flightstack.navigation.status import NavMode
 from flightstack.runtime import TickOutput
 from flightstack.vehicle import VehicleParams
-from mavlink_bridge.frames import (attitude_to_ned, enu_to_ned, euler_zyx, flu_to_frd, HOME_ALT_M, HOME_LAT_DEG,
-                                   HOME_LON_DEG, rotation_to_quaternion)
+from mavlink_bridge.frames import (
+    HOME_ALT_M,
+    HOME_LAT_DEG,
+    HOME_LON_DEG,
+    attitude_to_ned,
+    enu_to_ned,
+    euler_zyx,
+    flu_to_frd,
+    rotation_to_quaternion,
+)
 
 #: Where ``sitl serve`` puts its flight logs (PX4: the SD card's log/ directory).
 DEFAULT_LOG_DIR = "runs/logs"
@@ -727,6 +736,22 @@ class FlightLogger:
                 pass                          # the buffer that did not fit is lost with the disk
 
 
-__all__ = ["FlightLogConfig", "FlightLogger", "LogDirError", "LogMode", "LogNews", "LogProfile", "LoggerState",
-           "NAV_STATE", "SCENARIO_MODE", "PLANNER_TOPIC", "PROFILE_NAMES", "check_log_dir", "flight_log_path",
-           "profile_from_sdlog", "row_period", "sdlog_from_profile", "topics_for"]
+__all__ = [
+    "NAV_STATE",
+    "PLANNER_TOPIC",
+    "PROFILE_NAMES",
+    "SCENARIO_MODE",
+    "FlightLogConfig",
+    "FlightLogger",
+    "LogDirError",
+    "LogMode",
+    "LogNews",
+    "LogProfile",
+    "LoggerState",
+    "check_log_dir",
+    "flight_log_path",
+    "profile_from_sdlog",
+    "row_period",
+    "sdlog_from_profile",
+    "topics_for",
+]

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import errno
 import os
-import shutil
 import signal
 import struct
 import subprocess
@@ -22,11 +21,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
-from mavlink_helpers import command, free_udp_ports, sim_wait, start_sitl, wait  # sets MAVLINK20 first
+from mavlink_helpers import (  # sets MAVLINK20 first
+    command,
+    free_udp_ports,
+    sim_wait,
+    start_sitl,
+    wait,
+)
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
+from scipy.spatial.transform import Rotation
+from test_ulog import (
+    _cli,  # pyulog's command-line tools, found as the writer's tests find them
+)
 
 from flightstack.logging import ULogWriter
 from flightstack.vehicle import load_vehicle
@@ -178,14 +185,6 @@ def test_run_ulog_timestamps_params_messages(scenario_run):
     assert any("scenario paper started" in t for t in texts) and any("ended" in t for t in texts)
     for key in ("sys_name", "ver_hw", "ver_sw", "sys_uuid"):
         assert ulog.msg_info_dict.get(key), key
-
-
-def _cli(tool: str) -> str:
-    path = Path(sys.executable).with_name(tool)
-    found = str(path) if path.exists() else shutil.which(tool)
-    if found is None:
-        pytest.skip(f"{tool} (pyulog's command-line tool) is not on the path")
-    return found
 
 
 def test_run_ulog_reads_with_ulog_info_and_ulog2csv(scenario_run, tmp_path):

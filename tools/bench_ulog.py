@@ -26,18 +26,25 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from flightstack.runtime import LockstepClock, RealTimeClock  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
-from sitl.flight_log import WRITE_PERIOD_S, SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile  # noqa: E402
-from sitl.loop import SimulationLoop  # noqa: E402
-from sitl.runner import build  # noqa: E402
-from sitl.scenarios import get_scenario  # noqa: E402
+from flightstack.runtime import LockstepClock, RealTimeClock
+from flightstack.vehicle import load_vehicle
+from sitl.flight_log import (
+    SCENARIO_MODE,
+    WRITE_PERIOD_S,
+    FlightLogConfig,
+    FlightLogger,
+    LogMode,
+    LogProfile,
+)
+from sitl.loop import SimulationLoop
+from sitl.runner import build
+from sitl.scenarios import get_scenario
 
 
 def _timer_overhead(n: int = 20000) -> float:
     perf = time.perf_counter
     samples = np.empty(n)
-    noop = lambda *a: None  # noqa: E731
+    noop = lambda *a: None
     for i in range(n):
         t0 = perf()
         noop(i, None, True, SCENARIO_MODE, False, 0.0, -1)
