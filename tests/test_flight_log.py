@@ -218,6 +218,15 @@ def test_high_rate_profile_logs_the_allocator_every_tick(tmp_path):
 
 # -- sitl serve: a flight killed with SIGKILL ---------------------------------------------------
 
+def _arm(conn, timeout: float = 20.0) -> None:
+    """Arm as a ground station does: the first heartbeat can come before the first state estimate
+    (arming is denied until there is one), so ask again until it is accepted."""
+    deadline = time.monotonic() + timeout
+    while command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result != ML.MAV_RESULT_ACCEPTED:
+        assert time.monotonic() < deadline, "arming stayed denied"
+        time.sleep(0.2)
+
+
 def test_served_flight_killed_with_sigkill_leaves_a_readable_log(tmp_path):
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     log_dir = tmp_path / "logs"
@@ -229,7 +238,7 @@ def test_served_flight_killed_with_sigkill_leaves_a_readable_log(tmp_path):
     try:
         wait(conn, "HEARTBEAT", timeout=300)
         conn.target_system, conn.target_component = 1, 1
-        assert command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        _arm(conn)
         assert command(conn, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN,
                        frames.HOME_ALT_M + 2.0).result == ML.MAV_RESULT_ACCEPTED
         wait(conn, "LOCAL_POSITION_NED", lambda m: m.z < -1.0, timeout=30)
@@ -279,7 +288,7 @@ def served_logs(tmp_path_factory):
     server, gcs = start_sitl(tmp, speed=4.0, log_dir=str(log_dir))
     wait(gcs, "HEARTBEAT", timeout=60)
     gcs.target_system, gcs.target_component = 1, 1
-    assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+    _arm(gcs)
     sim_wait(server, 2.0)
     assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_ACCEPTED
     deadline = time.monotonic() + 10
@@ -444,7 +453,7 @@ def test_full_disk_stops_logging_with_a_statustext_not_the_flight(tmp_path):
         server.flight_log.opener = lambda path: FullDisk(path, room=20_000)
         wait(gcs, "HEARTBEAT", timeout=60)
         gcs.target_system, gcs.target_component = 1, 1
-        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
+        _arm(gcs)
         assert command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN,
                        frames.HOME_ALT_M + 2.0).result == ML.MAV_RESULT_ACCEPTED
         text = wait(gcs, "STATUSTEXT", lambda m: "Logging stopped" in m.text, timeout=30)
