@@ -470,3 +470,25 @@ def test_full_disk_stops_logging_with_a_statustext_not_the_flight(tmp_path):
     finally:
         server.stop()
         gcs.close()
+
+
+def test_flight_log_with_the_bridge_in_its_own_process(tmp_path):
+    """The bridge process cannot serve downloads (docs/logging.md), but every flight is logged."""
+    server, gcs = start_sitl(tmp_path, speed=4.0, bridge="process", log_dir=str(tmp_path / "logs"))
+    try:
+        wait(gcs, "HEARTBEAT", timeout=60)
+        gcs.target_system, gcs.target_component = 1, 1
+        _arm(gcs)
+        sim_wait(server, 1.0)
+        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_ACCEPTED
+        deadline = time.monotonic() + 10
+        while server.flight_log.active_path is not None or not server.flight_log.files:
+            assert time.monotonic() < deadline, "the flight's log did not close"
+            time.sleep(0.05)
+    finally:
+        server.stop()
+        gcs.close()
+    ulog = pyulog.ULog(str(server.flight_log.files[0]))
+    status = _dataset(ulog, "vehicle_status")
+    assert list(status["arming_state"][[0, -1]]) == [2, 1]            # armed at the start, disarmed at the end
+    assert len(_dataset(ulog, "vehicle_local_position")["timestamp"]) >= 9
