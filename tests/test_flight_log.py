@@ -279,6 +279,19 @@ def _big_old_log(log_dir: Path) -> Path:
     return path
 
 
+def _arm_wait_disarm(server, gcs, seconds: float) -> None:
+    """A flight on the ground: arm, ``seconds`` of simulated time, disarm, until its log is closed."""
+    wait(gcs, "HEARTBEAT", timeout=60)
+    gcs.target_system, gcs.target_component = 1, 1
+    _arm(gcs)
+    sim_wait(server, seconds)
+    assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_ACCEPTED
+    deadline = time.monotonic() + 10
+    while server.flight_log.active_path is not None or not server.flight_log.files:
+        assert time.monotonic() < deadline, "the flight's log did not close"
+        time.sleep(0.05)
+
+
 @pytest.fixture(scope="module")
 def served_logs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("serve")
@@ -286,15 +299,7 @@ def served_logs(tmp_path_factory):
     log_dir.mkdir()
     big = _big_old_log(log_dir)
     server, gcs = start_sitl(tmp, speed=4.0, log_dir=str(log_dir))
-    wait(gcs, "HEARTBEAT", timeout=60)
-    gcs.target_system, gcs.target_component = 1, 1
-    _arm(gcs)
-    sim_wait(server, 2.0)
-    assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_ACCEPTED
-    deadline = time.monotonic() + 10
-    while server.flight_log.active_path is not None or not server.flight_log.files:
-        assert time.monotonic() < deadline, "the flight's log did not close"
-        time.sleep(0.05)
+    _arm_wait_disarm(server, gcs, 2.0)
     yield server, gcs, [big, server.flight_log.files[-1]]
     server.stop()
     gcs.close()
@@ -476,15 +481,7 @@ def test_flight_log_with_the_bridge_in_its_own_process(tmp_path):
     """The bridge process cannot serve downloads (docs/logging.md), but every flight is logged."""
     server, gcs = start_sitl(tmp_path, speed=4.0, bridge="process", log_dir=str(tmp_path / "logs"))
     try:
-        wait(gcs, "HEARTBEAT", timeout=60)
-        gcs.target_system, gcs.target_component = 1, 1
-        _arm(gcs)
-        sim_wait(server, 1.0)
-        assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == ML.MAV_RESULT_ACCEPTED
-        deadline = time.monotonic() + 10
-        while server.flight_log.active_path is not None or not server.flight_log.files:
-            assert time.monotonic() < deadline, "the flight's log did not close"
-            time.sleep(0.05)
+        _arm_wait_disarm(server, gcs, 1.0)
     finally:
         server.stop()
         gcs.close()
