@@ -16,6 +16,7 @@ from flightstack.vehicle import VehicleConfigError, load_vehicle
 
 from .mismatch import FIELDS as MISMATCH_FIELDS
 from .mismatch import MismatchError, load_mismatch, realize
+from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
 from .runner import ALLOCATORS, run_scenario, write_outputs
 from .scenarios import SCENARIOS
 
@@ -74,6 +75,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.substeps < 1:
         raise CliError(f"--substeps must be >= 1, got {args.substeps}")
     out = _check_out_dir(args.out) if args.out else None
+    if out is not None:
+        try:
+            check_log_dir(out)                   # log.ulg goes there: a probe write, as root passes os.access
+        except LogDirError as exc:
+            raise CliError(str(exc)) from None
     try:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
@@ -99,12 +105,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
-                          progress=not args.quiet, planner=planner, mismatch=mismatch)
+                          progress=not args.quiet, planner=planner, mismatch=mismatch,
+                          ulog_path=None if out is None else out / "log.ulg",
+                          log_profile=PROFILE_NAMES[args.log_profile])
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
         write_outputs(result, out)
-        print(f"wrote {out / 'log.npz'} and {out / 'metrics.json'}")
+        print(f"wrote {out / 'log.npz'}, {out / 'log.ulg'} and {out / 'metrics.json'}")
+        if result.flight_log is not None and result.flight_log.error:
+            print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
 
 
@@ -121,6 +131,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    if args.log_dir:
+        try:
+            check_log_dir(args.log_dir)         # at start, before the slow warm-up
+        except LogDirError as exc:
+            raise CliError(str(exc)) from None
     tlog = args.tlog
     if tlog is None:
         stamp = __import__("time").strftime("%Y%m%d-%H%M%S")
@@ -129,12 +144,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
                          lockstep=args.lockstep, bridge=args.bridge, signing_key=args.signing_key,
-                         signed_only=args.signed_only)
+                         signed_only=args.signed_only, log_dir=args.log_dir or None, log_profile=args.log_profile)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     from mavlink_bridge.signing import SigningKeyError
     try:
         server = SitlServer(vehicle, config)
-    except SigningKeyError as exc:
+    except (SigningKeyError, LogDirError) as exc:
         raise CliError(str(exc)) from None
     except OSError as exc:
         raise CliError(f"cannot open {exc.filename or 'the MAVLink ports'}: {exc.strerror}") from None
@@ -152,7 +167,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     server.start()
     print(f"SITL {vehicle.name} ({args.allocator}) serving MAVLink: ground station udp:{args.host}:{args.gcs_port} "
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
-          f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}. Ctrl-C stops.", flush=True)
+          f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}; flight logs {args.log_dir or 'off'}. "
+          "Ctrl-C stops.", flush=True)
     t0 = __import__("time").monotonic()
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
@@ -323,6 +339,7 @@ def make_parser() -> argparse.ArgumentParser:
     cilqr.add_argument("--planner-threads", type=int, default=None,
                        help="threads sharing the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
+    _add_log_options(run, serve=False)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
@@ -347,6 +364,7 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
+    _add_log_options(serve, serve=True)
     serve.set_defaults(func=_cmd_serve)
     _add_security_options(sub, serve)
 
@@ -354,6 +372,18 @@ def make_parser() -> argparse.ArgumentParser:
     from .sweep.cli import add_sweep_parser
     add_sweep_parser(sub)
     return parser
+
+
+# --- ULog flight logs (docs/logging.md) ---
+def _add_log_options(parser: argparse.ArgumentParser, serve: bool) -> None:
+    group = parser.add_argument_group("flight log (ULog, PX4's format)")
+    group.add_argument("--log-profile", default="default", choices=tuple(PROFILE_NAMES),
+                       help="default: PX4's default topics and rates; high-rate: also attitude, rates, "
+                            "allocator command and status every tick (500 Hz). Serve: also SDLOG_PROFILE")
+    if serve:
+        group.add_argument("--log-dir", default=DEFAULT_LOG_DIR,
+                           help=f"one ULog per flight (arm to disarm) as DIR/YYYY-MM-DD/HH_MM_SS.ulg, "
+                                f"downloadable over MAVLink (default {DEFAULT_LOG_DIR}; '' turns logging off)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,7 +3,7 @@
 Plant (with ground contact) + flight stack (commander as setpoint source, MBNO or CiLQR) in a
 500 Hz loop paced by the wall clock (``speed`` > 1 runs faster than real time, still paced), and the
 MAVLink bridge in its own thread. The vehicle starts disarmed, resting on the ground at home.
-Memory stays flat over hours: nothing is logged per tick except the .tlog, which streams to disk.
+Memory stays flat over hours: the .tlog and the per-flight ULog (sitl/flight_log.py) stream to disk.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack import rhno
+from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -28,6 +29,8 @@ from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamTable
 from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
+from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
+                         profile_from_sdlog, sdlog_from_profile)
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
@@ -57,6 +60,9 @@ class ServeConfig:
     # --- security ---
     signing_key: str | None = None      # MAVLink 2 signing key file (32 bytes, mode 0600; None: no signing)
     signed_only: bool = False           # reject unsigned packets but HEARTBEAT and radio status
+    # --- ulog ---
+    log_dir: str | None = None          # ULog per flight (arm to disarm) under it; None: no flight logs
+    log_profile: str = "default"        # "default" | "high-rate" (SDLOG_PROFILE in flight)
 
 
 class SitlServer:
@@ -84,7 +90,15 @@ class SitlServer:
             self.stack.reference_source = self._make_planner()
             self.stack.allocator.algorithm = self._make_algorithm("cilqr")
             self.allocator = "cilqr"
+        if cfg.log_profile not in PROFILE_NAMES:
+            raise ValueError(f"unknown log profile {cfg.log_profile!r}; choose from {', '.join(PROFILE_NAMES)}")
+        self.flight_log: FlightLogger | None = None
         self.params = self._build_params()
+        if cfg.log_dir is not None:
+            self.flight_log = FlightLogger(
+                FlightLogConfig(vehicle, LogMode.WHILE_ARMED, PROFILE_NAMES[cfg.log_profile],
+                                log_dir=check_log_dir(cfg.log_dir), sysid=cfg.sysid, compid=cfg.compid),
+                params=self._param_values, planner=self._planner)
         self._snapshot: TelemetrySnapshot | None = None
         self.tick = 0
         self.tick_compute_max = 0.0
@@ -99,7 +113,15 @@ class SitlServer:
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
             sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
-            signing=self._make_signing())
+            signing=self._make_signing(), **self._log_bridge_args())
+        if self.flight_log is not None and cfg.bridge == "thread":
+            log = self.flight_log
+            self.bridge.statustext_listeners.append(lambda text, severity: log.log_message(text, LogLevel(severity)))
+
+    def _log_bridge_args(self) -> dict:
+        """The flight log for the bridge's log download: an in-process bridge only (the bridge
+        process cannot see the logger's state; docs/logging.md)."""
+        return {"logs": self.flight_log} if self.flight_log is not None and self.config.bridge == "thread" else {}
 
     def _make_signing(self) -> Signing | None:
         """The signing state from the key file (SigningKeyError if it is unusable)."""
@@ -234,7 +256,29 @@ class SitlServer:
                     "waypoint acceptance radius (when the item's param2 is 0)", commander_param("acceptance_radius")))
         t.add(Param("NAV_MC_ALT_RAD", REAL32, cp.altitude_acceptance, 0.05, 200.0, "m",
                     "vertical acceptance of a waypoint", commander_param("altitude_acceptance")))
+        # --- ulog parameters ---
+        t.add(Param("SDLOG_PROFILE", INT32, sdlog_from_profile(PROFILE_NAMES[self.config.log_profile]), 0, 4095, "",
+                    "flight log topics: bit 0 default set, bit 4 high rate (500 Hz allocator); next arming",
+                    self._set_log_profile))
+        t.add(Param("MAV_TYPE", INT32, MAV_TYPE_OCTOROTOR, MAV_TYPE_OCTOROTOR, MAV_TYPE_OCTOROTOR, "",
+                    "vehicle type (read only), as log viewers read it from a flight log"))
         return t
+
+    def _set_log_profile(self, value: float) -> None:
+        if self.flight_log is not None:
+            self.flight_log.profile = profile_from_sdlog(int(value))
+
+    def _param_values(self) -> list[tuple[str, int | float]]:
+        """The parameters as a flight log's start records them (writer thread)."""
+        values = []
+        for name in self.params.names():
+            p = self.params.get(name)
+            values.append((name, int(p.value) if p.type == INT32 else float(p.value)))
+        return values
+
+    def _planner(self) -> CiLQRPlanner | None:
+        source = self.stack.reference_source
+        return source if isinstance(source, CiLQRPlanner) else None
 
     # -- loop ----------------------------------------------------------------------------------
     def telemetry(self) -> TelemetrySnapshot | None:
@@ -253,6 +297,9 @@ class SitlServer:
         self.tick_compute[tick & (self.tick_compute.size - 1)] = compute
         if tick % self.config.telemetry_every == 0:
             self._publish(out, compute)      # stamped with this tick, as before the loop was shared
+        if self.flight_log is not None:
+            c = self.commander
+            self.flight_log.record(tick, out, c.armed, c.mode, c.landed, compute)
         self.tick = tick + 1
 
     def _loop(self) -> None:
@@ -267,6 +314,8 @@ class SitlServer:
             # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
             self._make_planner().close()
         freeze_heap()
+        if self.flight_log is not None:
+            self.flight_log.start()
         self.bridge.start()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()
@@ -279,6 +328,8 @@ class SitlServer:
         self._stop.set()
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)
+        if self.flight_log is not None:
+            self.flight_log.stop()
         self.bridge.stop()
         source = self.stack.reference_source
         if isinstance(source, CiLQRPlanner):
