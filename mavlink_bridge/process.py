@@ -21,6 +21,7 @@ still bounds how many datagrams become remote calls per iteration.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import os
@@ -65,6 +66,15 @@ class _Call:
     args: tuple = ()
     kwargs: dict | None = None
     attribute: bool = False           # read an attribute instead of calling a method
+
+
+@dataclass(frozen=True)
+class _Statustext:
+    """A STATUSTEXT the bridge broadcast (news): the flight-stack process's listeners (the flight
+    log) are told of it."""
+
+    text: str
+    severity: int
 
 
 @dataclass(frozen=True)
@@ -160,6 +170,16 @@ class _RemoteCommander(_Remote):
         return events, messages
 
 
+class _RemoteLogs(_Remote):
+    """The flight logger's proxy for log download: the directory is fixed, the file in progress is
+    asked for, and the logger's news (e.g. "Logging stopped") arrive with the feed."""
+
+    def __init__(self, client: _CallClient, methods: frozenset[str], log_dir: Path | None) -> None:
+        super().__init__(client, "logs", methods)
+        self.log_dir = log_dir
+        self.news: collections.deque = collections.deque(maxlen=100)
+
+
 def _set_remotely(params: _Remote, name: str, value: float) -> None:
     params.set(name, value)        # raises the flight-stack process's ParamError when refused
 
@@ -180,18 +200,20 @@ def _bridge_process_main(calls: Connection, feed: Connection) -> None:
 
     from .bridge import MavlinkBridge
 
-    commander_methods, params_methods, param_list, bridge_args = feed.recv()
+    commander_methods, params_methods, param_list, logs_spec, bridge_args = feed.recv()
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the flight-stack process decides when to stop
     pin_thread("planner")                             # off the loop's core
     client = _CallClient(calls)
     commander = _RemoteCommander(client, commander_methods)
     params = _param_mirror(_Remote(client, "params", params_methods), param_list)
+    logs = None if logs_spec is None else _RemoteLogs(client, *logs_spec)
     latest: list[TelemetrySnapshot | None] = [None]
     try:
-        bridge = MavlinkBridge(commander, params, lambda: latest[0], **bridge_args)
+        bridge = MavlinkBridge(commander, params, lambda: latest[0], logs=logs, **bridge_args)
     except OSError as exc:
         feed.send(("failed", exc.errno, exc.strerror or str(exc)))
         return
+    bridge.statustext_listeners.append(lambda text, severity: client.report(_Statustext(text, severity)))
     feed.send(("ready", None, None))
 
     def report() -> None:
@@ -209,6 +231,8 @@ def _bridge_process_main(calls: Connection, feed: Connection) -> None:
                 latest[0] = pickle.loads(payload[0])
             elif kind == "news":
                 commander.add_news(*payload)
+            elif kind == "log_news" and logs is not None:
+                logs.news.extend(payload[0])
             elif kind == "params":
                 for name, value in payload[0].items():
                     params.get(name).value = value
@@ -249,13 +273,15 @@ class BridgeProcess:
     """
 
     def __init__(self, commander: Any, params: Any, telemetry: Callable[[], TelemetrySnapshot | None],
-                 links: list, **bridge_args: Any) -> None:
-        self.commander, self.params, self.telemetry = commander, params, telemetry
+                 links: list, logs: Any = None, **bridge_args: Any) -> None:
+        self.commander, self.params, self.telemetry, self.logs = commander, params, telemetry, logs
+        #: Told of every STATUSTEXT the bridge broadcasts, as (text, severity), as MavlinkBridge's.
+        self.statustext_listeners: list[Callable[[str, int], None]] = []
         self.counters: Counter[str] = Counter()
         self.perf = _RemotePerf()
         self.remote_calls = Counter()                   # name -> calls served
         self.remote_errors = 0                          # calls that raised (sent back to the bridge)
-        self._targets = {"commander": commander, "params": params}
+        self._targets = {"commander": commander, "params": params, "logs": logs}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         # A fresh interpreter (not fork: that would copy the loop's threads' locks; not
@@ -271,7 +297,8 @@ class BridgeProcess:
         feed_child.close()
         self._calls = Connection(calls_parent.detach())
         self._feed = Connection(feed_parent.detach())
-        self._feed.send((_method_names(commander), _method_names(params), self._param_list(),
+        logs_spec = None if logs is None else (_method_names(logs), logs.log_dir)
+        self._feed.send((_method_names(commander), _method_names(params), self._param_list(), logs_spec,
                          dict(bridge_args, links=links)))
         if not self._feed.poll(START_TIMEOUT_S):
             self.process.kill()
@@ -327,6 +354,10 @@ class BridgeProcess:
                 return
             if message is None:
                 return
+            if isinstance(message, _Statustext):
+                for listener in self.statustext_listeners:
+                    listener(message.text, message.severity)
+                continue
             if isinstance(message, _Report):
                 self.counters = Counter(message.counters)
                 self.perf.reported = message.perf
@@ -367,6 +398,10 @@ class BridgeProcess:
                 events, messages = self.commander.drain()
                 if events or messages:
                     self._feed.send(("news", events, messages))
+                log_news = getattr(self.logs, "news", None)
+                if log_news:
+                    items = [log_news.popleft() for _ in range(len(log_news))]
+                    self._feed.send(("log_news", items))
             except (OSError, BrokenPipeError):
                 return
 

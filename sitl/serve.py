@@ -114,14 +114,13 @@ class SitlServer:
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
             sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
             signing=self._make_signing(), **self._log_bridge_args())
-        if self.flight_log is not None and cfg.bridge == "thread":
+        if self.flight_log is not None:
             log = self.flight_log
             self.bridge.statustext_listeners.append(lambda text, severity: log.log_message(text, LogLevel(severity)))
 
     def _log_bridge_args(self) -> dict:
-        """The flight log for the bridge's log download: an in-process bridge only (the bridge
-        process cannot see the logger's state; docs/logging.md)."""
-        return {"logs": self.flight_log} if self.flight_log is not None and self.config.bridge == "thread" else {}
+        """The flight log whose files the bridge's log download serves."""
+        return {"logs": self.flight_log} if self.flight_log is not None else {}
 
     def _make_signing(self) -> Signing | None:
         """The signing state from the key file (SigningKeyError if it is unusable)."""

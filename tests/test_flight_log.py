@@ -292,13 +292,14 @@ def _arm_wait_disarm(server, gcs, seconds: float) -> None:
         time.sleep(0.05)
 
 
-@pytest.fixture(scope="module")
-def served_logs(tmp_path_factory):
+@pytest.fixture(scope="module", params=["thread", "process"])
+def served_logs(tmp_path_factory, request):
+    """A served vehicle with two finished logs, its bridge in a thread or in its own process."""
     tmp = tmp_path_factory.mktemp("serve")
     log_dir = tmp / "logs"
     log_dir.mkdir()
     big = _big_old_log(log_dir)
-    server, gcs = start_sitl(tmp, speed=4.0, log_dir=str(log_dir))
+    server, gcs = start_sitl(tmp, speed=4.0, log_dir=str(log_dir), bridge=request.param)
     _arm_wait_disarm(server, gcs, 2.0)
     yield server, gcs, [big, server.flight_log.files[-1]]
     server.stop()
@@ -418,6 +419,9 @@ def test_bad_log_request_is_rejected_and_counted(served_logs):
     gcs.mav.log_request_data_send(1, 1, 999, 0, 90)
     text = wait(gcs, "STATUSTEXT", lambda m: "log 999" in m.text, timeout=5)
     assert text.severity == ML.MAV_SEVERITY_WARNING
+    deadline = time.monotonic() + 3                 # a bridge process reports its counters twice a second
+    while server.bridge.counters["log_requests_rejected"] != before + 1 and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert server.bridge.counters["log_requests_rejected"] == before + 1
 
 
@@ -452,8 +456,9 @@ class FullDisk:
         self._file.close()
 
 
-def test_full_disk_stops_logging_with_a_statustext_not_the_flight(tmp_path):
-    server, gcs = start_sitl(tmp_path, speed=2.0, log_dir=str(tmp_path / "logs"))
+@pytest.mark.parametrize("bridge", ["thread", "process"])
+def test_full_disk_stops_logging_with_a_statustext_not_the_flight(tmp_path, bridge):
+    server, gcs = start_sitl(tmp_path, speed=2.0, log_dir=str(tmp_path / "logs"), bridge=bridge)
     try:
         server.flight_log.opener = lambda path: FullDisk(path, room=20_000)
         wait(gcs, "HEARTBEAT", timeout=60)
@@ -478,7 +483,7 @@ def test_full_disk_stops_logging_with_a_statustext_not_the_flight(tmp_path):
 
 
 def test_flight_log_with_the_bridge_in_its_own_process(tmp_path):
-    """The bridge process cannot serve downloads (docs/logging.md), but every flight is logged."""
+    """Every flight is logged with the bridge in its own process, its STATUSTEXTs too."""
     server, gcs = start_sitl(tmp_path, speed=4.0, bridge="process", log_dir=str(tmp_path / "logs"))
     try:
         _arm_wait_disarm(server, gcs, 1.0)
@@ -489,3 +494,4 @@ def test_flight_log_with_the_bridge_in_its_own_process(tmp_path):
     status = _dataset(ulog, "vehicle_status")
     assert list(status["arming_state"][[0, -1]]) == [2, 1]            # armed at the start, disarmed at the end
     assert len(_dataset(ulog, "vehicle_local_position")["timestamp"]) >= 9
+    assert any("Armed" in m.message for m in ulog.logged_messages)
