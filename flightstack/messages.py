@@ -36,6 +36,21 @@ class StateEstimate:
 
 
 @dataclass(slots=True)
+class EstimatorReport:
+    """The estimator's health for ESTIMATOR_STATUS / ODOMETRY (PX4's estimator_status, in spirit)."""
+
+    position_variance: np.ndarray     # (3,) m^2, world
+    velocity_variance: np.ndarray     # (3,) m^2/s^2, world
+    attitude_variance: np.ndarray     # (3,) rad^2, body
+    test_ratio_velocity: float        # innovation test ratios (1.0 = at the gate), 0 when not fused
+    test_ratio_position_horizontal: float
+    test_ratio_position_vertical: float
+    test_ratio_attitude: float
+    solution_ok: bool                 # attitude, velocity and position estimates are valid
+    rejected_samples: int             # sensor samples rejected so far (NaN, beyond the gate)
+
+
+@dataclass(slots=True)
 class Reference:
     """A full-pose reference: position, attitude and their first and second derivatives."""
 
@@ -107,3 +122,4 @@ class TelemetrySnapshot:
     mission_count: int
     allocator: str                # "mbno" | "cilqr"
     tick_compute_s: float         # s, the last tick's flight-stack time
+    estimator: EstimatorReport | None = None

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from . import effectiveness
+from .battery import BatteryParams
 
 VEHICLE_DIR = Path(__file__).resolve().parent / "vehicles"
 DEFAULT_VEHICLE = VEHICLE_DIR / "omniocta.toml"
@@ -55,6 +56,7 @@ class VehicleParams:
     gains: ControllerGains
     rate_hz: float                   # Hz, the control loop rate
     source: str = ""                 # path of the file it came from
+    battery: BatteryParams | None = None   # the [battery] table (None: the file has none)
     # Derived, filled in __post_init__:
     allocation_pinv: np.ndarray = field(init=False)   # (n, 6)
     nullspace: np.ndarray = field(init=False)         # (n, n - 6), orthonormal
@@ -112,6 +114,33 @@ def _vector(table: dict, key: str, where: str, length: int, positive: bool = Fal
     if positive and np.any(arr <= 0):
         raise VehicleConfigError(f"{where}.{key}: every entry must be > 0, got {value!r}")
     return arr
+
+
+def _battery(data: dict) -> BatteryParams | None:
+    """The optional ``[battery]`` table; a bad field is named."""
+    if "battery" not in data:
+        return None
+    table, where = data["battery"], "battery"
+    cells = _number(table, "cells", where)
+    if cells != int(cells) or not 1 <= cells <= 14:
+        raise VehicleConfigError(f"battery.cells: expected a whole number of cells in 1..14, got {cells}")
+    full = _number(table, "cell_voltage_full", where)
+    empty = _number(table, "cell_voltage_empty", where)
+    if empty >= full:
+        raise VehicleConfigError(f"battery.cell_voltage_empty: must be below cell_voltage_full ({full} V), got {empty}")
+    efficiency = _number(table, "propulsion_efficiency", where)
+    if efficiency > 1.0:
+        raise VehicleConfigError(f"battery.propulsion_efficiency: must be in (0, 1], got {efficiency}")
+    avionics = _number(table, "avionics_current", where, positive=False)
+    if avionics < 0:
+        raise VehicleConfigError(f"battery.avionics_current: must be >= 0, got {avionics}")
+    return BatteryParams(
+        cells=int(cells), capacity_mah=_number(table, "capacity", where),
+        internal_resistance=_number(table, "internal_resistance", where),
+        cell_voltage_full=full, cell_voltage_empty=empty,
+        rotor_diameter=_number(table, "rotor_diameter", where), propulsion_efficiency=efficiency,
+        air_density=_number(table, "air_density", where),
+        avionics_current=avionics)
 
 
 def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
@@ -193,7 +222,7 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         name=str(name), mass=mass, inertia=np.ascontiguousarray(inertia), gravity=gravity,
         thrust_min=np.full(n, thrust_min), thrust_max=np.full(n, thrust_max),
         tau_rise=tau_rise, tau_fall=tau_fall, motor_discretization=discretization,
-        allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source,
+        allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source, battery=_battery(data),
     )
 
 

@@ -11,7 +11,7 @@ answer budget and the thread, and wires the parts:
 * :mod:`.receiver`: socket reading within a budget, parsing, malformed counters, dispatch;
 * :mod:`.streams`: telemetry streams and their rates;
 * :mod:`.commands`: COMMAND_LONG / COMMAND_INT and their ACKs;
-* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.offboard`, :mod:`.timesync`.
+* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.offboard`, :mod:`.timesync`, :mod:`.ftp`.
 
 Every input is checked before it reaches the flight stack: packets that do not parse (garbage,
 truncated, bad CRC), messages for another system, non-finite fields and setpoints outside the flight
@@ -39,8 +39,10 @@ from pymavlink.dialects.v20 import common as ML
 from flightstack.commander import Commander
 from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
+from flightstack.vehicle import VehicleParams
 
 from .commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
+from .ftp import Ftp
 from .mission_protocol import MissionProtocol
 from .offboard import Offboard
 from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
@@ -126,12 +128,13 @@ class MavlinkBridge:
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
+        vehicle: the vehicle's data, for its battery and gravity (None: no battery reported).
     """
 
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST) -> None:
+                 answer_burst: float = ANSWER_BURST, vehicle: VehicleParams | None = None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
@@ -145,11 +148,13 @@ class MavlinkBridge:
         # The protocols; each gives the receiver its message handlers (and the commands table its
         # commands), so that a message id or a command has one handler and the table says which.
         self.receiver = Receiver(self, rx_budget)
-        self.streams = Streams(self, thrust_max)
+        self.streams = (Streams(self, thrust_max, vehicle.battery, vehicle.gravity) if vehicle is not None
+                        else Streams(self, thrust_max))
         self.commands = Commands(self)
         self.missions = MissionProtocol(self)
         self.param_protocol = ParamProtocol(self, params)
-        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self)):
+        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self),
+                     Ftp(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
         self.links: list[_Link] = []

@@ -137,4 +137,9 @@ class Receiver:
             self.module.statustext(f"rejected {msg.get_type()}: {type(exc).__name__}", ML.MAV_SEVERITY_WARNING, link)
 
     def on_heartbeat(self, link, msg) -> None:
-        self.module.counters["gcs_heartbeats"] += 1
+        """A ground station's heartbeat keeps the data link alive (COM_DL_LOSS_T); other senders'
+        (onboard components, other vehicles) do not, as in PX4's telemetry status."""
+        self.module.counters["heartbeats"] += 1
+        if msg.type == ML.MAV_TYPE_GCS:
+            self.module.counters["gcs_heartbeats"] += 1
+            self.module.commander.gcs_heartbeat()

@@ -16,6 +16,7 @@ import numpy as np
 
 from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
+from flightstack.navigation.status import DataLinkLossAction
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
@@ -87,7 +88,8 @@ class SitlServer:
             self.commander, self.params, lambda: self._snapshot,
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
-            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]))
+            sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
+            vehicle=vehicle)
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
@@ -207,7 +209,17 @@ class SitlServer:
         t.add(Param("GF_MAX_HOR_DIST", REAL32, cp.max_distance, 1.0, 1000.0, "m", "flight envelope radius", commander_param("max_distance")))
         t.add(Param("GF_MAX_VER_DIST", REAL32, cp.max_altitude, 1.0, 500.0, "m", "flight envelope height", commander_param("max_altitude")))
         t.add(Param("MAV_SYS_ID", INT32, self.config.sysid, self.config.sysid, self.config.sysid, "", "system id (read only)"))
+        # --- GCS link loss parameters ---
+        t.add(Param("COM_DL_LOSS_T", REAL32, cp.datalink_loss_timeout, 5.0, 300.0, "s",
+                    "GCS link loss: no GCS heartbeat this long while armed triggers NAV_DLL_ACT",
+                    commander_param("datalink_loss_timeout")))
+        t.add(Param("NAV_DLL_ACT", INT32, cp.datalink_loss_action, 0, 6, "",
+                    "GCS link loss action: 0 disabled, 1 hold, 2 return, 3 land, 5 disarm, 6 terminate",
+                    self._set_datalink_loss_action))
         return t
+
+    def _set_datalink_loss_action(self, value: float) -> None:
+        self.commander.params.datalink_loss_action = int(DataLinkLossAction(int(value)))
 
     # -- loop ----------------------------------------------------------------------------------
     def telemetry(self) -> TelemetrySnapshot | None:

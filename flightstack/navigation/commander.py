@@ -19,7 +19,7 @@ from ..setpoint import ReferencePreview
 from .land_detector import LandDetector, LandingChange
 from .navigator import MissionItem, Navigator
 from .params import CommanderParams
-from .status import CommandResult, NavMode, VehicleStatus
+from .status import CommandResult, DataLinkLossAction, NavMode, VehicleStatus
 
 # On the ground the motors idle until the reference climbs more than this above the estimate [m]:
 # no thrust pushing into the ground.
@@ -60,6 +60,16 @@ class Commander:
         self._landed_since = 0.0          # s: start of the time on the ground that auto-disarm counts
         self._estimate: StateEstimate | None = None
         self._offboard_lost_at: float | None = None
+        self._gcs_seen_at: float | None = None      # s: the last GCS heartbeat (None: no GCS seen yet)
+        self._gcs_lost = False
+        self._datalink_actions = {
+            DataLinkLossAction.DISABLED: lambda: None,
+            DataLinkLossAction.HOLD: lambda: self.set_mode(NavMode.LOITER),
+            DataLinkLossAction.RTL: self.navigator.rtl,
+            DataLinkLossAction.LAND: self.navigator.land,
+            DataLinkLossAction.DISARM: lambda: self._disarm_locked("Failsafe: disarmed"),
+            DataLinkLossAction.TERMINATE: lambda: self._disarm_locked("Failsafe: flight termination"),
+        }
 
     # -- the parts' state, as the attributes the bridge, the server and the tests read ---------
     home = _part_attribute("status", "home")
@@ -173,6 +183,19 @@ class Commander:
                 self._offboard_lost_at = None        # the stream is back: the failsafe stands down
             return result
 
+    def gcs_heartbeat(self) -> None:
+        """A ground station's HEARTBEAT arrived (the bridge calls this): the data link is alive."""
+        with self._lock:
+            self._gcs_seen_at = self.now
+            if self._gcs_lost:
+                self._gcs_lost = False
+                self.status.messages.append("Data link regained")
+
+    @property
+    def gcs_lost(self) -> bool:
+        """Whether the GCS link is lost (no heartbeat for COM_DL_LOSS_T after one was seen)."""
+        return self._gcs_lost
+
     def set_shaper_limits(self, **changes: float) -> None:
         """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
         with self._lock:
@@ -195,6 +218,7 @@ class Commander:
                 return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
                                  ref.angular_velocity, ref.angular_acceleration, idle=True)
             self._offboard_failsafe()
+            self._datalink_failsafe()
             ref = nav.update()
             height = estimate.position[2] if estimate is not None else self.home[2]
             idle = self.landed and ref.position[2] <= height + IDLE_CLIMB_MARGIN
@@ -216,6 +240,18 @@ class Commander:
             self._offboard_lost_at = None
             self.status.messages.append("Failsafe: no offboard setpoints, landing")
             self.navigator.land()
+
+    def _datalink_failsafe(self) -> None:
+        """No GCS heartbeat for COM_DL_LOSS_T while armed, once a GCS was seen: NAV_DLL_ACT, once per
+        loss (PX4's commander: the link's return does not undo the action)."""
+        if self._gcs_seen_at is None or self._gcs_lost:
+            return
+        if self.now - self._gcs_seen_at < self.params.datalink_loss_timeout:
+            return
+        self._gcs_lost = True
+        action = DataLinkLossAction(int(self.params.datalink_loss_action))
+        self.status.messages.append(f"Failsafe: data link lost, action {action.name.lower()}")
+        self._datalink_actions[action]()
 
     def _detect_landing(self, estimate: StateEstimate) -> None:
         height = estimate.position[2] - self.home[2]

@@ -24,6 +24,8 @@ class CommanderParams:
     rtl_altitude: float = 3.0              # m      RTL_RETURN_ALT
     offboard_loss_timeout: float = 1.0     # s      COM_OF_LOSS_T
     offboard_hold_then_land: float = 5.0   # s      hold this long after offboard loss, then land
+    datalink_loss_timeout: float = 10.0    # s      COM_DL_LOSS_T: no GCS heartbeat this long = link lost
+    datalink_loss_action: int = 0          # -      NAV_DLL_ACT (DataLinkLossAction): 0 disabled
     disarm_after_land: float = 2.0         # s      COM_DISARM_LAND
     disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
     max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected

@@ -24,6 +24,17 @@ class NavMode(enum.Enum):
     LAND = "AUTO.LAND"
 
 
+class DataLinkLossAction(enum.IntEnum):
+    """NAV_DLL_ACT: what the commander does when the GCS link is lost (PX4's values; 4 is unused)."""
+
+    DISABLED = 0        # warn only
+    HOLD = 1            # AUTO.LOITER where the vehicle is
+    RTL = 2             # return to launch
+    LAND = 3            # land where the vehicle is
+    DISARM = 5          # motors off at once
+    TERMINATE = 6       # flight termination: motors off at once (no parachute here), as DISARM
+
+
 @dataclass(frozen=True)
 class CommandResult:
     accepted: bool
@@ -58,4 +69,4 @@ class VehicleStatus:
             self.events.append(("mode", 0))
 
 
-__all__ = ["NavMode", "CommandResult", "VehicleStatus"]
+__all__ = ["NavMode", "DataLinkLossAction", "CommandResult", "VehicleStatus"]

@@ -1,0 +1,94 @@
+"""A simple battery: open-circuit voltage linear in the charge left, one internal resistance, and the
+current the motors draw for their thrust (ideal momentum-theory power over a propulsion efficiency).
+
+Cheap and pure: :meth:`BatteryModel.update` takes the motor thrusts and the time since the last call.
+The MAVLink bridge runs it once per telemetry snapshot in its own thread, never in the 500 Hz loop.
+The vehicle file's ``[battery]`` table holds the data (``flightstack/vehicles/*.toml``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: mAh per ampere-second.
+MAH_PER_AMPERE_SECOND = 1000.0 / 3600.0
+
+
+@dataclass(frozen=True)
+class BatteryParams:
+    """A battery pack and the propulsion that drains it (vehicle data, SI units but capacity)."""
+
+    cells: int                        # -, in series
+    capacity_mah: float               # mAh
+    internal_resistance: float        # ohm, the whole pack
+    cell_voltage_full: float          # V, open circuit at full charge
+    cell_voltage_empty: float         # V, open circuit at the usable end of the charge
+    rotor_diameter: float             # m
+    propulsion_efficiency: float      # -, ideal induced power / electrical power (figure of merit x motor x ESC)
+    air_density: float                # kg/m^3
+    avionics_current: float           # A, drawn whatever the motors do
+
+
+@dataclass(frozen=True, slots=True)
+class BatteryState:
+    voltage: float                    # V, at the terminals (open circuit less I R)
+    current: float                    # A, drawn from the pack
+    consumed_mah: float               # mAh since start
+    consumed_energy_j: float          # J since start
+    remaining: float                  # -, charge left, 0..1
+    open_circuit_voltage: float       # V
+
+
+def rotor_electrical_power(thrust: np.ndarray, params: BatteryParams) -> float:
+    """Electrical power [W] of rotors making ``thrust`` (n,) [N] in hover: the momentum-theory ideal
+    induced power T^1.5 / sqrt(2 rho A) of each, over the propulsion efficiency."""
+    disk_area = math.pi * params.rotor_diameter ** 2 / 4.0
+    ideal = np.sum(np.maximum(thrust, 0.0) ** 1.5) / math.sqrt(2.0 * params.air_density * disk_area)
+    return float(ideal) / params.propulsion_efficiency
+
+
+class BatteryModel:
+    """The pack's state, advanced by :meth:`update`."""
+
+    def __init__(self, params: BatteryParams) -> None:
+        self.params = params
+        self.consumed_mah = 0.0
+        self.consumed_energy_j = 0.0
+        self.state = self._state(0.0)
+
+    def open_circuit_voltage(self, remaining: float) -> float:
+        p = self.params
+        return p.cells * (p.cell_voltage_empty + (p.cell_voltage_full - p.cell_voltage_empty) * remaining)
+
+    def _remaining(self) -> float:
+        return min(1.0, max(0.0, 1.0 - self.consumed_mah / self.params.capacity_mah))
+
+    def _state(self, current: float) -> BatteryState:
+        remaining = self._remaining()
+        ocv = self.open_circuit_voltage(remaining)
+        return BatteryState(ocv - current * self.params.internal_resistance, current, self.consumed_mah,
+                            self.consumed_energy_j, remaining, ocv)
+
+    def current_for(self, power: float, ocv: float) -> float:
+        """The current [A] that delivers ``power`` [W] at the terminals: P = (V_oc - I R) I, the smaller
+        root; beyond the pack's maximum power V_oc^2 / 4R, the current of that maximum."""
+        r = self.params.internal_resistance
+        disc = ocv * ocv - 4.0 * r * power
+        return (ocv - math.sqrt(max(0.0, disc))) / (2.0 * r)
+
+    def update(self, motor_thrust: np.ndarray, dt: float) -> BatteryState:
+        """Draw the motors' power (and the avionics') for ``dt`` [s]; returns the new state."""
+        ocv = self.open_circuit_voltage(self._remaining())
+        motor_current = self.current_for(rotor_electrical_power(motor_thrust, self.params), ocv)
+        current = motor_current + self.params.avionics_current
+        if dt > 0:
+            self.consumed_mah += current * dt * MAH_PER_AMPERE_SECOND
+            self.consumed_energy_j += (ocv - current * self.params.internal_resistance) * current * dt
+        self.state = self._state(current)
+        return self.state
+
+
+__all__ = ["BatteryParams", "BatteryState", "BatteryModel", "rotor_electrical_power"]
