@@ -115,6 +115,8 @@ class _Link:
     answers: TokenBucket
     last_rx: float = 0.0
     param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
+    peer: tuple[int, int] = (0, 0)         # (system, component) of the message being handled: answers
+                                           # are addressed to it (MAVProxy drops requests not for it)
 
 
 class MavlinkBridge:

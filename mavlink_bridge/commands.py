@@ -96,7 +96,7 @@ class Commands:
 
     def answer(self, link, command: int, ack: Ack) -> None:
         """The COMMAND_ACK, then the reason, then the reply (the order a ground station expects)."""
-        self.module.answer(link, ML.MAVLink_command_ack_message(command, ack.result, 0, 0, 0, 0))
+        self.module.answer(link, ML.MAVLink_command_ack_message(command, ack.result, 0, 0, *link.peer))
         if ack.reason:
             accepted = ack.result == ML.MAV_RESULT_ACCEPTED
             self.module.statustext(ack.reason, ML.MAV_SEVERITY_INFO if accepted else ML.MAV_SEVERITY_WARNING, link)

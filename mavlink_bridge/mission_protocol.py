@@ -68,7 +68,7 @@ class MissionProtocol:
         }
 
     def _ack(self, link, result: int, mission_type: int = ML.MAV_MISSION_TYPE_MISSION) -> None:
-        self.module.answer(link, ML.MAVLink_mission_ack_message(0, 0, result, mission_type))
+        self.module.answer(link, ML.MAVLink_mission_ack_message(*link.peer, result, mission_type))
 
     # -- upload --------------------------------------------------------------------------------
     def on_mission_count(self, link, msg) -> None:
@@ -86,7 +86,7 @@ class MissionProtocol:
     def _request_item(self, up: _Upload) -> None:
         up.last_request = time.monotonic()
         self.module.answer(up.link, ML.MAVLink_mission_request_int_message(
-            0, 0, up.next_seq, ML.MAV_MISSION_TYPE_MISSION))
+            *up.link.peer, up.next_seq, ML.MAV_MISSION_TYPE_MISSION))
 
     def upload_timeouts(self, now: float) -> None:
         """Ask again for the item an upload waits for; give the upload up after UPLOAD_RETRIES."""
@@ -132,8 +132,8 @@ class MissionProtocol:
     # -- download, clear, current --------------------------------------------------------------
     def on_mission_request_list(self, link, msg) -> None:
         if _mission_type(msg) != ML.MAV_MISSION_TYPE_MISSION:
-            return self.module.answer(link, ML.MAVLink_mission_count_message(0, 0, 0, msg.mission_type))
-        self.module.answer(link, ML.MAVLink_mission_count_message(0, 0, len(self.items), ML.MAV_MISSION_TYPE_MISSION))
+            return self.module.answer(link, ML.MAVLink_mission_count_message(*link.peer, 0, msg.mission_type))
+        self.module.answer(link, ML.MAVLink_mission_count_message(*link.peer, len(self.items), ML.MAV_MISSION_TYPE_MISSION))
 
     def on_mission_request(self, link, msg) -> None:
         """MISSION_REQUEST_INT or MISSION_REQUEST: answered with MISSION_ITEM_INT either way."""
@@ -146,7 +146,7 @@ class MissionProtocol:
         else:
             x, y, frame = it.x, it.y, it.frame
         self.module.answer(link, ML.MAVLink_mission_item_int_message(
-            0, 0, msg.seq, frame, it.command, 0, it.autocontinue, it.param1, it.param2, it.param3,
+            *link.peer, msg.seq, frame, it.command, 0, it.autocontinue, it.param1, it.param2, it.param3,
             it.param4, x, y, it.z, 0))
 
     def on_mission_ack(self, link, msg) -> None:

@@ -130,6 +130,7 @@ class Receiver:
         if handler is None:
             counters["rx_unhandled"] += 1
             return
+        link.peer = (msg.get_srcSystem(), msg.get_srcComponent())
         try:
             handler(link, msg)
         except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message

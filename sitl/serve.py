@@ -25,7 +25,7 @@ from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
-from mavlink_bridge.params import Param, ParamTable
+from mavlink_bridge.params import Param, ParamError, ParamTable
 
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
@@ -219,7 +219,10 @@ class SitlServer:
         return t
 
     def _set_datalink_loss_action(self, value: float) -> None:
-        self.commander.params.datalink_loss_action = int(DataLinkLossAction(int(value)))
+        try:
+            self.commander.params.datalink_loss_action = int(DataLinkLossAction(int(value)))
+        except ValueError:
+            raise ParamError(f"NAV_DLL_ACT: {int(value)} is not an action (0, 1, 2, 3, 5, 6)") from None
 
     # -- loop ----------------------------------------------------------------------------------
     def telemetry(self) -> TelemetrySnapshot | None:
