@@ -57,7 +57,7 @@ class BatteryModel:
         self.params = params
         self.consumed_mah = 0.0
         self.consumed_energy_j = 0.0
-        self.state = self._state(0.0)
+        self.state = self._state(np.zeros(0))
 
     def open_circuit_voltage(self, remaining: float) -> float:
         p = self.params
@@ -66,28 +66,30 @@ class BatteryModel:
     def _remaining(self) -> float:
         return min(1.0, max(0.0, 1.0 - self.consumed_mah / self.params.capacity_mah))
 
-    def _state(self, current: float) -> BatteryState:
+    def current_for(self, thrust: np.ndarray, ocv: float) -> float:
+        """The pack's current [A] when the rotors make ``thrust`` at open-circuit voltage ``ocv``: the
+        avionics' current plus the motors' I_m, which delivers their power P at the terminals,
+        P = (V_oc - (I_a + I_m) R) I_m (the smaller root; past the pack's maximum power, its current)."""
+        p = self.params
+        r, power = p.internal_resistance, rotor_electrical_power(thrust, p)
+        v0 = ocv - p.avionics_current * r
+        motor = (v0 - math.sqrt(max(0.0, v0 * v0 - 4.0 * r * power))) / (2.0 * r)
+        return p.avionics_current + motor
+
+    def _state(self, thrust: np.ndarray) -> BatteryState:
         remaining = self._remaining()
         ocv = self.open_circuit_voltage(remaining)
+        current = self.current_for(thrust, ocv)
         return BatteryState(ocv - current * self.params.internal_resistance, current, self.consumed_mah,
                             self.consumed_energy_j, remaining, ocv)
 
-    def current_for(self, power: float, ocv: float) -> float:
-        """The current [A] that delivers ``power`` [W] at the terminals: P = (V_oc - I R) I, the smaller
-        root; beyond the pack's maximum power V_oc^2 / 4R, the current of that maximum."""
-        r = self.params.internal_resistance
-        disc = ocv * ocv - 4.0 * r * power
-        return (ocv - math.sqrt(max(0.0, disc))) / (2.0 * r)
-
     def update(self, motor_thrust: np.ndarray, dt: float) -> BatteryState:
-        """Draw the motors' power (and the avionics') for ``dt`` [s]; returns the new state."""
-        ocv = self.open_circuit_voltage(self._remaining())
-        motor_current = self.current_for(rotor_electrical_power(motor_thrust, self.params), ocv)
-        current = motor_current + self.params.avionics_current
+        """Draw the current of the last state for ``dt`` [s], then the state now, for ``motor_thrust``."""
         if dt > 0:
-            self.consumed_mah += current * dt * MAH_PER_AMPERE_SECOND
-            self.consumed_energy_j += (ocv - current * self.params.internal_resistance) * current * dt
-        self.state = self._state(current)
+            last = self.state
+            self.consumed_mah += last.current * dt * MAH_PER_AMPERE_SECOND
+            self.consumed_energy_j += last.voltage * last.current * dt
+        self.state = self._state(motor_thrust)
         return self.state
 
 
