@@ -32,6 +32,7 @@ import numpy as np
 
 from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
+from .params import default
 from .runtime.threads import pin_thread
 from .setpoint import ReferencePreview, SetpointSource
 from .vehicle import VehicleParams
@@ -48,7 +49,7 @@ class PlannerSettings:
     warm_start: str = "paper"           # "paper": last applied X replicated + noise | "shifted"
     warm_start_noise: float = 0.01      # sigma of the paper's warm-start noise [N]
     seed: int = 0
-    max_iterations: int = 3             # inner iLQR iterations per solve (measured: 3 reach the
+    max_iterations: int = int(default("RHNO_MAX_ITER"))   # inner iLQR iterations per solve (measured: 3 reach the
                                         # smoothness of 8 on the paper scenario at a third of the time)
     max_outer: int = 4
     time_budget: float | None = None    # s per solve; None: 0.019 s in real time (half the cadence,

@@ -30,6 +30,7 @@ from .equations import (attitude_torque, body_wrench_request, motor_step, motor_
 from .jacobians import (attitude_torque_jacobian, motor_step_jacobian, position_force_jacobian,
                         rigid_body_step_jacobian)
 from .messages import Reference
+from .params import default
 from .setpoint import reference_row
 from .smallmat import mm, mtm, mtv, mv
 from .vehicle import VehicleParams
@@ -47,10 +48,10 @@ def aux_size(n: int) -> int:
 class ModelOptions:
     """Options of the prediction model and its cost."""
 
-    smoothing: float = 0.5          # N; eps of the smoothed motor gain; 0 = the exact kinked model
-    wrench_weight: float = 0.0      # 1/N^2; rho of the realized-wrench term (0: the paper's cost)
+    smoothing: float = default("RHNO_SMOOTH")          # N; eps of the smoothed motor gain; 0 = the exact kinked model
+    wrench_weight: float = default("RHNO_WRENCH_W")      # 1/N^2; rho of the realized-wrench term (0: the paper's cost)
     increment_weights: tuple | None = None   # (n,) diag of R_du [1/N^2]; None: all ones
-    thrust_margin: float = 0.5      # N; idle band above u_min the constraints keep u_cmd out of
+    thrust_margin: float = default("RHNO_THR_MARGIN")      # N; idle band above u_min the constraints keep u_cmd out of
                                     # (u_min + margin <= u_cmd); the allocator applies the same bound.
                                     # 0.5 N (0.9 % of u_max): the smallest margin of the measured
                                     # trade-off (README) that costs no tracking; 0 = the paper's bounds

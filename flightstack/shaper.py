@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from .equations import so3_exp, so3_log
+from .params import default
 from .jacobians import so3_right_jacobian
 from .messages import Reference
 
@@ -38,16 +39,16 @@ L_VXY, L_VUP, L_VDN, L_AXY, L_AUP, L_ADN, L_JERK, L_WMAX, L_DWMAX, L_DDWMAX = ra
 class ShaperLimits:
     """Limits of the shaped reference, with PX4's parameter names where PX4 has one."""
 
-    xy_vel_max: float = 1.0        # m/s      MPC_XY_VEL_MAX (per horizontal axis here)
+    xy_vel_max: float = default("MPC_XY_VEL_MAX")        # m/s      MPC_XY_VEL_MAX (per horizontal axis here)
     z_vel_max_up: float = 0.5      # m/s      MPC_Z_VEL_MAX_UP
-    z_vel_max_dn: float = 0.5      # m/s      MPC_Z_VEL_MAX_DN
-    acc_hor_max: float = 1.5       # m/s^2    MPC_ACC_HOR_MAX
-    acc_up_max: float = 1.5        # m/s^2    MPC_ACC_UP_MAX
-    acc_down_max: float = 1.5      # m/s^2    MPC_ACC_DOWN_MAX
-    jerk_max: float = 4.0          # m/s^3    MPC_JERK_MAX
-    rate_max: float = 1.0          # rad/s    attitude rate per axis (this project's SHP_ATT_RATE_MAX)
-    rate_acc_max: float = 2.0      # rad/s^2  SHP_ATT_ACC_MAX
-    rate_jerk_max: float = 8.0     # rad/s^3  SHP_ATT_JERK_MAX
+    z_vel_max_dn: float = default("MPC_Z_VEL_MAX_DN")      # m/s      MPC_Z_VEL_MAX_DN
+    acc_hor_max: float = default("MPC_ACC_HOR_MAX")       # m/s^2    MPC_ACC_HOR_MAX
+    acc_up_max: float = default("MPC_ACC_UP_MAX")        # m/s^2    MPC_ACC_UP_MAX
+    acc_down_max: float = default("MPC_ACC_DOWN_MAX")      # m/s^2    MPC_ACC_DOWN_MAX
+    jerk_max: float = default("MPC_JERK_MAX")          # m/s^3    MPC_JERK_MAX
+    rate_max: float = default("SHP_ATT_RATE_MAX")          # rad/s    attitude rate per axis (this project's SHP_ATT_RATE_MAX)
+    rate_acc_max: float = default("SHP_ATT_ACC_MAX")      # rad/s^2  SHP_ATT_ACC_MAX
+    rate_jerk_max: float = default("SHP_ATT_JERK_MAX")     # rad/s^3  SHP_ATT_JERK_MAX
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():

@@ -11,26 +11,39 @@ from __future__ import annotations
 import dataclasses
 import threading
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
+from flightstack.params import DECLARATIONS
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
-from mavlink_bridge.params import MAV_PARAM_TYPE_INT32 as INT32
-from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32 as REAL32
 from mavlink_bridge.params import Param, ParamError, ParamTable
 
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
 ALLOCATOR_NAMES = ("mbno", "cilqr")
+#: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
+COMMANDER_FIELDS = {
+    "COM_OF_LOSS_T": "offboard_loss_timeout", "COM_OBL_LAND_T": "offboard_hold_then_land",
+    "COM_DISARM_LAND": "disarm_after_land", "COM_DISARM_PRFLT": "disarm_preflight",
+    "MIS_TAKEOFF_ALT": "takeoff_altitude", "MPC_LAND_SPEED": "land_speed", "MPC_XY_CRUISE": "cruise_speed",
+    "RTL_RETURN_ALT": "rtl_altitude", "GF_MAX_HOR_DIST": "max_distance", "GF_MAX_VER_DIST": "max_altitude",
+    "COM_DL_LOSS_T": "datalink_loss_timeout",
+}
+SHAPER_FIELDS = {
+    "MPC_XY_VEL_MAX": "xy_vel_max", "MPC_Z_VEL_MAX_DN": "z_vel_max_dn", "MPC_ACC_HOR_MAX": "acc_hor_max",
+    "MPC_ACC_UP_MAX": "acc_up_max", "MPC_ACC_DOWN_MAX": "acc_down_max", "MPC_JERK_MAX": "jerk_max",
+    "SHP_ATT_RATE_MAX": "rate_max", "SHP_ATT_ACC_MAX": "rate_acc_max", "SHP_ATT_JERK_MAX": "rate_jerk_max",
+}
 
 
 @dataclasses.dataclass
@@ -143,13 +156,18 @@ class SitlServer:
         if isinstance(planner, CiLQRPlanner):
             planner.solver.settings.max_iterations = int(value)
 
-    def _build_params(self) -> ParamTable:
-        t = ParamTable()
+    def _param_bindings(self) -> dict[str, tuple[float, Callable[[float], None] | None]]:
+        """Each declared parameter's value now and what setting it does (``flightstack.params``
+        declares name, type, default, range, unit and description; this is only the wiring)."""
         g = self.vehicle.gains
         cp = self.commander.params
+        s = self.planner_settings
 
         def commander_param(attr):
             return lambda v: setattr(cp, attr, float(v))
+
+        def shaper_param(attr):
+            return lambda v: self.commander.set_shaper_limits(**{attr: float(v)})
 
         def gain3(attr, idx):
             def apply(v):
@@ -158,64 +176,45 @@ class SitlServer:
                 self._set_gains(**{attr: arr})
             return apply
 
-        t.add(Param("CA_ALLOCATOR", INT32, ALLOCATOR_NAMES.index(self.allocator), 0, 1, "",
-                    "control allocation: 0 MBNO, 1 CiLQR (switchable in flight)",
-                    lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)])))
-        t.add(Param("CTL_POS_P", REAL32, float(g.position_p[0]), 0.0, 500.0, "N/m", "position gain K_p", gain3("position_p", (0, 1, 2))))
-        t.add(Param("CTL_POS_D", REAL32, float(g.position_d[0]), 0.0, 500.0, "N s/m", "velocity gain K_d", gain3("position_d", (0, 1, 2))))
-        t.add(Param("CTL_POS_I", REAL32, float(g.position_i[0]), 0.0, 100.0, "N/(m s)", "integral gain K_i", gain3("position_i", (0, 1, 2))))
-        t.add(Param("CTL_ATT_P_XY", REAL32, float(g.attitude_p[0]), 0.0, 500.0, "N m/rad", "attitude gain K_R, x and y", gain3("attitude_p", (0, 1))))
-        t.add(Param("CTL_ATT_P_Z", REAL32, float(g.attitude_p[2]), 0.0, 500.0, "N m/rad", "attitude gain K_R, z", gain3("attitude_p", (2,))))
-        t.add(Param("CTL_ATT_D_XY", REAL32, float(g.attitude_d[0]), 0.0, 200.0, "N m s/rad", "rate gain K_w, x and y", gain3("attitude_d", (0, 1))))
-        t.add(Param("CTL_ATT_D_Z", REAL32, float(g.attitude_d[2]), 0.0, 200.0, "N m s/rad", "rate gain K_w, z", gain3("attitude_d", (2,))))
-        s = self.planner_settings
-        t.add(Param("RHNO_MAX_ITER", INT32, s.max_iterations, 1, 50, "", "CiLQR iterations per solve", self._set_max_iterations))
-        t.add(Param("RHNO_SMOOTH", REAL32, s.model.smoothing, 0.0, 10.0, "N", "motor-kink smoothing in the prediction",
-                    lambda v: self._set_model(smoothing=float(v))))
-        t.add(Param("RHNO_WRENCH_W", REAL32, s.model.wrench_weight, 0.0, 100.0, "1/N^2", "realized-wrench error weight",
-                    lambda v: self._set_model(wrench_weight=float(v))))
-        t.add(Param("RHNO_THR_MARGIN", REAL32, s.model.thrust_margin, 0.0, 10.0, "N",
-                    "idle band above the lower thrust bound kept by CiLQR and its plan tracking",
-                    lambda v: self._set_model(thrust_margin=float(v))))
-        t.add(Param("COM_OF_LOSS_T", REAL32, cp.offboard_loss_timeout, 0.1, 60.0, "s", "offboard loss timeout", commander_param("offboard_loss_timeout")))
-        t.add(Param("COM_OBL_LAND_T", REAL32, cp.offboard_hold_then_land, 0.0, 600.0, "s", "hold after offboard loss, then land", commander_param("offboard_hold_then_land")))
-        t.add(Param("COM_DISARM_LAND", REAL32, cp.disarm_after_land, 0.0, 60.0, "s", "auto-disarm after landing", commander_param("disarm_after_land")))
-        t.add(Param("COM_DISARM_PRFLT", REAL32, cp.disarm_preflight, 0.0, 600.0, "s", "auto-disarm when armed and not taking off", commander_param("disarm_preflight")))
-        t.add(Param("MIS_TAKEOFF_ALT", REAL32, cp.takeoff_altitude, 0.5, 50.0, "m", "default takeoff altitude", commander_param("takeoff_altitude")))
         def climb(v):
             cp.climb_speed = float(v)
             self.commander.set_shaper_limits(z_vel_max_up=float(v))
 
-        def shaper_param(attr):
-            return lambda v: self.commander.set_shaper_limits(**{attr: float(v)})
+        bindings = {
+            "CA_ALLOCATOR": (ALLOCATOR_NAMES.index(self.allocator), lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)])),
+            "CTL_POS_P": (g.position_p[0], gain3("position_p", (0, 1, 2))),
+            "CTL_POS_D": (g.position_d[0], gain3("position_d", (0, 1, 2))),
+            "CTL_POS_I": (g.position_i[0], gain3("position_i", (0, 1, 2))),
+            "CTL_ATT_P_XY": (g.attitude_p[0], gain3("attitude_p", (0, 1))),
+            "CTL_ATT_P_Z": (g.attitude_p[2], gain3("attitude_p", (2,))),
+            "CTL_ATT_D_XY": (g.attitude_d[0], gain3("attitude_d", (0, 1))),
+            "CTL_ATT_D_Z": (g.attitude_d[2], gain3("attitude_d", (2,))),
+            "RHNO_MAX_ITER": (s.max_iterations, self._set_max_iterations),
+            "RHNO_SMOOTH": (s.model.smoothing, lambda v: self._set_model(smoothing=float(v))),
+            "RHNO_WRENCH_W": (s.model.wrench_weight, lambda v: self._set_model(wrench_weight=float(v))),
+            "RHNO_THR_MARGIN": (s.model.thrust_margin, lambda v: self._set_model(thrust_margin=float(v))),
+            "MPC_Z_VEL_MAX_UP": (cp.climb_speed, climb),
+            "NAV_DLL_ACT": (cp.datalink_loss_action, self._set_datalink_loss_action),
+            "MAV_SYS_ID": (self.config.sysid, None),
+        }
+        bindings.update({name: (getattr(cp, attr), commander_param(attr)) for name, attr in COMMANDER_FIELDS.items()})
+        bindings.update({name: (getattr(cp.shaper, attr), shaper_param(attr)) for name, attr in SHAPER_FIELDS.items()})
+        return bindings
 
-        self.commander.set_shaper_limits(z_vel_max_up=cp.climb_speed)
-        t.add(Param("MPC_Z_VEL_MAX_UP", REAL32, cp.climb_speed, 0.1, 5.0, "m/s", "climb speed (legs and offboard shaping)", climb))
-        sh = cp.shaper
-        for name, attr, hi, unit, what in (
-                ("MPC_XY_VEL_MAX", "xy_vel_max", 10.0, "m/s", "offboard shaping: horizontal speed per axis"),
-                ("MPC_Z_VEL_MAX_DN", "z_vel_max_dn", 5.0, "m/s", "offboard shaping: descent speed"),
-                ("MPC_ACC_HOR_MAX", "acc_hor_max", 10.0, "m/s^2", "offboard shaping: horizontal acceleration"),
-                ("MPC_ACC_UP_MAX", "acc_up_max", 10.0, "m/s^2", "offboard shaping: upward acceleration"),
-                ("MPC_ACC_DOWN_MAX", "acc_down_max", 10.0, "m/s^2", "offboard shaping: downward acceleration"),
-                ("MPC_JERK_MAX", "jerk_max", 50.0, "m/s^3", "offboard shaping: jerk"),
-                ("SHP_ATT_RATE_MAX", "rate_max", 5.0, "rad/s", "offboard shaping: attitude rate per axis"),
-                ("SHP_ATT_ACC_MAX", "rate_acc_max", 20.0, "rad/s^2", "offboard shaping: angular acceleration"),
-                ("SHP_ATT_JERK_MAX", "rate_jerk_max", 100.0, "rad/s^3", "offboard shaping: angular jerk")):
-            t.add(Param(name, REAL32, getattr(sh, attr), 0.01, hi, unit, what, shaper_param(attr)))
-        t.add(Param("MPC_LAND_SPEED", REAL32, cp.land_speed, 0.1, 3.0, "m/s", "landing speed", commander_param("land_speed")))
-        t.add(Param("MPC_XY_CRUISE", REAL32, cp.cruise_speed, 0.1, 5.0, "m/s", "cruise speed", commander_param("cruise_speed")))
-        t.add(Param("RTL_RETURN_ALT", REAL32, cp.rtl_altitude, 0.5, 50.0, "m", "return altitude", commander_param("rtl_altitude")))
-        t.add(Param("GF_MAX_HOR_DIST", REAL32, cp.max_distance, 1.0, 1000.0, "m", "flight envelope radius", commander_param("max_distance")))
-        t.add(Param("GF_MAX_VER_DIST", REAL32, cp.max_altitude, 1.0, 500.0, "m", "flight envelope height", commander_param("max_altitude")))
-        t.add(Param("MAV_SYS_ID", INT32, self.config.sysid, self.config.sysid, self.config.sysid, "", "system id (read only)"))
-        # --- GCS link loss parameters ---
-        t.add(Param("COM_DL_LOSS_T", REAL32, cp.datalink_loss_timeout, 5.0, 300.0, "s",
-                    "GCS link loss: no GCS heartbeat this long while armed triggers NAV_DLL_ACT",
-                    commander_param("datalink_loss_timeout")))
-        t.add(Param("NAV_DLL_ACT", INT32, cp.datalink_loss_action, 0, 6, "",
-                    "GCS link loss action: 0 disabled, 1 hold, 2 return, 3 land, 5 disarm, 6 terminate",
-                    self._set_datalink_loss_action))
+    def _build_params(self) -> ParamTable:
+        """The served table, in the declarations' order. A parameter bound without a setter is read
+        only: its range is its value."""
+        self.commander.set_shaper_limits(z_vel_max_up=self.commander.params.climb_speed)
+        bindings = self._param_bindings()
+        unbound = [d.name for d in DECLARATIONS if d.name not in bindings]
+        undeclared = sorted(bindings.keys() - {d.name for d in DECLARATIONS})
+        if unbound or undeclared:
+            raise RuntimeError(f"parameters declared but not bound: {unbound}; bound but not declared: {undeclared}")
+        t = ParamTable()
+        for decl in DECLARATIONS:
+            value, apply = bindings[decl.name]
+            lo, hi = (decl.minimum, decl.maximum) if apply is not None else (value, value)
+            t.add(Param(decl.name, int(decl.type), float(value), lo, hi, decl.unit, decl.description, apply))
         return t
 
     def _set_datalink_loss_action(self, value: float) -> None:

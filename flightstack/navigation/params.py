@@ -8,28 +8,30 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..params import default
 from ..shaper import ShaperLimits
 from .land_detector import LandDetectorParams
 
 
 @dataclass
 class CommanderParams:
-    """Parameters of the commander, with PX4's names where PX4 has one."""
+    """Parameters of the commander, with PX4's names where PX4 has one; the defaults are the
+    declarations' (flightstack.params.commander)."""
 
-    takeoff_altitude: float = 2.5          # m      MIS_TAKEOFF_ALT
-    climb_speed: float = 1.0               # m/s    MPC_Z_VEL_MAX_UP (peak of the profile)
-    land_speed: float = 0.7                # m/s    MPC_LAND_SPEED
-    cruise_speed: float = 1.0              # m/s    MPC_XY_CRUISE
+    takeoff_altitude: float = default("MIS_TAKEOFF_ALT")          # m      MIS_TAKEOFF_ALT
+    climb_speed: float = default("MPC_Z_VEL_MAX_UP")               # m/s    MPC_Z_VEL_MAX_UP (peak of the profile)
+    land_speed: float = default("MPC_LAND_SPEED")                # m/s    MPC_LAND_SPEED
+    cruise_speed: float = default("MPC_XY_CRUISE")              # m/s    MPC_XY_CRUISE
     turn_rate: float = 0.5                 # rad/s  peak angular rate of maneuvers
-    rtl_altitude: float = 3.0              # m      RTL_RETURN_ALT
-    offboard_loss_timeout: float = 1.0     # s      COM_OF_LOSS_T
-    offboard_hold_then_land: float = 5.0   # s      hold this long after offboard loss, then land
-    datalink_loss_timeout: float = 10.0    # s      COM_DL_LOSS_T: no GCS heartbeat this long = link lost
-    datalink_loss_action: int = 0          # -      NAV_DLL_ACT (DataLinkLossAction): 0 disabled
-    disarm_after_land: float = 2.0         # s      COM_DISARM_LAND
-    disarm_preflight: float = 10.0         # s      COM_DISARM_PRFLT: armed on the ground, never took off
-    max_distance: float = 100.0            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
-    max_altitude: float = 50.0             # m      GF_MAX_VER_DIST
+    rtl_altitude: float = default("RTL_RETURN_ALT")              # m      RTL_RETURN_ALT
+    offboard_loss_timeout: float = default("COM_OF_LOSS_T")     # s      COM_OF_LOSS_T
+    offboard_hold_then_land: float = default("COM_OBL_LAND_T")   # s      hold this long after offboard loss, then land
+    datalink_loss_timeout: float = default("COM_DL_LOSS_T")    # s      COM_DL_LOSS_T: no GCS heartbeat this long = link lost
+    datalink_loss_action: int = int(default("NAV_DLL_ACT"))          # -      NAV_DLL_ACT (DataLinkLossAction): 0 disabled
+    disarm_after_land: float = default("COM_DISARM_LAND")         # s      COM_DISARM_LAND
+    disarm_preflight: float = default("COM_DISARM_PRFLT")         # s      COM_DISARM_PRFLT: armed on the ground, never took off
+    max_distance: float = default("GF_MAX_HOR_DIST")            # m      GF_MAX_HOR_DIST: setpoints beyond are rejected
+    max_altitude: float = default("GF_MAX_VER_DIST")             # m      GF_MAX_VER_DIST
     shaper: ShaperLimits = field(default_factory=ShaperLimits)   # offboard setpoint shaping (MPC_JERK_MAX, ...)
     land_detector: LandDetectorParams = field(default_factory=LandDetectorParams)   # contact thresholds
 

@@ -1,0 +1,16 @@
+"""Parameters of control allocation and the controller (gains: vehicle data)."""
+
+from . import ParamDecl, ParamType
+
+_GAINS = "the vehicle file's [controller] table"
+
+PARAMS = (
+    ParamDecl("CA_ALLOCATOR", ParamType.INT32, 0, 0, 1, "", "control allocation: 0 MBNO, 1 CiLQR (switchable in flight)"),
+    ParamDecl("CTL_POS_P", ParamType.REAL32, None, 0.0, 500.0, "N/m", "position gain K_p", _GAINS),
+    ParamDecl("CTL_POS_D", ParamType.REAL32, None, 0.0, 500.0, "N s/m", "velocity gain K_d", _GAINS),
+    ParamDecl("CTL_POS_I", ParamType.REAL32, None, 0.0, 100.0, "N/(m s)", "integral gain K_i", _GAINS),
+    ParamDecl("CTL_ATT_P_XY", ParamType.REAL32, None, 0.0, 500.0, "N m/rad", "attitude gain K_R, x and y", _GAINS),
+    ParamDecl("CTL_ATT_P_Z", ParamType.REAL32, None, 0.0, 500.0, "N m/rad", "attitude gain K_R, z", _GAINS),
+    ParamDecl("CTL_ATT_D_XY", ParamType.REAL32, None, 0.0, 200.0, "N m s/rad", "rate gain K_w, x and y", _GAINS),
+    ParamDecl("CTL_ATT_D_Z", ParamType.REAL32, None, 0.0, 200.0, "N m s/rad", "rate gain K_w, z", _GAINS),
+)
