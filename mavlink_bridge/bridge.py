@@ -71,6 +71,8 @@ RX_SOCKET_BUFFER = 64 * 1024
 #: parameter list, mission download) fits in the burst; a flood of requests gets at most this much
 #: back, and MAVLink's request protocols retry what was suppressed.
 ANSWER_BURST = 100
+#: STATUSTEXT.text's length: longer texts are cut.
+STATUSTEXT_LEN = 50
 ANSWER_RATE = 200.0
 
 
@@ -266,7 +268,7 @@ class MavlinkBridge:
 
     def statustext(self, text: str, severity: int = ML.MAV_SEVERITY_INFO, link: _Link | None = None) -> None:
         """To every link (news of the vehicle), or to one as an answer (about its request)."""
-        msg = ML.MAVLink_statustext_message(severity, text[:50].encode())
+        msg = ML.MAVLink_statustext_message(severity, text[:STATUSTEXT_LEN].encode())
         if link is None:
             self.broadcast(msg)
         else:

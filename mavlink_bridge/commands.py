@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import common as ML
 from flightstack.commander import rotation_between
 
 from . import frames
-from .modes import FLIGHT_TO_NAV, FlightMode
+from .modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
 
 if TYPE_CHECKING:
     from .bridge import MavlinkBridge
@@ -126,13 +126,13 @@ class Commands:
     def _do_set_mode(self, link, p: list, is_int: bool) -> Ack:
         if not _all_finite(p[:3]):
             return Ack(ML.MAV_RESULT_DENIED, "set mode: non-finite parameters")
-        return self._set_custom_mode((int(p[1]) << 16) | (int(p[2]) << 24))
+        return self._set_custom_mode(encode_custom_mode(int(p[1]), int(p[2])))
 
     def _set_custom_mode(self, custom_mode: int) -> Ack:
         try:
             mode = FlightMode.from_custom_mode(custom_mode)
         except ValueError as exc:
-            return Ack(ML.MAV_RESULT_DENIED, str(exc)[:50])
+            return Ack(ML.MAV_RESULT_DENIED, str(exc))
         return Ack.of(self.module.commander.set_mode(FLIGHT_TO_NAV[mode]))
 
     def _reposition(self, link, p: list, is_int: bool) -> Ack:

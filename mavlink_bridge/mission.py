@@ -22,16 +22,21 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pymavlink.dialects.v20 import common as ML
 
 from flightstack.commander import MissionItem
 from flightstack.equations import so3_exp, so3_log
 
 from . import frames
 
-CMD_WAYPOINT, CMD_TAKEOFF, CMD_LAND, CMD_RTL, CMD_FULL_POSE = 16, 22, 21, 20, 31010
+CMD_WAYPOINT, CMD_TAKEOFF, CMD_LAND, CMD_RTL, CMD_FULL_POSE = (
+    ML.MAV_CMD_NAV_WAYPOINT, ML.MAV_CMD_NAV_TAKEOFF, ML.MAV_CMD_NAV_LAND, ML.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    ML.MAV_CMD_USER_1)
 SUPPORTED_COMMANDS = (CMD_WAYPOINT, CMD_TAKEOFF, CMD_LAND, CMD_RTL, CMD_FULL_POSE)
-GLOBAL_FRAMES = (0, 3, 5, 6)
-LOCAL_NED = 1
+GLOBAL_FRAMES = (ML.MAV_FRAME_GLOBAL, ML.MAV_FRAME_GLOBAL_RELATIVE_ALT, ML.MAV_FRAME_GLOBAL_INT,
+                 ML.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+LOCAL_NED = ML.MAV_FRAME_LOCAL_NED
+AMSL_FRAMES = (ML.MAV_FRAME_GLOBAL, ML.MAV_FRAME_GLOBAL_INT)          # altitude above mean sea level
 
 
 class MissionError(ValueError):
@@ -47,7 +52,7 @@ def item_position(item) -> np.ndarray:
     if item.frame in GLOBAL_FRAMES:
         is_int = item.get_type() == "MISSION_ITEM_INT"
         lat, lon = (x * 1e-7, y * 1e-7) if is_int else (x, y)
-        alt_rel = z - frames.HOME_ALT_M if item.frame in (0, 5) else z
+        alt_rel = z - frames.HOME_ALT_M if item.frame in AMSL_FRAMES else z
         return frames.global_to_local(lat, lon, alt_rel)
     if item.frame == LOCAL_NED:
         return frames.ned_to_enu(np.array([x, y, z]))

@@ -120,7 +120,7 @@ class MissionProtocol:
         try:
             mission = to_mission(items)
         except MissionError as exc:
-            self.module.statustext(f"mission rejected: {exc}"[:50], ML.MAV_SEVERITY_WARNING, link)
+            self.module.statustext(f"mission rejected: {exc}", ML.MAV_SEVERITY_WARNING, link)
             return self._ack(link, ML.MAV_MISSION_UNSUPPORTED)
         outcome = self.module.commander.set_mission(mission)
         if not outcome.accepted:

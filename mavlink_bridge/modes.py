@@ -4,25 +4,35 @@ from __future__ import annotations
 
 import enum
 
+from pymavlink import mavutil
+
 from flightstack.commander import NavMode
+
+#: custom_mode's bytes: PX4 puts the main mode in the third byte and the sub mode in the fourth.
+MAIN_MODE_SHIFT, SUB_MODE_SHIFT = 16, 24
+BYTE = 0xFF
+
+
+def encode_custom_mode(main: int, sub: int) -> int:
+    """HEARTBEAT.custom_mode / DO_SET_MODE's param2, param3 as one number."""
+    return (main << MAIN_MODE_SHIFT) | (sub << SUB_MODE_SHIFT)
 
 
 class FlightMode(enum.Enum):
     """Modes the stack flies, with PX4's (main, sub) mode numbers."""
 
-    MANUAL = (1, 0)
-    POSCTL = (3, 0)
-    OFFBOARD = (6, 0)
-    AUTO_TAKEOFF = (4, 2)
-    AUTO_LOITER = (4, 3)
-    AUTO_MISSION = (4, 4)
-    AUTO_RTL = (4, 5)
-    AUTO_LAND = (4, 6)
+    MANUAL = (mavutil.PX4_CUSTOM_MAIN_MODE_MANUAL, 0)
+    POSCTL = (mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL, 0)
+    OFFBOARD = (mavutil.PX4_CUSTOM_MAIN_MODE_OFFBOARD, 0)
+    AUTO_TAKEOFF = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF)
+    AUTO_LOITER = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LOITER)
+    AUTO_MISSION = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_MISSION)
+    AUTO_RTL = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_RTL)
+    AUTO_LAND = (mavutil.PX4_CUSTOM_MAIN_MODE_AUTO, mavutil.PX4_CUSTOM_SUB_MODE_AUTO_LAND)
 
     @property
     def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
+        return encode_custom_mode(*self.value)
 
     @property
     def px4_name(self) -> str:
@@ -30,14 +40,12 @@ class FlightMode(enum.Enum):
 
     @classmethod
     def from_custom_mode(cls, custom_mode: int) -> "FlightMode":
-        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        main, sub = (custom_mode >> MAIN_MODE_SHIFT) & BYTE, (custom_mode >> SUB_MODE_SHIFT) & BYTE
         for mode in cls:
             if mode.value == (main, sub):
                 return mode
-            if main == 4 and sub == 0 and mode is cls.AUTO_LOITER:
-                continue
         # PX4 maps a bare AUTO (sub 0) and other unknowns to errors; POSCTL's sub-modes to POSCTL.
-        if main == 3:
+        if main == mavutil.PX4_CUSTOM_MAIN_MODE_POSCTL:
             return cls.POSCTL
         raise ValueError(f"custom_mode {custom_mode} (main {main}, sub {sub}) is not a mode this vehicle flies")
 

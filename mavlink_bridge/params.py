@@ -14,8 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
+from pymavlink.dialects.v20 import common as ML
+
+from flightstack.params import ParamType
+
+MAV_PARAM_TYPE_INT32 = ML.MAV_PARAM_TYPE_INT32
+MAV_PARAM_TYPE_REAL32 = ML.MAV_PARAM_TYPE_REAL32
+# The declarations (flightstack.params, which imports no MAVLink) carry the same numbers.
+assert (ParamType.INT32, ParamType.REAL32) == (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32)
+#: PARAM_VALUE.param_id's length.
+PARAM_ID_LEN = 16
 
 
 @dataclass
@@ -55,8 +63,8 @@ class ParamTable:
         self._lock = threading.Lock()
 
     def add(self, param: Param) -> None:
-        if len(param.name) > 16:
-            raise ValueError(f"parameter name {param.name!r} is longer than 16 characters")
+        if len(param.name) > PARAM_ID_LEN:
+            raise ValueError(f"parameter name {param.name!r} is longer than {PARAM_ID_LEN} characters")
         self._params[param.name] = param
 
     def names(self) -> list[str]:

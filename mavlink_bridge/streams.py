@@ -109,6 +109,10 @@ def autopilot_version():
     return ML.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1)
 
 
+#: Messages sent only when asked for (REQUEST_MESSAGE), not streamed.
+ON_REQUEST = {ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version}
+
+
 def heartbeat(snap: TelemetrySnapshot | None):
     armed = bool(snap and snap.armed)
     mode = NAV_TO_FLIGHT[NavMode(snap.mode)] if snap else FlightMode.POSCTL
@@ -124,15 +128,13 @@ def _time_ms(snap: TelemetrySnapshot) -> int:
     return int(snap.time_s * 1000) & 0xFFFFFFFF          # time_boot_ms is a uint32: it wraps
 
 
+#: The landed state of a flying vehicle per mode (others: in the air).
+LANDED_STATE_OF_MODE = {NavMode.TAKEOFF.value: ML.MAV_LANDED_STATE_TAKEOFF, NavMode.LAND.value: ML.MAV_LANDED_STATE_LANDING}
+
+
 def extended_sys_state(snap: TelemetrySnapshot):
-    if snap.landed:
-        landed = ML.MAV_LANDED_STATE_ON_GROUND
-    elif snap.mode == NavMode.TAKEOFF.value:
-        landed = ML.MAV_LANDED_STATE_TAKEOFF
-    elif snap.mode == NavMode.LAND.value:
-        landed = ML.MAV_LANDED_STATE_LANDING
-    else:
-        landed = ML.MAV_LANDED_STATE_IN_AIR
+    landed = (ML.MAV_LANDED_STATE_ON_GROUND if snap.landed
+              else LANDED_STATE_OF_MODE.get(snap.mode, ML.MAV_LANDED_STATE_IN_AIR))
     return ML.MAVLink_extended_sys_state_message(ML.MAV_VTOL_STATE_UNDEFINED, landed)
 
 
@@ -411,8 +413,8 @@ class Streams:
         if not math.isfinite(msg_id):
             return Ack(ML.MAV_RESULT_DENIED, "request: message id not finite")
         msg_id = int(msg_id)
-        if msg_id == ML.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            msg = autopilot_version()
+        if msg_id in ON_REQUEST:
+            msg = ON_REQUEST[msg_id]()
         else:
             msg = self.encode(MESSAGE_NAMES[msg_id], self.module.telemetry()) if msg_id in MESSAGE_NAMES else None
         if msg is None:
