@@ -196,6 +196,9 @@ class SitlServer:
             "MPC_Z_VEL_MAX_UP": (cp.climb_speed, climb),
             "NAV_DLL_ACT": (cp.datalink_loss_action, self._set_datalink_loss_action),
             "MAV_SYS_ID": (self.config.sysid, None),
+            "LNDMC_GND_HGT": (cp.land_detector.max_ground_height, self._land_threshold("max_ground_height")),
+            "LNDMC_GND_SPD": (cp.land_detector.max_ground_speed, self._land_threshold("max_ground_speed")),
+            "LNDMC_TKO_HGT": (cp.land_detector.takeoff_height, self._land_threshold("takeoff_height")),
         }
         bindings.update({name: (getattr(cp, attr), commander_param(attr)) for name, attr in COMMANDER_FIELDS.items()})
         bindings.update({name: (getattr(cp.shaper, attr), shaper_param(attr)) for name, attr in SHAPER_FIELDS.items()})
@@ -216,6 +219,17 @@ class SitlServer:
             lo, hi = (decl.minimum, decl.maximum) if apply is not None else (value, value)
             t.add(Param(decl.name, int(decl.type), float(value), lo, hi, decl.unit, decl.description, apply))
         return t
+
+    def _land_threshold(self, attr: str) -> Callable[[float], None]:
+        """Setting a land-detector threshold; the take-off height must stay above the ground height."""
+        def apply(value: float) -> None:
+            thresholds = self.commander.params.land_detector
+            changed = dataclasses.replace(thresholds, **{attr: float(value)})
+            if changed.takeoff_height <= changed.max_ground_height:
+                raise ParamError(f"LNDMC_TKO_HGT ({changed.takeoff_height:g} m) must stay above "
+                                 f"LNDMC_GND_HGT ({changed.max_ground_height:g} m)")
+            setattr(thresholds, attr, float(value))
+        return apply
 
     def _set_datalink_loss_action(self, value: float) -> None:
         try:

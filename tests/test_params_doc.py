@@ -79,3 +79,16 @@ def test_a_bad_declaration_is_refused():
         ParamDecl("X_Y", ParamType.REAL32, 3.0, 0.0, 2.0, "", "x")
     with pytest.raises(ValueError, match="where it comes from"):
         ParamDecl("X_Y", ParamType.REAL32, None, 0.0, 2.0, "", "x")
+
+
+def test_land_detector_thresholds_are_parameters_that_reach_the_detector():
+    import pytest
+    from mavlink_bridge.params import ParamError
+    server = _server()
+    server.params.set("LNDMC_GND_HGT", 0.05)
+    detector = server.commander.land_detector
+    assert detector.params.max_ground_height == 0.05
+    assert detector.on_ground(0.045, 0.0) and not detector.on_ground(0.055, 0.0)
+    with pytest.raises(ParamError, match="must stay above"):
+        server.params.set("LNDMC_TKO_HGT", 0.04)                 # no hysteresis left: refused
+    assert server.params.get("LNDMC_TKO_HGT").value == 0.1 and detector.params.takeoff_height == 0.1

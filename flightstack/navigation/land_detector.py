@@ -12,14 +12,16 @@ import enum
 from dataclasses import dataclass
 from typing import Callable
 
+from ..params import default
+
 
 @dataclass
 class LandDetectorParams:
     """Thresholds of the land detector (heights above home)."""
 
-    max_ground_height: float = 0.03    # m    at or below this height the vehicle may be on the ground
-    max_ground_speed: float = 0.2      # m/s  and slower than this (norm of the velocity)
-    takeoff_height: float = 0.1        # m    above this (and off the ground) it has taken off
+    max_ground_height: float = default("LNDMC_GND_HGT")   # m    at or below this height the vehicle may be on the ground
+    max_ground_speed: float = default("LNDMC_GND_SPD")    # m/s  and slower than this (norm of the velocity)
+    takeoff_height: float = default("LNDMC_TKO_HGT")      # m    above this (and off the ground) it has taken off
 
 
 class LandingChange(enum.Enum):
