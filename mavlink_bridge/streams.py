@@ -306,7 +306,11 @@ class Streams:
         for name, rate in self.rates.items():
             if rate <= 0 or now < self._next_due[name]:
                 continue
-            self._next_due[name] = now + 1.0 / rate
+            # Due times advance by the period from the last due time, not from now: an iteration a
+            # few ms late (the bridge wakes every 5 ms, later under load) must not lower the rate.
+            # One more than a period behind restarts from now, so that a stall sends no burst.
+            period, due = 1.0 / rate, self._next_due[name]
+            self._next_due[name] = due + period if now - due < period else now + period
             msg = self.encode(name, snap)
             if msg is not None:
                 self.module.broadcast(msg)
@@ -332,7 +336,7 @@ class Streams:
                                                                     or snap.estimator.solution_ok)
         if not estimate_ok:
             health &= ~(ML.MAV_SYS_STATUS_AHRS | ML.MAV_SYS_STATUS_PREARM_CHECK)
-        if not self.module.commander.navigator.within_envelope(snap.position):
+        if not self.module.commander.within_envelope(snap.position):
             health &= ~ML.MAV_SYS_STATUS_GEOFENCE
         if self.battery is not None and self.battery.state.remaining <= 0.0:
             health &= ~ML.MAV_SYS_STATUS_SENSOR_BATTERY

@@ -78,7 +78,7 @@ def test_a_vehicle_without_a_battery_table_has_none(raw):
 @pytest.mark.parametrize("rate_hz, compute_s, load", [(500.0, 0.001, 500), (250.0, 0.001, 250), (1000.0, 0.0005, 500)])
 def test_sys_status_load_is_the_tick_time_over_the_vehicle_period(rate_hz, compute_s, load):
     from mavlink_bridge.streams import Streams
-    commander = SimpleNamespace(dt=1.0 / rate_hz, navigator=SimpleNamespace(within_envelope=lambda p: True))
+    commander = SimpleNamespace(dt=1.0 / rate_hz, within_envelope=lambda p: True)
     module = SimpleNamespace(commander=commander, counters={"rx_malformed": 0})
     snap = SimpleNamespace(tick_compute_s=compute_s, armed=False, estimator=None, position=np.zeros(3))
     assert Streams(module, 1.0)._sys_status(snap).load == load

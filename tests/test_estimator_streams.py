@@ -64,7 +64,7 @@ def test_estimator_status_from_a_report_and_from_the_truth():
 
 
 def _streams(inside=True):
-    commander = SimpleNamespace(dt=0.002, navigator=SimpleNamespace(within_envelope=lambda p: inside))
+    commander = SimpleNamespace(dt=0.002, within_envelope=lambda p: inside)
     return Streams(SimpleNamespace(commander=commander, counters={"rx_malformed": 0}), 1.0)
 
 

@@ -191,6 +191,11 @@ class Commander:
                 self._gcs_lost = False
                 self.status.messages.append("Data link regained")
 
+    def within_envelope(self, position: np.ndarray) -> bool:
+        """Whether ``position`` (3,) ENU [m] is inside the flight envelope (GF_MAX_HOR_DIST, GF_MAX_VER_DIST)."""
+        with self._lock:
+            return self.navigator.within_envelope(position)
+
     @property
     def gcs_lost(self) -> bool:
         """Whether the GCS link is lost (no heartbeat for COM_DL_LOSS_T after one was seen)."""
