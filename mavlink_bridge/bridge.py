@@ -11,7 +11,7 @@ answer budget and the thread, and wires the parts:
 * :mod:`.receiver`: socket reading within a budget, parsing, malformed counters, dispatch;
 * :mod:`.streams`: telemetry streams and their rates;
 * :mod:`.commands`: COMMAND_LONG / COMMAND_INT and their ACKs;
-* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.log_protocol`, :mod:`.offboard`, :mod:`.timesync`.
+* :mod:`.mission_protocol`, :mod:`.param_protocol`, :mod:`.log_protocol`, :mod:`.offboard`, :mod:`.timesync`, :mod:`.ftp`.
 
 Every input is checked before it reaches the flight stack: packets that do not parse (garbage,
 truncated, bad CRC), messages for another system, non-finite fields and setpoints outside the flight
@@ -39,9 +39,11 @@ from pymavlink.dialects.v20 import common as ML
 from flightstack.commander import Commander
 from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
+from flightstack.vehicle import VehicleParams
 
 from .commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
 from .log_protocol import LogProtocol, LogSource
+from .ftp import Ftp
 from .mission_protocol import MissionProtocol
 from .offboard import Offboard
 from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
@@ -71,6 +73,8 @@ RX_SOCKET_BUFFER = 64 * 1024
 #: parameter list, mission download) fits in the burst; a flood of requests gets at most this much
 #: back, and MAVLink's request protocols retry what was suppressed.
 ANSWER_BURST = 100
+#: STATUSTEXT.text's length: longer texts are cut.
+STATUSTEXT_LEN = 50
 ANSWER_RATE = 200.0
 #: A link that has been quiet this long [s] is lost (PX4's COM_DL_LOSS_T default). The vehicle
 #: carries on (PX4's NAV_DLL_ACT 0: a mission in progress is flown to its end); the loss is
@@ -119,6 +123,8 @@ class _Link:
     answers: TokenBucket
     last_rx: float = 0.0
     param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
+    peer: tuple[int, int] = (0, 0)         # (system, component) of the message being handled: answers
+                                           # are addressed to it (MAVProxy drops requests not for it)
     link_id: int = 0                       # MAVLink 2 signing's link id (the link's index)
     lost: bool = False                     # quiet for LINK_LOSS_S after having talked
     parser: ML.MAVLink | None = None       # when signing, a parser apart from the signing packer
@@ -135,6 +141,7 @@ class MavlinkBridge:
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
+        vehicle: the vehicle's data, for its battery and gravity (None: no battery reported).
         signing: MAVLink 2 signing (None: packets go out unsigned, signatures in are not checked).
         logs: the flight logger whose files LOG_REQUEST_LIST / LOG_REQUEST_DATA serve (None: no logs).
     """
@@ -142,8 +149,8 @@ class MavlinkBridge:
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST, signing: Signing | None = None,
-                 logs: LogSource | None = None) -> None:
+                 answer_burst: float = ANSWER_BURST, vehicle: VehicleParams | None = None,
+                 signing: Signing | None = None, logs: LogSource | None = None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
@@ -159,7 +166,8 @@ class MavlinkBridge:
         # The protocols; each gives the receiver its message handlers (and the commands table its
         # commands), so that a message id or a command has one handler and the table says which.
         self.receiver = Receiver(self, rx_budget)
-        self.streams = Streams(self, thrust_max)
+        self.streams = (Streams(self, thrust_max, vehicle.battery, vehicle.gravity) if vehicle is not None
+                        else Streams(self, thrust_max))
         self.commands = Commands(self)
         self.missions = MissionProtocol(self)
         self.param_protocol = ParamProtocol(self, params)
@@ -168,7 +176,7 @@ class MavlinkBridge:
         #: log records them.
         self.statustext_listeners: list[Callable[[str, int], None]] = []
         for part in (self.streams, self.commands, self.missions, self.param_protocol, self.log_protocol,
-                     Offboard(self), Timesync(self), SetupSigning(self)):
+                     Offboard(self), Timesync(self), Ftp(self), SetupSigning(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
         self.links: list[_Link] = []
@@ -298,7 +306,7 @@ class MavlinkBridge:
 
     def statustext(self, text: str, severity: int = ML.MAV_SEVERITY_INFO, link: _Link | None = None) -> None:
         """To every link (news of the vehicle), or to one as an answer (about its request)."""
-        msg = ML.MAVLink_statustext_message(severity, text[:50].encode())
+        msg = ML.MAVLink_statustext_message(severity, text[:STATUSTEXT_LEN].encode())
         if link is None:
             for listener in self.statustext_listeners:
                 listener(text, severity)

@@ -145,6 +145,7 @@ class Receiver:
         if handler is None:
             counters["rx_unhandled"] += 1
             return
+        link.peer = (msg.get_srcSystem(), msg.get_srcComponent())
         try:
             handler(link, msg)
         except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message
@@ -152,4 +153,12 @@ class Receiver:
             self.module.statustext(f"rejected {msg.get_type()}: {type(exc).__name__}", ML.MAV_SEVERITY_WARNING, link)
 
     def on_heartbeat(self, link, msg) -> None:
-        self.module.counters["gcs_heartbeats"] += 1
+        """A ground station's heartbeat keeps the data link alive (COM_DL_LOSS_T); other senders'
+        (onboard components, other vehicles) do not, as in PX4's telemetry status."""
+        self.module.counters["heartbeats"] += 1
+        if msg.type == ML.MAV_TYPE_GCS:
+            self.module.counters["gcs_heartbeats"] += 1
+            signing = self.module.signing
+            # With signing required, an unsigned heartbeat (let through) does not keep the link alive.
+            if signing is None or not signing.signed_only or msg.get_signed():
+                self.module.commander.gcs_heartbeat()
