@@ -19,7 +19,7 @@ def _snapshot(report, yaw=0.0, position=(1.0, 2.0, 3.0)):
     c, s = math.cos(yaw), math.sin(yaw)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])          # body FLU -> world ENU, yaw about up
     return TelemetrySnapshot(10, 0.02, np.array(position, float), np.array([0.5, 0.0, 0.0]), R, np.zeros(3),
-                             np.zeros(8), np.zeros(8), True, "AUTO.LOITER", False, 0, 0, "mbno", 0.0, report)
+                             np.zeros(8), np.zeros(8), True, "AUTO.LOITER", False, 0, 0, "mbno", 0.0, estimator=report)
 
 
 def _report(ok=True):
