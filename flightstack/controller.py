@@ -1,5 +1,8 @@
 """Controller stage: position PID and geometric attitude law -> desired wrench (paper Sec. III-B).
 
+A reference may carry a body force and/or torque of its own (offboard thrust and wrench setpoints):
+they replace the laws' outputs, and the wrench goes on to the allocator as any other.
+
 The equations are in ``equations.py``; this stage holds the integrator and the gains.
 """
 
@@ -36,6 +39,12 @@ class Controller:
         torque = attitude_torque(estimate.attitude, estimate.angular_velocity, reference.attitude,
                                  reference.angular_velocity, reference.angular_acceleration,
                                  veh.inertia, g.attitude_p, g.attitude_d)
+        if reference.force_body is not None:
+            # The position loop is open: its integrator holds (it must not wind up meanwhile).
+            integral = self.position_integral
+            force = estimate.attitude @ reference.force_body
+        if reference.torque_body is not None:
+            torque = np.array(reference.torque_body, dtype=float)
         wrench = body_wrench_request(estimate.attitude, force, torque)
         if np.all(np.isfinite(wrench)):
             # A non-finite estimate must not poison the integrator for the rest of the flight.

@@ -58,3 +58,22 @@ def positive_internal_force(nullspace: np.ndarray) -> np.ndarray | None:
     if res.status != 0:
         return None
     return nullspace @ res.x
+
+
+def normalized_force_scale(A: np.ndarray, thrust_max: np.ndarray) -> np.ndarray:
+    """Force [N] per unit of normalized body thrust, per body axis (3,), as PX4 normalizes a
+    thrust setpoint (ControlAllocationPseudoInverse::updateControlAllocationMatrixScale).
+
+    PX4's effectiveness E maps normalized actuators (0..1, here thrust / thrust_max) to the wrench;
+    its mix is pinv(E), and the thrust scale of an axis is the mean |mix| over the actuators that
+    act on it. A normalized thrust t then asks for t / scale newtons: 1 is all rotors at full along
+    a conventional multicopter's thrust axis.
+    """
+    E = np.asarray(A, float) * np.asarray(thrust_max, float)[None, :]
+    mix = np.linalg.pinv(E)[:, :3]
+    scale = np.empty(3)
+    for axis in range(3):
+        column = np.abs(mix[:, axis])
+        acting = column > np.finfo(np.float32).eps
+        scale[axis] = column[acting].mean()
+    return 1.0 / scale

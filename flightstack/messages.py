@@ -46,6 +46,15 @@ class Reference:
     angular_velocity: np.ndarray      # (3,) rad/s, reference body frame
     angular_acceleration: np.ndarray  # (3,) rad/s^2, reference body frame
     idle: bool = False                # motors off (disarmed, or resting on the ground)
+    # Direct wrench setpoints (offboard thrust and torque, docs/offboard.md): they replace the
+    # controller's force / torque, which still go through the allocator (bounds hold). None: the
+    # controller's own.
+    force_body: np.ndarray | None = None    # (3,) N, body frame
+    torque_body: np.ndarray | None = None   # (3,) N m, body frame
+
+    @property
+    def overrides_wrench(self) -> bool:
+        return self.force_body is not None or self.torque_body is not None
 
 
 @dataclass(slots=True)

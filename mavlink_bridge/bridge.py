@@ -34,6 +34,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
 from flightstack.commander import Commander
@@ -124,6 +125,8 @@ class MavlinkBridge:
         sysid, compid: our MAVLink address.
         tlog_path: where to write the .tlog (None: no log).
         thrust_max: N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1].
+        force_scale: (3,) N per unit of normalized offboard thrust per body axis (FLU), PX4's
+            normalization (``effectiveness.normalized_force_scale``); None: thrust setpoints refused.
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
     """
@@ -131,12 +134,13 @@ class MavlinkBridge:
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST) -> None:
+                 answer_burst: float = ANSWER_BURST, force_scale=None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
         self.sysid, self.compid = sysid, compid
         self.thrust_max = thrust_max
+        self.force_scale = None if force_scale is None else np.asarray(force_scale, float)
         self.counters: Counter[str] = Counter()
         self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None

@@ -18,6 +18,7 @@ from ..messages import Reference, StateEstimate
 from ..setpoint import ReferencePreview
 from .land_detector import LandDetector, LandingChange
 from .navigator import MissionItem, Navigator
+from .offboard import OffboardSetpoint
 from .params import CommanderParams
 from .status import CommandResult, NavMode, VehicleStatus
 
@@ -173,6 +174,14 @@ class Commander:
                 self._offboard_lost_at = None        # the stream is back: the failsafe stands down
             return result
 
+    def offboard_target(self, setpoint: OffboardSetpoint) -> CommandResult:
+        """Any offboard setpoint (position, velocity, acceleration, attitude, rates, wrench)."""
+        with self._lock:
+            result = self.navigator.offboard_target(setpoint)
+            if result.accepted and self.mode == NavMode.OFFBOARD:
+                self._offboard_lost_at = None
+            return result
+
     def set_shaper_limits(self, **changes: float) -> None:
         """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
         with self._lock:
@@ -195,11 +204,11 @@ class Commander:
                 return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
                                  ref.angular_velocity, ref.angular_acceleration, idle=True)
             self._offboard_failsafe()
-            ref = nav.update()
+            ref = nav.update(estimate)
             height = estimate.position[2] if estimate is not None else self.home[2]
-            idle = self.landed and ref.position[2] <= height + IDLE_CLIMB_MARGIN
+            idle = self.landed and ref.position[2] <= height + IDLE_CLIMB_MARGIN and ref.force_body is None
             return Reference(ref.position, ref.velocity, ref.acceleration, ref.attitude,
-                             ref.angular_velocity, ref.angular_acceleration, idle=idle)
+                             ref.angular_velocity, ref.angular_acceleration, idle, ref.force_body, ref.torque_body)
 
     def _offboard_failsafe(self) -> None:
         """Offboard setpoints lost for COM_OF_LOSS_T: hold (LOITER); still lost after

@@ -22,6 +22,7 @@ from ..setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
 from ..shaper import SetpointShaper
 from ..trajectory import PoseSegment, PoseTrajectory
 from .land_detector import LandDetector
+from .offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 from .params import CommanderParams
 from .status import CommandResult, NavMode, VehicleStatus
 
@@ -79,8 +80,8 @@ class Navigator:
         self._leg_end = math.inf
         self.mission: list[MissionItem] = []
         self.mission_current = 0
-        self._offboard_position: np.ndarray | None = None
-        self._offboard_attitude: np.ndarray | None = None
+        self._offboard: OffboardSetpoint | None = None     # the latest setpoint, parts merged
+        self._offboard_new = False                          # not yet given to the shaper
         self._offboard_stamps: list[float] = []
         # Offboard setpoints are steps; the loop tracks them through the jerk-limited shaper.
         self._shaper = SetpointShaper(status.dt, params.shaper)
@@ -103,7 +104,7 @@ class Navigator:
     def current_reference(self) -> Reference:
         if self._trajectory is not None:
             return self._trajectory.sample(self.status.now)
-        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+        if self.status.mode == NavMode.OFFBOARD and self._offboard is not None:
             return self._shaper.current()
         return self._hold
 
@@ -284,25 +285,52 @@ class Navigator:
 
     # -- offboard --------------------------------------------------------------------------------
     def offboard_setpoint(self, position: np.ndarray | None = None, attitude: np.ndarray | None = None) -> CommandResult:
-        """A 6-DoF offboard setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
-        if position is not None:
-            position = np.asarray(position, float)
-            if not self.within_envelope(position):
+        """A 6-DoF pose setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
+        return self.offboard_target(OffboardSetpoint(
+            None if position is None else LinearSetpoint.hold(position),
+            None if attitude is None else AngularSetpoint(np.asarray(attitude, float), np.zeros(3))))
+
+    def offboard_target(self, setpoint: OffboardSetpoint) -> CommandResult:
+        """Any offboard setpoint (:mod:`.offboard`); parts left None keep the previous ones."""
+        if not all(np.all(np.isfinite(a)) for a in setpoint.arrays()):
+            return CommandResult(False, "Offboard setpoint rejected: not finite")
+        linear = setpoint.linear
+        if linear is not None:
+            tracked = [i for i, m in enumerate(linear.modes) if m == AxisMode.POSITION]
+            probe = self.current_reference().position.copy()
+            probe[tracked] = linear.position[tracked]
+            if not self.within_envelope(probe):
                 return CommandResult(False, "Offboard setpoint rejected: outside the flight envelope")
-        if attitude is not None and not np.all(np.isfinite(attitude)):
-            return CommandResult(False, "Offboard setpoint rejected: attitude not finite")
         ref = self.current_reference()
-        if position is not None:
-            self._offboard_position = position
-        elif self._offboard_position is None:
-            self._offboard_position = ref.position.copy()
-        if attitude is not None:
-            self._offboard_attitude = np.asarray(attitude, float)
-        elif self._offboard_attitude is None:
-            self._offboard_attitude = ref.attitude.copy()
+        previous = self._offboard
+        if linear is None:
+            linear = previous.linear if previous is not None else LinearSetpoint.hold(ref.position)
+        angular = setpoint.angular
+        if angular is None:
+            angular = previous.angular if previous is not None else AngularSetpoint(ref.attitude.copy(), np.zeros(3))
+        self._offboard = OffboardSetpoint(linear, angular, setpoint.force_body, setpoint.torque_body)
+        self._offboard_new = True
         self._offboard_stamps.append(self.status.now)
         self._offboard_stamps = self._offboard_stamps[-STREAM_STAMPS_KEPT:]
         return CommandResult(True)
+
+    def _apply_offboard(self, estimate: StateEstimate | None) -> Reference:
+        """Step the shaper toward the offboard setpoint. A new setpoint replaces the targets (which
+        then move along their feed-forward until the next). While a force (torque) is given directly,
+        the shaped position (attitude) follows the estimate, so that leaving it is bumpless."""
+        sp, shaper = self._offboard, self._shaper
+        if self._offboard_new:
+            lin = sp.linear
+            shaper.set_linear(lin.modes, lin.position, lin.velocity, lin.acceleration)
+            shaper.set_angular(sp.angular.attitude, sp.angular.rate)
+            self._offboard_new = False
+        if estimate is not None and sp.force_body is not None:
+            shaper.sync_linear(estimate.position, estimate.velocity, np.zeros(3))
+        if estimate is not None and sp.torque_body is not None:
+            shaper.sync_angular(estimate.attitude, estimate.angular_velocity, np.zeros(3))
+        ref = shaper.step()
+        ref.force_body, ref.torque_body = sp.force_body, sp.torque_body
+        return ref
 
     def offboard_streaming(self) -> bool:
         """Whether offboard setpoints arrive as a stream (at least STREAM_MIN_SETPOINTS within the
@@ -318,17 +346,18 @@ class Navigator:
 
     @property
     def has_offboard_setpoint(self) -> bool:
-        return self._offboard_position is not None
+        return self._offboard is not None
 
     def start_offboard(self) -> None:
         """Entering OFFBOARD: shape from the reference tracked so far (no jump), leaving any leg."""
         self._shaper.set_limits(self.params.shaper)
         self._shaper.reset(self.current_reference())
         self._trajectory = None
+        self._offboard_new = self._offboard is not None
 
     def hold_offboard(self) -> None:
         """Offboard lost: hold where the shaped reference is (at rest), if offboard ever had a setpoint."""
-        if self._offboard_position is not None:
+        if self._offboard is not None:
             shaped = self._shaper.current()
             self._hold = rest(shaped.position, shaped.attitude)
 
@@ -338,7 +367,7 @@ class Navigator:
         self._shaper.set_limits(self.params.shaper)
 
     # -- loop side -----------------------------------------------------------------------------
-    def update(self) -> Reference:
+    def update(self, estimate: StateEstimate | None = None) -> Reference:
         """The reference for this tick (status.tick): ends finished legs, steps the offboard shaper."""
         mode = self.status.mode
         if self._trajectory is not None and self.status.now >= self._leg_end and mode != NavMode.LAND:
@@ -350,9 +379,8 @@ class Navigator:
                 self.finish_leg()
                 if mode == NavMode.TAKEOFF:
                     self.status.set_mode(NavMode.LOITER)
-        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
-            self._shaper.set_target(self._offboard_position, self._offboard_attitude)
-            self._shaper.step()
+        if self.status.mode == NavMode.OFFBOARD and self._offboard is not None and self._trajectory is None:
+            return self._apply_offboard(estimate)
         return self.current_reference()
 
     def preview_source(self) -> ReferencePreview:
@@ -360,7 +388,7 @@ class Navigator:
         future (a copy of its state run forward), else the held pose."""
         if self._trajectory is not None:
             return TrajectoryPreview(self._trajectory, self.status.dt)
-        if self.status.mode == NavMode.OFFBOARD and self._offboard_position is not None:
+        if self.status.mode == NavMode.OFFBOARD and self._offboard is not None:
             return self._shaper.preview()
         return HeldPreview.of(self.current_reference())
 

@@ -91,6 +91,10 @@ class FlightStack:
         wrench = self.controller.update(estimate, reference)
         t3 = clock()
         x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
+        if reference.overrides_wrench:
+            # The planner predicts the closed loop of the controller's laws, not a wrench given from
+            # outside: MBNO allocates it (the planner still sees the tick, through after_tick).
+            x_ref = None
         t4 = clock()
         command = self.allocator.update(k, wrench, x_ref)
         self.estimator.observe_command(command.thrust)
