@@ -290,7 +290,8 @@ class SetpointShaper:
             # shortest turn from where the reference is now.
             self._reanchor()
             self.target_attitude = attitude.copy()
-            self.targets[3:, T_POS] = so3_log(np.ascontiguousarray(self.anchor.T @ attitude))
+        # The target restarts at the setpoint's attitude (it moves along ``rate`` until the next).
+        self.targets[3:, T_POS] = so3_log(np.ascontiguousarray(self.anchor.T @ attitude))
         self.modes[3:] = AxisMode.POSITION
         self.targets[3:, T_VEL] = rate
         self.targets[3:, T_ACC] = 0.0

@@ -153,7 +153,7 @@ class Offboard:
         counters = self.module.counters
         counters["setpoints_rejected"] += 1
         counters[f"setpoints_rejected_{kind.name.lower()}"] += 1
-        self.module.statustext(f"setpoint rejected: {why}", ML.MAV_SEVERITY_WARNING, link)
+        self.module.statustext(f"rejected: {why}", ML.MAV_SEVERITY_WARNING, link)
 
     def _attitude_estimate(self) -> np.ndarray:
         snap = self.module.telemetry()
@@ -270,18 +270,17 @@ class Offboard:
     def _thrust(self, msg, mask: int) -> np.ndarray | None:
         """The body force [N, FLU] of the thrust fields, normalized as PX4 normalizes them, or None
         (the position loop makes the force)."""
-        if mask & ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET:
-            normalized_frd = _finite(thrust_body_of(msg), "thrust_body")
-            normalized = frames.frd_to_flu(normalized_frd)
+        three_d = bool(mask & ATTITUDE_TARGET_TYPEMASK_THRUST_BODY_SET)
+        if three_d:
+            normalized = frames.frd_to_flu(_finite(thrust_body_of(msg), "thrust_body"))
         elif not mask & ML.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE:
-            thrust = float(_finite(msg.thrust, "thrust"))
-            if time.monotonic() - self._last_position_setpoint <= POSITION_SETPOINT_HOLD_S:
-                return None      # full pose: the position setpoints own the force
-            normalized = np.array([0.0, 0.0, thrust])          # PX4 fill_thrust: along -z FRD, up
+            normalized = np.array([0.0, 0.0, float(_finite(msg.thrust, "thrust"))])   # PX4 fill_thrust: -z FRD
         else:
             return None
         if np.any(np.abs(normalized) > THRUST_LIMIT):
             raise SetpointError(Rejection.THRUST, f"thrust outside -{THRUST_LIMIT:g}..{THRUST_LIMIT:g}")
+        if not three_d and time.monotonic() - self._last_position_setpoint <= POSITION_SETPOINT_HOLD_S:
+            return None          # full pose: the position setpoints own the force
         scale = self.module.force_scale
         if scale is None:
             raise SetpointError(Rejection.THRUST, "thrust: no force scale configured")
