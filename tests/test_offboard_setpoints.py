@@ -115,6 +115,34 @@ def test_velocity_only_setpoint_flies_at_the_commanded_speed(sitl):
     assert last.z == pytest.approx(HOVER[2], abs=0.05)             # vz = 0 holds the altitude
 
 
+def test_acceleration_only_setpoint_accelerates_at_the_commanded_rate(sitl):
+    server, gcs = sitl
+    hover(server, gcs)
+    t0 = sim_time(server)
+    got = fly(server, gcs, 2.0, lambda t: position_target(gcs, keep("AX", "AY", "AZ"), a=(0.0, 0.4, 0.0)))
+    window = in_window(got["LOCAL_POSITION_NED"], t0 + 0.8)       # past the jerk-limited ramp
+    t = np.array([m.time_boot_ms / 1000.0 for m in window])
+    slope_east = np.polyfit(t, [m.vy for m in window], 1)[0]       # least-squares dv/dt
+    assert slope_east == pytest.approx(0.4, abs=0.03)
+    assert abs(np.polyfit(t, [m.vx for m in window], 1)[0]) < 0.03
+    assert window[-1].z == pytest.approx(HOVER[2], abs=0.05)        # az = 0: the climb rate stays 0
+
+
+def test_yaw_rate_setpoint_turns_while_the_position_holds(sitl):
+    server, gcs = sitl
+    hover(server, gcs)
+    t0 = sim_time(server)
+    got = fly(server, gcs, 3.0, lambda t: position_target(gcs, keep("X", "Y", "Z", "YAW_RATE"), HOVER, yaw_rate=0.4))
+    att = in_window(got["ATTITUDE"], t0 + 1.5)
+    assert np.mean([m.yawspeed for m in att]) == pytest.approx(0.4, abs=0.01)
+    yaw = np.unwrap([m.yaw for m in att])
+    slope = np.polyfit([m.time_boot_ms / 1000.0 for m in att], yaw, 1)[0]
+    assert slope == pytest.approx(0.4, abs=0.01)                   # NED yaw grows: clockwise from above
+    assert max(abs(m.roll) + abs(m.pitch) for m in att) < 0.01      # level
+    pos = got["LOCAL_POSITION_NED"][-1]
+    assert math.dist((pos.x, pos.y, pos.z), HOVER) < 0.03
+
+
 def _rms_lag(server, gcs, mask, amplitude=0.5, omega=1.5, seconds=7.0, settle=2.5):
     """Fly north along x = A sin(w t) with a setpoint type; RMS of the telemetry's x against the
     target at the telemetry's own timestamps, after ``settle`` s."""

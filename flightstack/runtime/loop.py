@@ -138,6 +138,8 @@ def warm_up(vehicle: VehicleParams) -> None:
     shaper.set_target(np.array([0.0, 0.0, 0.1]), np.eye(3))
     shaper.step()
     shaper.preview().rows(0, 2)
+    shaper.set_angular(None, np.array([0.0, 0.0, 0.1]))        # body rates: the re-anchoring path
+    shaper.step()
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
