@@ -1,5 +1,5 @@
-"""Offboard setpoints: SET_POSITION_TARGET_LOCAL_NED, SET_ATTITUDE_TARGET and this project's wrench
-setpoint (SET_ACTUATOR_CONTROL_TARGET, group ``WRENCH_GROUP``), checked, converted to the
+"""Offboard setpoints: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, SET_ATTITUDE_TARGET and this
+project's wrench setpoint (SET_ACTUATOR_CONTROL_TARGET, group ``WRENCH_GROUP``), checked, converted to the
 commander's ENU/FLU frames and SI units, and handed over as one
 :class:`~flightstack.navigation.offboard.OffboardSetpoint`.
 
@@ -123,15 +123,20 @@ class Offboard:
         self.module = module
         self._last_attitude_setpoint = -math.inf      # monotonic time of the last SET_ATTITUDE_TARGET
         self._last_position_setpoint = -math.inf      # ... and SET_POSITION_TARGET_LOCAL_NED
-        #: frame -> (message, type_mask) -> LinearSetpoint
+        #: frame -> (message, type_mask) -> LinearSetpoint, per message
         self.frames: dict[int, Callable] = {
             ML.MAV_FRAME_LOCAL_NED: self._local_ned,
             ML.MAV_FRAME_BODY_NED: self._body_ned,
         }
+        self.global_frames: dict[int, Callable] = {
+            ML.MAV_FRAME_GLOBAL_INT: lambda msg, mask: self._global(msg, mask, frames.HOME_ALT_M),
+            ML.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: lambda msg, mask: self._global(msg, mask, 0.0),
+        }
 
     def message_handlers(self) -> dict[int, MessageHandler]:
         return {
-            ML.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._guarded(self._position_target),
+            ML.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._guarded(lambda m: self._position_target(m, self.frames)),
+            ML.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._guarded(lambda m: self._position_target(m, self.global_frames)),
             ML.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._guarded(self._attitude_target),
             ML.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET: self._guarded(self._wrench_target),
         }
@@ -161,9 +166,9 @@ class Offboard:
             raise SetpointError(Rejection.NO_ESTIMATE, "body frame before an attitude estimate")
         return snap.attitude
 
-    # -- SET_POSITION_TARGET_LOCAL_NED -----------------------------------------------------------
-    def _position_target(self, msg) -> OffboardSetpoint:
-        frame = self.frames.get(msg.coordinate_frame)
+    # -- SET_POSITION_TARGET_LOCAL_NED and _GLOBAL_INT --------------------------------------------
+    def _position_target(self, msg, frame_table: dict[int, Callable]) -> OffboardSetpoint:
+        frame = frame_table.get(msg.coordinate_frame)
         if frame is None:
             raise SetpointError(Rejection.FRAME, f"frame {_enum_name('MAV_FRAME', msg.coordinate_frame, 'MAV_FRAME_')}"
                                                  " unsupported")
@@ -177,7 +182,18 @@ class Offboard:
         return OffboardSetpoint(linear, angular)
 
     def _local_ned(self, msg, mask: int) -> LinearSetpoint:
-        fields = {"position": (msg.x, msg.y, msg.z), "velocity": (msg.vx, msg.vy, msg.vz),
+        return self._per_axis(mask, (msg.x, msg.y, msg.z), msg)
+
+    def _global(self, msg, mask: int, altitude_of_home: float) -> LinearSetpoint:
+        """Latitude, longitude and altitude (AMSL, or above home) as north, east, down from home
+        (each from its own field, so a per-axis mask means the same as in LOCAL_NED)."""
+        east, north, up = frames.global_to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt - altitude_of_home)
+        return self._per_axis(mask, (north, east, -up), msg)
+
+    def _per_axis(self, mask: int, position_ned, msg) -> LinearSetpoint:
+        """Per NED axis: position (relative to home) wins, velocity and acceleration are its
+        feed-forward; then velocity; then acceleration."""
+        fields = {"position": position_ned, "velocity": (msg.vx, msg.vy, msg.vz),
                   "acceleration": (msg.afx, msg.afy, msg.afz)}
         bits = {"position": POSITION_BITS, "velocity": VELOCITY_BITS, "acceleration": ACCELERATION_BITS}
         used = {name: [not mask & bit for bit in bits[name]] for name in fields}

@@ -143,6 +143,25 @@ def test_yaw_rate_setpoint_turns_while_the_position_holds(sitl):
     assert math.dist((pos.x, pos.y, pos.z), HOVER) < 0.03
 
 
+def _lat_lon(north, east):
+    """Flat earth around PX4 SITL's home (47.397742, 8.545594), WGS-84 equatorial radius."""
+    lat0, lon0, radius = 47.397742, 8.545594, 6378137.0
+    return (int(round((lat0 + math.degrees(north / radius)) * 1e7)),
+            int(round((lon0 + math.degrees(east / (radius * math.cos(math.radians(lat0))))) * 1e7)))
+
+
+def test_global_position_setpoints_in_both_altitude_frames(sitl):
+    server, gcs = sitl
+    hover(server, gcs)
+    for frame, (north, east, up), alt in ((ML.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, (1.0, 1.0, 2.0), 2.0),
+                                          (ML.MAV_FRAME_GLOBAL_INT, (-1.0, 0.5, 3.0), 488.0 + 3.0)):
+        lat, lon = _lat_lon(north, east)
+        got = fly(server, gcs, 6.0, lambda t: gcs.mav.set_position_target_global_int_send(
+            0, 1, 1, frame, POSITION, lat, lon, alt, 0, 0, 0, 0, 0, 0, 0.0, 0.0))
+        pos = got["LOCAL_POSITION_NED"][-1]
+        assert math.dist((pos.x, pos.y, pos.z), (north, east, -up)) < 0.03, frame
+
+
 def _rms_lag(server, gcs, mask, amplitude=0.5, omega=1.5, seconds=7.0, settle=2.5):
     """Fly north along x = A sin(w t) with a setpoint type; RMS of the telemetry's x against the
     target at the telemetry's own timestamps, after ``settle`` s."""
@@ -294,6 +313,9 @@ UNSUPPORTED = [
      "frame LOCAL_OFFSET_NED unsupported"),
     ("BODY_OFFSET_NED", lambda g: position_target(g, VELOCITY, frame=ML.MAV_FRAME_BODY_OFFSET_NED),
      "frame BODY_OFFSET_NED unsupported"),
+    ("terrain altitude", lambda g: g.mav.set_position_target_global_int_send(
+        0, 1, 1, ML.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, POSITION, *_lat_lon(0, 0), 2.0, 0, 0, 0, 0, 0, 0, 0, 0),
+     "frame GLOBAL_TERRAIN_ALT_INT unsupported"),
     ("force", lambda g: position_target(g, keep("AX", "AY", "AZ") | ML.POSITION_TARGET_TYPEMASK_FORCE_SET),
      "FORCE_SET"),
     ("body position", lambda g: position_target(g, POSITION, HOVER, frame=ML.MAV_FRAME_BODY_NED),
