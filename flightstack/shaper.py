@@ -241,8 +241,15 @@ class SetpointShaper:
         self.sync_linear(reference.position, reference.velocity, reference.acceleration)
         self.sync_angular(reference.attitude, reference.angular_velocity, reference.angular_acceleration)
 
-    def sync_linear(self, position, velocity, acceleration) -> None:
-        """Put the linear state at (p, v, a) and hold that position (a bumpless start)."""
+    def sync_linear(self, position, velocity, acceleration, clip: bool = False) -> None:
+        """Put the linear state at (p, v, a) and hold that position (a bumpless start). ``clip``:
+        v and a clipped to the limits first (a vehicle flung by a wrench setpoint must not hand its
+        speed on to the reference; a reference of our own is left as it is, with no jump)."""
+        lim = self._limits
+        if clip:
+            velocity = np.clip(velocity, [-lim[L_VXY], -lim[L_VXY], -lim[L_VDN]], [lim[L_VXY], lim[L_VXY], lim[L_VUP]])
+            acceleration = np.clip(acceleration, [-lim[L_AXY], -lim[L_AXY], -lim[L_ADN]],
+                                   [lim[L_AXY], lim[L_AXY], lim[L_AUP]])
         self.lin[:, 0] = position
         self.lin[:, 1] = velocity
         self.lin[:, 2] = acceleration
@@ -250,8 +257,13 @@ class SetpointShaper:
         self.targets[:3, T_POS] = self.lin[:, 0]
         self.modes[:3] = AxisMode.POSITION
 
-    def sync_angular(self, attitude, angular_velocity, angular_acceleration) -> None:
-        """Put the attitude state at (R, w, dw) and hold that attitude (a bumpless start)."""
+    def sync_angular(self, attitude, angular_velocity, angular_acceleration, clip: bool = False) -> None:
+        """Put the attitude state at (R, w, dw) and hold that attitude (a bumpless start); ``clip``
+        as in ``sync_linear``."""
+        lim = self._limits
+        if clip:
+            angular_velocity = np.clip(angular_velocity, -lim[L_WMAX], lim[L_WMAX])
+            angular_acceleration = np.clip(angular_acceleration, -lim[L_DWMAX], lim[L_DWMAX])
         self.anchor = np.array(attitude, dtype=float)
         self.ang[:, 0] = 0.0
         self.ang[:, 1] = angular_velocity     # J_r(0) = I

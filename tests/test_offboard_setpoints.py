@@ -93,7 +93,7 @@ def hover(server, gcs, ned=HOVER, yaw=0.0):
         if (math.dist((pos.x, pos.y, pos.z), ned) < 0.03 and math.hypot(pos.vx, pos.vy, pos.vz) < 0.03
                 and abs(math.remainder(att.yaw - yaw, math.tau)) < 0.01):
             return
-    raise AssertionError("no hover")
+    raise AssertionError(f"no hover: at {pos}, {att}, mode {server.commander.mode}")
 
 
 def in_window(msgs, start_s):
@@ -297,14 +297,18 @@ def test_wrench_setpoint_is_allocated_exactly_when_feasible(sitl):
     assert np.allclose(made, wrench_flu, atol=5e-3)
     assert np.all(thrust >= veh.thrust_min - 1e-6) and np.all(thrust <= veh.thrust_max + 1e-6)
     # An infeasible wrench (400 N up; the rotors pointing up make ~120 N), sent once and replaced
-    # at once: bounds hold, the bounded fit is reported.
-    infeasible_before = server.stack.allocator.status_counts[AllocationStatus.WRENCH_INFEASIBLE]
+    # as soon as the allocator met it: bounds hold, the bounded fit is reported.
+    counts = server.stack.allocator.status_counts
+    infeasible_before = counts[AllocationStatus.WRENCH_INFEASIBLE]
     gcs.mav.set_actuator_control_target_send(0, WRENCH_GROUP, 1, 1, [0.0, 0.0, 0.0, 0.0, 0.0, -400.0, 0.0, 0.0])
+    deadline = time.monotonic() + 2.0
+    while counts[AllocationStatus.WRENCH_INFEASIBLE] == infeasible_before and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert counts[AllocationStatus.WRENCH_INFEASIBLE] > infeasible_before
     got = fly(server, gcs, 0.5, lambda t: gcs.mav.set_actuator_control_target_send(0, WRENCH_GROUP, 1, 1, controls))
     for msg in got["ACTUATOR_OUTPUT_STATUS"]:
         _, thrust = _allocated_wrench(server, msg)
         assert np.all(thrust >= veh.thrust_min - 1e-6) and np.all(thrust <= veh.thrust_max + 1e-6)
-    assert server.stack.allocator.status_counts[AllocationStatus.WRENCH_INFEASIBLE] > infeasible_before
     hover(server, gcs)                                               # and position setpoints take over again
 
 

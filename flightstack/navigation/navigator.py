@@ -317,7 +317,8 @@ class Navigator:
     def _apply_offboard(self, estimate: StateEstimate | None) -> Reference:
         """Step the shaper toward the offboard setpoint. A new setpoint replaces the targets (which
         then move along their feed-forward until the next). While a force (torque) is given directly,
-        the shaped position (attitude) follows the estimate, so that leaving it is bumpless."""
+        the shaped position (attitude) follows the estimate, its rates within the shaper's limits,
+        so that leaving it is bumpless."""
         sp, shaper = self._offboard, self._shaper
         if self._offboard_new:
             lin = sp.linear
@@ -325,9 +326,9 @@ class Navigator:
             shaper.set_angular(sp.angular.attitude, sp.angular.rate)
             self._offboard_new = False
         if estimate is not None and sp.force_body is not None:
-            shaper.sync_linear(estimate.position, estimate.velocity, np.zeros(3))
+            shaper.sync_linear(estimate.position, estimate.velocity, np.zeros(3), clip=True)
         if estimate is not None and sp.torque_body is not None:
-            shaper.sync_angular(estimate.attitude, estimate.angular_velocity, np.zeros(3))
+            shaper.sync_angular(estimate.attitude, estimate.angular_velocity, np.zeros(3), clip=True)
         ref = shaper.step()
         ref.force_body, ref.torque_body = sp.force_body, sp.torque_body
         return ref
