@@ -123,7 +123,7 @@ class Offboard:
         self.module = module
         self._last_attitude_setpoint = -math.inf      # monotonic time of the last SET_ATTITUDE_TARGET
         self._last_position_setpoint = -math.inf      # ... and SET_POSITION_TARGET_LOCAL_NED
-        #: frame -> (message, type_mask) -> LinearSetpoint, per message
+        #: coordinate_frame -> handler(message, type_mask) -> LinearSetpoint, one table per message
         self.frames: dict[int, Callable] = {
             ML.MAV_FRAME_LOCAL_NED: self._local_ned,
             ML.MAV_FRAME_BODY_NED: self._body_ned,
