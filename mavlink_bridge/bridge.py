@@ -48,6 +48,7 @@ from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-e
 from .params import ParamTable
 from .receiver import BAD_DATA_COUNTERS, RX_BUDGET, RX_DRAIN_MAX, RX_MAX_DATAGRAM, Receiver, parse_datagram  # noqa: F401
 from .streams import DATA_STREAMS, DEFAULT_RATES, MAX_STREAM_RATE, MESSAGE_IDS, MESSAGE_NAMES, Streams  # noqa: F401
+from .signing import SetupSigning, Signing
 from .timesync import Timesync
 from .tlog import TlogWriter
 
@@ -71,6 +72,10 @@ RX_SOCKET_BUFFER = 64 * 1024
 #: back, and MAVLink's request protocols retry what was suppressed.
 ANSWER_BURST = 100
 ANSWER_RATE = 200.0
+#: A link that has been quiet this long [s] is lost (PX4's COM_DL_LOSS_T default). The vehicle
+#: carries on (PX4's NAV_DLL_ACT 0: a mission in progress is flown to its end); the loss is
+#: counted and announced, and so is the link's return.
+LINK_LOSS_S = 10.0
 
 
 @dataclass
@@ -114,6 +119,9 @@ class _Link:
     answers: TokenBucket
     last_rx: float = 0.0
     param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
+    link_id: int = 0                       # MAVLink 2 signing's link id (the link's index)
+    lost: bool = False                     # quiet for LINK_LOSS_S after having talked
+    parser: ML.MAVLink | None = None       # when signing, a parser apart from the signing packer
 
 
 class MavlinkBridge:
@@ -129,12 +137,13 @@ class MavlinkBridge:
             normalization (``effectiveness.normalized_force_scale``); None: thrust setpoints refused.
         rx_budget: datagrams parsed per link per iteration (the rest are dropped unparsed).
         answer_rate, answer_burst: the token bucket of each link's answers [packets/s, packets].
+        signing: MAVLink 2 signing (None: packets go out unsigned, signatures in are not checked).
     """
 
     def __init__(self, commander: Commander, params: ParamTable, telemetry: Callable[[], TelemetrySnapshot | None],
                  links: list[LinkConfig], sysid: int = 1, compid: int = 1, tlog_path=None,
                  thrust_max: float = 1.0, rx_budget: int = RX_BUDGET, answer_rate: float = ANSWER_RATE,
-                 answer_burst: float = ANSWER_BURST, force_scale=None) -> None:
+                 answer_burst: float = ANSWER_BURST, signing: Signing | None = None, force_scale=None) -> None:
         self.commander = commander
         self.params = params
         self.telemetry = telemetry
@@ -142,6 +151,8 @@ class MavlinkBridge:
         self.thrust_max = thrust_max
         self.force_scale = None if force_scale is None else np.asarray(force_scale, float)
         self.counters: Counter[str] = Counter()
+        self.signing = signing
+        self.link_loss_s = LINK_LOSS_S
         self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         self._stop = threading.Event()
@@ -153,7 +164,8 @@ class MavlinkBridge:
         self.commands = Commands(self)
         self.missions = MissionProtocol(self)
         self.param_protocol = ParamProtocol(self, params)
-        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self)):
+        for part in (self.streams, self.commands, self.missions, self.param_protocol, Offboard(self), Timesync(self),
+                     SetupSigning(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
         self.links: list[_Link] = []
@@ -165,8 +177,15 @@ class MavlinkBridge:
             sock.setblocking(False)
             mav = ML.MAVLink(None, srcSystem=sysid, srcComponent=compid)
             mav.robust_parsing = True
-            self.links.append(_Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port),
-                                    TokenBucket(answer_rate, answer_burst)))
+            link = _Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port), TokenBucket(answer_rate, answer_burst),
+                         link_id=len(self.links))
+            if signing is not None:
+                # pymavlink's parser would check signatures itself once its packer has a key (and
+                # would let a forged timestamp lock a stream out): a parser of its own, no key.
+                signing.configure(mav, link.link_id)
+                link.parser = ML.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+                link.parser.robust_parsing = True
+            self.links.append(link)
 
     @property
     def rates(self) -> dict[str, float]:
@@ -209,6 +228,7 @@ class MavlinkBridge:
                 self._continue_param_lists()
                 self._forward_commander_news()
                 self.missions.upload_timeouts(now)
+                self._check_link_loss(now)
             except Exception as exc:  # noqa: BLE001: the bridge must outlive any one bad message
                 self.counters["bridge_errors"] += 1
                 self.statustext(f"bridge error: {type(exc).__name__}", ML.MAV_SEVERITY_ERROR)
@@ -223,6 +243,15 @@ class MavlinkBridge:
     # The steps of an iteration, callable one at a time by tests on an unstarted bridge.
     def _receive(self, link: _Link) -> bool:
         return self.receiver.receive(link)
+
+    def _check_link_loss(self, now: float) -> None:
+        for link in self.links:
+            quiet = link.last_rx > 0 and now - link.last_rx > self.link_loss_s
+            if quiet != link.lost:
+                link.lost = quiet
+                self.counters["link_lost" if quiet else "link_regained"] += 1
+                self.statustext(f"{link.config.name} link {'lost' if quiet else 'regained'}",
+                                ML.MAV_SEVERITY_WARNING if quiet else ML.MAV_SEVERITY_INFO)
 
     def _continue_param_lists(self) -> None:
         self.param_protocol.continue_lists(self.links)
@@ -241,6 +270,8 @@ class MavlinkBridge:
 
     def send(self, link: _Link, msg) -> None:
         try:
+            if self.signing is not None:
+                self.signing.stamp(link.mav)
             buf = msg.pack(link.mav)
             link.sock.sendto(buf, link.remote)
         except OSError:
