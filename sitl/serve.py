@@ -23,6 +23,7 @@ from flightstack.params import DECLARATIONS, ParamType
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
+from flightstack.effectiveness import normalized_force_scale
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
@@ -128,7 +129,8 @@ class SitlServer:
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
             sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]),
-            vehicle=vehicle, signing=self._make_signing(), **self._log_bridge_args())
+            vehicle=vehicle, signing=self._make_signing(),
+            force_scale=normalized_force_scale(vehicle.allocation_matrix, vehicle.thrust_max), **self._log_bridge_args())
         if self.flight_log is not None:
             log = self.flight_log
             self.bridge.statustext_listeners.append(lambda text, severity: log.log_message(text, LogLevel(severity)))
