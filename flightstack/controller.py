@@ -1,6 +1,9 @@
 """Controller stage: position PID and geometric attitude law -> desired wrench (paper Sec. III-B).
 
-The equations are in ``equations.py``; this stage holds the integrator and the gains.
+The equations are in ``equations.py``; this stage holds the integrator and the gains. Anti-windup
+as PX4's rate controller does with control_allocator_status: the allocator publishes the wrench
+it could not make, and on an axis whose world force is saturated the integrator does not grow in
+the direction that asks for more of it (it may still unwind).
 """
 
 from __future__ import annotations
@@ -10,6 +13,10 @@ import numpy as np
 from .equations import attitude_torque, body_wrench_request, position_force
 from .messages import Reference, StateEstimate, WrenchRequest
 from .vehicle import ControllerGains, VehicleParams
+
+#: an unallocated world force component beyond this [N] marks the axis saturated in its direction
+#: (an exact allocation leaves ~1e-13 N; a clipped one newtons)
+SATURATION_THRESHOLD_N = 1e-6
 
 
 class Controller:
@@ -22,9 +29,15 @@ class Controller:
         self.gains = vehicle.gains if gains is None else gains
         self.dt = vehicle.dt
         self.position_integral = np.zeros(3)
+        self.unallocated_wrench = np.zeros(6)
 
     def reset(self) -> None:
         self.position_integral = np.zeros(3)
+        self.unallocated_wrench = np.zeros(6)
+
+    def set_allocator_status(self, unallocated_wrench_body: np.ndarray) -> None:
+        """The allocator's unallocated body wrench (6,) of the last tick (PX4's control_allocator_status)."""
+        self.unallocated_wrench = unallocated_wrench_body
 
     def update(self, estimate: StateEstimate, reference: Reference) -> WrenchRequest:
         g, veh = self.gains, self.vehicle
@@ -36,8 +49,22 @@ class Controller:
         torque = attitude_torque(estimate.attitude, estimate.angular_velocity, reference.attitude,
                                  reference.angular_velocity, reference.angular_acceleration,
                                  veh.inertia, g.attitude_p, g.attitude_d)
+        unallocated = self.unallocated_wrench
+        if unallocated[0] != 0.0 or unallocated[1] != 0.0 or unallocated[2] != 0.0:
+            force, integral = self._hold_saturated_axes(estimate.attitude @ unallocated[:3], force, integral)
         wrench = body_wrench_request(estimate.attitude, force, torque)
         if np.all(np.isfinite(wrench)):
             # A non-finite estimate must not poison the integrator for the rest of the flight.
             self.position_integral = integral
         return WrenchRequest(force, torque, wrench, self.position_integral)
+
+    def _hold_saturated_axes(self, unallocated_force_world: np.ndarray, force: np.ndarray,
+                             integral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Undo this tick's integrator step on each world axis where it pushes further into saturation."""
+        k_i = self.gains.position_i
+        growth = k_i * (integral - self.position_integral)          # the step's change of the force [N]
+        held = (((unallocated_force_world > SATURATION_THRESHOLD_N) & (growth > 0.0))
+                | ((unallocated_force_world < -SATURATION_THRESHOLD_N) & (growth < 0.0)))
+        if not held.any():
+            return force, integral
+        return force - np.where(held, growth, 0.0), np.where(held, self.position_integral, integral)

@@ -66,6 +66,8 @@ class AllocationStatus(enum.IntEnum):
     INPUT_REJECTED = 2      # non-finite wrench request: previous command held
     SOLVER_FAILED = 3       # QP solver failed on a feasible-looking problem: bounded fit used
     MARGIN_RELAXED = 4      # wrench made exactly, but only with a motor inside the thrust margin
+    SATURATED = 5           # the algorithm clipped or desaturated: part of the wrench unallocated
+                            # (pinv/seqdesat; the wrench may still have been feasible)
 
 
 class AllocationSource(enum.IntEnum):
@@ -86,6 +88,8 @@ class ActuatorCommand:
     nominal: np.ndarray           # (n,) N, u0 = A^+ wrench
     status: AllocationStatus
     source: AllocationSource
+    unallocated_wrench: np.ndarray  # (6,) [N, N m] body wrench requested but not made, w - A u_cmd
+                                    # (PX4's control_allocator_status; the controller's anti-windup)
 
 
 @dataclass(slots=True)
@@ -105,5 +109,5 @@ class TelemetrySnapshot:
     landed: bool
     mission_current: int
     mission_count: int
-    allocator: str                # "mbno" | "cilqr"
+    allocator: str                # an allocator name (flightstack.allocation.ALLOCATOR_NAMES)
     tick_compute_s: float         # s, the last tick's flight-stack time

@@ -185,7 +185,8 @@ def make_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
-    serve.add_argument("--allocator", default="mbno", help="mbno or cilqr (switchable in flight: CA_ALLOCATOR)")
+    serve.add_argument("--allocator", default="mbno",
+                       help=f"one of: {', '.join(ALLOCATORS)} (switchable in flight: CA_ALLOCATOR)")
     serve.add_argument("--vehicle", default="omniocta")
     serve.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     serve.add_argument("--lockstep", action="store_true",

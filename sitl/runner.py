@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
@@ -23,7 +24,7 @@ from .metrics import compute_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
 
-ALLOCATORS = ("mbno", "cilqr")
+ALLOCATORS = ALLOCATOR_NAMES      # the registry's names (flightstack/allocation/registry.py)
 
 
 @dataclass
@@ -62,18 +63,17 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
           realtime: bool = False) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
-    allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
+    allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
     """
-    if allocator not in ALLOCATORS:
-        raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
+    spec = allocator_spec(allocator)
     setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     source = None
-    margin = 0.0
-    if allocator == "cilqr":
-        planner = planner or PlannerSettings()
+    planner = planner or PlannerSettings()
+    if spec.plans:
         source = CiLQRPlanner(vehicle, setpoints, planner, realtime=realtime)
-        margin = planner.model.thrust_margin       # the plan-tracking QP keeps the planner's bound
-    stack = FlightStack(vehicle, setpoints, reference_source=source, thrust_margin=margin)
+    # the plan-tracking QP keeps the planner's thrust margin
+    stack = FlightStack(vehicle, setpoints, reference_source=source,
+                        algorithm=spec.build(vehicle, planner.model.thrust_margin))
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(

@@ -18,7 +18,7 @@ from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.allocation import MBNOAllocator
+from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
@@ -29,7 +29,6 @@ from mavlink_bridge.params import Param, ParamTable
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
-ALLOCATOR_NAMES = ("mbno", "cilqr")
 
 
 @dataclasses.dataclass
@@ -57,8 +56,7 @@ class SitlServer:
                  planner_settings: PlannerSettings | None = None) -> None:
         self.vehicle = vehicle
         self.config = cfg = config or ServeConfig()
-        if cfg.allocator not in ALLOCATOR_NAMES:
-            raise ValueError(f"unknown allocator {cfg.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
+        allocator_spec(cfg.allocator)              # ValueError naming the choices
         if not cfg.speed > 0:
             raise ValueError(f"speed must be > 0, got {cfg.speed}")
         n = vehicle.rotor_count
@@ -69,10 +67,10 @@ class SitlServer:
                            ground=True)
         self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
-        if cfg.allocator == "cilqr":
-            self.stack.reference_source = self._make_planner()
-            self.stack.allocator.algorithm = self._make_algorithm("cilqr")
-            self.allocator = "cilqr"
+        if cfg.allocator != "mbno":
+            self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
+            self.stack.allocator.algorithm = self._make_algorithm(cfg.allocator)
+            self.allocator = cfg.allocator
         self.params = self._build_params()
         self._snapshot: TelemetrySnapshot | None = None
         self.tick = 0
@@ -93,17 +91,17 @@ class SitlServer:
     def _make_planner(self) -> CiLQRPlanner:
         return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
 
-    def _make_algorithm(self, name: str) -> MBNOAllocator:
+    def _make_algorithm(self, name: str) -> ControlAllocation:
         """The allocation algorithm for an allocator: CiLQR's plan tracking keeps its thrust margin."""
-        margin = self.planner_settings.model.thrust_margin if name == "cilqr" else 0.0
-        return MBNOAllocator(self.vehicle, margin)
+        return allocator_spec(name).build(self.vehicle, self.planner_settings.model.thrust_margin)
 
     def set_allocator(self, name: str) -> None:
-        """Switch MBNO <-> CiLQR in flight. The planner and the algorithm (with its margin) are built
+        """Switch allocators in flight. The planner and the algorithm (with its margin) are built
         here (not in the loop) and installed by the loop at a tick boundary."""
         if name == self.allocator:
             return
-        self._pending_source = (self._make_planner() if name == "cilqr" else None, self._make_algorithm(name))
+        self._pending_source = (self._make_planner() if allocator_spec(name).plans else None,
+                                self._make_algorithm(name))
         self.allocator = name
 
     def _install_pending_source(self, tick: int = 0) -> None:
@@ -156,8 +154,9 @@ class SitlServer:
                 self._set_gains(**{attr: arr})
             return apply
 
-        t.add(Param("CA_ALLOCATOR", INT32, ALLOCATOR_NAMES.index(self.allocator), 0, 1, "",
-                    "control allocation: 0 MBNO, 1 CiLQR (switchable in flight)",
+        t.add(Param("CA_ALLOCATOR", INT32, ALLOCATOR_NAMES.index(self.allocator), 0, len(ALLOCATOR_NAMES) - 1, "",
+                    "control allocation: " + ", ".join(f"{i} {name}" for i, name in enumerate(ALLOCATOR_NAMES))
+                    + " (switchable in flight)",
                     lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)])))
         t.add(Param("CTL_POS_P", REAL32, float(g.position_p[0]), 0.0, 500.0, "N/m", "position gain K_p", gain3("position_p", (0, 1, 2))))
         t.add(Param("CTL_POS_D", REAL32, float(g.position_d[0]), 0.0, 500.0, "N s/m", "velocity gain K_d", gain3("position_d", (0, 1, 2))))

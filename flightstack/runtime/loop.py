@@ -13,7 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
-from ..allocator import AllocatorStage
+from ..allocation.base import ControlAllocation
+from ..allocation.stage import AllocatorStage
 from ..controller import Controller
 from ..equations import rigid_body_step
 from ..estimator import Estimator
@@ -61,9 +62,9 @@ class FlightStack:
     def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
                  reference_source: NullspaceReferenceSource | None = None,
                  initial_motor_thrust: np.ndarray | None = None, report=None,
-                 thrust_margin: float = 0.0) -> None:
+                 thrust_margin: float = 0.0, algorithm: ControlAllocation | None = None) -> None:
         self.vehicle = vehicle
-        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin)
+        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin, algorithm=algorithm)
         if initial_motor_thrust is None:
             initial_motor_thrust = self.allocator.last_command.thrust
         self.estimator = Estimator(vehicle, initial_motor_thrust)
@@ -92,7 +93,8 @@ class FlightStack:
         t3 = clock()
         x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
         t4 = clock()
-        command = self.allocator.update(k, wrench, x_ref)
+        command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust)
+        self.controller.set_allocator_status(command.unallocated_wrench)
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
@@ -110,7 +112,7 @@ class FlightStack:
         zero = np.zeros(n)
         wrench = WrenchRequest(np.zeros(3), np.zeros(3), np.zeros(6), self.controller.position_integral)
         command = ActuatorCommand(k, np.maximum(zero, self.vehicle.thrust_min), np.zeros(n - 6), zero,
-                                  AllocationStatus.OK, AllocationSource.IDLE)
+                                  AllocationStatus.OK, AllocationSource.IDLE, np.zeros(6))
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)

@@ -1,0 +1,110 @@
+"""Allocator stage: the glue between the controller's wrench and the motors (PX4's control_allocator
+module). It picks the nullspace reference (zero for MBNO, or the planner's X_plan for the tick),
+runs the allocation algorithm (any ``ControlAllocation``), publishes the unallocated wrench (PX4's
+control_allocator_status) and guarantees a finite, in-bounds command on every tick: a rejected input
+holds the previous command and is counted and reported.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from ..messages import ActuatorCommand, AllocationSource, AllocationStatus, WrenchRequest
+from .base import ControlAllocation, NonFiniteInputError
+from .mbno import MBNOAllocator
+
+if TYPE_CHECKING:
+    from ..vehicle import VehicleParams
+
+
+class AllocatorStage:
+    """period: every tick. update(tick, wrench, nullspace_reference, motor_thrust) -> ActuatorCommand.
+
+    Args:
+        vehicle: the vehicle's parameters.
+        initial_thrust: (n,) command held if the very first request is rejected [N].
+        report: callable(str) told of each rejected input (e.g. a STATUSTEXT sender).
+        thrust_margin: idle band above u_min [N] of the default MBNO algorithm, the same as the planner's.
+        algorithm: the allocation algorithm (default MBNO); ``algorithm`` may be replaced later, and
+            the stage's actuator bounds (``set_actuator_bounds``) are applied to the new one.
+    """
+
+    period_ticks = 1
+
+    def __init__(self, vehicle: VehicleParams, initial_thrust: np.ndarray | None = None,
+                 report: Callable[[str], None] | None = None, thrust_margin: float = 0.0,
+                 algorithm: ControlAllocation | None = None) -> None:
+        self.vehicle = vehicle
+        self.actuator_min = np.array(vehicle.thrust_min, float)
+        self.actuator_max = np.array(vehicle.thrust_max, float)
+        self._algorithm = algorithm if algorithm is not None else MBNOAllocator(vehicle, thrust_margin)
+        self._apply_bounds(self._algorithm)
+        k = self._algorithm.nullspace.shape[1]
+        hover = self._algorithm.allocate(vehicle.hover_wrench_body())
+        self._last = ActuatorCommand(-1, hover.thrust if initial_thrust is None else np.asarray(initial_thrust, float),
+                                     np.zeros(k), hover.nominal, AllocationStatus.OK, AllocationSource.MBNO,
+                                     np.zeros(6))
+        self.status_counts: Counter[AllocationStatus] = Counter()
+        self.report = report or (lambda message: None)
+
+    @property
+    def algorithm(self) -> ControlAllocation:
+        return self._algorithm
+
+    @algorithm.setter
+    def algorithm(self, algorithm: ControlAllocation) -> None:
+        self._apply_bounds(algorithm)
+        self._algorithm = algorithm
+
+    def _apply_bounds(self, algorithm: ControlAllocation) -> None:
+        if not (np.array_equal(algorithm.u_min, self.actuator_min) and np.array_equal(algorithm.u_max, self.actuator_max)):
+            algorithm.set_effectiveness_and_bounds(algorithm.effectiveness, self.actuator_min, self.actuator_max)
+
+    def set_actuator_bounds(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
+        """Per-motor thrust bounds (n,) [N] for every later tick, of this and any later algorithm
+        (a failed motor: [0, 0]). Bounds outside the vehicle's, non-finite or crossed raise ValueError."""
+        n = self.vehicle.rotor_count
+        u_min = np.array(u_min, dtype=float)
+        u_max = np.array(u_max, dtype=float)
+        if u_min.shape != (n,) or u_max.shape != (n,) or not (np.all(np.isfinite(u_min)) and np.all(np.isfinite(u_max))):
+            raise ValueError(f"actuator bounds must be {n} finite numbers each")
+        if np.any(u_min > u_max) or np.any(u_min < self.vehicle.thrust_min) or np.any(u_max > self.vehicle.thrust_max):
+            raise ValueError(f"actuator bounds must satisfy thrust_min <= u_min <= u_max <= thrust_max, got {u_min}, {u_max}")
+        self.actuator_min, self.actuator_max = u_min, u_max
+        self._apply_bounds(self._algorithm)
+
+    @property
+    def last_command(self) -> ActuatorCommand:
+        """The command of the latest tick (the hover allocation before the first)."""
+        return self._last
+
+    def update(self, tick: int, wrench: WrenchRequest, nullspace_reference: np.ndarray | None = None,
+               motor_thrust: np.ndarray | None = None) -> ActuatorCommand:
+        """motor_thrust: the estimator's u_act (n,) [N], for the algorithms that model the motors."""
+        if nullspace_reference is not None and not np.all(np.isfinite(nullspace_reference)):
+            self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
+            self.report(f"allocator: non-finite plan at tick {tick} rejected, MBNO used")
+            nullspace_reference = None
+        if motor_thrust is not None and not np.all(np.isfinite(motor_thrust)):
+            motor_thrust = None      # a bad motor estimate must not cost the tick its allocation
+        source = AllocationSource.MBNO if nullspace_reference is None else AllocationSource.PLAN
+        try:
+            result = self._algorithm.allocate(wrench.wrench_body, nullspace_reference, motor_thrust)
+        except NonFiniteInputError as exc:
+            self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
+            self.report(f"allocator: input rejected at tick {tick}, holding previous command: {exc}")
+            last = self._last
+            # The held command makes the wrench it made before; what this tick wanted is unknown, so
+            # nothing is reported unallocated (the integrator of a non-finite tick is held anyway).
+            command = ActuatorCommand(tick, last.thrust, last.nullspace_coordinates, last.nominal,
+                                      AllocationStatus.INPUT_REJECTED, last.source, np.zeros(6))
+            self._last = command
+            return command
+        self.status_counts[result.status] += 1
+        command = ActuatorCommand(tick, result.thrust, result.nullspace_coordinates, result.nominal,
+                                  result.status, source, result.unallocated_wrench)
+        self._last = command
+        return command
