@@ -35,6 +35,7 @@ def predicted_change_cost(u_cmd: np.ndarray, u_act: np.ndarray, alpha_rise: floa
 
 class OneStepActuationAllocator(MBNOAllocator):
     name = "asym1"
+    uses_motor_state = True
 
     def __init__(self, vehicle: VehicleParams, thrust_margin: float = 0.0, max_patterns: int = 8) -> None:
         self.alpha_rise, self.alpha_fall = vehicle.motor_alphas()

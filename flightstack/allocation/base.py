@@ -79,6 +79,8 @@ class ControlAllocation(abc.ABC):
     """
 
     name: ClassVar[str]
+    #: reads allocate()'s motor_thrust (the stage passes the estimator's u_act only then)
+    uses_motor_state: ClassVar[bool] = False
 
     def __init__(self, vehicle: VehicleParams) -> None:
         self.vehicle = vehicle
@@ -116,11 +118,18 @@ class ControlAllocation(abc.ABC):
         """Allocate a body wrench (6,) [N, N m]. nullspace_reference X_ref (k,) (plan tracking) and
         motor_thrust u_act (n,) [N] (the estimator's motor state) are used by the algorithms that
         need them. Raises NonFiniteInputError for a non-finite or malformed input."""
+        return self._allocate_checked(*self._checked_inputs(wrench_body, nullspace_reference, motor_thrust))
+
+    def _checked_inputs(self, wrench_body, nullspace_reference, motor_thrust):
         w = checked_vector(wrench_body, 6, "wrench request")
         if nullspace_reference is not None:
             nullspace_reference = checked_vector(nullspace_reference, self.nullspace.shape[1], "nullspace reference")
         if motor_thrust is not None:
             motor_thrust = checked_vector(motor_thrust, self.effectiveness.shape[1], "motor thrust")
+        return w, nullspace_reference, motor_thrust
+
+    def _allocate_checked(self, w: np.ndarray, nullspace_reference: np.ndarray | None,
+                          motor_thrust: np.ndarray | None) -> Allocation:
         u0 = nominal_allocation(w, self.pinv)
         thrust, status, iterations = self._allocate(w, u0, nullspace_reference, motor_thrust)
         u, allocated, unallocated, coordinates = finish_allocation(w, thrust, u0, self.effectiveness, self.nullspace,

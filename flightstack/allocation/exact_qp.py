@@ -170,3 +170,17 @@ def nullspace_allocation(nominal, H, g, N, lower, upper):
     if status != SOLVED:
         x[:] = 0.0
     return status, x, nominal + N @ x
+
+
+@njit(**_JIT)
+def least_distance_allocation(wrench, reference, pinv, N, A, lower, upper):
+    """MBNO's whole tick in one call: u0 = A^+ w, X* = argmin 1/2 |X - X_ref|^2 in bounds, u = u0 + N X*
+    (clipped against rounding), A u and w - A u. Returns (status, u, X, u0, allocated, unallocated)."""
+    k = N.shape[1]
+    nominal = pinv @ wrench
+    H = np.eye(k)
+    status, x, u = nullspace_allocation(nominal, H, -reference, N, lower, upper)
+    for i in range(u.shape[0]):
+        u[i] = min(max(u[i], lower[i]), upper[i])
+    allocated = A @ u
+    return status, u, x, nominal, allocated, wrench - allocated

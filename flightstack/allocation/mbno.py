@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..messages import AllocationStatus
-from .base import ControlAllocation, NonFiniteInputError  # noqa: F401  (re-exported)
-from .exact_qp import SOLVED, nullspace_allocation
+from .base import Allocation, ControlAllocation, NonFiniteInputError  # noqa: F401  (re-exported)
+from .exact_qp import SOLVED, least_distance_allocation, nullspace_allocation
 from .nullspace_qp import NullspaceQP
 
 if TYPE_CHECKING:
@@ -94,3 +94,16 @@ class MBNOAllocator(ControlAllocation):
     def _allocate(self, wrench, nominal, nullspace_reference, motor_thrust):
         reference = self._zero if nullspace_reference is None else nullspace_reference
         return self.solve_static(wrench, nominal, self._identity, -reference)
+
+    def allocate(self, wrench_body: np.ndarray, nullspace_reference: np.ndarray | None = None,
+                 motor_thrust: np.ndarray | None = None) -> Allocation:
+        """As ``ControlAllocation.allocate``; the common tick (k <= 2, the QP with the margin
+        feasible) is one compiled call, the rest takes the general path."""
+        w, reference, motor_thrust = self._checked_inputs(wrench_body, nullspace_reference, motor_thrust)
+        if self.solver.exact and type(self)._allocate is MBNOAllocator._allocate:
+            status, u, x, u0, allocated, unallocated = least_distance_allocation(
+                w, self._zero if reference is None else reference, self.pinv, self.nullspace, self.effectiveness,
+                self.solver.lower, self.solver.upper)
+            if status == SOLVED:
+                return Allocation(u, x, u0, AllocationStatus.OK, 0, allocated, unallocated)
+        return self._allocate_checked(w, reference, motor_thrust)

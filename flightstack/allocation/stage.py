@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ..messages import ActuatorCommand, AllocationSource, AllocationStatus, WrenchRequest
-from .base import ControlAllocation, NonFiniteInputError
+from .base import ControlAllocation, NonFiniteInputError, all_finite
 from .mbno import MBNOAllocator
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ class AllocatorStage:
             self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
             self.report(f"allocator: non-finite plan at tick {tick} rejected, MBNO used")
             nullspace_reference = None
-        if motor_thrust is not None and not np.all(np.isfinite(motor_thrust)):
+        if not self._algorithm.uses_motor_state or (motor_thrust is not None and not all_finite(motor_thrust)):
             motor_thrust = None      # a bad motor estimate must not cost the tick its allocation
         source = AllocationSource.MBNO if nullspace_reference is None else AllocationSource.PLAN
         try:
