@@ -451,3 +451,32 @@ def test_closed_loop_hover_holds_position(vehicle, name):
     assert error[0] > 0.13
     assert np.max(error[-250:]) < 0.01, f"{name}: {np.max(error[-250:]):.4f} m off after 3 s"
     assert np.max(error) < 0.2
+
+
+# -- selectable in flight: CA_ALLOCATOR over real MAVLink -------------------------------------------
+def test_serve_starts_with_any_allocator_and_switches_by_parameter(tmp_path):
+    import struct
+
+    from mavlink_helpers import sim_wait, start_sitl, wait  # sets MAVLINK20 before pymavlink loads
+    from pymavlink import mavutil
+    server, gcs = start_sitl(tmp_path, allocator="asym1")
+    try:
+        wait(gcs, "HEARTBEAT", timeout=30)
+        assert type(server.stack.allocator.algorithm).__name__ == "OneStepActuationAllocator"
+        gcs.mav.param_request_read_send(1, 1, b"CA_ALLOCATOR", -1)
+        v = wait(gcs, "PARAM_VALUE", lambda m: m.param_id == "CA_ALLOCATOR", timeout=20)
+        assert struct.unpack("<i", struct.pack("<f", v.param_value))[0] == ALLOCATOR_NAMES.index("asym1")
+        wire = struct.unpack("<f", struct.pack("<i", ALLOCATOR_NAMES.index("seqdesat")))[0]
+        gcs.mav.param_set_send(1, 1, b"CA_ALLOCATOR", wire, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        wait(gcs, "PARAM_VALUE", lambda m: m.param_id == "CA_ALLOCATOR", timeout=20)
+        sim_wait(server, 0.1)
+        assert type(server.stack.allocator.algorithm).__name__ == "SequentialDesaturationAllocator"
+        assert server.stack.reference_source is None
+        # one past the last allocator is refused
+        wire = struct.unpack("<f", struct.pack("<i", len(ALLOCATOR_NAMES)))[0]
+        gcs.mav.param_set_send(1, 1, b"CA_ALLOCATOR", wire, mavutil.mavlink.MAV_PARAM_TYPE_INT32)
+        assert "outside" in wait(gcs, "STATUSTEXT", timeout=20).text
+        assert server.allocator == "seqdesat"
+    finally:
+        server.stop()
+        gcs.close()

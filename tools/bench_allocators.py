@@ -7,7 +7,9 @@
 allocate(): the wrench requests (and motor states) a closed loop really sends, recorded from a
 short MBNO paper-scenario run, replayed --calls times per allocator after a warm-up; p50 / p99 in
 microseconds. Real-time factor: ``run_scenario("paper", NAME, duration=--duration)`` in lockstep
-(simulated seconds per wall second, the whole loop: plant, estimator, controller, allocator).
+(simulated seconds per wall second, the whole loop: plant, estimator, controller, allocator), and
+the same per second of this process's CPU time (threads included), which a loaded machine disturbs
+less than the wall clock.
 Allocators are measured interleaved, --repeats rounds, so that on a loaded machine the ratios
 between them are fairer than the absolute figures; the median round is reported.
 """
@@ -75,21 +77,27 @@ def main(argv: list[str] | None = None) -> int:
     wrenches, motors = recorded_requests(vehicle, min(args.duration, 10.0))   # also compiles/loads the kernels
     latency = {n: [] for n in names}
     factor = {n: [] for n in names}
+    cpu = {n: [] for n in names}
     for _ in range(args.repeats):
         for name in names:
             latency[name].append(allocate_latency_us(name, vehicle, wrenches, motors, args.calls))
-            factor[name].append(run_scenario("paper", name, vehicle=vehicle, duration=args.duration)
-                                .metrics["real_time_factor"])
+            cpu0 = time.process_time()
+            metrics = run_scenario("paper", name, vehicle=vehicle, duration=args.duration).metrics
+            cpu[name].append(args.duration / (time.process_time() - cpu0))
+            factor[name].append(metrics["real_time_factor"])
     rows = {}
-    print(f"{'allocator':<10} {'allocate p50 [us]':>18} {'p99 [us]':>10} {'paper RTF (lockstep)':>22} {'RTF / mbno':>11}")
+    print(f"{'allocator':<10} {'allocate p50 [us]':>18} {'p99 [us]':>10} {'paper RTF (lockstep)':>22} "
+          f"{'RTF / mbno':>11} {'sim s / CPU s':>14}")
     for name in names:
         p50 = float(np.median([a for a, _ in latency[name]]))
         p99 = float(np.median([b for _, b in latency[name]]))
-        rows[name] = {"allocate_p50_us": p50, "allocate_p99_us": p99, "real_time_factor": float(np.median(factor[name]))}
+        rows[name] = {"allocate_p50_us": p50, "allocate_p99_us": p99, "real_time_factor": float(np.median(factor[name])),
+                      "cpu_real_time_factor": float(np.median(cpu[name]))}
     base = rows.get("mbno", {}).get("real_time_factor")
     for name, row in rows.items():
         ratio = f"{row['real_time_factor'] / base:11.2f}" if base else f"{'-':>11}"
-        print(f"{name:<10} {row['allocate_p50_us']:18.1f} {row['allocate_p99_us']:10.1f} {row['real_time_factor']:22.1f} {ratio}")
+        print(f"{name:<10} {row['allocate_p50_us']:18.1f} {row['allocate_p99_us']:10.1f} {row['real_time_factor']:22.1f} "
+              f"{ratio} {row['cpu_real_time_factor']:14.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"duration_s": args.duration, "calls": args.calls,
                                                "repeats": args.repeats, "allocators": rows}, indent=2))
