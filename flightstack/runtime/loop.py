@@ -142,5 +142,11 @@ def warm_up(vehicle: VehicleParams) -> None:
                                                     vehicle.dt))
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
+    # every allocator's compiled kernels (an in-flight CA_ALLOCATOR switch must not load them in the loop)
+    from ..allocation import ALLOCATORS
+    for spec in ALLOCATORS.values():
+        algorithm = spec.build(vehicle, 0.0)
+        for wrench in (vehicle.hover_wrench_body(), 0.5 * vehicle.hover_wrench_body()):
+            algorithm.allocate(wrench, np.zeros(algorithm.nullspace.shape[1]), stack.allocator.last_command.thrust)
     rigid_body_step(p, np.zeros(3), np.eye(3), np.zeros(3), vehicle.hover_wrench_body(), vehicle.mass,
                     vehicle.inertia, vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)
