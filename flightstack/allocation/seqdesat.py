@@ -11,6 +11,7 @@ assumption), so a lateral request beyond the bounds is clipped.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .base import ControlAllocation
 from .px4_mix import PITCH, ROLL, THRUST_X, THRUST_Y, THRUST_Z, YAW, PX4Mix
@@ -21,25 +22,49 @@ WEAK_EFFECTIVENESS = 0.2
 YAW_HEADROOM = 0.15
 
 
-def desaturation_gain(direction: np.ndarray, u: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> float:
+@njit(cache=True, nogil=True)
+def desaturation_gain(direction, u, u_min, u_max):
     """PX4's computeDesaturationGain: k_min + k_max of the steps that bring each saturated motor to its bound."""
-    usable = np.abs(direction) >= WEAK_EFFECTIVENESS
-    below = usable & (u < u_min)
-    above = usable & (u > u_max)
-    steps = np.concatenate([(u_min[below] - u[below]) / direction[below], (u_max[above] - u[above]) / direction[above]])
-    if steps.size == 0:
-        return 0.0
-    return min(0.0, steps.min()) + max(0.0, steps.max())
+    k_min = 0.0
+    k_max = 0.0
+    for i in range(u.shape[0]):
+        if abs(direction[i]) < WEAK_EFFECTIVENESS:
+            continue
+        if u[i] < u_min[i]:
+            k = (u_min[i] - u[i]) / direction[i]
+            k_min, k_max = min(k_min, k), max(k_max, k)
+        if u[i] > u_max[i]:
+            k = (u_max[i] - u[i]) / direction[i]
+            k_min, k_max = min(k_min, k), max(k_max, k)
+    return k_min + k_max
 
 
-def desaturate(u: np.ndarray, direction: np.ndarray, u_min: np.ndarray, u_max: np.ndarray,
-               decrease_only: bool = False) -> np.ndarray:
-    """PX4's desaturateActuators: a full step, then half of the remaining one (``increase_only`` in PX4)."""
+@njit(cache=True, nogil=True)
+def desaturate(u, direction, u_min, u_max, decrease_only):
+    """PX4's desaturateActuators, in place: a full step, then half of the remaining one
+    (``decrease_only`` is PX4's ``increase_only``: no negative gain)."""
     gain = desaturation_gain(direction, u, u_min, u_max)
     if decrease_only and gain < 0.0:
-        return u
-    u = u + gain * direction
-    return u + 0.5 * desaturation_gain(direction, u, u_min, u_max) * direction
+        return
+    u += gain * direction
+    u += 0.5 * desaturation_gain(direction, u, u_min, u_max) * direction
+
+
+@njit(cache=True, nogil=True)
+def sequential_desaturation(trim, mix, control, u_min, u_max, yaw_max):
+    """mixAirmodeDisabled then mixYaw; control is the normalized control minus its trim (PX4 axes)."""
+    u = trim.copy()
+    for axis in (ROLL, PITCH, THRUST_X, THRUST_Y, THRUST_Z):
+        u += mix[:, axis] * control[axis]
+    thrust_z = np.ascontiguousarray(mix[:, THRUST_Z])
+    desaturate(u, thrust_z, u_min, u_max, True)
+    desaturate(u, np.ascontiguousarray(mix[:, ROLL]), u_min, u_max, False)
+    desaturate(u, np.ascontiguousarray(mix[:, PITCH]), u_min, u_max, False)
+    yaw = np.ascontiguousarray(mix[:, YAW])
+    u += yaw * control[YAW]
+    desaturate(u, yaw, u_min, yaw_max, False)
+    desaturate(u, thrust_z, u_min, u_max, True)
+    return u
 
 
 class SequentialDesaturationAllocator(ControlAllocation):
@@ -50,14 +75,6 @@ class SequentialDesaturationAllocator(ControlAllocation):
         self._yaw_max = self.u_max + (self.u_max - self.u_min) * YAW_HEADROOM
 
     def _allocate(self, wrench, nominal, nullspace_reference, motor_thrust):
-        mix, lo, hi = self.px4.mix, self.u_min, self.u_max
-        c = self.px4.control_delta(wrench)
-        without_yaw = [ROLL, PITCH, THRUST_X, THRUST_Y, THRUST_Z]
-        u = self.px4.trim + mix[:, without_yaw] @ c[without_yaw]
-        u = desaturate(u, mix[:, THRUST_Z], lo, hi, decrease_only=True)
-        u = desaturate(u, mix[:, ROLL], lo, hi)
-        u = desaturate(u, mix[:, PITCH], lo, hi)
-        u = u + mix[:, YAW] * c[YAW]
-        u = desaturate(u, mix[:, YAW], lo, self._yaw_max)
-        u = desaturate(u, mix[:, THRUST_Z], lo, hi, decrease_only=True)
+        u = sequential_desaturation(self.px4.trim, self.px4.mix, self.px4.control_delta(wrench), self.u_min,
+                                    self.u_max, self._yaw_max)
         return u, None, 0
