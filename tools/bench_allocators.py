@@ -1,13 +1,13 @@
 #!/usr/bin/env python3
 """Benchmark every allocator: allocate() latency and the lockstep paper-scenario real-time factor.
 
-    python tools/bench_allocators.py [--allocators mbno,pinv,...] [--calls 4000] [--duration 6]
-                                     [--repeats 1] [--json FILE]
+    python tools/bench_allocators.py [--allocators mbno,pinv,...] [--calls 4000] [--record 12]
+                                     [--duration 3] [--repeats 1] [--json FILE]
 
-allocate(): the wrench requests (and motor states) a closed loop really sends, recorded from a
-short MBNO paper-scenario run, replayed --calls times per allocator after a warm-up; p50 / p99 in
-microseconds. Real-time factor: ``run_scenario("paper", NAME, duration=--duration)`` in lockstep
-(simulated seconds per wall second, the whole loop: plant, estimator, controller, allocator), and
+allocate(): the wrench requests (and motor states) a closed loop really sends, recorded from the
+first --record seconds of an MBNO paper-scenario run, replayed --calls times per allocator after
+a warm-up; p50 / p99 in microseconds. Real-time factor: ``run_scenario("paper", NAME,
+duration=--duration)`` in lockstep (simulated seconds per wall second, the whole loop: plant, estimator, controller, allocator), and
 the same per second of this process's CPU time (threads included), which a loaded machine disturbs
 less than the wall clock.
 Allocators are measured interleaved, --repeats rounds, so that on a loaded machine the ratios
@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--allocators", default=",".join(ALLOCATOR_NAMES))
     parser.add_argument("--calls", type=int, default=4000, help="allocate() calls per allocator")
-    parser.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the paper scenario per run")
+    parser.add_argument("--duration", type=float, default=3.0, help="simulated seconds of the paper scenario per run")
+    parser.add_argument("--record", type=float, default=12.0, help="seconds of recorded requests for allocate()")
     parser.add_argument("--repeats", type=int, default=1, help="interleaved rounds (median reported)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
@@ -69,12 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.calls < 1 or args.duration <= 0 or args.repeats < 1:
-        print("error: --calls, --duration and --repeats must be positive", file=sys.stderr)
+    if args.calls < 1 or args.duration <= 0 or args.repeats < 1 or args.record <= 0:
+        print("error: --calls, --duration, --record and --repeats must be positive", file=sys.stderr)
         return 2
 
     vehicle = load_vehicle()
-    wrenches, motors = recorded_requests(vehicle, min(args.duration, 10.0))   # also compiles/loads the kernels
+    wrenches, motors = recorded_requests(vehicle, args.record)   # also compiles/loads the kernels
     latency = {n: [] for n in names}
     factor = {n: [] for n in names}
     cpu = {n: [] for n in names}
