@@ -21,6 +21,7 @@ nullspace_x        (T, k_ns)    -      X with u_cmd = u0 + N X
 alloc_status       (T,)         -      flightstack.messages.AllocationStatus
 alloc_source       (T,)         -      flightstack.messages.AllocationSource (0 MBNO, 1 plan)
 plan_window        (T,)         -      id of the planner window whose plan ran the tick (-1: none)
+unallocated        (T, 6)       N, Nm  w - A u_cmd, the wrench requested but not made (docs/allocators.md)
 tick_compute_s     (T,)         s      wall time of the flight-stack tick (not the plant)
 =================  ===========  =====  ===================================================
 """
@@ -49,7 +50,7 @@ class TickLog:
             "wrench_request": np.zeros((T, 6)), "u_cmd": np.zeros((T, rotors)),
             "u_act": np.zeros((T, rotors)), "nullspace_x": np.zeros((T, nullspace_dim)),
             "alloc_status": np.zeros(T, dtype=np.int8), "alloc_source": np.zeros(T, dtype=np.int8),
-            "plan_window": np.full(T, -1, dtype=np.int32),
+            "plan_window": np.full(T, -1, dtype=np.int32), "unallocated": np.zeros((T, 6)),
             "tick_compute_s": np.zeros(T),
         }
 
@@ -72,6 +73,7 @@ class TickLog:
         d["alloc_status"][i] = int(cmd.status)
         d["alloc_source"][i] = int(cmd.source)
         d["plan_window"][i] = plan_window
+        d["unallocated"][i] = cmd.unallocated_wrench
         d["tick_compute_s"][i] = compute_s
         self.rows += 1
 

@@ -448,6 +448,8 @@ def test_closed_loop_hover_holds_position(vehicle, name):
     error = np.linalg.norm(result.log["position"] - hover.initial_position, axis=1)
     assert np.all(np.isfinite(result.log["u_cmd"]))
     assert np.all(result.log["u_cmd"] >= vehicle.thrust_min) and np.all(result.log["u_cmd"] <= vehicle.thrust_max)
+    made = result.log["u_cmd"] @ vehicle.allocation_matrix.T
+    np.testing.assert_allclose(result.log["unallocated"], result.log["wrench_request"] - made, atol=1e-9)
     assert error[0] > 0.13
     assert np.max(error[-250:]) < 0.01, f"{name}: {np.max(error[-250:]):.4f} m off after 3 s"
     assert np.max(error) < 0.2
