@@ -49,9 +49,10 @@ class Controller:
         torque = attitude_torque(estimate.attitude, estimate.angular_velocity, reference.attitude,
                                  reference.angular_velocity, reference.angular_acceleration,
                                  veh.inertia, g.attitude_p, g.attitude_d)
-        unallocated = self.unallocated_wrench
-        if unallocated[0] != 0.0 or unallocated[1] != 0.0 or unallocated[2] != 0.0:
-            force, integral = self._hold_saturated_axes(estimate.attitude @ unallocated[:3], force, integral)
+        u = self.unallocated_wrench
+        # |R u_f| = |u_f|: below the threshold in the body frame, no world axis can exceed it
+        if u[0] * u[0] + u[1] * u[1] + u[2] * u[2] > SATURATION_THRESHOLD_N * SATURATION_THRESHOLD_N:
+            force, integral = self._hold_saturated_axes(estimate.attitude @ u[:3], force, integral)
         wrench = body_wrench_request(estimate.attitude, force, torque)
         if np.all(np.isfinite(wrench)):
             # A non-finite estimate must not poison the integrator for the rest of the flight.
