@@ -19,8 +19,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from ..messages import AllocationStatus
+from .exact_qp import SOLVED, nullspace_allocation
 from .mbno import MBNOAllocator
 
 if TYPE_CHECKING:
@@ -31,6 +33,49 @@ def predicted_change_cost(u_cmd: np.ndarray, u_act: np.ndarray, alpha_rise: floa
     """sum_i (u_act,k+1 - u_act,k)_i^2 [N^2] under the motor model."""
     e = u_cmd - u_act
     return float(np.sum((np.where(e >= 0.0, alpha_rise, alpha_fall) * e) ** 2))
+
+
+@njit(cache=True, nogil=True)
+def _change_cost(u, u_act, alpha_rise, alpha_fall):
+    cost = 0.0
+    for i in range(u.shape[0]):
+        e = u[i] - u_act[i]
+        step = (alpha_rise if e >= 0.0 else alpha_fall) * e
+        cost += step * step
+    return cost
+
+
+@njit(cache=True, nogil=True)
+def pattern_iteration(nominal, u_act, start, N, lower, upper, alpha_rise, alpha_fall, max_patterns):
+    """The sign-pattern iteration with the exact solver (k <= 2). Returns (u, patterns used, certified)."""
+    n, k = N.shape
+    best = start.copy()
+    best_cost = _change_cost(start, u_act, alpha_rise, alpha_fall)
+    rising = start - u_act >= 0.0
+    offset = nominal - u_act
+    weights = np.empty(n)
+    for count in range(1, max_patterns + 1):
+        for i in range(n):
+            a = alpha_rise if rising[i] else alpha_fall
+            weights[i] = a * a
+        WN = N * weights.reshape(n, 1)
+        status, x, u = nullspace_allocation(nominal, N.T @ WN, WN.T @ offset, N, lower, upper)
+        if status != SOLVED:
+            break
+        cost = _change_cost(u, u_act, alpha_rise, alpha_fall)
+        if cost < best_cost:
+            best[:] = u
+            best_cost = cost
+        consistent = True
+        for i in range(n):
+            e = u[i] - u_act[i]
+            # e_i == 0 (to rounding) contributes nothing whatever its weight: either side is consistent
+            if (e >= 0.0) != rising[i] and abs(e) >= 1e-12:
+                consistent = False
+            rising[i] = e >= 0.0
+        if consistent:
+            return u, count, True
+    return best, max_patterns, False
 
 
 class OneStepActuationAllocator(MBNOAllocator):
@@ -55,6 +100,11 @@ class OneStepActuationAllocator(MBNOAllocator):
         return static, status, iterations
 
     def _minimize(self, nominal, u_act, start, solver):
+        if solver.exact:
+            u, count, certified = pattern_iteration(nominal, u_act, start, self.nullspace, solver.lower, solver.upper,
+                                                    self.alpha_rise, self.alpha_fall, self.max_patterns)
+            self.uncertified += not certified
+            return u, count
         N, a_r, a_f = self.nullspace, self.alpha_rise, self.alpha_fall
         best, best_cost = start, predicted_change_cost(start, u_act, a_r, a_f)
         rising = start - u_act >= 0.0
