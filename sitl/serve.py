@@ -22,7 +22,7 @@ from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.allocation import MBNOAllocator
+from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
@@ -36,7 +36,6 @@ from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, Fli
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
 
-ALLOCATOR_NAMES = ("mbno", "cilqr")
 #: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
 COMMANDER_FIELDS = {
     "COM_OF_LOSS_T": "offboard_loss_timeout", "COM_OBL_LAND_T": "offboard_hold_then_land",
@@ -88,8 +87,7 @@ class SitlServer:
                  planner_settings: PlannerSettings | None = None) -> None:
         self.vehicle = vehicle
         self.config = cfg = config or ServeConfig()
-        if cfg.allocator not in ALLOCATOR_NAMES:
-            raise ValueError(f"unknown allocator {cfg.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
+        allocator_spec(cfg.allocator)              # ValueError naming the choices
         if not cfg.speed > 0:
             raise ValueError(f"speed must be > 0, got {cfg.speed}")
         if cfg.bridge not in BRIDGE_KINDS:
@@ -102,10 +100,10 @@ class SitlServer:
                            ground=True)
         self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
-        if cfg.allocator == "cilqr":
-            self.stack.reference_source = self._make_planner()
-            self.stack.allocator.algorithm = self._make_algorithm("cilqr")
-            self.allocator = "cilqr"
+        if cfg.allocator != "mbno":
+            self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
+            self.stack.allocator.algorithm = self._make_algorithm(cfg.allocator)
+            self.allocator = cfg.allocator
         if cfg.log_profile not in PROFILE_NAMES:
             raise ValueError(f"unknown log profile {cfg.log_profile!r}; choose from {', '.join(PROFILE_NAMES)}")
         self.flight_log: FlightLogger | None = None
@@ -153,17 +151,17 @@ class SitlServer:
     def _make_planner(self) -> CiLQRPlanner:
         return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
 
-    def _make_algorithm(self, name: str) -> MBNOAllocator:
+    def _make_algorithm(self, name: str) -> ControlAllocation:
         """The allocation algorithm for an allocator: CiLQR's plan tracking keeps its thrust margin."""
-        margin = self.planner_settings.model.thrust_margin if name == "cilqr" else 0.0
-        return MBNOAllocator(self.vehicle, margin)
+        return allocator_spec(name).build(self.vehicle, self.planner_settings.model.thrust_margin)
 
     def set_allocator(self, name: str) -> None:
-        """Switch MBNO <-> CiLQR in flight. The planner and the algorithm (with its margin) are built
+        """Switch allocators in flight. The planner and the algorithm (with its margin) are built
         here (not in the loop) and installed by the loop at a tick boundary."""
         if name == self.allocator:
             return
-        self._pending_source = (self._make_planner() if name == "cilqr" else None, self._make_algorithm(name))
+        self._pending_source = (self._make_planner() if allocator_spec(name).plans else None,
+                                self._make_algorithm(name))
         self.allocator = name
 
     def _install_pending_source(self, tick: int = 0) -> None:

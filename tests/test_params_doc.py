@@ -92,3 +92,12 @@ def test_land_detector_thresholds_are_parameters_that_reach_the_detector():
     with pytest.raises(ParamError, match="must stay above"):
         server.params.set("LNDMC_TKO_HGT", 0.04)                 # no hysteresis left: refused
     assert server.params.get("LNDMC_TKO_HGT").value == 0.1 and detector.params.takeoff_height == 0.1
+
+
+def test_ca_allocator_values_follow_the_allocator_registry():
+    """CA_ALLOCATOR's declared range and description name the registry's allocators in its order."""
+    from flightstack.allocation import ALLOCATOR_NAMES
+    from flightstack.params import DECLARATIONS
+    decl = next(d for d in DECLARATIONS if d.name == "CA_ALLOCATOR")
+    assert (decl.minimum, decl.maximum) == (0, len(ALLOCATOR_NAMES) - 1)
+    assert ", ".join(f"{i} {name}" for i, name in enumerate(ALLOCATOR_NAMES)) in decl.description

@@ -5,7 +5,9 @@ from . import ParamDecl, ParamType
 _GAINS = "the vehicle file's [controller] table"
 
 PARAMS = (
-    ParamDecl("CA_ALLOCATOR", ParamType.INT32, 0, 0, 1, "", "control allocation: 0 MBNO, 1 CiLQR (switchable in flight)"),
+    # The order is flightstack.allocation.registry's (tests/test_params_doc.py checks it).
+    ParamDecl("CA_ALLOCATOR", ParamType.INT32, 0, 0, 5, "",
+              "control allocation: 0 mbno, 1 cilqr, 2 pinv, 3 seqdesat, 4 rateqp, 5 asym1 (switchable in flight)"),
     ParamDecl("CTL_POS_P", ParamType.REAL32, None, 0.0, 500.0, "N/m", "position gain K_p", _GAINS),
     ParamDecl("CTL_POS_D", ParamType.REAL32, None, 0.0, 500.0, "N s/m", "velocity gain K_d", _GAINS),
     ParamDecl("CTL_POS_I", ParamType.REAL32, None, 0.0, 100.0, "N/(m s)", "integral gain K_i", _GAINS),

@@ -13,7 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
-from ..allocator import AllocatorStage
+from ..allocation.base import ControlAllocation
+from ..allocation.stage import AllocatorStage
 from ..controller import Controller
 from ..equations import rigid_body_step
 from ..estimator import Estimator
@@ -61,9 +62,9 @@ class FlightStack:
     def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
                  reference_source: NullspaceReferenceSource | None = None,
                  initial_motor_thrust: np.ndarray | None = None, report=None,
-                 thrust_margin: float = 0.0) -> None:
+                 thrust_margin: float = 0.0, algorithm: ControlAllocation | None = None) -> None:
         self.vehicle = vehicle
-        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin)
+        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin, algorithm=algorithm)
         if initial_motor_thrust is None:
             initial_motor_thrust = self.allocator.last_command.thrust
         self.estimator = Estimator(vehicle, initial_motor_thrust)
@@ -96,7 +97,8 @@ class FlightStack:
             # outside: MBNO allocates it (the planner still sees the tick, through after_tick).
             x_ref = None
         t4 = clock()
-        command = self.allocator.update(k, wrench, x_ref)
+        command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust)
+        self.controller.set_allocator_status(command.unallocated_wrench)
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
@@ -114,7 +116,7 @@ class FlightStack:
         zero = np.zeros(n)
         wrench = WrenchRequest(np.zeros(3), np.zeros(3), np.zeros(6), self.controller.position_integral)
         command = ActuatorCommand(k, np.maximum(zero, self.vehicle.thrust_min), np.zeros(n - 6), zero,
-                                  AllocationStatus.OK, AllocationSource.IDLE)
+                                  AllocationStatus.OK, AllocationSource.IDLE, np.zeros(6))
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
@@ -146,5 +148,11 @@ def warm_up(vehicle: VehicleParams) -> None:
                                                     vehicle.dt))
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
+    # every allocator's compiled kernels (an in-flight CA_ALLOCATOR switch must not load them in the loop)
+    from ..allocation import ALLOCATORS
+    for spec in ALLOCATORS.values():
+        algorithm = spec.build(vehicle, 0.0)
+        for wrench in (vehicle.hover_wrench_body(), 0.5 * vehicle.hover_wrench_body()):
+            algorithm.allocate(wrench, np.zeros(algorithm.nullspace.shape[1]), stack.allocator.last_command.thrust)
     rigid_body_step(p, np.zeros(3), np.eye(3), np.zeros(3), vehicle.hover_wrench_body(), vehicle.mass,
                     vehicle.inertia, vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)
