@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .equations import motor_step
-from .messages import SensorData, StateEstimate
+from .messages import EstimatorReport, SensorData, StateEstimate
 from .vehicle import VehicleParams
 
 
@@ -30,6 +30,10 @@ class Estimator:
             self.motor_thrust = np.array(measured_motor_thrust, float)
         return StateEstimate(sensors.tick, sensors.position, sensors.velocity, sensors.attitude,
                              sensors.angular_velocity, self.motor_thrust)
+
+    def report(self) -> EstimatorReport | None:
+        """The estimator's health for telemetry: None for ground truth (nothing to report)."""
+        return None
 
     def observe_command(self, thrust_command: np.ndarray) -> None:
         """Advance the motor observer with the command (n,) [N] sent this tick."""

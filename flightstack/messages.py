@@ -12,15 +12,49 @@ from dataclasses import dataclass
 import numpy as np
 
 
+class AidKind(enum.IntEnum):
+    """What an aiding measurement measures (the EKF's observation models)."""
+
+    POSITION = 0        # (3,) m, world: motion capture or GNSS antenna
+    VELOCITY = 1        # (3,) m/s, world: GNSS
+    ATTITUDE = 2        # (3, 3) body -> world: motion capture
+    MAGNETOMETER = 3    # (3,) uT, body: the earth's field
+
+
+@dataclass(slots=True)
+class ImuSample:
+    """One IMU sample: the mean rate and specific force over the tick that ended at ``tick``."""
+
+    tick: int
+    gyro: np.ndarray              # (3,) rad/s, body
+    accel: np.ndarray             # (3,) m/s^2, body, specific force (reads +g up at rest)
+
+
+@dataclass(slots=True)
+class AidSample:
+    """An aiding measurement of the state at ``measured_tick``, delivered (later) with a SensorData."""
+
+    kind: AidKind
+    measured_tick: int
+    value: np.ndarray             # shape and unit per AidKind
+
+
 @dataclass(slots=True)
 class SensorData:
-    """What the vehicle's sensors report at one tick (ground truth plus optional noise)."""
+    """What the vehicle's sensors report at one tick.
+
+    Without a sensor suite (the truth estimator) the state fields are ground truth plus optional
+    noise, and imu/aids are empty. With a sensor suite the state fields are NaN (the estimator must
+    not see the truth) and imu/aids carry the measurements.
+    """
 
     tick: int
     position: np.ndarray          # (3,) m, world
     velocity: np.ndarray          # (3,) m/s, world
     attitude: np.ndarray          # (3, 3) body -> world rotation
     angular_velocity: np.ndarray  # (3,) rad/s, body
+    imu: ImuSample | None = None
+    aids: tuple[AidSample, ...] = ()
 
 
 @dataclass(slots=True)
@@ -33,6 +67,21 @@ class StateEstimate:
     attitude: np.ndarray          # (3, 3)
     angular_velocity: np.ndarray  # (3,) rad/s, body
     motor_thrust: np.ndarray      # (n,) N, estimated u_act before this tick's command
+
+
+@dataclass(slots=True)
+class EstimatorReport:
+    """The estimator's health for ESTIMATOR_STATUS / ODOMETRY (PX4's estimator_status, in spirit)."""
+
+    position_variance: np.ndarray     # (3,) m^2, world
+    velocity_variance: np.ndarray     # (3,) m^2/s^2, world
+    attitude_variance: np.ndarray     # (3,) rad^2, body
+    test_ratio_velocity: float        # innovation test ratios (1.0 = at the gate), 0 when not fused
+    test_ratio_position_horizontal: float
+    test_ratio_position_vertical: float
+    test_ratio_attitude: float
+    solution_ok: bool                 # attitude, velocity and position estimates are valid
+    rejected_samples: int             # sensor samples rejected so far (NaN, beyond the gate)
 
 
 @dataclass(slots=True)
@@ -107,3 +156,4 @@ class TelemetrySnapshot:
     mission_count: int
     allocator: str                # "mbno" | "cilqr"
     tick_compute_s: float         # s, the last tick's flight-stack time
+    estimator: EstimatorReport | None = None

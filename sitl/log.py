@@ -23,6 +23,17 @@ alloc_source       (T,)         -      flightstack.messages.AllocationSource (0 
 plan_window        (T,)         -      id of the planner window whose plan ran the tick (-1: none)
 tick_compute_s     (T,)         s      wall time of the flight-stack tick (not the plant)
 =================  ===========  =====  ===================================================
+
+With the EKF (``estimation=True``) position ... angular_velocity are the plant's truth at the
+tick, and these keys hold the estimate (what the flight stack used) and the IMU's biases:
+
+=================  ===========  =====  ===================================================
+est_position       (T, 3)       m      estimated p
+est_velocity       (T, 3)       m/s    estimated v
+est_attitude       (T, 3, 3)    -      estimated R
+est_gyro_bias      (T, 3)       rad/s  estimated gyro bias;   true_gyro_bias: the IMU's
+est_accel_bias     (T, 3)       m/s^2  estimated accel bias;  true_accel_bias: the IMU's
+=================  ===========  =====  ===================================================
 """
 
 from __future__ import annotations
@@ -37,7 +48,7 @@ from flightstack.runtime import TickOutput
 class TickLog:
     """Preallocated arrays for ``ticks`` rows; ``record`` fills row i."""
 
-    def __init__(self, ticks: int, rotors: int, nullspace_dim: int, dt: float) -> None:
+    def __init__(self, ticks: int, rotors: int, nullspace_dim: int, dt: float, estimation: bool = False) -> None:
         self.dt = dt
         self.rows = 0
         T = ticks
@@ -52,15 +63,27 @@ class TickLog:
             "plan_window": np.full(T, -1, dtype=np.int32),
             "tick_compute_s": np.zeros(T),
         }
+        if estimation:
+            for key, shape in (("est_position", (3,)), ("est_velocity", (3,)), ("est_attitude", (3, 3)),
+                               ("est_gyro_bias", (3,)), ("est_accel_bias", (3,)), ("true_gyro_bias", (3,)),
+                               ("true_accel_bias", (3,))):
+                self.data[key] = np.zeros((T, *shape))
 
-    def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float, plan_window: int = -1) -> None:
+    def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float, plan_window: int = -1,
+               truth=None) -> None:
+        """truth: the plant's state at the tick (a PlantState), when the estimate is not the truth."""
         i, d = self.rows, self.data
         est, ref, cmd = out.estimate, out.reference, out.command
         d["t"][i] = est.tick * self.dt
-        d["position"][i] = est.position
-        d["velocity"][i] = est.velocity
-        d["attitude"][i] = est.attitude
-        d["angular_velocity"][i] = est.angular_velocity
+        state = est if truth is None else truth
+        d["position"][i] = state.position
+        d["velocity"][i] = state.velocity
+        d["attitude"][i] = state.attitude
+        d["angular_velocity"][i] = state.angular_velocity
+        if truth is not None and "est_position" in d:
+            d["est_position"][i] = est.position
+            d["est_velocity"][i] = est.velocity
+            d["est_attitude"][i] = est.attitude
         d["ref_position"][i] = ref.position
         d["ref_velocity"][i] = ref.velocity
         d["ref_attitude"][i] = ref.attitude
@@ -74,6 +97,14 @@ class TickLog:
         d["plan_window"][i] = plan_window
         d["tick_compute_s"][i] = compute_s
         self.rows += 1
+
+    def record_biases(self, ekf_state: np.ndarray, suite) -> None:
+        """The estimated (EKF state (16,)) and true (SensorSuite) IMU biases of the row just recorded."""
+        i, d = self.rows - 1, self.data
+        d["est_gyro_bias"][i] = ekf_state[10:13]
+        d["est_accel_bias"][i] = ekf_state[13:16]
+        d["true_gyro_bias"][i] = suite.gyro_bias
+        d["true_accel_bias"][i] = suite.accel_bias
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The recorded rows (a view per key)."""

@@ -84,3 +84,21 @@ def compute_metrics(log: dict[str, np.ndarray]) -> dict:
         m["tick_compute_ms_p50"] = float(np.percentile(compute, 50) * 1e3)
         m["tick_compute_ms_p99"] = float(np.percentile(compute, 99) * 1e3)
     return m
+
+
+def estimation_metrics(log: dict[str, np.ndarray]) -> dict:
+    """Estimation errors of an EKF run (truth minus estimate), over the whole log; biases at the end."""
+    pos = np.linalg.norm(log["position"] - log["est_position"], axis=1)
+    vel = np.linalg.norm(log["velocity"] - log["est_velocity"], axis=1)
+    att = geodesic_angle(log["attitude"], log["est_attitude"])
+    m = {}
+    m["est_pos_err_mean_m"], m["est_pos_err_rms_m"] = _mean_rms(pos)
+    m["est_pos_err_max_m"] = float(pos.max()) if pos.size else float("nan")
+    m["est_vel_err_mean_mps"], m["est_vel_err_rms_mps"] = _mean_rms(vel)
+    m["est_att_err_mean_rad"], m["est_att_err_rms_rad"] = _mean_rms(att)
+    m["est_att_err_max_rad"] = float(att.max()) if att.size else float("nan")
+    for name in ("gyro", "accel"):
+        err = np.linalg.norm(log[f"true_{name}_bias"] - log[f"est_{name}_bias"], axis=1)
+        m[f"est_{name}_bias_err_final"] = float(err[-1]) if err.size else float("nan")
+        m[f"est_{name}_bias_err_rms"] = _mean_rms(err)[1]
+    return m

@@ -14,6 +14,8 @@ from flightstack.equations import motor_step, rigid_body_step, so3_exp
 from flightstack.messages import SensorData
 from flightstack.vehicle import VehicleParams
 
+from .sensors import SensorSuite
+
 
 @dataclass
 class SensorNoise:
@@ -51,8 +53,11 @@ class Plant:
     """
 
     def __init__(self, vehicle: VehicleParams, state: PlantState, substeps: int = 1,
-                 noise: SensorNoise | None = None, seed: int = 0, ground: bool = False) -> None:
+                 noise: SensorNoise | None = None, seed: int = 0, ground: bool = False,
+                 sensor_suite: SensorSuite | None = None) -> None:
         self.ground = ground
+        self.sensor_suite = sensor_suite
+        self.sensed_truth: PlantState | None = None   # the true state at the last sensors() call
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.vehicle = vehicle
@@ -64,6 +69,10 @@ class Plant:
 
     def sensors(self, tick: int) -> SensorData:
         s = self.state
+        if self.sensor_suite is not None:
+            self.sensed_truth = PlantState(s.position.copy(), s.velocity.copy(), s.attitude.copy(),
+                                           s.angular_velocity.copy(), s.motor_thrust.copy())
+            return self.sensor_suite.sample(tick, s.position, s.velocity, s.attitude)
         if not self.noise.enabled:
             return SensorData(tick, s.position.copy(), s.velocity.copy(), s.attitude.copy(),
                               s.angular_velocity.copy())

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightstack.estimation import EkfEstimator
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
@@ -19,11 +20,13 @@ from flightstack.vehicle import VehicleParams, load_vehicle
 
 from .log import TickLog, save_log
 from .loop import SimulationLoop
-from .metrics import compute_metrics
+from .metrics import compute_metrics, estimation_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
+from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
 
 ALLOCATORS = ("mbno", "cilqr")
+ESTIMATORS = ("truth", "ekf")
 
 
 @dataclass
@@ -59,13 +62,18 @@ class Progress:
 
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
-          realtime: bool = False) -> tuple[FlightStack, Plant]:
+          realtime: bool = False, estimator: str = "truth", sensors: SensorSpec | None = None
+          ) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
+    estimator "ekf" puts the sensors (``sensors``, default the mocap preset) on the plant and the
+    EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
     """
     if allocator not in ALLOCATORS:
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
     setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     source = None
     margin = 0.0
@@ -81,18 +89,26 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     stack.estimator.motor_thrust = hover.thrust.copy()
     state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
                        hover.thrust.copy())
-    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed)
+    suite = None
+    if estimator == "ekf":
+        spec = sensors or load_sensor_spec("mocap")
+        suite = SensorSuite(spec, vehicle.dt, vehicle.gravity, seed)
+        stack.estimator = EkfEstimator(vehicle, ekf_params(spec, vehicle.dt), scenario.initial_position, R0,
+                                       initial_motor_thrust=hover.thrust.copy())
+    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite)
 
 
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  vehicle: VehicleParams | None = None, duration: float | None = None,
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
-                 planner: PlannerSettings | None = None) -> RunResult:
+                 planner: PlannerSettings | None = None, estimator: str = "truth",
+                 sensors: SensorSpec | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime)
+    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime, estimator,
+                         sensors)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
@@ -101,13 +117,17 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
-    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
+    ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
+    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
 
     def on_tick(k, out, compute):
         from_plan = planner is not None and out.command.source == AllocationSource.PLAN
-        log.record(out, plant.state.motor_thrust, compute, planner.plan_window if from_plan else -1)
+        log.record(out, plant.state.motor_thrust, compute, planner.plan_window if from_plan else -1,
+                   truth=plant.sensed_truth)
+        if ekf is not None:
+            log.record_biases(ekf.state, plant.sensor_suite)
         if k % 500 == 0:
             bar.update(k)
 
@@ -122,6 +142,12 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     bar.update(ticks, force=True)
     arrays = log.arrays()
     metrics = compute_metrics(arrays)
+    if ekf is not None:
+        metrics.update(estimation_metrics(arrays))
+        metrics.update({"estimator": "ekf", "sensors": plant.sensor_suite.spec.name,
+                        "estimator_rejected_samples": {r.name: n for r, n in ekf.rejected.items()},
+                        "estimator_fused_samples": {k.name: n for k, n in ekf.fused.items()},
+                        "estimator_perf": stack.perf.summary("estimator")})
     metrics.update({
         "scenario": scenario.name, "allocator": allocator, "vehicle": vehicle.name,
         "clock": "realtime" if realtime else "lockstep", "substeps": substeps,

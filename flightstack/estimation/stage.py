@@ -1,0 +1,41 @@
+"""The EKF as the flight stack's estimator stage (the interface of ``flightstack.estimator``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..estimator import Estimator
+from ..messages import EstimatorReport, SensorData, StateEstimate
+from ..vehicle import VehicleParams
+from . import kernels as kn
+from .ekf import EkfParams, ErrorStateEKF
+
+
+class EkfEstimator(Estimator):
+    """update(sensors) -> StateEstimate from the IMU and aids (never the SensorData's truth fields);
+    the motor observer (``observe_command``) is the truth estimator's, unchanged.
+
+    The angular velocity handed on is the latest gyro sample minus the estimated bias (as PX4's
+    rate controller gets it), the rest the EKF's state at the tick.
+    """
+
+    def __init__(self, vehicle: VehicleParams, params: EkfParams, position: np.ndarray, attitude: np.ndarray,
+                 velocity: np.ndarray | None = None, initial_motor_thrust: np.ndarray | None = None,
+                 start_tick: int = 0) -> None:
+        super().__init__(vehicle, initial_motor_thrust)
+        self.ekf = ErrorStateEKF(params, vehicle.dt, vehicle.gravity, np.asarray(position, float),
+                                 np.zeros(3) if velocity is None else np.asarray(velocity, float),
+                                 np.asarray(attitude, float), start_tick=start_tick)
+
+    def update(self, sensors: SensorData, measured_motor_thrust: np.ndarray | None = None) -> StateEstimate:
+        if measured_motor_thrust is not None:
+            self.motor_thrust = np.array(measured_motor_thrust, float)
+        ekf = self.ekf
+        ekf.step(sensors.tick, sensors.imu, sensors.aids)
+        x = ekf.state
+        rate = ekf.last_imu[:3] - x[kn.BG_]
+        return StateEstimate(sensors.tick, x[kn.P_].copy(), x[kn.V_].copy(), kn.quat_to_rotation(x[kn.Q_]),
+                             rate, self.motor_thrust)
+
+    def report(self) -> EstimatorReport:
+        return self.ekf.report()

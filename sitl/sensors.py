@@ -1,0 +1,195 @@
+"""Simulated sensors: an IMU every tick and delayed aiding measurements (position, velocity,
+attitude, magnetometer), seeded, with the parameters of a TOML file (``sitl/presets/*.toml``).
+
+Every value in a sensor file is ``{ value, unit, source }``: its number, its unit and where it
+comes from (a datasheet, or "assumed: why"). The IMU sample of tick k is the mean angular rate and
+specific force of the plant over the step that ended at k (what a delta-angle / delta-velocity IMU
+integrates): w = Log(R_{k-1}^T R_k) / dt, f = R_{k-1}^T ((v_k - v_{k-1}) / dt + g e3); then scale
+error, bias (turn-on plus random walk) and white noise. The motors' thrust is never measured.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from flightstack.equations import so3_exp, so3_log
+from flightstack.estimation import EkfParams
+from flightstack.messages import AidKind, AidSample, ImuSample, SensorData
+
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+SENSOR_PRESETS = ("mocap", "gnss")
+
+
+class SensorConfigError(ValueError):
+    """A sensor file that cannot be used (one line: file, key, why)."""
+
+
+@dataclass(frozen=True)
+class AidSpec:
+    kind: AidKind
+    rate_hz: float
+    noise_std: np.ndarray        # (3,) in the aid's unit
+    delay_s: float
+
+
+@dataclass(frozen=True)
+class ImuSpec:
+    rate_hz: float
+    gyro_noise_density: float    # rad/s/sqrt(Hz)
+    accel_noise_density: float   # m/s^2/sqrt(Hz)
+    gyro_bias_walk: float        # rad/s^2/sqrt(Hz)
+    accel_bias_walk: float       # m/s^3/sqrt(Hz)
+    gyro_turn_on_bias: float     # rad/s, 1 sigma per axis
+    accel_turn_on_bias: float    # m/s^2, 1 sigma per axis
+    gyro_scale_error: float      # -, 1 sigma per axis
+    accel_scale_error: float     # -, 1 sigma per axis
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    name: str
+    imu: ImuSpec
+    aids: tuple[AidSpec, ...]
+    lever_arm: np.ndarray = field(default_factory=lambda: np.zeros(3))      # m, body
+    mag_field_world: np.ndarray = field(default_factory=lambda: np.zeros(3))  # uT, world ENU
+
+
+#: Aid sections of a sensor file and what they measure.
+AID_SECTIONS = {"position": AidKind.POSITION, "velocity": AidKind.VELOCITY, "attitude": AidKind.ATTITUDE,
+                "magnetometer": AidKind.MAGNETOMETER}
+_IMU_KEYS = ("rate_hz", "gyro_noise_density", "accel_noise_density", "gyro_bias_walk", "accel_bias_walk",
+             "gyro_turn_on_bias", "accel_turn_on_bias", "gyro_scale_error", "accel_scale_error")
+
+
+def _value(table: dict, key: str, where: str, shape: tuple[int, ...] = ()):
+    """A { value, unit, source } entry, checked: finite, the right shape, non-negative."""
+    entry = table.get(key)
+    if not isinstance(entry, dict) or not {"value", "unit", "source"} <= entry.keys():
+        raise SensorConfigError(f"{where}.{key}: expected {{ value, unit, source }}")
+    try:
+        value = np.asarray(entry["value"], dtype=float)
+    except (TypeError, ValueError):
+        raise SensorConfigError(f"{where}.{key}: value is not a number") from None
+    if value.shape != shape or not np.all(np.isfinite(value)):
+        raise SensorConfigError(f"{where}.{key}: expected a finite value of shape {shape}, got {entry['value']!r}")
+    return float(value) if shape == () else value
+
+
+def _non_negative(x, where: str):
+    if np.any(np.asarray(x) < 0):
+        raise SensorConfigError(f"{where}: must be >= 0")
+    return x
+
+
+def load_sensor_spec(name_or_path: str) -> SensorSpec:
+    """A preset name (``mocap``, ``gnss``) or a TOML file path."""
+    path = PRESET_DIR / f"{name_or_path}.toml" if name_or_path in SENSOR_PRESETS else Path(name_or_path)
+    if not path.is_file():
+        raise SensorConfigError(f"unknown sensors {name_or_path!r}; choose from {', '.join(SENSOR_PRESETS)} or a TOML file")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SensorConfigError(f"{path}: {exc}") from None
+    if "imu" not in doc:
+        raise SensorConfigError(f"{path}: no [imu] section")
+    imu = ImuSpec(**{k: _non_negative(_value(doc["imu"], k, f"{path.name}:imu"), f"imu.{k}") for k in _IMU_KEYS})
+    aids, lever, field_world = [], np.zeros(3), np.zeros(3)
+    for section, kind in AID_SECTIONS.items():
+        if section not in doc:
+            continue
+        t, where = doc[section], f"{path.name}:{section}"
+        rate = _value(t, "rate_hz", where)
+        if not rate > 0:
+            raise SensorConfigError(f"{where}.rate_hz: must be > 0")
+        aids.append(AidSpec(kind, rate, _non_negative(_value(t, "noise_std", where, (3,)), f"{where}.noise_std"),
+                            _non_negative(_value(t, "delay_s", where), f"{where}.delay_s")))
+        if kind == AidKind.POSITION and "lever_arm" in t:
+            lever = _value(t, "lever_arm", where, (3,))
+        if kind == AidKind.MAGNETOMETER:
+            field_world = _value(t, "field_world", where, (3,))
+    if not any(a.kind == AidKind.POSITION for a in aids):
+        raise SensorConfigError(f"{path}: a [position] aid is needed (the EKF has no other position reference)")
+    return SensorSpec(path.stem, imu, tuple(aids), lever, field_world)
+
+
+def ekf_params(spec: SensorSpec, dt: float, gate: float = 5.0) -> EkfParams:
+    """The EKF's noise model and horizon from the sensor spec (the filter is told the true statistics)."""
+    imu = spec.imu
+    longest = max(a.delay_s for a in spec.aids)
+    initial_std = np.array([0.01] * 3 + [0.05] * 3 + [0.02] * 3 + [imu.gyro_turn_on_bias] * 3
+                           + [imu.accel_turn_on_bias] * 3)
+    return EkfParams(
+        gyro_noise=imu.gyro_noise_density, accel_noise=imu.accel_noise_density,
+        gyro_bias_walk=imu.gyro_bias_walk, accel_bias_walk=imu.accel_bias_walk,
+        aid_std={a.kind: a.noise_std.copy() for a in spec.aids}, gate={a.kind: gate for a in spec.aids},
+        lever_arm=spec.lever_arm.copy(), mag_field_world=spec.mag_field_world.copy(), initial_std=initial_std,
+        horizon_ticks=int(np.ceil(longest / dt)) + 16)
+
+
+class SensorSuite:
+    """Seeded sensors on a plant's truth. ``sample(tick, p, v, R)`` each tick, in tick order."""
+
+    def __init__(self, spec: SensorSpec, dt: float, gravity: float, seed: int = 0) -> None:
+        if abs(spec.imu.rate_hz * dt - 1.0) > 1e-9:
+            raise SensorConfigError(f"imu.rate_hz {spec.imu.rate_hz:g} must equal the loop rate {1 / dt:g} Hz "
+                                    "(one sample per tick)")
+        self.spec, self.dt, self.gravity = spec, dt, gravity
+        self.rng = np.random.default_rng(seed)
+        imu, rng = spec.imu, self.rng
+        self.gyro_bias = imu.gyro_turn_on_bias * rng.standard_normal(3)
+        self.accel_bias = imu.accel_turn_on_bias * rng.standard_normal(3)
+        self.gyro_scale = 1.0 + imu.gyro_scale_error * rng.standard_normal(3)
+        self.accel_scale = 1.0 + imu.accel_scale_error * rng.standard_normal(3)
+        self._gyro_sigma = imu.gyro_noise_density / np.sqrt(dt)
+        self._accel_sigma = imu.accel_noise_density / np.sqrt(dt)
+        self._gyro_walk = imu.gyro_bias_walk * np.sqrt(dt)
+        self._accel_walk = imu.accel_bias_walk * np.sqrt(dt)
+        self.aid_period = {a.kind: max(1, int(round(1.0 / (a.rate_hz * dt)))) for a in spec.aids}
+        self.aid_delay = {a.kind: int(round(a.delay_s / dt)) for a in spec.aids}
+        self._history = max(self.aid_delay.values()) + 1
+        self._truth: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * self._history
+        self._measure = {AidKind.POSITION: self._position, AidKind.VELOCITY: self._velocity,
+                         AidKind.ATTITUDE: self._attitude, AidKind.MAGNETOMETER: self._magnetometer}
+
+    def sample(self, tick: int, p: np.ndarray, v: np.ndarray, R: np.ndarray) -> SensorData:
+        """The sensors at ``tick`` for the true state (p, v, R) at that tick; truth fields are NaN."""
+        previous = self._truth[(tick - 1) % self._history] if tick > 0 else None
+        self._truth[tick % self._history] = (p.copy(), v.copy(), R.copy())
+        imu = None if previous is None else self._imu(tick, previous, v, R)
+        aids = []
+        for aid in self.spec.aids:
+            k_m = tick - self.aid_delay[aid.kind]
+            if k_m >= 0 and k_m % self.aid_period[aid.kind] == 0:
+                truth = self._truth[k_m % self._history]
+                aids.append(AidSample(aid.kind, k_m, self._measure[aid.kind](truth, aid.noise_std)))
+        nan3 = np.full(3, np.nan)
+        return SensorData(tick, nan3, nan3.copy(), np.full((3, 3), np.nan), nan3.copy(), imu, tuple(aids))
+
+    def _imu(self, tick, previous, v, R) -> ImuSample:
+        _, v0, R0 = previous
+        rate = so3_log(R0.T @ R) / self.dt
+        specific_force = R0.T @ ((v - v0) / self.dt + np.array([0.0, 0.0, self.gravity]))
+        rng = self.rng
+        self.gyro_bias = self.gyro_bias + self._gyro_walk * rng.standard_normal(3)
+        self.accel_bias = self.accel_bias + self._accel_walk * rng.standard_normal(3)
+        gyro = self.gyro_scale * rate + self.gyro_bias + self._gyro_sigma * rng.standard_normal(3)
+        accel = self.accel_scale * specific_force + self.accel_bias + self._accel_sigma * rng.standard_normal(3)
+        return ImuSample(tick, gyro, accel)
+
+    # -- aid measurement models (AidKind -> value) -------------------------------------------------
+    def _position(self, truth, std):
+        p, _, R = truth
+        return p + R @ self.spec.lever_arm + std * self.rng.standard_normal(3)
+
+    def _velocity(self, truth, std):
+        return truth[1] + std * self.rng.standard_normal(3)
+
+    def _attitude(self, truth, std):
+        return truth[2] @ so3_exp(std * self.rng.standard_normal(3))
+
+    def _magnetometer(self, truth, std):
+        return truth[2].T @ self.spec.mag_field_world + std * self.rng.standard_normal(3)
