@@ -1,13 +1,14 @@
 """Error-state EKF built as PX4's EKF2: IMU-driven prediction every tick, gated fusion of position,
 velocity, attitude and magnetometer aids, delayed measurements fused at their own time.
 
-Delay handling: a ring buffer over the fusion horizon holds the nominal state, the covariance and
-the IMU sample of every tick. A sample measured at tick k_m (delivered later) is fused into the
-state of tick k_m, and the buffer is then re-propagated to the current tick with the stored IMU
-samples. Unlike EKF2's delayed horizon plus output predictor, the current estimate is then exactly
+Delay handling: a ring buffer over the fusion horizon holds the nominal state and covariance
+(before and after fusion), the IMU sample and the accepted aids of every tick. A sample measured
+at tick k_m (delivered later) is fused into the state of tick k_m, and the buffer is then
+re-propagated to the current tick with the stored IMU samples, fusing the aids of those ticks
+again (a magnetometer read in the meantime is not lost). Unlike EKF2's delayed horizon plus output predictor, the current estimate is then exactly
 what an undelayed fusion at k_m would have given (no complementary-filter lag), at the cost of one
-prediction per tick of delay when a delayed sample arrives (GNSS 100 ms: 50 predictions every
-100 ms; measured by tools/bench_estimator.py).
+prediction (and re-fusion) per tick of delay when a delayed sample arrives (GNSS 100 ms: 50
+predictions every 100 ms; measured by tools/bench_estimator.py).
 """
 
 from __future__ import annotations
@@ -19,9 +20,6 @@ import numpy as np
 
 from ..messages import AidKind, AidSample, EstimatorReport, ImuSample
 from . import kernels as kn
-from .generated.attitude_observation import attitude_observation
-from .generated.magnetometer_observation import magnetometer_observation
-from .generated.position_observation import position_observation
 
 
 class RejectReason(enum.IntEnum):
@@ -60,9 +58,6 @@ _REPORT_RATIOS = {
     AidKind.MAGNETOMETER: (("attitude", (0, 1, 2)),),
 }
 
-_VELOCITY_H = np.zeros((3, 15))
-_VELOCITY_H[:, 3:6] = np.eye(3)
-
 
 @dataclass
 class Fusion:
@@ -76,7 +71,15 @@ class Fusion:
 
 
 class ErrorStateEKF:
-    """step(tick, imu, aids) once per tick; the current estimate is ``state`` / ``covariance``."""
+    """step(tick, imu, aids) once per tick; the current estimate is ``state`` / ``covariance``.
+
+    Buffers over the horizon (slot = tick mod horizon): the prior (after the IMU prediction) and
+    the posterior (after that tick's fusions) of every tick, its IMU sample, and the aids accepted
+    at it. A delayed sample is gated and fused at its tick, and the ticks after it are replayed:
+    predicted again and their accepted aids fused again (ungated: they passed their gate once).
+    """
+
+    max_aids_per_tick = 8
 
     def __init__(self, params: EkfParams, dt: float, gravity: float, position: np.ndarray, velocity: np.ndarray,
                  attitude: np.ndarray, gyro_bias: np.ndarray | None = None, accel_bias: np.ndarray | None = None,
@@ -87,10 +90,19 @@ class ErrorStateEKF:
                                             np.full(3, params.accel_noise ** 2 / dt)])
         self.bias_variance = np.concatenate([np.full(3, params.gyro_bias_walk ** 2 * dt),
                                              np.full(3, params.accel_bias_walk ** 2 * dt)])
+        self.aid_variance = np.ones((len(AidKind), 3))
+        for kind, std in params.aid_std.items():
+            self.aid_variance[int(kind)] = np.asarray(std, float) ** 2
+        self.lever_arm = np.ascontiguousarray(params.lever_arm, dtype=float)
+        self.field_world = np.ascontiguousarray(params.mag_field_world, dtype=float)
         H = params.horizon_ticks
-        self.x_hist = np.zeros((H, kn.STATE_SIZE))
-        self.P_hist = np.zeros((H, kn.ERROR_SIZE, kn.ERROR_SIZE))
+        self.x_prior = np.zeros((H, kn.STATE_SIZE))
+        self.P_prior = np.zeros((H, kn.ERROR_SIZE, kn.ERROR_SIZE))
+        self.x_post = np.zeros((H, kn.STATE_SIZE))
+        self.P_post = np.zeros((H, kn.ERROR_SIZE, kn.ERROR_SIZE))
         self.imu_hist = np.zeros((H, 6))
+        self.aid_kind = np.full((H, self.max_aids_per_tick), -1, dtype=np.int64)
+        self.aid_value = np.zeros((H, self.max_aids_per_tick, kn.AID_VALUE_SIZE))
         x0 = np.zeros(kn.STATE_SIZE)
         x0[kn.P_], x0[kn.V_], x0[kn.Q_] = position, velocity, kn.rotation_to_quat(np.asarray(attitude, float))
         if gyro_bias is not None:
@@ -100,26 +112,22 @@ class ErrorStateEKF:
         self.tick = start_tick
         self.first_tick = start_tick
         slot = start_tick % H
-        self.x_hist[slot] = x0
-        self.P_hist[slot] = np.diag(np.asarray(params.initial_std, float) ** 2)
+        self.x_prior[slot] = self.x_post[slot] = x0
+        self.P_prior[slot] = self.P_post[slot] = np.diag(np.asarray(params.initial_std, float) ** 2)
         self.last_imu = np.concatenate([np.zeros(3), np.array([0.0, 0.0, gravity])])
         self.rejected = {r: 0 for r in RejectReason}
         self.fused = {k: 0 for k in AidKind}
         self.last_fusion: dict[AidKind, Fusion] = {}
         self.last_accepted_position_tick = start_tick
-        self._observe = {
-            AidKind.POSITION: self._observe_position, AidKind.VELOCITY: self._observe_velocity,
-            AidKind.ATTITUDE: self._observe_attitude, AidKind.MAGNETOMETER: self._observe_magnetometer,
-        }
 
     # -- the estimate ---------------------------------------------------------------------------
     @property
     def state(self) -> np.ndarray:
-        return self.x_hist[self.tick % self.params.horizon_ticks]
+        return self.x_post[self.tick % self.params.horizon_ticks]
 
     @property
     def covariance(self) -> np.ndarray:
-        return self.P_hist[self.tick % self.params.horizon_ticks]
+        return self.P_post[self.tick % self.params.horizon_ticks]
 
     @property
     def rejected_samples(self) -> int:
@@ -138,11 +146,16 @@ class ErrorStateEKF:
                     self.rejected[RejectReason.NON_FINITE] += 1   # hold the last good sample
             for k in range(self.tick + 1, tick + 1):
                 self.imu_hist[k % H] = self.last_imu
-            kn.replay(self.x_hist, self.P_hist, self.imu_hist, self.tick, tick, self.dt, self.gravity,
-                      self.imu_variance, self.bias_variance)
+                self.aid_kind[k % H] = -1                          # a new tick in a reused slot
+            self._replay(self.tick, tick)
             self.tick = tick
         if aids:
             self._fuse_delayed(aids)
+
+    def _replay(self, first: int, last: int) -> None:
+        kn.replay(self.x_prior, self.P_prior, self.x_post, self.P_post, self.imu_hist, self.aid_kind,
+                  self.aid_value, first, last, self.dt, self.gravity, self.imu_variance, self.bias_variance,
+                  self.aid_variance, self.lever_arm, self.field_world)
 
     def _fuse_delayed(self, aids: tuple[AidSample, ...]) -> None:
         H = self.params.horizon_ticks
@@ -161,44 +174,32 @@ class ErrorStateEKF:
         k = usable[0].measured_tick
         for aid in usable:
             if aid.measured_tick > k:        # advance the buffer to this sample's time
-                kn.replay(self.x_hist, self.P_hist, self.imu_hist, k, aid.measured_tick, self.dt, self.gravity,
-                          self.imu_variance, self.bias_variance)
+                self._replay(k, aid.measured_tick)
                 k = aid.measured_tick
             self._fuse_at(aid)
         if k < self.tick:
-            kn.replay(self.x_hist, self.P_hist, self.imu_hist, k, self.tick, self.dt, self.gravity,
-                      self.imu_variance, self.bias_variance)
+            self._replay(k, self.tick)
 
     def _fuse_at(self, aid: AidSample) -> None:
         slot = aid.measured_tick % self.params.horizon_ticks
-        x, P = self.x_hist[slot], self.P_hist[slot]
-        innovation, H = self._observe[aid.kind](x, aid.value)
-        variance = np.asarray(self.params.aid_std[aid.kind], float) ** 2
+        x, P = self.x_post[slot], self.P_post[slot]
+        value = np.zeros(kn.AID_VALUE_SIZE)
+        flat = np.ravel(aid.value)
+        value[:flat.size] = flat
+        innovation, H = kn.observe(int(aid.kind), x, value, self.lever_arm, self.field_world)
         gate = self.params.gate.get(aid.kind, self.params.default_gate)
-        x_new, P_new, ratios, S, accepted = kn.fuse(x, P, innovation, H, variance, gate)
+        x_new, P_new, ratios, S, accepted = kn.fuse(x, P, innovation, H, self.aid_variance[int(aid.kind)], gate)
         self.last_fusion[aid.kind] = Fusion(aid.measured_tick, innovation, S, ratios, accepted)
-        if not accepted:
+        free = np.flatnonzero(self.aid_kind[slot] < 0)
+        if not accepted or free.size == 0:
             self.rejected[RejectReason.GATE] += 1
             return
-        self.x_hist[slot], self.P_hist[slot] = x_new, P_new
+        self.x_post[slot], self.P_post[slot] = x_new, P_new
+        self.aid_kind[slot, free[0]] = int(aid.kind)
+        self.aid_value[slot, free[0]] = value
         self.fused[aid.kind] += 1
         if aid.kind == AidKind.POSITION:
             self.last_accepted_position_tick = max(self.last_accepted_position_tick, aid.measured_tick)
-
-    # -- observation models (table: AidKind -> innovation and H) -----------------------------------
-    def _observe_position(self, x, z):
-        h, H = position_observation(x[kn.P_].copy(), x[kn.Q_].copy(), self.params.lever_arm, kn.EPSILON)
-        return z - h, H
-
-    def _observe_velocity(self, x, z):
-        return z - x[kn.V_], _VELOCITY_H
-
-    def _observe_attitude(self, x, R_meas):
-        return attitude_observation(x[kn.Q_].copy(), kn.rotation_to_quat(np.ascontiguousarray(R_meas)), kn.EPSILON)
-
-    def _observe_magnetometer(self, x, z):
-        h, H = magnetometer_observation(x[kn.Q_].copy(), self.params.mag_field_world, kn.EPSILON)
-        return z - h, H
 
     # -- health ---------------------------------------------------------------------------------
     def report(self) -> EstimatorReport:

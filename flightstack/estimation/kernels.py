@@ -13,13 +13,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .generated.attitude_observation import attitude_observation
 from .generated.imu_step_jacobians import imu_step_jacobians
+from .generated.magnetometer_observation import magnetometer_observation
+from .generated.position_observation import position_observation
 
 _JIT = dict(cache=True, nogil=True, fastmath=False)
 
 #: Slices of the nominal state and of the error state.
 P_, V_, Q_, BG_, BA_ = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13), slice(13, 16)
 STATE_SIZE, ERROR_SIZE = 16, 15
+#: Aid kinds as in flightstack.messages.AidKind (numba sees plain ints).
+AID_POSITION, AID_VELOCITY, AID_ATTITUDE, AID_MAGNETOMETER = 0, 1, 2, 3
+#: Packed aid value: (3,) vectors in [:3], a (3, 3) attitude row-major in [:9].
+AID_VALUE_SIZE = 9
 #: PX4's sym.epsilon (SymForce's default): keeps the generated Exp/Log finite at zero angle.
 EPSILON = 2.220446049250313e-15
 
@@ -127,18 +134,6 @@ def predict(x: np.ndarray, P: np.ndarray, gyro: np.ndarray, accel: np.ndarray, d
 
 
 @njit(**_JIT)
-def replay(x_hist: np.ndarray, P_hist: np.ndarray, imu_hist: np.ndarray, first_tick: int, last_tick: int,
-           dt: float, gravity: float, imu_variance: np.ndarray, bias_variance: np.ndarray) -> None:
-    """Re-propagate the ring buffers from the state at first_tick to last_tick with the stored IMU
-    samples (slot = tick mod horizon; imu of a slot = the sample that ended at that tick)."""
-    horizon = x_hist.shape[0]
-    for k in range(first_tick + 1, last_tick + 1):
-        a, b = (k - 1) % horizon, k % horizon
-        x_hist[b], P_hist[b] = predict(x_hist[a], P_hist[a], imu_hist[b, :3], imu_hist[b, 3:], dt, gravity,
-                                       imu_variance, bias_variance)
-
-
-@njit(**_JIT)
 def inject(x: np.ndarray, dx: np.ndarray) -> np.ndarray:
     """x <- x [+] dx (the error state folded into the nominal state)."""
     out = x.copy()
@@ -182,3 +177,51 @@ def fuse(x: np.ndarray, P: np.ndarray, innovation: np.ndarray, H: np.ndarray, va
             Pn[i, j] += s
     Pn = 0.5 * (Pn + Pn.T)
     return inject(x, dx), Pn, ratios, S, True
+
+
+@njit(**_JIT)
+def observe(kind: int, x: np.ndarray, value: np.ndarray, lever_arm: np.ndarray,
+            field_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Innovation r = z - h(x) and H (3, 15) of an aid (packed value). An if-chain, not a table:
+    numba dispatches on the kind inside compiled code."""
+    if kind == AID_POSITION:
+        h, H = position_observation(x[P_].copy(), x[Q_].copy(), lever_arm, EPSILON)
+        return value[:3] - h, H
+    if kind == AID_VELOCITY:
+        H = np.zeros((3, ERROR_SIZE))
+        for i in range(3):
+            H[i, 3 + i] = 1.0
+        return value[:3] - x[V_], H
+    if kind == AID_ATTITUDE:
+        q_meas = rotation_to_quat(value.copy().reshape(3, 3))
+        return attitude_observation(x[Q_].copy(), q_meas, EPSILON)
+    h, H = magnetometer_observation(x[Q_].copy(), field_world, EPSILON)
+    return value[:3] - h, H
+
+
+@njit(**_JIT)
+def refuse(x: np.ndarray, P: np.ndarray, kinds: np.ndarray, values: np.ndarray, variance: np.ndarray,
+           lever_arm: np.ndarray, field_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse again, ungated, the aids accepted at this tick before (kinds -1: empty)."""
+    for a in range(kinds.shape[0]):
+        kind = kinds[a]
+        if kind < 0:
+            continue
+        r, H = observe(kind, x, values[a], lever_arm, field_world)
+        x, P, _, _, _ = fuse(x, P, r, H, variance[kind], np.inf)
+    return x, P
+
+
+@njit(**_JIT)
+def replay(x_prior, P_prior, x_post, P_post, imu_hist, aid_kind, aid_value, first_tick: int, last_tick: int,
+           dt: float, gravity: float, imu_variance, bias_variance, aid_variance, lever_arm, field_world) -> None:
+    """Re-propagate the ring buffers from the posterior of first_tick to last_tick: for each tick,
+    predict with its stored IMU sample (the one that ended there), then fuse again the aids accepted
+    at that tick. Slot of a tick = tick mod horizon."""
+    horizon = x_prior.shape[0]
+    for k in range(first_tick + 1, last_tick + 1):
+        a, b = (k - 1) % horizon, k % horizon
+        x_prior[b], P_prior[b] = predict(x_post[a], P_post[a], imu_hist[b, :3], imu_hist[b, 3:], dt, gravity,
+                                         imu_variance, bias_variance)
+        x_post[b], P_post[b] = refuse(x_prior[b], P_prior[b], aid_kind[b], aid_value[b], aid_variance,
+                                      lever_arm, field_world)
