@@ -15,6 +15,7 @@ from flightstack.messages import SensorData
 from flightstack.vehicle import VehicleParams
 
 from .sensors import SensorSuite
+from .wind import WindField
 
 
 @dataclass
@@ -54,8 +55,9 @@ class Plant:
 
     def __init__(self, vehicle: VehicleParams, state: PlantState, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, ground: bool = False,
-                 sensor_suite: SensorSuite | None = None) -> None:
+                 sensor_suite: SensorSuite | None = None, wind: WindField | None = None) -> None:
         self.ground = ground
+        self.wind = wind
         self.sensor_suite = sensor_suite
         self.sensed_truth: PlantState | None = None   # the true state at the last sensors() call
         if substeps < 1:
@@ -91,6 +93,10 @@ class Plant:
         u_cmd = np.clip(thrust_command, v.thrust_min, v.thrust_max)
         s.motor_thrust = motor_step(s.motor_thrust, u_cmd, self.alpha_rise, self.alpha_fall)
         wrench = v.allocation_matrix @ s.motor_thrust
+        if self.wind is not None:
+            # Wind and drag: a world force held over the step, as the motors' wrench.
+            self.wind.step()
+            wrench[:3] += s.attitude.T @ self.wind.force_world(s.attitude, s.velocity)
         s.position, s.velocity, s.attitude, s.angular_velocity = rigid_body_step(
             s.position, s.velocity, s.attitude, s.angular_velocity, wrench,
             v.mass, v.inertia, v.inertia_inv, v.gravity, v.dt, self.substeps)
