@@ -59,6 +59,35 @@ def format_metrics(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+# --- realism options (issue 14): estimator, sensors, wind ---------------------------------------
+def _add_realism_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("sensors, estimator and wind")
+    group.add_argument("--estimator", default="truth",
+                       help="truth (ground truth, the paper's) or ekf (IMU + aids through the error-state EKF)")
+    group.add_argument("--sensors", default=None,
+                       help="with --estimator ekf: mocap, gnss or a sensor TOML file (default mocap)")
+    group.add_argument("--wind", default=None,
+                       help="none, light, moderate, gust or a wind TOML file (default: the scenario's, else none)")
+
+
+def _realism_options(args: argparse.Namespace) -> dict:
+    """The estimator, sensor spec and wind spec of the command line, checked (CliError if not)."""
+    from .runner import ESTIMATORS
+    from .sensors import SensorConfigError, load_sensor_spec
+    from .wind import load_wind_spec
+
+    if args.estimator not in ESTIMATORS:
+        raise CliError(f"unknown estimator {args.estimator!r}; choose from {', '.join(ESTIMATORS)}")
+    if args.sensors is not None and args.estimator != "ekf":
+        raise CliError("--sensors needs --estimator ekf (the truth estimator reads no sensors)")
+    try:
+        sensors = load_sensor_spec(args.sensors or "mocap") if args.estimator == "ekf" else None
+        wind = None if args.wind is None else load_wind_spec(args.wind)
+    except SensorConfigError as exc:
+        raise CliError(str(exc)) from None
+    return {"estimator": args.estimator, "sensors": sensors, "wind": wind}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     if args.scenario not in SCENARIOS:
         raise CliError(f"unknown scenario {args.scenario!r}; choose from {', '.join(sorted(SCENARIOS))}")
@@ -68,6 +97,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--duration must be > 0, got {args.duration}")
     if args.substeps < 1:
         raise CliError(f"--substeps must be >= 1, got {args.substeps}")
+    realism = _realism_options(args)
     out = _check_out_dir(args.out) if args.out else None
     try:
         vehicle = load_vehicle(args.vehicle)
@@ -87,7 +117,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
-                          progress=not args.quiet, planner=planner)
+                          progress=not args.quiet, planner=planner, **realism)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -105,6 +135,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
     if not args.speed > 0:
         raise CliError(f"--speed must be > 0, got {args.speed}")
+    realism = _realism_options(args)
     try:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
@@ -116,7 +147,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
-                         lockstep=args.lockstep)
+                         lockstep=args.lockstep, **realism)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     try:
         server = SitlServer(vehicle, config)
@@ -182,6 +213,7 @@ def make_parser() -> argparse.ArgumentParser:
     cilqr.add_argument("--planner-threads", type=int, default=None,
                        help="threads sharing the planner's linearization (default: 2 in lockstep, 1 in real time)")
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
+    _add_realism_options(run)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
@@ -203,6 +235,7 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
+    _add_realism_options(serve)
     serve.set_defaults(func=_cmd_serve)
     return parser
 

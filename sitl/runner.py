@@ -24,6 +24,7 @@ from .metrics import compute_metrics, estimation_metrics
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
 from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
+from .wind import WindField, WindSpec, load_drag, load_wind_spec
 
 ALLOCATORS = ("mbno", "cilqr")
 ESTIMATORS = ("truth", "ekf")
@@ -62,13 +63,14 @@ class Progress:
 
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
-          realtime: bool = False, estimator: str = "truth", sensors: SensorSpec | None = None
-          ) -> tuple[FlightStack, Plant]:
+          realtime: bool = False, estimator: str = "truth", sensors: SensorSpec | None = None,
+          wind: WindSpec | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
     estimator "ekf" puts the sensors (``sensors``, default the mocap preset) on the plant and the
     EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
+    wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
     """
     if allocator not in ALLOCATORS:
         raise ValueError(f"unknown allocator {allocator!r}; choose from {', '.join(ALLOCATORS)}")
@@ -95,7 +97,10 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
         suite = SensorSuite(spec, vehicle.dt, vehicle.gravity, seed)
         stack.estimator = EkfEstimator(vehicle, ekf_params(spec, vehicle.dt), scenario.initial_position, R0,
                                        initial_motor_thrust=hover.thrust.copy())
-    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite)
+    if wind is None and scenario.wind is not None:
+        wind = load_wind_spec(scenario.wind)
+    field = None if wind is None or wind.name == "none" else WindField(wind, load_drag(vehicle), vehicle.dt, seed)
+    return stack, Plant(vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite, wind=field)
 
 
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
@@ -103,12 +108,12 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
                  planner: PlannerSettings | None = None, estimator: str = "truth",
-                 sensors: SensorSpec | None = None) -> RunResult:
+                 sensors: SensorSpec | None = None, wind: WindSpec | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics."""
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime, estimator,
-                         sensors)
+                         sensors, wind)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
@@ -142,6 +147,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     bar.update(ticks, force=True)
     arrays = log.arrays()
     metrics = compute_metrics(arrays)
+    if plant.wind is not None:
+        metrics["wind"] = plant.wind.spec.name
     if ekf is not None:
         metrics.update(estimation_metrics(arrays))
         metrics.update({"estimator": "ekf", "sensors": plant.sensor_suite.spec.name,

@@ -17,6 +17,7 @@ class Scenario:
     duration: float                 # s
     initial_position: np.ndarray    # (3,) m, at rest
     initial_attitude: np.ndarray    # (3, 3)
+    wind: str | None = None         # wind preset or file when none is given (sitl/wind.py)
 
 
 def _hover() -> Scenario:
@@ -30,7 +31,13 @@ def _paper() -> Scenario:
                     paper_trajectory(), 60.0, np.array([0.0, 0.0, 3.0]), np.eye(3))
 
 
-SCENARIOS = {"paper": _paper, "hover": _hover}
+def _gust() -> Scenario:
+    hover = _hover()
+    return Scenario("gust", "hold (0, 0, 3) m level for 10 s through a 4 m/s 1-cosine gust at 3 s",
+                    hover.trajectory, 10.0, hover.initial_position, hover.initial_attitude, wind="gust")
+
+
+SCENARIOS = {"paper": _paper, "hover": _hover, "gust": _gust}
 
 
 def get_scenario(name: str) -> Scenario:

@@ -16,6 +16,7 @@ import numpy as np
 
 from flightstack import rhno
 from flightstack.commander import Commander, CommanderParams
+from flightstack.estimation import EkfEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import MBNOAllocator
@@ -28,6 +29,9 @@ from mavlink_bridge.params import Param, ParamTable
 
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
+from .runner import ESTIMATORS
+from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
+from .wind import WindField, WindSpec, load_drag
 
 ALLOCATOR_NAMES = ("mbno", "cilqr")
 
@@ -48,6 +52,10 @@ class ServeConfig:
     telemetry_every: int = 5            # ticks between telemetry snapshots (100 Hz)
     lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
                                         # software; ``speed`` still paces the ticks when it can)
+    estimator: str = "truth"            # "truth" or "ekf" (sensors + error-state EKF)
+    sensors: SensorSpec | None = None   # with "ekf" (default: the mocap preset)
+    wind: WindSpec | None = None        # wind and drag on the plant (None: still air)
+    seed: int = 0                       # seed of the sensors and the turbulence
 
 
 class SitlServer:
@@ -65,8 +73,9 @@ class SitlServer:
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
         self.stack = FlightStack(vehicle, self.commander)
+        suite, wind = self._realism(vehicle, cfg)
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
-                           ground=True)
+                           ground=True, sensor_suite=suite, wind=wind)
         self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
         if cfg.allocator == "cilqr":
@@ -88,6 +97,21 @@ class SitlServer:
             [LinkConfig("gcs", cfg.gcs_local_port, cfg.gcs_port, cfg.host, cfg.bind_host),
              LinkConfig("api", cfg.api_local_port, cfg.api_port, cfg.host, cfg.bind_host)],
             sysid=cfg.sysid, compid=cfg.compid, tlog_path=cfg.tlog, thrust_max=float(vehicle.thrust_max[0]))
+
+    def _realism(self, vehicle: VehicleParams, cfg: ServeConfig):
+        """Sensors + EKF (the EKF starts at home, level, at rest) and the wind, as configured."""
+        if cfg.estimator not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {cfg.estimator!r}; choose from {', '.join(ESTIMATORS)}")
+        suite = None
+        if cfg.estimator == "ekf":
+            spec = cfg.sensors or load_sensor_spec("mocap")
+            suite = SensorSuite(spec, vehicle.dt, vehicle.gravity, cfg.seed)
+            self.stack.estimator = EkfEstimator(vehicle, ekf_params(spec, vehicle.dt), np.zeros(3), np.eye(3),
+                                                initial_motor_thrust=self.stack.estimator.motor_thrust)
+        wind = None
+        if cfg.wind is not None and cfg.wind.name != "none":
+            wind = WindField(cfg.wind, load_drag(vehicle), vehicle.dt, cfg.seed)
+        return suite, wind
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
@@ -215,10 +239,13 @@ class SitlServer:
 
     def _publish(self, out, compute_s: float) -> None:
         s, c = self.plant.state, self.commander
+        report = self.stack.estimator.report()
+        # With the EKF, the pose published is the estimate the flight stack flies on.
+        pose = s if report is None else out.estimate
         self._snapshot = TelemetrySnapshot(
-            self.tick, self.tick * self.vehicle.dt, s.position.copy(), s.velocity.copy(), s.attitude.copy(),
-            s.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
-            c.landed, c.mission_current, len(c.mission), self.allocator, compute_s)
+            self.tick, self.tick * self.vehicle.dt, pose.position.copy(), pose.velocity.copy(), pose.attitude.copy(),
+            pose.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
+            c.landed, c.mission_current, len(c.mission), self.allocator, compute_s, report)
 
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)
