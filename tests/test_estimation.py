@@ -262,3 +262,14 @@ def test_nan_and_jumps_are_rejected_counted_and_never_fused():
     assert {r: n for r, n in ekf.rejected.items() if n} == bad
     assert ekf.report().rejected_samples == sum(bad.values())
     assert ekf.report().solution_ok
+
+
+def test_committed_generated_code_is_what_the_derivation_generates(tmp_path):
+    pytest.importorskip("symforce")
+    from pathlib import Path
+
+    from flightstack.estimation.derivation.derive_ekf import OUT, generate
+
+    for path in generate(tmp_path):
+        assert path.read_text() == (Path(OUT) / path.name).read_text(), f"{path.name}: regenerate and commit"
+
