@@ -65,7 +65,7 @@ _IMU_KEYS = ("rate_hz", "gyro_noise_density", "accel_noise_density", "gyro_bias_
              "gyro_turn_on_bias", "accel_turn_on_bias", "gyro_scale_error", "accel_scale_error")
 
 
-def _value(table: dict, key: str, where: str, shape: tuple[int, ...] = ()):
+def config_value(table: dict, key: str, where: str, shape: tuple[int, ...] = ()):
     """A { value, unit, source } entry, checked: finite, the right shape, non-negative."""
     entry = table.get(key)
     if not isinstance(entry, dict) or not {"value", "unit", "source"} <= entry.keys():
@@ -85,32 +85,38 @@ def _non_negative(x, where: str):
     return x
 
 
+def load_preset_toml(name_or_path: str, presets: tuple[str, ...], prefix: str, what: str,
+                     error: type[SensorConfigError] = SensorConfigError) -> tuple[Path, dict]:
+    """(path, parsed document) of a preset (``PRESET_DIR/<prefix><name>.toml``) or a TOML file."""
+    path = PRESET_DIR / f"{prefix}{name_or_path}.toml" if name_or_path in presets else Path(name_or_path)
+    if not path.is_file():
+        raise error(f"unknown {what} {name_or_path!r}; choose from {', '.join(presets)} or a TOML file")
+    try:
+        return path, tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise error(f"{path}: {exc}") from None
+
+
 def load_sensor_spec(name_or_path: str) -> SensorSpec:
     """A preset name (``mocap``, ``gnss``) or a TOML file path."""
-    path = PRESET_DIR / f"{name_or_path}.toml" if name_or_path in SENSOR_PRESETS else Path(name_or_path)
-    if not path.is_file():
-        raise SensorConfigError(f"unknown sensors {name_or_path!r}; choose from {', '.join(SENSOR_PRESETS)} or a TOML file")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise SensorConfigError(f"{path}: {exc}") from None
+    path, doc = load_preset_toml(name_or_path, SENSOR_PRESETS, "", "sensors")
     if "imu" not in doc:
         raise SensorConfigError(f"{path}: no [imu] section")
-    imu = ImuSpec(**{k: _non_negative(_value(doc["imu"], k, f"{path.name}:imu"), f"imu.{k}") for k in _IMU_KEYS})
+    imu = ImuSpec(**{k: _non_negative(config_value(doc["imu"], k, f"{path.name}:imu"), f"imu.{k}") for k in _IMU_KEYS})
     aids, lever, field_world = [], np.zeros(3), np.zeros(3)
     for section, kind in AID_SECTIONS.items():
         if section not in doc:
             continue
         t, where = doc[section], f"{path.name}:{section}"
-        rate = _value(t, "rate_hz", where)
+        rate = config_value(t, "rate_hz", where)
         if not rate > 0:
             raise SensorConfigError(f"{where}.rate_hz: must be > 0")
-        aids.append(AidSpec(kind, rate, _non_negative(_value(t, "noise_std", where, (3,)), f"{where}.noise_std"),
-                            _non_negative(_value(t, "delay_s", where), f"{where}.delay_s")))
+        aids.append(AidSpec(kind, rate, _non_negative(config_value(t, "noise_std", where, (3,)), f"{where}.noise_std"),
+                            _non_negative(config_value(t, "delay_s", where), f"{where}.delay_s")))
         if kind == AidKind.POSITION and "lever_arm" in t:
-            lever = _value(t, "lever_arm", where, (3,))
+            lever = config_value(t, "lever_arm", where, (3,))
         if kind == AidKind.MAGNETOMETER:
-            field_world = _value(t, "field_world", where, (3,))
+            field_world = config_value(t, "field_world", where, (3,))
     if not any(a.kind == AidKind.POSITION for a in aids):
         raise SensorConfigError(f"{path}: a [position] aid is needed (the EKF has no other position reference)")
     return SensorSpec(path.stem, imu, tuple(aids), lever, field_world)

@@ -27,7 +27,7 @@ from scipy.linalg import expm
 
 from flightstack.vehicle import VehicleParams
 
-from .sensors import PRESET_DIR, SensorConfigError, _value
+from .sensors import SensorConfigError, config_value, load_preset_toml
 
 WIND_PRESETS = ("none", "light", "moderate", "gust")
 FT = 0.3048                      # m per ft
@@ -131,7 +131,7 @@ def load_drag(vehicle: VehicleParams) -> DragModel:
     if aero is None:
         raise WindConfigError(f"vehicle {vehicle.name}: no [aerodynamics] table (rotor_drag, body_drag_area)")
     where = f"{Path(vehicle.source).name}:aerodynamics"
-    return DragModel(_value(aero, "rotor_drag", where, (3,)), _value(aero, "body_drag_area", where))
+    return DragModel(config_value(aero, "rotor_drag", where, (3,)), config_value(aero, "body_drag_area", where))
 
 
 def load_wind_spec(name_or_path: str) -> WindSpec:
@@ -147,29 +147,23 @@ def load_wind_spec(name_or_path: str) -> WindSpec:
 def _load_wind_spec(name_or_path: str) -> WindSpec:
     if name_or_path == "none":
         return WindSpec("none")
-    path = PRESET_DIR / f"wind_{name_or_path}.toml" if name_or_path in WIND_PRESETS else Path(name_or_path)
-    if not path.is_file():
-        raise WindConfigError(f"unknown wind {name_or_path!r}; choose from {', '.join(WIND_PRESETS)} or a TOML file")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise WindConfigError(f"{path}: {exc}") from None
+    path, doc = load_preset_toml(name_or_path, WIND_PRESETS, "wind_", "wind", WindConfigError)
     name = path.stem
-    steady = _value(doc.get("steady", {}), "velocity", f"{name}:steady", (3,)) if "steady" in doc else np.zeros(3)
+    steady = config_value(doc.get("steady", {}), "velocity", f"{name}:steady", (3,)) if "steady" in doc else np.zeros(3)
     turb = doc.get("turbulence")
     w20 = altitude = 0.0
     min_airspeed = 1.0
     if turb is not None:
-        w20 = _value(turb, "w20", f"{name}:turbulence")
-        altitude = _value(turb, "altitude", f"{name}:turbulence")
+        w20 = config_value(turb, "w20", f"{name}:turbulence")
+        altitude = config_value(turb, "altitude", f"{name}:turbulence")
         if "min_airspeed" in turb:
-            min_airspeed = _value(turb, "min_airspeed", f"{name}:turbulence")
+            min_airspeed = config_value(turb, "min_airspeed", f"{name}:turbulence")
         if w20 < 0 or altitude <= 0 or min_airspeed <= 0:
             raise WindConfigError(f"{name}:turbulence: w20 >= 0, altitude > 0 and min_airspeed > 0 needed")
     gusts = []
     for i, g in enumerate(doc.get("gust", [])):
         where = f"{name}:gust[{i}]"
-        gust = Gust(_value(g, "start_s", where), _value(g, "duration_s", where), _value(g, "amplitude", where, (3,)))
+        gust = Gust(config_value(g, "start_s", where), config_value(g, "duration_s", where), config_value(g, "amplitude", where, (3,)))
         if gust.duration_s <= 0 or gust.start_s < 0:
             raise WindConfigError(f"{where}: start_s >= 0 and duration_s > 0 needed")
         gusts.append(gust)

@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from flightstack.estimation import EkfParams, ErrorStateEKF, RejectReason
+from flightstack.estimation import ErrorStateEKF, RejectReason
 from flightstack.estimation import kernels as kn
 from flightstack.estimation.generated.magnetometer_observation import magnetometer_observation
 from flightstack.estimation.generated.position_observation import position_observation

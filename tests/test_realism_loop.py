@@ -100,3 +100,31 @@ def test_cli_sensor_file_without_provenance_exits_2(tmp_path, capsys):
     assert main(["run", "--quiet", "--estimator", "ekf", "--sensors", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert "rate_hz" in err and "value, unit, source" in err and "\n" not in err
+
+
+def test_served_vehicle_with_ekf_publishes_the_estimator_report(tmp_path):
+    from mavlink_helpers import free_udp_ports
+
+    from flightstack.messages import EstimatorReport
+    from sitl.serve import ServeConfig, SitlServer
+
+    gcs, gcs_local, api, api_local = free_udp_ports(4)
+    cfg = ServeConfig(gcs_port=gcs, gcs_local_port=gcs_local, api_port=api, api_local_port=api_local,
+                      tlog=str(tmp_path / "sitl.tlog"), estimator="ekf", sensors=load_sensor_spec("gnss"))
+    server = SitlServer(load_vehicle(), cfg)
+    try:
+        assert server.telemetry() is None
+        loop = SimulationLoop(server.stack, server.plant, LockstepClock(server.vehicle.dt), server._on_tick)
+        outputs = []
+        loop.on_tick = lambda k, out, c: (outputs.append(out), server._on_tick(k, out, c))
+        loop.run(500)                                 # 1 s disarmed on the ground: GNSS and magnetometer fused
+        snap = server.telemetry()
+        assert isinstance(snap.estimator, EstimatorReport)
+        assert snap.estimator.solution_ok and snap.estimator.rejected_samples == 0
+        assert 0 < snap.estimator.position_variance[0] < 0.1 ** 2      # below the GNSS noise: fused
+        assert 0 < snap.estimator.test_ratio_position_horizontal < 1.0
+        est = outputs[snap.tick].estimate
+        np.testing.assert_array_equal(snap.position, est.position)       # the estimate, not the truth
+        assert not np.array_equal(snap.position, server.plant.state.position)
+    finally:
+        server.bridge.stop()
