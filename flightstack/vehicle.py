@@ -155,6 +155,7 @@ VEHICLE_KEYS = {
                    "attitude_p", "attitude_d"},
     "battery": {"cells", "capacity", "internal_resistance", "cell_voltage_full", "cell_voltage_empty",
                 "rotor_diameter", "propulsion_efficiency", "air_density", "avionics_current"},
+    "aerodynamics": {"rotor_drag", "body_drag_area"},   # plant data for the SITL's wind (sitl/wind.py)
 }
 
 

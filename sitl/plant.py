@@ -14,6 +14,9 @@ from flightstack.equations import motor_step, rigid_body_step, so3_exp
 from flightstack.messages import SensorData
 from flightstack.vehicle import VehicleParams
 
+from .sensors import SensorSuite
+from .wind import WindField
+
 
 @dataclass
 class SensorNoise:
@@ -51,8 +54,12 @@ class Plant:
     """
 
     def __init__(self, vehicle: VehicleParams, state: PlantState, substeps: int = 1,
-                 noise: SensorNoise | None = None, seed: int = 0, ground: bool = False) -> None:
+                 noise: SensorNoise | None = None, seed: int = 0, ground: bool = False,
+                 sensor_suite: SensorSuite | None = None, wind: WindField | None = None) -> None:
         self.ground = ground
+        self.wind = wind
+        self.sensor_suite = sensor_suite
+        self.sensed_truth: PlantState | None = None   # the true state at the last sensors() call
         if substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
         self.vehicle = vehicle
@@ -64,6 +71,10 @@ class Plant:
 
     def sensors(self, tick: int) -> SensorData:
         s = self.state
+        if self.sensor_suite is not None:
+            self.sensed_truth = PlantState(s.position.copy(), s.velocity.copy(), s.attitude.copy(),
+                                           s.angular_velocity.copy(), s.motor_thrust.copy())
+            return self.sensor_suite.sample(tick, s.position, s.velocity, s.attitude)
         if not self.noise.enabled:
             return SensorData(tick, s.position.copy(), s.velocity.copy(), s.attitude.copy(),
                               s.angular_velocity.copy())
@@ -82,6 +93,10 @@ class Plant:
         u_cmd = np.clip(thrust_command, v.thrust_min, v.thrust_max)
         s.motor_thrust = motor_step(s.motor_thrust, u_cmd, self.alpha_rise, self.alpha_fall)
         wrench = v.allocation_matrix @ s.motor_thrust
+        if self.wind is not None:
+            # Wind and drag: a world force held over the step, as the motors' wrench.
+            self.wind.step()
+            wrench[:3] += s.attitude.T @ self.wind.force_world(s.attitude, s.velocity)
         s.position, s.velocity, s.attitude, s.angular_velocity = rigid_body_step(
             s.position, s.velocity, s.attitude, s.angular_velocity, wrench,
             v.mass, v.inertia, v.inertia_inv, v.gravity, v.dt, self.substeps)

@@ -12,6 +12,7 @@ import numpy as np
 
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
+from flightstack.estimation import EkfEstimator
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
@@ -22,12 +23,15 @@ from flightstack.vehicle import VehicleParams, load_vehicle
 from .flight_log import MAV_TYPE_OCTOROTOR, SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
 from .log import TickLog, save_log
 from .loop import SimulationLoop
-from .metrics import compute_metrics
+from .metrics import compute_metrics, estimation_metrics
 from .mismatch import Mismatch
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
+from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
+from .wind import WindField, WindSpec, load_drag, load_wind_spec
 
 ALLOCATORS = ALLOCATOR_NAMES      # the registry's names (flightstack/allocation/registry.py)
+ESTIMATORS = ("truth", "ekf")
 
 
 @dataclass
@@ -64,12 +68,19 @@ class Progress:
 
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
-          realtime: bool = False, truth: VehicleParams | None = None) -> tuple[FlightStack, Plant]:
-    """Wire a plant (flying ``truth``, default ``vehicle``: sitl.mismatch) and a flight stack tracking the trajectory.
+          realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
+          sensors: SensorSpec | None = None, wind: WindSpec | None = None) -> tuple[FlightStack, Plant]:
+    """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
+    truth: the vehicle the plant flies (default ``vehicle``: sitl.mismatch builds a perturbed one).
+    estimator "ekf" puts the sensors (``sensors``, default the mocap preset) on the plant and the
+    EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
+    wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
     """
     spec = allocator_spec(allocator)
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
     setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     source = None
     planner = planner or PlannerSettings()
@@ -85,7 +96,16 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     stack.estimator.motor_thrust = hover.thrust.copy()
     state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
                        hover.thrust.copy())
-    return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed)
+    suite = None
+    if estimator == "ekf":
+        sensor_spec = sensors or load_sensor_spec("mocap")
+        suite = SensorSuite(sensor_spec, vehicle.dt, vehicle.gravity, seed)
+        stack.estimator = EkfEstimator(vehicle, ekf_params(sensor_spec, vehicle.dt), scenario.initial_position, R0,
+                                       initial_motor_thrust=hover.thrust.copy())
+    if wind is None and scenario.wind is not None:
+        wind = load_wind_spec(scenario.wind)
+    field = None if wind is None or wind.name == "none" else WindField(wind, load_drag(truth or vehicle), vehicle.dt, seed)
+    return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite, wind=field)
 
 
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
@@ -93,16 +113,20 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  realtime: bool = False, speed: float = 1.0, substeps: int = 1,
                  noise: SensorNoise | None = None, seed: int = 0, progress: bool = False,
                  planner: PlannerSettings | None = None, mismatch: Mismatch | None = None,
-                 ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT) -> RunResult:
+                 ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT,
+                 estimator: str = "truth", sensors: SensorSpec | None = None,
+                 wind: WindSpec | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
+    estimator, sensors, wind: as for :func:`build`.
     """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
-                         truth=None if mismatch is None else mismatch.truth)
+                         truth=None if mismatch is None else mismatch.truth, estimator=estimator,
+                         sensors=sensors, wind=wind)
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
@@ -111,7 +135,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
-    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt)
+    ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
+    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
     ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
@@ -120,7 +145,9 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     def on_tick(k, out, compute):
         from_plan = planner is not None and out.command.source == AllocationSource.PLAN
         window = planner.plan_window if from_plan else -1
-        log.record(out, plant.state.motor_thrust, compute, window)
+        log.record(out, plant.state.motor_thrust, compute, window, truth=plant.sensed_truth)
+        if ekf is not None:
+            log.record_biases(ekf.state, plant.sensor_suite)
         if ulog is not None:
             ulog.record(k, out, True, SCENARIO_MODE, False, compute, window)
         if k % 500 == 0:
@@ -140,6 +167,14 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     bar.update(ticks, force=True)
     arrays = log.arrays()
     metrics = compute_metrics(arrays)
+    if plant.wind is not None:
+        metrics["wind"] = plant.wind.spec.name
+    if ekf is not None:
+        metrics.update(estimation_metrics(arrays))
+        metrics.update({"estimator": "ekf", "sensors": plant.sensor_suite.spec.name,
+                        "estimator_rejected_samples": {r.name: n for r, n in ekf.rejected.items()},
+                        "estimator_fused_samples": {k.name: n for k, n in ekf.fused.items()},
+                        "estimator_perf": stack.perf.summary("estimator")})
     metrics.update({
         "scenario": scenario.name, "allocator": allocator, "vehicle": vehicle.name,
         "clock": "realtime" if realtime else "lockstep", "substeps": substeps,
