@@ -57,11 +57,16 @@ DATA_STREAMS = {
     ML.MAV_DATA_STREAM_EXTRA3: ["ALTITUDE"],
 }
 #: SYS_STATUS bits, what is really there. The truth "estimator" reads the plant (external ground truth)
-#: through simulated IMU rates; there is no magnetometer, barometer nor GPS. The flight envelope
+#: through simulated IMU rates, and stands for a perfect GNSS fix and compass, as PX4 SITL's simulated
+#: GPS and magnetometer do: the vehicle streams a valid global position (GLOBAL_POSITION_INT from
+#: home) and heading, and MAVSDK's health (global and local position, magnetometer) reads exactly
+#: these bits. There is no barometer. The flight envelope
 #: (GF_MAX_HOR_DIST, GF_MAX_VER_DIST) is a geofence: reported, and healthy while inside it (MAVProxy
 #: says "fence breach" when the bit is present-but-unhealthy or, from its start state, absent from health).
 SENSORS_ALWAYS = (ML.MAV_SYS_STATUS_SENSOR_3D_GYRO | ML.MAV_SYS_STATUS_SENSOR_3D_ACCEL | ML.MAV_SYS_STATUS_AHRS
                   | ML.MAV_SYS_STATUS_GEOFENCE | ML.MAV_SYS_STATUS_PREARM_CHECK)
+#: What the truth estimator stands for (above): a perfect GNSS fix and compass.
+SENSORS_TRUTH = ML.MAV_SYS_STATUS_SENSOR_GPS | ML.MAV_SYS_STATUS_SENSOR_3D_MAG
 #: Present always, enabled while armed: the controllers and the motors.
 SENSORS_ARMED = (ML.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | ML.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
                  | ML.MAV_SYS_STATUS_SENSOR_YAW_POSITION | ML.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
@@ -339,7 +344,7 @@ class Streams:
         """SYS_STATUS's (present, enabled, health) bits: what is really there and working."""
         present = SENSORS_ALWAYS | SENSORS_ARMED
         if snap.estimator is None:
-            present |= ML.MAV_SYS_STATUS_SENSOR_EXTERNAL_GROUND_TRUTH
+            present |= ML.MAV_SYS_STATUS_SENSOR_EXTERNAL_GROUND_TRUTH | SENSORS_TRUTH
         if self.battery is not None:
             present |= ML.MAV_SYS_STATUS_SENSOR_BATTERY
         enabled = present if snap.armed else present & ~SENSORS_ARMED
@@ -347,7 +352,7 @@ class Streams:
         estimate_ok = bool(np.all(np.isfinite(snap.position))) and (snap.estimator is None
                                                                     or snap.estimator.solution_ok)
         if not estimate_ok:
-            health &= ~(ML.MAV_SYS_STATUS_AHRS | ML.MAV_SYS_STATUS_PREARM_CHECK)
+            health &= ~(ML.MAV_SYS_STATUS_AHRS | ML.MAV_SYS_STATUS_PREARM_CHECK | SENSORS_TRUTH)
         if not self.module.commander.within_envelope(snap.position):
             health &= ~ML.MAV_SYS_STATUS_GEOFENCE
         if self.battery is not None and self.battery.state.remaining <= 0.0:

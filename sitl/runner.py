@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 import time
@@ -15,7 +16,7 @@ from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
-from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, become_loop_thread, freeze_heap,
+from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
@@ -130,8 +131,9 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
+    realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
     if realtime:
-        scheduling = become_loop_thread()
+        scheduling = realtime_scope.enter_context(loop_thread_scope())
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
@@ -158,6 +160,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     try:
         SimulationLoop(stack, plant, clock, on_tick).run(ticks)
     finally:
+        realtime_scope.close()
         if planner is not None:
             planner.close()
         if ulog is not None:

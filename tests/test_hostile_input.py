@@ -64,8 +64,8 @@ BAD_SETPOINTS = {
         0, 1, 1, ML.MAV_FRAME_LOCAL_NED, POS_ONLY, math.inf, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0),
     "outside the envelope": lambda m: ML.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, ML.MAV_FRAME_LOCAL_NED, POS_ONLY, 5000.0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0),
-    "wrong frame": lambda m: ML.MAVLink_set_position_target_local_ned_message(
-        0, 1, 1, ML.MAV_FRAME_BODY_NED, POS_ONLY, 1.0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0),
+    "unsupported frame": lambda m: ML.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, ML.MAV_FRAME_BODY_OFFSET_NED, POS_ONLY, 1.0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0),
     "NaN yaw": lambda m: ML.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, ML.MAV_FRAME_LOCAL_NED, 0b100111111000, 1.0, 0, -2, 0, 0, 0, 0, 0, 0, NAN, 0),
     "zero quaternion": lambda m: ML.MAVLink_set_attitude_target_message(0, 1, 1, 0b111, [0.0] * 4, 0, 0, 0, 0.5),
@@ -78,15 +78,16 @@ def test_rejected_setpoints_leave_the_offboard_reference_unchanged(peer):
     peer.send(ML.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, ML.MAV_FRAME_LOCAL_NED, POS_ONLY, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(peer.mav))
     peer.bridge._receive(peer.link)
-    accepted_position = nav._offboard_position.copy()
-    assert np.allclose(accepted_position - peer.bridge.commander.home, [2.0, 1.0, 3.0])   # NED -> ENU
-    attitude, stamps = nav._offboard_attitude.copy(), list(nav._offboard_stamps)
+    accepted = nav._offboard                       # the navigator's setpoint (frozen dataclasses)
+    accepted_arrays = [a.copy() for a in accepted.arrays()]
+    assert np.allclose(accepted.linear.position - peer.bridge.commander.home, [2.0, 1.0, 3.0])   # NED -> ENU
+    stamps = list(nav._offboard_stamps)
     for make in BAD_SETPOINTS.values():
         peer.send(make(peer.mav).pack(peer.mav))
     peer.bridge._receive(peer.link)
     assert peer.bridge.counters["setpoints_rejected"] == len(BAD_SETPOINTS)
-    assert np.array_equal(nav._offboard_position, accepted_position)
-    assert np.array_equal(nav._offboard_attitude, attitude)
+    assert nav._offboard is accepted                 # not replaced, not merged into
+    assert all(np.array_equal(a, b) for a, b in zip(nav._offboard.arrays(), accepted_arrays))
     assert nav._offboard_stamps == stamps            # a rejected setpoint does not keep a stream alive
     texts = [m.text for m in peer.received() if m.get_type() == "STATUSTEXT"]
     assert len(texts) == len(BAD_SETPOINTS) and all("rejected" in t for t in texts)

@@ -122,9 +122,10 @@ def _electrical_power(battery, thrust):
 
 def _check_sys_status(gcs, armed):
     st = _latest(gcs, "SYS_STATUS")
-    absent = ML.MAV_SYS_STATUS_SENSOR_3D_MAG | ML.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | ML.MAV_SYS_STATUS_SENSOR_GPS
-    assert not st.onboard_control_sensors_present & absent                   # no mag, baro, GPS here
-    imu = ML.MAV_SYS_STATUS_SENSOR_3D_GYRO | ML.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    assert not st.onboard_control_sensors_present & ML.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE   # no baro here
+    # The truth estimator stands for a perfect GNSS fix and compass (MAVSDK's health reads these bits).
+    imu = (ML.MAV_SYS_STATUS_SENSOR_3D_GYRO | ML.MAV_SYS_STATUS_SENSOR_3D_ACCEL | ML.MAV_SYS_STATUS_SENSOR_GPS
+           | ML.MAV_SYS_STATUS_SENSOR_3D_MAG)
     for bits in (st.onboard_control_sensors_present, st.onboard_control_sensors_enabled,
                  st.onboard_control_sensors_health):
         assert bits & imu == imu and bits & ML.MAV_SYS_STATUS_GEOFENCE   # MAVProxy: no "fence breach"

@@ -5,7 +5,8 @@
 from .clock import LockstepClock, RealTimeClock
 from .loop import TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up
 from .perf import PerfCounters
-from .threads import SchedulingResult, become_loop_thread, freeze_heap, pin_thread, request_realtime_priority
+from .threads import (SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope, pin_thread,
+                      request_realtime_priority)
 
 __all__ = ["FlightStack", "LockstepClock", "NullspaceReferenceSource", "PerfCounters", "RealTimeClock",
-           "SchedulingResult", "TICK_STAGES", "become_loop_thread", "freeze_heap", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]
+           "SchedulingResult", "TICK_STAGES", "become_loop_thread", "freeze_heap", "loop_thread_scope", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]

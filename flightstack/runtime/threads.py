@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import sys
 from dataclasses import dataclass
+from typing import Iterator
 
 #: SCHED_FIFO priority of the 500 Hz loop thread (1..99). Above the default of kernel threads that
 #: matter little here, below the kernel's own real-time work (watchdogs and migration run at 99).
@@ -71,6 +73,31 @@ def become_loop_thread() -> SchedulingResult:
     if not scheduling.granted:
         print(scheduling.notice, file=sys.stderr, flush=True)
     return scheduling
+
+
+@contextlib.contextmanager
+def loop_thread_scope() -> Iterator[SchedulingResult]:
+    """``become_loop_thread()`` for the duration of a ``with`` block, then the calling thread's
+    affinity and scheduling policy as they were. For a real-time loop run on a thread that lives on
+    (``sitl run --realtime`` on the main thread, a test): left under SCHED_FIFO on one core, that
+    thread would later spin in BLAS calls waiting for worker threads pinned to the same core that it
+    never lets run (seen: a 2x2 matrix exponential taking 200 s after a real-time run)."""
+    affinity = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
+    param = os.sched_getparam(0) if policy is not None else None
+    try:
+        yield become_loop_thread()
+    finally:
+        if policy is not None:
+            try:
+                os.sched_setscheduler(0, policy, param)
+            except OSError:
+                pass
+        if affinity is not None:
+            try:
+                os.sched_setaffinity(0, affinity)
+            except OSError:
+                pass
 
 
 def freeze_heap() -> int:
