@@ -63,7 +63,7 @@ FUZZ_SYSID = 77                       # the attacker's own system id
 ANSWER_DEADLINE_S = 1.0               # every request must be answered within this after the flood
 HEARTBEAT_SLACK_S = 0.25              # a heartbeat is due once a period; this covers scheduling
 MAX_DATAGRAM = 280                    # the longest MAVLink 2 frame (signed, 255-byte payload)
-TAKEOFF_ALTITUDE_M = 2.0
+TAKEOFF_ALTITUDE_M = 2.5  # MIS_TAKEOFF_ALT: PX4 raises lower take-offs to it
 
 #: Message types that change the vehicle's state; without --unsafe they target another system.
 STATEFUL_MESSAGES = frozenset({
