@@ -42,3 +42,10 @@ def upload_mission(gcs, items):
         if msg.get_type() == "MISSION_ACK":
             return msg
         gcs.mav.send(items[msg.seq])
+
+
+def latest(conn, msg_type, timeout: float = 3.0):
+    """The newest message of a type: drain what is queued, then take the next one."""
+    while conn.recv_match(type=msg_type, blocking=False) is not None:
+        pass
+    return wait(conn, msg_type, timeout=timeout)

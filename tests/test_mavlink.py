@@ -6,30 +6,13 @@ import time
 import numpy as np
 import pytest
 
-from mavlink_helpers import command, sim_wait, start_sitl, upload_mission as _upload, wait  # sets MAVLINK20 first
+from mavlink_helpers import command, latest, sim_wait, start_sitl, upload_mission as _upload, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
 from mavlink_bridge import frames
 NAN = float("nan")
 POS_ONLY = 0b110111111000          # ignore velocity, acceleration, yaw, yaw rate
-
-
-@pytest.fixture
-def sitl(tmp_path):
-    server, gcs = start_sitl(tmp_path)
-    wait(gcs, "HEARTBEAT")
-    gcs.target_system, gcs.target_component = 1, 1
-    yield server, gcs
-    server.stop()
-    gcs.close()
-
-
-def _latest(conn, msg_type, timeout=3.0):
-    """The newest message of a type: drain what is queued, then take the next one."""
-    while conn.recv_match(type=msg_type, blocking=False) is not None:
-        pass
-    return wait(conn, msg_type, timeout=timeout)
 
 
 def _armed(hb):
@@ -81,9 +64,9 @@ def test_offboard_flight_to_a_full_pose(sitl):
     assert command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == ML.MAV_RESULT_ACCEPTED
     modes = _stream(gcs, 4.0, target, q)                   # 16 s simulated at speed 4
     assert modes[-1] == "OFFBOARD"
-    pos = _latest(gcs, "LOCAL_POSITION_NED")
+    pos = latest(gcs, "LOCAL_POSITION_NED")
     assert abs(pos.x - target[0]) < 0.05 and abs(pos.y - target[1]) < 0.05 and abs(pos.z - target[2]) < 0.05
-    att = _latest(gcs, "ATTITUDE_QUATERNION")
+    att = latest(gcs, "ATTITUDE_QUATERNION")
     R = frames.quaternion_to_rotation([att.q1, att.q2, att.q3, att.q4])
     angle = math.acos(max(-1.0, min(1.0, (np.trace(R_target.T @ R) - 1) / 2)))
     assert angle < 0.05
@@ -97,7 +80,7 @@ def test_offboard_flight_to_a_full_pose(sitl):
     hold = next(i for i, t in enumerate(texts) if "lost, holding" in t)
     land = next(i for i, t in enumerate(texts) if "landing" in t)
     assert hold < land
-    assert mavutil.mode_string_v10(_latest(gcs, "HEARTBEAT")) == "LAND"
+    assert mavutil.mode_string_v10(latest(gcs, "HEARTBEAT")) == "LAND"
 
 
 def _mission_items(home_lat=frames.HOME_LAT_DEG, home_lon=frames.HOME_LON_DEG):
@@ -142,7 +125,7 @@ def test_mission_upload_download_and_execution(sitl):
     assert reached == {0, 1, 2, 3}          # the land item is reached on touchdown
     # Then the vehicle disarms itself.
     hb = wait(gcs, "HEARTBEAT", lambda m: not _armed(m), timeout=40)
-    pos = _latest(gcs, "LOCAL_POSITION_NED")
+    pos = latest(gcs, "LOCAL_POSITION_NED")
     assert abs(pos.x - 1.0) < 0.1 and abs(pos.y - 1.0) < 0.1 and abs(pos.z) < 0.05
     assert not _armed(hb)
 
@@ -236,7 +219,7 @@ def test_requests_intervals_and_timesync(sitl):
     home = wait(gcs, "HOME_POSITION")
     assert home.latitude == int(frames.HOME_LAT_DEG * 1e7)
     assert command(gcs, ML.MAV_CMD_SET_MESSAGE_INTERVAL, ML.MAVLINK_MSG_ID_ATTITUDE, 20000).result == ML.MAV_RESULT_ACCEPTED
-    _latest(gcs, "ATTITUDE")
+    latest(gcs, "ATTITUDE")
     t0, n = time.monotonic(), 0
     while time.monotonic() - t0 < 1.0:
         if gcs.recv_match(type="ATTITUDE", blocking=True, timeout=0.1) is not None:
@@ -273,7 +256,7 @@ def test_takeoff_with_cilqr_in_lockstep(tmp_path):
         assert command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, NAN, NAN, NAN, frames.HOME_ALT_M + 2.5).result == \
             ML.MAV_RESULT_ACCEPTED             # MIS_TAKEOFF_ALT: lower ones are raised to it (PX4)
         sim_wait(server, 7.0)
-        pos = _latest(gcs, "LOCAL_POSITION_NED")
+        pos = latest(gcs, "LOCAL_POSITION_NED")
         assert abs(pos.z + 2.5) < 0.05 and abs(pos.x) < 0.02 and abs(pos.y) < 0.02
         snap = server.telemetry()
         u = snap.thrust_command

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mavlink_bridge.client import command, wait
-from mavlink_helpers import sim_wait, start_sitl
+from mavlink_helpers import latest, sim_wait
 from pymavlink import mavutil
 
 ML = mavutil.mavlink
@@ -21,22 +21,6 @@ HOME_ALT_M = 488.0                 # PX4 SITL's home altitude (AMSL), as the ser
 #: (MAVLink's development.xml / newer common.xml): PROTOCOL_VERSION, COMPONENT_INFORMATION,
 #: COMPONENT_METADATA, AVAILABLE_MODES.
 PROTOCOL_VERSION_ID, COMPONENT_INFORMATION_ID, COMPONENT_METADATA_ID, AVAILABLE_MODES_ID = 300, 395, 397, 435
-
-
-@pytest.fixture
-def sitl(tmp_path):
-    server, gcs = start_sitl(tmp_path)
-    wait(gcs, "HEARTBEAT")
-    gcs.target_system, gcs.target_component = 1, 1
-    yield server, gcs
-    server.stop()
-    gcs.close()
-
-
-def _latest(conn, msg_type, timeout=3.0):
-    while conn.recv_match(type=msg_type, blocking=False) is not None:
-        pass
-    return wait(conn, msg_type, timeout=timeout)
 
 
 def _gcs_heartbeat(gcs):
@@ -121,7 +105,7 @@ def _electrical_power(battery, thrust):
 
 
 def _check_sys_status(gcs, armed):
-    st = _latest(gcs, "SYS_STATUS")
+    st = latest(gcs, "SYS_STATUS")
     assert not st.onboard_control_sensors_present & ML.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE   # no baro here
     # The truth estimator stands for a perfect GNSS fix and compass (MAVSDK's health reads these bits).
     imu = (ML.MAV_SYS_STATUS_SENSOR_3D_GYRO | ML.MAV_SYS_STATUS_SENSOR_3D_ACCEL | ML.MAV_SYS_STATUS_SENSOR_GPS
@@ -140,7 +124,7 @@ def test_streams_match_the_truth_on_the_ground_and_in_hover(sitl):
     server, gcs = sitl
     battery = server.vehicle.battery
     # On the ground, level and at rest: the accelerometer reads -g on z (FRD), nothing on x, y.
-    imu = _latest(gcs, "HIGHRES_IMU")
+    imu = latest(gcs, "HIGHRES_IMU")
     assert imu.zacc == pytest.approx(-server.vehicle.gravity, abs=1e-6) and abs(imu.xacc) < 1e-6
     assert imu.fields_updated & ML.HIGHRES_IMU_UPDATED_XMAG == 0
     st = _check_sys_status(gcs, armed=False)
@@ -149,23 +133,23 @@ def test_streams_match_the_truth_on_the_ground_and_in_hover(sitl):
     _check_sys_status(gcs, armed=True)
 
     snap = server.telemetry()
-    hud = _latest(gcs, "VFR_HUD")
+    hud = latest(gcs, "VFR_HUD")
     assert hud.alt == pytest.approx(HOME_ALT_M + snap.position[2], abs=0.05)
     assert hud.heading == pytest.approx(_heading_deg(snap.attitude), abs=1.0)
     assert abs(hud.climb) < 0.1 and hud.groundspeed < 0.1
     assert hud.throttle == pytest.approx(100 * np.mean(snap.thrust_command) / server.vehicle.thrust_max[0], abs=2)
 
-    alt = _latest(gcs, "ALTITUDE")
+    alt = latest(gcs, "ALTITUDE")
     snap = server.telemetry()
     assert alt.altitude_relative == pytest.approx(snap.position[2] - server.commander.home[2], abs=0.05)
     assert alt.altitude_amsl == pytest.approx(HOME_ALT_M + snap.position[2], abs=0.05)
     assert alt.altitude_relative == pytest.approx(2.5, abs=0.15)
 
-    imu = _latest(gcs, "HIGHRES_IMU")
+    imu = latest(gcs, "HIGHRES_IMU")
     expected = _specific_force_frd(server, server.telemetry())
     assert np.allclose([imu.xacc, imu.yacc, imu.zacc], expected, atol=0.3), ([imu.xacc, imu.yacc, imu.zacc], expected)
 
-    odo = _latest(gcs, "ODOMETRY")
+    odo = latest(gcs, "ODOMETRY")
     snap = server.telemetry()
     assert (odo.frame_id, odo.child_frame_id) == (ML.MAV_FRAME_LOCAL_NED, ML.MAV_FRAME_BODY_FRD)
     assert np.allclose([odo.x, odo.y, odo.z], [snap.position[1], snap.position[0], -snap.position[2]], atol=0.05)
@@ -175,13 +159,13 @@ def test_streams_match_the_truth_on_the_ground_and_in_hover(sitl):
     yaw = math.degrees(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))) % 360
     assert yaw == pytest.approx(_heading_deg(snap.attitude), abs=1.0)
 
-    est = _latest(gcs, "ESTIMATOR_STATUS")
+    est = latest(gcs, "ESTIMATOR_STATUS")
     assert est.flags & ML.ESTIMATOR_ATTITUDE and est.flags & ML.ESTIMATOR_POS_HORIZ_ABS
     assert est.pos_horiz_accuracy == 0.0 and est.vel_ratio == 0.0
 
     # Battery: the terminal voltage is the open-circuit voltage of the charge left less I R, and the
     # motors' current delivers the momentum-theory power of the thrusts at that voltage.
-    bat = _latest(gcs, "BATTERY_STATUS")
+    bat = latest(gcs, "BATTERY_STATUS")
     snap = server.telemetry()
     current = bat.current_battery / 100.0
     volts = sum(v for v in bat.voltages if v != 0xFFFF) / 1000.0
