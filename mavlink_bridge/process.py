@@ -61,11 +61,12 @@ class RemoteCallError(RuntimeError):
 
 @dataclass(frozen=True)
 class _Call:
-    target: str                       # "commander" | "params"
+    target: str                       # "commander" | "params" | "logs"
     name: str                         # method or attribute
     args: tuple = ()
     kwargs: dict | None = None
     attribute: bool = False           # read an attribute instead of calling a method
+    seq: int = 0                      # echoed in the answer: a late answer is never taken for the next call's
 
 
 @dataclass(frozen=True)
@@ -106,14 +107,21 @@ class _CallClient:
     def __init__(self, conn: Connection) -> None:
         self._conn = conn
         self._lock = threading.Lock()
+        self._seq = 0
 
     def call(self, call: _Call) -> Any:
         with self._lock:
+            self._seq += 1
+            call = dataclasses.replace(call, seq=self._seq)
+            deadline = time.monotonic() + CALL_TIMEOUT_S
             try:
                 self._conn.send(call)
-                if not self._conn.poll(CALL_TIMEOUT_S):
-                    raise RemoteCallError(f"{call.target}.{call.name}: no answer in {CALL_TIMEOUT_S} s")
-                ok, value = self._conn.recv()
+                while True:
+                    if not self._conn.poll(max(0.0, deadline - time.monotonic())):
+                        raise RemoteCallError(f"{call.target}.{call.name}: no answer in {CALL_TIMEOUT_S} s")
+                    seq, ok, value = self._conn.recv()
+                    if seq == call.seq:
+                        break                 # older answers belong to calls that timed out
             except (EOFError, OSError, BrokenPipeError) as exc:
                 raise RemoteCallError(f"{call.target}.{call.name}: flight-stack process gone ({exc})") from None
         if not ok:
@@ -368,16 +376,16 @@ class BridgeProcess:
                 value = getattr(obj, message.name)
                 if not message.attribute:
                     value = value(*message.args, **(message.kwargs or {}))
-                answer = (True, _transferable(value))
+                answer = (message.seq, True, _transferable(value))
             except Exception as exc:  # noqa: BLE001: the bridge gets the error, as a local call would
                 self.remote_errors += 1
-                answer = (False, exc)
+                answer = (message.seq, False, exc)
             try:
                 self._calls.send(answer)
             except (OSError, BrokenPipeError):
                 return
             except (pickle.PicklingError, TypeError, AttributeError) as exc:
-                self._calls.send((False, RemoteCallError(f"{message.name}: answer not transferable: {exc}")))
+                self._calls.send((message.seq, False, RemoteCallError(f"{message.name}: answer not transferable: {exc}")))
 
     def _feed_bridge(self) -> None:
         """Send the latest snapshot (when it changed) and the commander's news."""

@@ -130,3 +130,28 @@ def test_signing_works_in_the_bridge_process(tmp_path):
     finally:
         server.stop()
     assert server.bridge.counters["rx_rejected_unsigned"] >= 1
+
+
+def test_a_late_answer_is_never_taken_for_the_next_call(monkeypatch):
+    """A call that timed out leaves its answer in the pipe; the next call must get its own answer."""
+    import multiprocessing
+    from mavlink_bridge import process
+
+    monkeypatch.setattr(process, "CALL_TIMEOUT_S", 0.2)
+    client_end, server_end = multiprocessing.Pipe()
+
+    def serve():
+        first = server_end.recv()
+        time.sleep(0.4)                                   # too late for its caller
+        server_end.send((first.seq, True, "first"))
+        second = server_end.recv()
+        server_end.send((second.seq, True, "second"))
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    client = process._CallClient(client_end)
+    with pytest.raises(process.RemoteCallError):
+        client.call(process._Call("commander", "arm"))
+    time.sleep(0.3)                                       # the late answer is now queued
+    assert client.call(process._Call("commander", "land")) == "second"
+    server.join(timeout=2)
