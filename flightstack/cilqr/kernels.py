@@ -7,7 +7,8 @@ backtracking line search on the expected decrease; the outer loop updates lambda
 lambda + mu c) and mu <- phi mu.
 
 Kernels written in upper case (``ROLLOUT``, ``STAGE``, ...) are globals that ``make_problem``
-binds per problem (``BOUND_KERNELS``, in dependency order); the others are problem-independent.
+binds per problem (``BOUND_KERNELS``, in dependency order), with the problem's sizes ``NDX``, ``NU``
+as compile-time constants; the others are problem-independent.
 Settings reach the kernels as one float vector indexed by ``Cfg``.
 """
 
@@ -53,7 +54,8 @@ class Cfg(IntEnum):
     ARMIJO = 14
     MIN_PIVOT = 15
     PARALLEL = 16        # > 0: linearize over numba's thread pool (numba.set_num_threads in the caller)
-    SIZE = 17
+    DENSE_BACKWARD = 17  # > 0: the reference backward pass (backward_pass_dense) instead of the bound one
+    SIZE = 18
 
 
 class Out(IntEnum):
@@ -78,10 +80,16 @@ class Out(IntEnum):
 # Plain ints: numba freezes module globals as constants.
 _CONVERGED, _MAX_ITERATIONS, _TIME_BUDGET, _FAILED, _NON_FINITE = (int(s) for s in Status)
 (C_MAX_IT, C_MAX_OUTER, C_COST_TOL, C_CON_TOL, C_MU0, C_MU_SCALE, C_MU_MAX, C_REG0, C_REG_MIN, C_REG_MAX,
- C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT, C_PARALLEL) = range(int(Cfg.SIZE))
+ C_REG_FACTOR, C_REG_STALL, C_STEP_MIN, C_STEP_FACTOR, C_ARMIJO, C_MIN_PIVOT, C_PARALLEL,
+ C_DENSE_BACKWARD) = range(int(Cfg.SIZE))
 (O_J, O_JA, O_VMAX, O_IT, O_OUTER, O_STATUS, O_REG, O_T_LIN, O_T_DIR, O_T_STEP, O_T_MULT,
  O_T_TOTAL, O_CPU_TOTAL) = range(int(Out.SIZE))
 OUT_SIZE = int(Out.SIZE)
+
+# The problem's tangent-state and control sizes, constants of the kernels bound by ``make_problem``
+# (it replaces these placeholders in each bound kernel's globals).
+NDX = 0
+NU = 0
 
 # The solver's clock inside compiled code: the same clock as time.perf_counter() on Linux
 # (CLOCK_MONOTONIC), so that deadlines set in Python hold inside the solve.
@@ -172,10 +180,12 @@ def augment(cx, cu, grad_w, act, lx, lu, lxx, luu, lux):
 
 
 @njit(**_JIT)
-def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
+def backward_pass_dense(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
     """Riccati recursion on the quadratized augmented Lagrangian. Returns (ok, dV1, dV2).
 
-    Allocation-free per step; Vxx is built on its upper triangle and mirrored.
+    The reference implementation (any sizes, not bound to a problem; ``backward_pass`` is the one
+    the solve runs, tested equal to this one). Allocation-free per step; Vxx is built on its upper
+    triangle and mirrored.
     """
     T = fx.shape[0]
     ndx = fx.shape[1]
@@ -291,19 +301,6 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
 
 
 @njit(**_JIT)
-def compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d):
-    """The search direction: the backward pass, regularization raised until Quu + reg I is
-    positive definite. Returns (ok, reg, dV1, dV2); not ok when reg passed its maximum."""
-    while True:
-        ok, dV1, dV2 = backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg[C_MIN_PIVOT], K, d)
-        if ok:
-            return True, reg, dV1, dV2
-        reg = max(reg * cfg[C_REG_FACTOR], cfg[C_REG0])
-        if reg > cfg[C_REG_MAX]:
-            return False, reg, 0.0, 0.0
-
-
-@njit(**_JIT)
 def update_regularization(reg, accepted, cfg):
     """Levenberg-Marquardt: relax after an accepted step, stiffen after a rejected one."""
     if accepted:
@@ -395,6 +392,129 @@ def workspace_size(T, nx, ndx, nu, nc, na):
 # ----------------------------------------------------------------------------------------------
 # Steps bound to a problem (globals in upper case are the problem's functions or bound kernels)
 # ----------------------------------------------------------------------------------------------
+def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
+    """``backward_pass_dense``'s recursion, compiled for the problem's sizes. Returns (ok, dV1, dV2).
+
+    NDX and NU are constants of the bound kernel, so LLVM unrolls every loop over the controls and
+    the (nu = 2) Cholesky factor and solves become straight-line code; the work after the two BLAS
+    products is fused into one pass over the control rows of Q and one over the triangle of Vxx,
+    which writes both halves (no Qxx, no mirror pass). The operations and their order are those of
+    the dense reference, so the two agree to rounding (bit for bit on the tests' problems).
+    """
+    T = fx.shape[0]
+    Vx = np.empty(NDX)
+    Vxx = np.empty((NDX, NDX))
+    for a in range(NDX):
+        Vx[a] = lxT[a]
+        for b in range(NDX):
+            Vxx[a, b] = lxxT[a, b]
+    F = np.empty((NDX, NDX + NU))
+    VF = np.empty((NDX, NDX + NU))
+    Q = np.empty((NDX + NU, NDX + NU))
+    qv = np.empty(NDX + NU)
+    Qu = np.empty(NU)
+    Quu = np.empty((NU, NU))
+    Qux = np.empty((NU, NDX))
+    L = np.empty((NU, NU))
+    rhs = np.empty((NU, NDX + 1))
+    M = np.empty((NU, NDX))
+    m = np.empty(NU)
+    dV1 = 0.0
+    dV2 = 0.0
+    for k in range(T - 1, -1, -1):
+        A = fx[k]
+        B = fu[k]
+        for i in range(NDX):
+            for j in range(NDX):
+                F[i, j] = A[i, j]
+            for j in range(NU):
+                F[i, NDX + j] = B[i, j]
+        np.dot(Vxx, F, VF)
+        np.dot(F.T, VF, Q)
+        np.dot(F.T, Vx, qv)
+        # The control rows of Q, and (Quu + reg I) [K d] = -[Qux Qu] by Cholesky.
+        for i in range(NU):
+            Qu[i] = lu[k, i] + qv[NDX + i]
+            for j in range(NU):
+                Quu[i, j] = luu[k, i, j] + Q[NDX + i, NDX + j]
+            for j in range(NDX):
+                Qux[i, j] = lux[k, i, j] + Q[NDX + i, j]
+                rhs[i, j] = -Qux[i, j]
+            rhs[i, NDX] = -Qu[i]
+        for i in range(NU):
+            for j in range(i + 1):
+                s = Quu[i, j] + (reg if i == j else 0.0)
+                for c in range(j):
+                    s -= L[i, c] * L[j, c]
+                if i == j:
+                    if s <= min_pivot:
+                        return False, 0.0, 0.0
+                    L[i, i] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+        for col in range(NDX + 1):
+            for i in range(NU):
+                s = rhs[i, col]
+                for c in range(i):
+                    s -= L[i, c] * rhs[c, col]
+                rhs[i, col] = s / L[i, i]
+            for i in range(NU - 1, -1, -1):
+                s = rhs[i, col]
+                for c in range(i + 1, NU):
+                    s -= L[c, i] * rhs[c, col]
+                rhs[i, col] = s / L[i, i]
+        Kk = K[k]
+        dk = d[k]
+        for i in range(NU):
+            dk[i] = rhs[i, NDX]
+            for j in range(NDX):
+                Kk[i, j] = rhs[i, j]
+        # M = Quu K + Qux, m = Quu d + Qu; Vx = Qx + K^T m + Qux^T d; Vxx = Qxx + K^T M + Qux^T K.
+        for i in range(NU):
+            m[i] = Qu[i]
+            for j in range(NDX):
+                M[i, j] = Qux[i, j]
+            for a in range(NU):
+                q = Quu[i, a]
+                m[i] += q * dk[a]
+                for j in range(NDX):
+                    M[i, j] += q * Kk[a, j]
+        for i in range(NU):
+            dV1 += dk[i] * Qu[i]
+            dV2 += 0.5 * dk[i] * (m[i] - Qu[i])
+        lxx_k = lxx[k]
+        for j in range(NDX):
+            v = lx[k, j] + qv[j]
+            for i in range(NU):
+                v += Kk[i, j] * m[i] + Qux[i, j] * dk[i]
+            Vx[j] = v
+        for a in range(NDX):
+            for b in range(a, NDX):
+                v = 0.5 * ((lxx_k[a, b] + Q[a, b]) + (lxx_k[b, a] + Q[b, a]))     # Qxx, symmetric up to rounding
+                for i in range(NU):
+                    v += Kk[i, a] * M[i, b] + Qux[i, a] * Kk[i, b]
+                Vxx[a, b] = v
+                Vxx[b, a] = v
+    return True, dV1, dV2
+
+
+def compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d):
+    """The search direction: the backward pass, regularization raised until Quu + reg I is
+    positive definite. Returns (ok, reg, dV1, dV2); not ok when reg passed its maximum.
+    cfg[DENSE_BACKWARD] > 0 runs the reference ``backward_pass_dense`` instead of ``BACKWARD_PASS``."""
+    dense = cfg[C_DENSE_BACKWARD] > 0.0
+    while True:
+        if dense:
+            ok, dV1, dV2 = backward_pass_dense(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg[C_MIN_PIVOT], K, d)
+        else:
+            ok, dV1, dV2 = BACKWARD_PASS(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg[C_MIN_PIVOT], K, d)  # noqa: F821
+        if ok:
+            return True, reg, dV1, dV2
+        reg = max(reg * cfg[C_REG_FACTOR], cfg[C_REG0])
+        if reg > cfg[C_REG_MAX]:
+            return False, reg, 0.0, 0.0
+
+
 def rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, AUX, lxT, lxxT):
     """Simulate from x0 under the policy u_k = U_ref,k + alpha d_k + K_k (x_k (-) X_ref,k).
 
@@ -508,7 +628,7 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
         else:
             LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
         t1 = clock()
-        ok, reg, dV1, dV2 = compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)
+        ok, reg, dV1, dV2 = COMPUTE_DIRECTION(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)  # noqa: F821
         t2 = clock()
         iterations += 1
         out[O_T_LIN] += t1 - t0
@@ -561,5 +681,6 @@ def solve_workspace(x0, S, P, ws, dims, cfg, deadline):
 
 
 #: (global name, kernel, parallel) in dependency order, bound per problem by ``make_problem``.
-BOUND_KERNELS = (("ROLLOUT", rollout, False), ("LINEARIZE", linearize, False), ("LINEARIZE_PARALLEL", linearize, True),
+BOUND_KERNELS = (("BACKWARD_PASS", backward_pass, False), ("COMPUTE_DIRECTION", compute_direction, False),
+                 ("ROLLOUT", rollout, False), ("LINEARIZE", linearize, False), ("LINEARIZE_PARALLEL", linearize, True),
                  ("TRY_STEP", try_step, False), ("SOLVE", solve, False), ("SOLVE_WORKSPACE", solve_workspace, False))

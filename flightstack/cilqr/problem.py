@@ -81,11 +81,14 @@ def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, n
     """
     from . import kernels
 
-    tag = re.sub(r"\W", "_", f"{name}_{version}")
+    # The sizes are part of the name: they are compile-time constants of the bound kernels, and
+    # numba's disk cache tells kernels apart by name and argument types only.
+    tag = re.sub(r"\W", "_", f"{name}_{version}_{ndx}x{nu}")
     key = (tag, stage, derivatives, terminal, difference)
     if key not in _BOUND:
         namespace = dict(vars(kernels))
-        namespace.update(STAGE=stage, DERIVATIVES=derivatives, TERMINAL=terminal, DIFFERENCE=difference)
+        namespace.update(STAGE=stage, DERIVATIVES=derivatives, TERMINAL=terminal, DIFFERENCE=difference,
+                         NDX=ndx, NU=nu)
         bound = {}
         # In dependency order: each bound kernel becomes a global of the ones after it.
         for global_name, kernel, parallel in kernels.BOUND_KERNELS:

@@ -40,6 +40,8 @@ class Settings:
     time_budget: float | None = None    # s; no iteration starts that would likely end past it
     threads: int = 1                    # threads sharing the linearization (numba's pool, inside the
                                         # compiled solve; the Python-driven path uses a thread pool)
+    dense_backward_pass: bool = False   # the reference backward pass (kernels.backward_pass_dense), for
+                                        # tests and A/B timing; same result to rounding, slower
 
     def vector(self) -> np.ndarray:
         """The settings as the compiled solve reads them (indexed by ``Cfg``)."""
@@ -47,6 +49,7 @@ class Settings:
         for index, name in _CFG_FIELDS:
             v[index] = getattr(self, name)
         v[Cfg.PARALLEL] = 1.0 if self.threads > 1 else 0.0
+        v[Cfg.DENSE_BACKWARD] = 1.0 if self.dense_backward_pass else 0.0
         return v
 
 
@@ -196,7 +199,7 @@ class Solver:
                 break
             self._linearize(stage, params)
             t1 = clock()
-            ok, reg, dV1, dV2 = kernels.compute_direction(*self.lq[:7], self.lxT, self.lxxT, reg, cfg, self.K, self.d)
+            ok, reg, dV1, dV2 = k["COMPUTE_DIRECTION"](*self.lq[:7], self.lxT, self.lxxT, reg, cfg, self.K, self.d)
             t2 = clock()
             iterations += 1
             out[Out.T_LINEARIZE] += t1 - t0
