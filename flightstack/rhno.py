@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+from numpy.lib.stride_tricks import as_strided
 
 from . import cilqr
 from .equations import (attitude_torque, body_wrench_request, motor_step, motor_step_smooth,
@@ -83,6 +84,13 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, inline='always')
+def _matrix(v, rows, cols):
+    """The (rows, cols) row-major view of the contiguous vector v. Not v.reshape: numba's reshape
+    calls a runtime helper (~70 ns), and a prediction step takes nine such views."""
+    return as_strided(v, shape=(rows, cols), strides=(cols * v.itemsize, v.itemsize))
+
+
+@njit(cache=True, nogil=True, inline='always')
 def _unpack(P):
     # Slices of a contiguous vector are contiguous views in numba: nothing is copied.
     n = int(P[0])
@@ -94,14 +102,14 @@ def _unpack(P):
     kR = P[i + 9:i + 12]
     kw = P[i + 12:i + 15]
     i += 15
-    J = P[i:i + 9].reshape((3, 3))
-    Jinv = P[i + 9:i + 18].reshape((3, 3))
+    J = _matrix(P[i:i + 9], 3, 3)
+    Jinv = _matrix(P[i + 9:i + 18], 3, 3)
     i += 18
-    A = P[i:i + 6 * n].reshape((6, n))
+    A = _matrix(P[i:i + 6 * n], 6, n)
     i += 6 * n
-    Apinv = P[i:i + 6 * n].reshape((n, 6))
+    Apinv = _matrix(P[i:i + 6 * n], n, 6)
     i += 6 * n
-    N = P[i:i + n * k].reshape((n, k))
+    N = _matrix(P[i:i + n * k], n, k)
     i += n * k
     lb = P[i:i + n]
     ub = P[i + n:i + 2 * n]
@@ -112,12 +120,12 @@ def _unpack(P):
 @njit(cache=True, nogil=True, inline='always')
 def _split(x, n):
     """Views of the parts of a state (not to be written to)."""
-    return x[0:3], x[3:6], x[6:15].reshape((3, 3)), x[15:18], x[18:21], x[21:21 + n]
+    return x[0:3], x[3:6], _matrix(x[6:15], 3, 3), x[15:18], x[18:21], x[21:21 + n]
 
 
 @njit(cache=True, nogil=True, inline='always')
 def _split_stage(s):
-    return s[0:3], s[3:6], s[6:9], s[9:18].reshape((3, 3)), s[18:21], s[21:24]
+    return s[0:3], s[3:6], s[6:9], _matrix(s[9:18], 3, 3), s[18:21], s[21:24]
 
 
 @njit(cache=True, nogil=True)
@@ -169,7 +177,7 @@ def _stage(x, u, k, s, P, c_out, aux_out):
     for i in range(6):
         aux_out[2 * n + i] = wrench_req[i]
     if P[10] > 0.0:
-        A = P[HEADER + 33:HEADER + 33 + 6 * n].reshape((6, n))
+        A = _matrix(P[HEADER + 33:HEADER + 33 + 6 * n], 6, n)
         miss = mv(A, u_cmd - u_act_next)
         cost += P[10] * (miss @ miss)
     return x_next, cost
@@ -328,8 +336,8 @@ def _difference(xa, xb):
     n = xa.shape[0] - 21
     out = np.empty(15 + n)
     out[0:6] = xa[0:6] - xb[0:6]
-    Ra = xa[6:15].reshape((3, 3))
-    Rb = xb[6:15].reshape((3, 3))
+    Ra = _matrix(xa[6:15], 3, 3)
+    Rb = _matrix(xb[6:15], 3, 3)
     out[6:9] = so3_log(mtm(Rb, Ra))
     out[9:15 + n] = xa[15:21 + n] - xb[15:21 + n]
     return out
