@@ -1,0 +1,154 @@
+"""The backward pass the solve runs (``BACKWARD_PASS``, compiled for the problem's sizes) against the
+reference dense one (``kernels.backward_pass_dense``) and against an independent NumPy Riccati
+recursion (``numpy.linalg.solve`` on the textbook formulas), on random problems and on the planner's
+stored problem (tests/data/README.md), and the whole solve with either backward pass.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flightstack import cilqr
+from flightstack.cilqr import kernels
+
+from test_cilqr import _problem      # the box-constrained LQ test problem (sizes 2x1 and 4x2 there)
+
+DATA = Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz"
+MIN_PIVOT = 1e-14
+
+
+def numpy_riccati(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg):
+    """K, d, dV1, dV2 of the regularized Riccati recursion, written from the formulas:
+    Q = l'' + [A B]^T Vxx [A B], [K d] = -(Quu + reg I)^-1 [Qux Qu],
+    Vx = Qx + K^T Quu d + K^T Qu + Qux^T d, Vxx = Qxx + K^T Quu K + K^T Qux + Qux^T K."""
+    T, ndx, nu = fu.shape
+    Vx, Vxx = lxT.copy(), lxxT.copy()
+    K, d = np.zeros((T, nu, ndx)), np.zeros((T, nu))
+    dV1 = dV2 = 0.0
+    for k in range(T - 1, -1, -1):
+        A, B = fx[k], fu[k]
+        Qx, Qu = lx[k] + A.T @ Vx, lu[k] + B.T @ Vx
+        Qxx, Quu, Qux = lxx[k] + A.T @ Vxx @ A, luu[k] + B.T @ Vxx @ B, lux[k] + B.T @ Vxx @ A
+        H = Quu + reg * np.eye(nu)
+        K[k], d[k] = -np.linalg.solve(H, Qux), -np.linalg.solve(H, Qu)
+        Vx = Qx + K[k].T @ Quu @ d[k] + K[k].T @ Qu + Qux.T @ d[k]
+        Vxx = Qxx + K[k].T @ Quu @ K[k] + K[k].T @ Qux + Qux.T @ K[k]
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        dV1 += d[k] @ Qu
+        dV2 += 0.5 * d[k] @ Quu @ d[k]
+    return K, d, dV1, dV2
+
+
+def random_lq(rng, T, ndx, nu, definite=True):
+    """A random linear-quadratic approximation: stable-ish dynamics, PSD state and PD control costs
+    (or negative-definite control costs when not ``definite``), coupled by lux."""
+    fx = np.eye(ndx) + 0.1 * rng.standard_normal((T, ndx, ndx))
+    fx[:, ndx // 2, :] = 0.0                 # a zero row and identity blocks, as in the planner's Jacobians
+    fx[:, ndx // 2, ndx // 2] = 1.0
+    fu = rng.standard_normal((T, ndx, nu))
+    G = rng.standard_normal((T, ndx, ndx))
+    lxx = np.einsum("kij,kil->kjl", G, G) / ndx
+    Hu = rng.standard_normal((T, nu, nu))
+    luu = np.einsum("kij,kil->kjl", Hu, Hu) + np.eye(nu)
+    if not definite:
+        luu = -luu
+    lux = 0.1 * rng.standard_normal((T, nu, ndx))
+    G = rng.standard_normal((ndx, ndx))
+    return (fx, fu, rng.standard_normal((T, ndx)), rng.standard_normal((T, nu)), lxx, luu, lux,
+            rng.standard_normal(ndx), G.T @ G / ndx)
+
+
+def both_passes(problem, lq, reg):
+    """(ok, K, d, dV1, dV2) of the bound and of the dense backward pass on the same arrays."""
+    T, ndx, nu = lq[1].shape
+    out = []
+    for kernel in (problem.kernels["BACKWARD_PASS"], kernels.backward_pass_dense):
+        K, d = np.zeros((T, nu, ndx)), np.zeros((T, nu))
+        ok, dV1, dV2 = kernel(*(np.ascontiguousarray(a) for a in lq), reg, MIN_PIVOT, K, d)
+        out.append((ok, K, d, dV1, dV2))
+    return out
+
+
+def assert_close(a, b, tol):
+    scale = max(1.0, float(np.max(np.abs(b))))
+    assert float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) <= tol * scale
+
+
+@pytest.mark.parametrize("ndx, nu", [(2, 1), (4, 2)])
+@pytest.mark.parametrize("reg", [0.0, 1e-6, 1.0])
+def test_bound_backward_pass_equals_dense_and_numpy_on_random_problems(ndx, nu, reg):
+    rng = np.random.default_rng(100 * ndx + nu)
+    problem = _problem(ndx, nu)
+    for _ in range(5):
+        lq = random_lq(rng, 40, ndx, nu)
+        (ok_b, K_b, d_b, dV1_b, dV2_b), (ok_d, K_d, d_d, dV1_d, dV2_d) = both_passes(problem, lq, reg)
+        assert ok_b and ok_d
+        for bound, dense in ((K_b, K_d), (d_b, d_d), (dV1_b, dV1_d), (dV2_b, dV2_d)):
+            assert_close(bound, dense, 1e-10)
+        K, d, dV1, dV2 = numpy_riccati(*lq, reg)
+        for bound, independent in ((K_b, K), (d_b, d), (dV1_b, dV1), (dV2_b, dV2)):
+            assert_close(bound, independent, 1e-9)
+
+
+def test_bound_backward_pass_rejects_an_indefinite_control_hessian_as_the_dense_one_does():
+    rng = np.random.default_rng(7)
+    lq = random_lq(rng, 40, 4, 2, definite=False)
+    (ok_b, *_), (ok_d, *_) = both_passes(_problem(4, 2), lq, 1e-6)
+    assert not ok_b and not ok_d
+    # Enough regularization makes Quu + reg I definite again for both.
+    (ok_b, K_b, *_), (ok_d, K_d, *_) = both_passes(_problem(4, 2), lq, 1e6)
+    assert ok_b and ok_d
+    assert_close(K_b, K_d, 1e-10)
+
+
+@pytest.fixture(scope="module")
+def planner_lq(vehicle):
+    """The planner's stored problem, linearized (with multipliers) at its initial guess: fx, fu, ...,
+    lxT, lxxT, as the solve hands them to the backward pass."""
+    from flightstack import rhno
+
+    data = np.load(DATA)
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
+    problem = rhno.problem(vehicle)
+    T = data["stage"].shape[0]
+    solver = cilqr.Solver(problem, T, cilqr.Settings(max_iterations=1))
+    solver.solve(data["x_start"], data["controls_init"], data["stage"], P)
+    U, X, C, AUX = solver.traj
+    solver.lam[:] = np.where(C > -1.0, 0.05, 0.0)        # some constraints active, as in later outer loops
+    problem.kernels["LINEARIZE"](X, U, data["stage"], P, solver.lam, solver.mu, C, AUX, *solver.lq,
+                                 solver.lxT, solver.lxxT, 0, T)
+    assert np.count_nonzero(solver.lam) > 0
+    return problem, tuple(a.copy() for a in (*solver.lq[:7], solver.lxT, solver.lxxT))
+
+
+@pytest.mark.parametrize("reg", [1e-6, 1e-2])
+def test_bound_backward_pass_equals_dense_and_numpy_on_the_planner_problem(planner_lq, reg):
+    problem, lq = planner_lq
+    (ok_b, K_b, d_b, dV1_b, dV2_b), (ok_d, K_d, d_d, dV1_d, dV2_d) = both_passes(problem, lq, reg)
+    assert ok_b and ok_d
+    for bound, dense in ((K_b, K_d), (d_b, d_d), (dV1_b, dV1_d), (dV2_b, dV2_d)):
+        assert_close(bound, dense, 1e-10)
+    K, d, dV1, dV2 = numpy_riccati(*lq, reg)
+    for bound, independent in ((K_b, K), (d_b, d), (dV1_b, dV1), (dV2_b, dV2)):
+        assert_close(bound, independent, 1e-8)
+
+
+def test_solve_with_either_backward_pass_reaches_the_same_optimum(vehicle):
+    """The stored problem solved to convergence with the bound and with the dense backward pass:
+    the same converged cost to 1e-10 relative, and the IPOPT optimum (tests/data/README.md) to 1e-6."""
+    from flightstack import rhno
+
+    data = np.load(DATA)
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
+    costs = []
+    for dense in (False, True):
+        settings = cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6,
+                                  dense_backward_pass=dense)
+        result = cilqr.Solver(rhno.problem(vehicle), 300, settings).solve(
+            data["x_start"], data["controls_init"], data["stage"], P)
+        assert result.status == cilqr.Status.CONVERGED
+        costs.append(result.cost)
+    ipopt = float(data["ipopt_cost"])
+    assert abs(costs[0] - costs[1]) <= 1e-10 * costs[1], costs
+    assert abs(costs[0] - ipopt) <= 1e-6 * ipopt, (costs[0], ipopt)
