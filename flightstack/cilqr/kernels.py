@@ -91,6 +91,10 @@ OUT_SIZE = int(Out.SIZE)
 NDX = 0
 NU = 0
 
+#: Steps per chunk of ``linearize_and_direction``'s overlap: a phase costs one launch of the
+#: thread pool (microseconds), the last phase is the Riccati steps of one chunk alone.
+OVERLAP_CHUNK = 25
+
 # The solver's clock inside compiled code: the same clock as time.perf_counter() on Linux
 # (CLOCK_MONOTONIC), so that deadlines set in Python hold inside the solve.
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
@@ -392,8 +396,10 @@ def workspace_size(T, nx, ndx, nu, nc, na):
 # ----------------------------------------------------------------------------------------------
 # Steps bound to a problem (globals in upper case are the problem's functions or bound kernels)
 # ----------------------------------------------------------------------------------------------
-def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
-    """``backward_pass_dense``'s recursion, compiled for the problem's sizes. Returns (ok, dV1, dV2).
+def backward_steps(k_end, k_begin, fx, fu, lx, lu, lxx, luu, lux, reg, min_pivot, K, d, Vx, Vxx, dV):
+    """Steps k = k_end - 1 down to k_begin of ``backward_pass_dense``'s recursion, compiled for the
+    problem's sizes: (Vx, Vxx), the value function at k_end, become the one at k_begin (in place);
+    dV (2,) accumulates the expected decrease. Returns False if Quu + reg I is not positive definite.
 
     NDX and NU are constants of the bound kernel, so LLVM unrolls every loop over the controls and
     the (nu = 2) Cholesky factor and solves become straight-line code; the work after the two BLAS
@@ -401,13 +407,6 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
     which writes both halves (no Qxx, no mirror pass). The operations and their order are those of
     the dense reference, so the two agree to rounding (bit for bit on the tests' problems).
     """
-    T = fx.shape[0]
-    Vx = np.empty(NDX)
-    Vxx = np.empty((NDX, NDX))
-    for a in range(NDX):
-        Vx[a] = lxT[a]
-        for b in range(NDX):
-            Vxx[a, b] = lxxT[a, b]
     F = np.empty((NDX, NDX + NU))
     VF = np.empty((NDX, NDX + NU))
     Q = np.empty((NDX + NU, NDX + NU))
@@ -419,9 +418,7 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
     rhs = np.empty((NU, NDX + 1))
     M = np.empty((NU, NDX))
     m = np.empty(NU)
-    dV1 = 0.0
-    dV2 = 0.0
-    for k in range(T - 1, -1, -1):
+    for k in range(k_end - 1, k_begin - 1, -1):
         A = fx[k]
         B = fu[k]
         for i in range(NDX):
@@ -448,7 +445,7 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
                     s -= L[i, c] * L[j, c]
                 if i == j:
                     if s <= min_pivot:
-                        return False, 0.0, 0.0
+                        return False
                     L[i, i] = math.sqrt(s)
                 else:
                     L[i, j] = s / L[j, j]
@@ -480,8 +477,8 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
                 for j in range(NDX):
                     M[i, j] += q * Kk[a, j]
         for i in range(NU):
-            dV1 += dk[i] * Qu[i]
-            dV2 += 0.5 * dk[i] * (m[i] - Qu[i])
+            dV[0] += dk[i] * Qu[i]
+            dV[1] += 0.5 * dk[i] * (m[i] - Qu[i])
         lxx_k = lxx[k]
         for j in range(NDX):
             v = lx[k, j] + qv[j]
@@ -495,7 +492,77 @@ def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d
                     v += Kk[i, a] * M[i, b] + Qux[i, a] * Kk[i, b]
                 Vxx[a, b] = v
                 Vxx[b, a] = v
-    return True, dV1, dV2
+    return True
+
+
+def backward_pass(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, min_pivot, K, d):
+    """The whole recursion by ``BACKWARD_STEPS``, from the terminal value function. Returns (ok, dV1, dV2)."""
+    Vx = lxT.copy()
+    Vxx = lxxT.copy()
+    dV = np.zeros(2)
+    if not BACKWARD_STEPS(fx.shape[0], 0, fx, fu, lx, lu, lxx, luu, lux, reg, min_pivot, K, d, Vx, Vxx, dV):  # noqa: F821
+        return False, 0.0, 0.0
+    return True, dV[0], dV[1]
+
+
+def linearize_and_direction(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,
+                            reg, min_pivot, K, d, busy):
+    """LINEARIZE then BACKWARD_PASS, overlapped on two threads (numba's pool; bound with parallel=True).
+
+    The horizon is cut into chunks of OVERLAP_CHUNK steps from its end. While thread 0 runs the
+    Riccati steps of chunk j (linearized in the phase before), thread 1 linearizes chunk j + 1, and
+    thread 0 takes the first n0 steps of that linearization too, n0 set after each phase from the
+    measured times so that both threads end a phase together. Every step is computed as in the
+    serial kernels, only the schedule differs: the results are the same bit for bit. Returns
+    (ok, dV1, dV2); busy[0] += thread 0's time in the Riccati steps (the profile's "direction").
+    """
+    T = U.shape[0]
+    n_chunks = (T + OVERLAP_CHUNK - 1) // OVERLAP_CHUNK
+    Vx = np.empty(NDX)
+    Vxx = np.empty((NDX, NDX))
+    dV = np.zeros(2)
+    flags = np.ones(1)                   # flags[0] = 0: a Riccati step failed (the rest only linearizes)
+    t = np.zeros(3)                      # this phase: thread 0's Riccati, its linearization; thread 1's
+    n0 = OVERLAP_CHUNK // 4              # thread 0's share of a chunk's linearization (adapted)
+    for phase in range(n_chunks + 1):
+        lin_end = T - phase * OVERLAP_CHUNK           # chunk `phase` to linearize: [lin_begin, lin_end)
+        lin_begin = max(0, lin_end - OVERLAP_CHUNK)
+        split = lin_begin + (min(n0, lin_end - lin_begin) if phase > 0 else (lin_end - lin_begin) // 2)
+        for task in prange(2):
+            if task == 0:
+                t0 = clock()
+                if phase > 0 and flags[0] > 0.0:
+                    if not BACKWARD_STEPS(min(T, lin_end + OVERLAP_CHUNK), lin_end if lin_end > 0 else 0, fx, fu,  # noqa: F821
+                                          lx, lu, lxx, luu, lux, reg, min_pivot, K, d, Vx, Vxx, dV):
+                        flags[0] = 0.0
+                t1 = clock()
+                if lin_end > 0:
+                    LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                              lin_begin, split)
+                t[0] = t1 - t0
+                t[1] = clock() - t1
+            else:
+                t2 = clock()
+                if lin_end > 0:
+                    LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                              split, lin_end)
+                t[2] = clock() - t2
+        if phase == 0:                   # the terminal derivatives are in: start the recursion there
+            for a in range(NDX):
+                Vx[a] = lxT[a]
+                for b in range(NDX):
+                    Vxx[a, b] = lxxT[a, b]
+        else:
+            busy[0] += t[0]
+            # Per-step linearization time from this phase; the share that evens the two threads out.
+            done = lin_end - lin_begin
+            if done > 0:
+                per_step = (t[1] + t[2]) / done
+                if per_step > 0.0:
+                    n0 = max(0, min(OVERLAP_CHUNK, int(round((done * per_step - t[0]) / (2.0 * per_step)))))
+    if flags[0] == 0.0:
+        return False, 0.0, 0.0
+    return True, dV[0], dV[1]
 
 
 def compute_direction(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d):
@@ -608,6 +675,7 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
     for i in range(out.shape[0]):
         out[i] = 0.0
     no_gain = np.zeros((0, K.shape[1], K.shape[2]))
+    busy = np.zeros(1)
     J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, no_gain, d, 0.0, U, X, C, AUX, lxT, lxxT)  # noqa: F821
     status = _MAX_ITERATIONS
     reg = cfg[C_REG0]
@@ -622,14 +690,27 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
         if t0 + last_iteration > deadline:
             status = _TIME_BUDGET
             break
-        if cfg[C_PARALLEL] > 0.0:
-            LINEARIZE_PARALLEL(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
-                               0, T)
+        if cfg[C_PARALLEL] > 0.0 and cfg[C_DENSE_BACKWARD] == 0.0:
+            # Linearization and backward pass overlapped on two threads; on a failed Riccati step
+            # the regularization goes up as in compute_direction, and the plain backward pass retries.
+            busy[0] = 0.0
+            ok, dV1, dV2 = LINEARIZE_AND_DIRECTION(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux,  # noqa: F821
+                                                   cx, cu, lxT, lxxT, reg, cfg[C_MIN_PIVOT], K, d, busy)
+            if not ok:
+                reg = max(reg * cfg[C_REG_FACTOR], cfg[C_REG0])
+                if reg <= cfg[C_REG_MAX]:
+                    ok, reg, dV1, dV2 = COMPUTE_DIRECTION(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)  # noqa: F821
+            t2 = clock()
+            t1 = t2 - busy[0]            # the profile: the Riccati steps' own time is "direction"
         else:
-            LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
-        t1 = clock()
-        ok, reg, dV1, dV2 = COMPUTE_DIRECTION(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)  # noqa: F821
-        t2 = clock()
+            if cfg[C_PARALLEL] > 0.0:
+                LINEARIZE_PARALLEL(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                                   0, T)
+            else:
+                LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
+            t1 = clock()
+            ok, reg, dV1, dV2 = COMPUTE_DIRECTION(fx, fu, lx, lu, lxx, luu, lux, lxT, lxxT, reg, cfg, K, d)  # noqa: F821
+            t2 = clock()
         iterations += 1
         out[O_T_LIN] += t1 - t0
         out[O_T_DIR] += t2 - t1
@@ -681,6 +762,8 @@ def solve_workspace(x0, S, P, ws, dims, cfg, deadline):
 
 
 #: (global name, kernel, parallel) in dependency order, bound per problem by ``make_problem``.
-BOUND_KERNELS = (("BACKWARD_PASS", backward_pass, False), ("COMPUTE_DIRECTION", compute_direction, False),
+BOUND_KERNELS = (("BACKWARD_STEPS", backward_steps, False), ("BACKWARD_PASS", backward_pass, False),
+                 ("COMPUTE_DIRECTION", compute_direction, False),
                  ("ROLLOUT", rollout, False), ("LINEARIZE", linearize, False), ("LINEARIZE_PARALLEL", linearize, True),
+                 ("LINEARIZE_AND_DIRECTION", linearize_and_direction, True),
                  ("TRY_STEP", try_step, False), ("SOLVE", solve, False), ("SOLVE_WORKSPACE", solve_workspace, False))
