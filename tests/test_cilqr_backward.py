@@ -75,20 +75,23 @@ def assert_close(a, b, tol):
     assert float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) <= tol * scale
 
 
+def assert_bound_equals_dense_and_numpy(problem, lq, reg, numpy_tol):
+    """K, d, dV1, dV2: bound == dense to 1e-10, and both == the NumPy recursion to numpy_tol."""
+    (ok_b, *bound), (ok_d, *dense) = both_passes(problem, lq, reg)
+    assert ok_b and ok_d
+    for b, r in zip(bound, dense):
+        assert_close(b, r, 1e-10)
+    for b, r in zip(bound, numpy_riccati(*lq, reg)):
+        assert_close(b, r, numpy_tol)
+
+
 @pytest.mark.parametrize("ndx, nu", [(2, 1), (4, 2)])
 @pytest.mark.parametrize("reg", [0.0, 1e-6, 1.0])
 def test_bound_backward_pass_equals_dense_and_numpy_on_random_problems(ndx, nu, reg):
     rng = np.random.default_rng(100 * ndx + nu)
     problem = _problem(ndx, nu)
     for _ in range(5):
-        lq = random_lq(rng, 40, ndx, nu)
-        (ok_b, K_b, d_b, dV1_b, dV2_b), (ok_d, K_d, d_d, dV1_d, dV2_d) = both_passes(problem, lq, reg)
-        assert ok_b and ok_d
-        for bound, dense in ((K_b, K_d), (d_b, d_d), (dV1_b, dV1_d), (dV2_b, dV2_d)):
-            assert_close(bound, dense, 1e-10)
-        K, d, dV1, dV2 = numpy_riccati(*lq, reg)
-        for bound, independent in ((K_b, K), (d_b, d), (dV1_b, dV1), (dV2_b, dV2)):
-            assert_close(bound, independent, 1e-9)
+        assert_bound_equals_dense_and_numpy(problem, random_lq(rng, 40, ndx, nu), reg, 1e-9)
 
 
 def test_bound_backward_pass_rejects_an_indefinite_control_hessian_as_the_dense_one_does():
@@ -125,13 +128,7 @@ def planner_lq(vehicle):
 @pytest.mark.parametrize("reg", [1e-6, 1e-2])
 def test_bound_backward_pass_equals_dense_and_numpy_on_the_planner_problem(planner_lq, reg):
     problem, lq = planner_lq
-    (ok_b, K_b, d_b, dV1_b, dV2_b), (ok_d, K_d, d_d, dV1_d, dV2_d) = both_passes(problem, lq, reg)
-    assert ok_b and ok_d
-    for bound, dense in ((K_b, K_d), (d_b, d_d), (dV1_b, dV1_d), (dV2_b, dV2_d)):
-        assert_close(bound, dense, 1e-10)
-    K, d, dV1, dV2 = numpy_riccati(*lq, reg)
-    for bound, independent in ((K_b, K), (d_b, d), (dV1_b, dV1), (dV2_b, dV2)):
-        assert_close(bound, independent, 1e-8)
+    assert_bound_equals_dense_and_numpy(problem, lq, reg, 1e-8)
 
 
 def test_solve_with_either_backward_pass_reaches_the_same_optimum(vehicle):
