@@ -149,3 +149,44 @@ def test_solve_with_either_backward_pass_reaches_the_same_optimum(vehicle):
     ipopt = float(data["ipopt_cost"])
     assert abs(costs[0] - costs[1]) <= 1e-10 * costs[1], costs
     assert abs(costs[0] - ipopt) <= 1e-6 * ipopt, (costs[0], ipopt)
+
+
+@pytest.mark.parametrize("horizon", [300, 37, 10])
+def test_overlapped_linearization_and_backward_pass_change_nothing_but_time(vehicle, horizon):
+    """threads = 2 overlaps linearization and backward pass in chunks of the horizon (the last one
+    partial for 37, a single one for 10); every iterate is bit for bit that of one thread."""
+    from flightstack import rhno
+
+    data = np.load(DATA)
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
+    results = []
+    for threads in (1, 2):
+        solver = cilqr.Solver(rhno.problem(vehicle), horizon, cilqr.Settings(max_iterations=8, max_outer=4, threads=threads))
+        results.append(solver.solve(data["x_start"], data["controls_init"][:horizon], data["stage"][:horizon], P))
+        solver.close()
+    assert results[0].iterations >= 2
+    assert np.array_equal(results[0].controls, results[1].controls)
+    assert results[0].cost == results[1].cost and results[0].iterations == results[1].iterations
+
+
+def test_overlapped_direction_raises_the_regularization_as_the_serial_one():
+    """A control cost that is negative (Quu indefinite until reg outweighs it): the overlapped
+    pass fails, and the regularization goes up exactly as in the serial compute_direction."""
+    from test_cilqr import A_DI, B_DI, _params
+
+    T = 40
+    P = _params(A_DI, B_DI, np.array([1.0, 0.1]), np.array([-0.02]), np.array([50.0, 50.0]))
+    results, regularization = [], []
+    for threads in (1, 2):
+        settings = cilqr.Settings(max_iterations=5, threads=threads)
+        solver = cilqr.Solver(_problem(2, 1), T, settings)
+        results.append(solver.solve(np.array([-2.0, 0.0]), np.zeros((T, 1)), np.zeros((T, 2)), P))
+        regularization.append(float(solver.out[kernels.Out.REGULARIZATION]))
+        solver.close()
+    serial, overlapped = results
+    assert serial.iterations >= 1 and np.all(np.isfinite(serial.controls))
+    # The first backward pass (reg 1e-6) failed: reg ended orders of magnitude above its start.
+    assert regularization[0] > 1e3 * settings.regularization_initial
+    assert regularization[0] == regularization[1]
+    assert np.array_equal(serial.controls, overlapped.controls)
+    assert (serial.cost, serial.iterations, serial.status) == (overlapped.cost, overlapped.iterations, overlapped.status)
