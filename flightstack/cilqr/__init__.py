@@ -9,8 +9,10 @@ Layout, after Crocoddyl's SolverAbstract:
 
 - ``problem.py``: the problem contract (signatures, ``Problem``, ``make_problem``);
 - ``kernels.py``: the named steps, compiled: ``rollout``, ``linearize``, ``compute_direction``
-  (the regularized backward pass), ``try_step`` (the line search), ``update_multipliers``,
-  ``stopping_criteria``, and ``solve`` composing them;
+  (the regularized backward pass, ``backward_pass`` compiled for the problem's sizes, the dense
+  ``backward_pass_dense`` its reference), ``linearize_and_direction`` (the two overlapped on two
+  threads), ``try_step`` (the line search), ``update_multipliers``, ``stopping_criteria``, and
+  ``solve`` composing them;
 - ``solver.py``: ``Settings`` (every threshold named), ``Status``, ``Result``, ``Solver`` (compiled
   solve; with a per-iteration ``callback`` the same steps are driven from Python, the reference
   path the compiled one is tested against).

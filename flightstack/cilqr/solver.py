@@ -38,8 +38,10 @@ class Settings:
     line_search_armijo: float = 1e-4    # accepted when actual / expected decrease exceeds it
     cholesky_min_pivot: float = 1e-14   # a smaller pivot of Quu + reg I means not positive definite
     time_budget: float | None = None    # s; no iteration starts that would likely end past it
-    threads: int = 1                    # threads sharing the linearization (numba's pool, inside the
-                                        # compiled solve; the Python-driven path uses a thread pool)
+    threads: int = 1                    # threads of the compiled solve (numba's pool): with 2, the
+                                        # linearization and the backward pass overlap (kernels.
+                                        # linearize_and_direction); the Python-driven path shares
+                                        # the linearization over a thread pool
     dense_backward_pass: bool = False   # the reference backward pass (kernels.backward_pass_dense), for
                                         # tests and A/B timing; same result to rounding, slower
 
@@ -106,13 +108,14 @@ class Solver:
     """Preallocated AL-iLQR solver for one problem and horizon.
 
     ``solve`` may be called repeatedly (receding horizon). Without a callback a solve is one
-    compiled ``nogil`` call (``kernels.solve``; with threads > 1 its linearization runs on numba's
-    thread pool). With a callback the same compiled steps are driven from Python: the reference
+    compiled ``nogil`` call (``kernels.solve``; with threads > 1 its linearization and backward pass
+    overlap on numba's thread pool). With a callback the same compiled steps are driven from Python: the reference
     path, identical in result.
     """
 
-    # Without a callback, threads > 1 share the linearization on numba's thread pool, inside the
-    # one compiled call; with a callback, the Python-driven path splits it over a thread pool.
+    # Without a callback, threads > 1 overlap linearization and backward pass on numba's thread
+    # pool, inside the one compiled call; with a callback, the Python-driven path splits the
+    # linearization over a thread pool.
     def __init__(self, problem: Problem, horizon: int, settings: Settings | None = None) -> None:
         self.problem = problem
         self.horizon = T = horizon
