@@ -190,3 +190,40 @@ def test_overlapped_direction_raises_the_regularization_as_the_serial_one():
     assert regularization[0] == regularization[1]
     assert np.array_equal(serial.controls, overlapped.controls)
     assert (serial.cost, serial.iterations, serial.status) == (overlapped.cost, overlapped.iterations, overlapped.status)
+
+
+@pytest.mark.parametrize("serial", [False, True])
+def test_linearize_and_direction_equals_linearize_then_backward_pass(vehicle, serial):
+    """The overlapped kernel called directly, on two threads and in its serial fallback (what a
+    stalled phase switches to): the same derivatives, gains and expected decrease as LINEARIZE
+    followed by BACKWARD_PASS, bit for bit."""
+    import numba
+
+    from flightstack import rhno
+
+    data = np.load(DATA)
+    P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
+    problem = rhno.problem(vehicle)
+    T = 300
+    solver = cilqr.Solver(problem, T, cilqr.Settings(max_iterations=1))
+    solver.solve(data["x_start"], data["controls_init"], data["stage"], P)
+    U, X, C, AUX = solver.traj
+    lam = np.where(C > -1.0, 0.05, 0.0)
+    args = (X, U, data["stage"], P, lam, solver.mu, C, AUX)
+    outputs = []
+    for overlapped in (False, True):
+        lq = [np.full_like(a, np.nan) for a in (*solver.lq, solver.lxT, solver.lxxT)]
+        K, d = np.zeros_like(solver.K), np.zeros_like(solver.d)
+        if overlapped:
+            numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+            busy = np.array([0.0, 1.0 if serial else 0.0])
+            ok, dV1, dV2 = problem.kernels["LINEARIZE_AND_DIRECTION"](*args, *lq, 1e-6, MIN_PIVOT, K, d, busy)
+            assert busy[0] > 0.0
+        else:
+            problem.kernels["LINEARIZE"](*args, *lq, 0, T)
+            ok, dV1, dV2 = problem.kernels["BACKWARD_PASS"](*lq[:7], lq[9], lq[10], 1e-6, MIN_PIVOT, K, d)
+        outputs.append((ok, dV1, dV2, K, d, lq))
+    (ok_s, dV1_s, dV2_s, K_s, d_s, lq_s), (ok_o, dV1_o, dV2_o, K_o, d_o, lq_o) = outputs
+    assert ok_s and ok_o and (dV1_s, dV2_s) == (dV1_o, dV2_o)
+    assert np.array_equal(K_s, K_o) and np.array_equal(d_s, d_o)
+    assert all(np.array_equal(a, b) for a, b in zip(lq_s, lq_o))      # every derivative written (no NaN left)

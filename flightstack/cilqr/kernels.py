@@ -94,6 +94,11 @@ NU = 0
 #: Steps per chunk of ``linearize_and_direction``'s overlap: a phase costs one launch of the
 #: thread pool (microseconds), the last phase is the Riccati steps of one chunk alone.
 OVERLAP_CHUNK = 25
+#: A phase longer than OVERLAP_STALL_FACTOR times its tasks' own time plus OVERLAP_STALL_MIN [s]
+#: waited for a descheduled thread: the solve goes on serially (a pool barrier per phase would
+#: otherwise cost up to an OS time slice each on an oversubscribed machine).
+OVERLAP_STALL_FACTOR = 3.0
+OVERLAP_STALL_MIN = 0.5e-3
 
 # The solver's clock inside compiled code: the same clock as time.perf_counter() on Linux
 # (CLOCK_MONOTONIC), so that deadlines set in Python hold inside the solve.
@@ -513,53 +518,78 @@ def linearize_and_direction(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, lu
     Riccati steps of chunk j (linearized in the phase before), thread 1 linearizes chunk j + 1, and
     thread 0 takes the first n0 steps of that linearization too, n0 set after each phase from the
     measured times so that both threads end a phase together. Every step is computed as in the
-    serial kernels, only the schedule differs: the results are the same bit for bit. Returns
-    (ok, dV1, dV2); busy[0] += thread 0's time in the Riccati steps (the profile's "direction").
+    serial kernels, only the schedule differs: the results are the same bit for bit.
+
+    A phase that lasts much longer than its two tasks' own times waited for a thread the OS had
+    taken away (a loaded machine: each phase ends on a barrier); then this and the solve's later
+    calls finish on the calling thread alone, as ``LINEARIZE`` and ``BACKWARD_STEPS`` would.
+    busy (2,): busy[0] += the time in the Riccati steps (the profile's "direction"); busy[1] > 0:
+    serial (set on a stall, kept for the solve). Returns (ok, dV1, dV2).
     """
     T = U.shape[0]
-    n_chunks = (T + OVERLAP_CHUNK - 1) // OVERLAP_CHUNK
     Vx = np.empty(NDX)
     Vxx = np.empty((NDX, NDX))
     dV = np.zeros(2)
     flags = np.ones(1)                   # flags[0] = 0: a Riccati step failed (the rest only linearizes)
     t = np.zeros(3)                      # this phase: thread 0's Riccati, its linearization; thread 1's
     n0 = OVERLAP_CHUNK // 4              # thread 0's share of a chunk's linearization (adapted)
-    for phase in range(n_chunks + 1):
-        lin_end = T - phase * OVERLAP_CHUNK           # chunk `phase` to linearize: [lin_begin, lin_end)
-        lin_begin = max(0, lin_end - OVERLAP_CHUNK)
-        split = lin_begin + (min(n0, lin_end - lin_begin) if phase > 0 else (lin_end - lin_begin) // 2)
+    lin_lo = T                           # steps >= lin_lo are linearized (and the terminal, once < T)
+    bp_lo = T                            # (Vx, Vxx) is the value function at step bp_lo
+    while busy[1] == 0.0 and bp_lo > 0:
+        first = lin_lo == T              # the first phase only linearizes (the terminal with it)
+        lin_begin = max(0, lin_lo - OVERLAP_CHUNK)
+        split = lin_begin + ((lin_lo - lin_begin) // 2 if first else min(n0, lin_lo - lin_begin))
+        t_phase = clock()
         for task in prange(2):
             if task == 0:
                 t0 = clock()
-                if phase > 0 and flags[0] > 0.0:
-                    if not BACKWARD_STEPS(min(T, lin_end + OVERLAP_CHUNK), lin_end if lin_end > 0 else 0, fx, fu,  # noqa: F821
-                                          lx, lu, lxx, luu, lux, reg, min_pivot, K, d, Vx, Vxx, dV):
+                if not first and flags[0] > 0.0:
+                    if not BACKWARD_STEPS(bp_lo, lin_lo, fx, fu, lx, lu, lxx, luu, lux, reg, min_pivot, K, d,  # noqa: F821
+                                          Vx, Vxx, dV):
                         flags[0] = 0.0
                 t1 = clock()
-                if lin_end > 0:
-                    LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
-                              lin_begin, split)
+                LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                          lin_begin, split)
                 t[0] = t1 - t0
                 t[1] = clock() - t1
             else:
                 t2 = clock()
-                if lin_end > 0:
-                    LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
-                              split, lin_end)
+                LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT,  # noqa: F821
+                          split, lin_lo)
                 t[2] = clock() - t2
-        if phase == 0:                   # the terminal derivatives are in: start the recursion there
+        wall = clock() - t_phase
+        busy[0] += t[0]
+        if first:                        # the terminal derivatives are in: start the recursion there
             for a in range(NDX):
                 Vx[a] = lxT[a]
                 for b in range(NDX):
                     Vxx[a, b] = lxxT[a, b]
         else:
-            busy[0] += t[0]
+            bp_lo = lin_lo
             # Per-step linearization time from this phase; the share that evens the two threads out.
-            done = lin_end - lin_begin
+            done = lin_lo - lin_begin
             if done > 0:
                 per_step = (t[1] + t[2]) / done
                 if per_step > 0.0:
                     n0 = max(0, min(OVERLAP_CHUNK, int(round((done * per_step - t[0]) / (2.0 * per_step)))))
+        lin_lo = lin_begin
+        if wall > OVERLAP_STALL_FACTOR * max(t[0] + t[1], t[2]) + OVERLAP_STALL_MIN:
+            busy[1] = 1.0
+    # What the phases left (nothing unless a stall or busy[1] made this call serial), on this thread.
+    if lin_lo == T:
+        LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
+        lin_lo = 0
+        for a in range(NDX):
+            Vx[a] = lxT[a]
+            for b in range(NDX):
+                Vxx[a, b] = lxxT[a, b]
+    if lin_lo > 0:
+        LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, lin_lo)  # noqa: F821
+    if bp_lo > 0 and flags[0] > 0.0:
+        t0 = clock()
+        if not BACKWARD_STEPS(bp_lo, 0, fx, fu, lx, lu, lxx, luu, lux, reg, min_pivot, K, d, Vx, Vxx, dV):  # noqa: F821
+            flags[0] = 0.0
+        busy[0] += clock() - t0
     if flags[0] == 0.0:
         return False, 0.0, 0.0
     return True, dV[0], dV[1]
@@ -675,7 +705,7 @@ def solve(x0, S, P, lam, mu, traj, trial, lq, K, d, lxT, lxxT, cfg, deadline, ou
     for i in range(out.shape[0]):
         out[i] = 0.0
     no_gain = np.zeros((0, K.shape[1], K.shape[2]))
-    busy = np.zeros(1)
+    busy = np.zeros(2)                   # linearize_and_direction's time in the Riccati steps; serial flag
     J, Ja, vmax, finite = ROLLOUT(x0, U, S, P, lam, mu, X, no_gain, d, 0.0, U, X, C, AUX, lxT, lxxT)  # noqa: F821
     status = _MAX_ITERATIONS
     reg = cfg[C_REG0]
