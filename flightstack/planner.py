@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +32,7 @@ import numpy as np
 from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
 from .params import default
+from .runtime.perf import SampleRing
 from .runtime.threads import pin_thread
 from .setpoint import ReferencePreview, SetpointSource
 from .vehicle import VehicleParams
@@ -83,22 +83,25 @@ class PlannerStats:
     late_plans: int = 0           # plans not ready at their window's handoff (real time only)
     skipped_solves: int = 0       # handoffs replaced by a newer one before their solve could start
     failed_plans: int = 0         # raised, not finite, solver failure, or constraint violation
-    # Bounded, so that a vehicle served for hours keeps flat memory: the last 100,000 solves (~67 min).
-    solve_times: deque = field(default_factory=lambda: deque(maxlen=100_000))    # s
-    iterations: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    # Preallocated rings, so that a vehicle served for hours keeps flat memory: the last 131,072
+    # solves (~87 min at 25 solves/s), 1 MiB each.
+    solve_times: SampleRing = field(default_factory=SampleRing)    # s
+    iterations: SampleRing = field(default_factory=SampleRing)
     errors: list = field(default_factory=list)          # messages of raised solves (first 100)
     # Slack of each plan collected at its handoff: handoff time minus the time the plan was ready [s]
     # (real time; negative would be late, and such plans are discarded instead).
-    slack: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    slack: SampleRing = field(default_factory=SampleRing)
     # Time the planner thread held the GIL per window: its Python work around the compiled calls [s].
-    gil_hold: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    gil_hold: SampleRing = field(default_factory=SampleRing)
     # Where the solves spent their time, summed [s] (cilqr.Result.profile), and their iterations.
     profile: dict = field(default_factory=dict)
     profiled_iterations: int = 0
 
     def summary(self) -> dict:
-        t = np.array(self.solve_times) * 1e3
-        it = np.array(self.iterations)
+        t = self.solve_times.values() * 1e3
+        it = self.iterations.values()
+        slack = self.slack.values()
+        gil = self.gil_hold.values()
         return {
             "planner_windows": self.windows, "planner_plan_windows": self.plan_windows,
             "planner_fallback_windows": self.fallback_windows, "planner_solves": self.solves,
@@ -109,9 +112,9 @@ class PlannerStats:
             "planner_solve_ms_p99": float(np.percentile(t, 99)) if t.size else None,
             "planner_solve_ms_max": float(t.max()) if t.size else None,
             "planner_iterations_mean": float(it.mean()) if it.size else None,
-            "planner_slack_ms_min": float(np.min(self.slack) * 1e3) if self.slack else None,
-            "planner_gil_hold_us_p50": float(np.percentile(self.gil_hold, 50) * 1e6) if self.gil_hold else None,
-            "planner_gil_hold_us_p99": float(np.percentile(self.gil_hold, 99) * 1e6) if self.gil_hold else None,
+            "planner_slack_ms_min": float(slack.min() * 1e3) if slack.size else None,
+            "planner_gil_hold_us_p50": float(np.percentile(gil, 50) * 1e6) if gil.size else None,
+            "planner_gil_hold_us_p99": float(np.percentile(gil, 99) * 1e6) if gil.size else None,
         }
 
 

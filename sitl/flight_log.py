@@ -694,9 +694,9 @@ class FlightLogger:
         for name in ("windows", "plan_windows", "fallback_windows", "unplanned_windows", "solves", "late_plans",
                      "skipped_solves", "failed_plans"):
             rec[name] = getattr(stats, name)
-        rec["last_solve_ms"] = stats.solve_times[-1] * 1e3 if stats.solve_times else np.nan
-        rec["last_iterations"] = stats.iterations[-1] if stats.iterations else 0
-        rec["last_slack_ms"] = stats.slack[-1] * 1e3 if stats.slack else np.nan
+        rec["last_solve_ms"] = stats.solve_times.last() * 1e3 if stats.solve_times else np.nan
+        rec["last_iterations"] = int(stats.iterations.last()) if stats.iterations else 0
+        rec["last_slack_ms"] = stats.slack.last() * 1e3 if stats.slack else np.nan
         rec["plan_window"] = getattr(planner, "plan_window", -1)
         return rec.tobytes()
 

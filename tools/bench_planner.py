@@ -183,7 +183,7 @@ def per_iteration(stats) -> dict:
     """Mean time per inner iteration [ms], total and split by solver step (and the Python around)."""
     it = max(1, stats.profiled_iterations)
     p = stats.profile
-    total = sum(stats.solve_times) if len(stats.solve_times) == stats.solves else None
+    total = float(stats.solve_times.values().sum()) if len(stats.solve_times) == stats.solves else None
     steps = {k: 1e3 * p.get(k, 0.0) / it for k in ("linearize", "direction", "step", "multipliers")}
     out = {"total": 1e3 * p.get("compiled_total", 0.0) / it, **steps}
     if total is not None:
@@ -225,8 +225,8 @@ def main() -> int:
     print("lockstep: the paper scenario with CiLQR ...", flush=True)
     lock = run_scenario("paper", "cilqr", vehicle=vehicle, planner=settings, progress=True)
     planner = lock.flight_stack.reference_source
-    solve_ms = np.array(list(planner.stats.solve_times)[1:]) * 1e3      # the first solve compiles nothing but warms caches
-    report["lockstep"] = {"solve_ms": percentiles(solve_ms), "iterations": percentiles(planner.stats.iterations),
+    solve_ms = planner.stats.solve_times.values()[1:] * 1e3      # the first solve compiles nothing but warms caches
+    report["lockstep"] = {"solve_ms": percentiles(solve_ms), "iterations": percentiles(planner.stats.iterations.values()),
                           "real_time_factor": lock.metrics["real_time_factor"],
                           "fallback_windows": lock.metrics["planner_fallback_windows"],
                           "per_iteration_ms": per_iteration(planner.stats),
@@ -241,7 +241,7 @@ def main() -> int:
         rt = run_scenario("paper", "cilqr", vehicle=vehicle, duration=args.realtime_seconds, realtime=True,
                           planner=PlannerSettings(threads=args.threads), progress=True)
         rt_planner = rt.flight_stack.reference_source
-        rt_ms = np.array(list(rt_planner.stats.solve_times)[1:]) * 1e3
+        rt_ms = rt_planner.stats.solve_times.values()[1:] * 1e3
         compute = rt.log["tick_compute_s"] * 1e3
         report["realtime"] = {
             "seconds": args.realtime_seconds, "solve_ms": percentiles(rt_ms),

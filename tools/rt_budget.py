@@ -258,7 +258,7 @@ def _plot(server, planner, path: Path, budget: dict) -> None:
     axes[1].hist(jitter, bins=60, color="tab:green")
     axes[1].set_xlabel("tick start jitter [ms]")
     if panels == 3:
-        solves = np.array(list(planner.stats.solve_times)) * 1e3
+        solves = planner.stats.solve_times.values() * 1e3
         axes[2].hist(solves, bins=40, color="tab:orange")
         axes[2].axvline(budget["planner"]["solve_p99_ms"], color="r", ls=":", label="p99 budget")
         axes[2].axvline(budget["planner"]["cadence_ms"], color="k", ls="--", label="cadence")

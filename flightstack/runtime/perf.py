@@ -9,6 +9,56 @@ from __future__ import annotations
 import numpy as np
 
 
+def _ring_mask(capacity: int) -> int:
+    """Index mask of a ring of ``capacity`` samples (a power of two, so wrapping is one AND)."""
+    if capacity <= 0 or capacity & (capacity - 1):
+        raise ValueError(f"capacity must be a power of two, got {capacity}")
+    return capacity - 1
+
+
+class SampleRing:
+    """The last ``capacity`` samples of one quantity in a preallocated float64 ring.
+
+    Memory is fixed at construction (8 bytes a sample), so a counter fed for hours stays flat,
+    where a deque of Python floats grows by 32 bytes a sample until it is full. One writer.
+    """
+
+    def __init__(self, capacity: int = 1 << 17) -> None:
+        self._mask = _ring_mask(capacity)
+        self._data = np.zeros(capacity)
+        self._count = 0
+
+    def append(self, value: float) -> None:
+        self._data[self._count & self._mask] = value
+        self._count += 1
+
+    @property
+    def count(self) -> int:
+        """Samples ever appended (kept or not)."""
+        return self._count
+
+    def __len__(self) -> int:
+        """Samples kept."""
+        return min(self._count, self._mask + 1)
+
+    def __bool__(self) -> bool:
+        return self._count > 0
+
+    def last(self) -> float:
+        """The newest sample; IndexError when empty."""
+        if not self._count:
+            raise IndexError("empty ring")
+        return float(self._data[(self._count - 1) & self._mask])
+
+    def values(self) -> np.ndarray:
+        """The kept samples, oldest first (a copy)."""
+        n, cap = self._count, self._mask + 1
+        if n <= cap:
+            return self._data[:n].copy()
+        start = n & self._mask
+        return np.concatenate([self._data[start:], self._data[:start]])
+
+
 class PerfCounters:
     """Rings of the last ``capacity`` samples [s] of named quantities, plus totals.
 
@@ -16,11 +66,9 @@ class PerfCounters:
     """
 
     def __init__(self, names: tuple[str, ...], capacity: int = 1 << 16) -> None:
-        if capacity & (capacity - 1):
-            raise ValueError("capacity must be a power of two")
+        self._mask = _ring_mask(capacity)
         self.names = tuple(names)
         self.index = {name: i for i, name in enumerate(self.names)}
-        self._mask = capacity - 1
         self._data = np.zeros((len(self.names), capacity))
         self._count = np.zeros(len(self.names), dtype=np.int64)
         self._max = np.zeros(len(self.names))
