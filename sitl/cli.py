@@ -421,6 +421,8 @@ def _add_capability_parser(sub) -> None:
                           "single failure and every pair)")
     cap.add_argument("--attitude-step", type=float, default=DEFAULT_ATTITUDE_STEP_DEG, metavar="DEG",
                      help=f"roll/pitch spacing of the attitude survey, dividing 180 (default {DEFAULT_ATTITUDE_STEP_DEG:g})")
+    cap.add_argument("--margins", action="store_true",
+                     help="also survey hover's force and torque margins at every attitude (about 3x the time)")
     cap.add_argument("--json", default=None, metavar="FILE", help="also write every number (and the survey maps) here")
     cap.set_defaults(func=_cmd_capability)
 
@@ -433,7 +435,7 @@ def _cmd_capability(args: argparse.Namespace) -> int:
     if args.json is not None and not _writable_parent(args.json):
         raise CliError(f"--json must be a file in a writable directory, got {args.json!r}")
     try:
-        capability = vehicle_capability(args.vehicle, args.fail, args.attitude_step)
+        capability = vehicle_capability(args.vehicle, args.fail, args.attitude_step, args.margins)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
     except CapabilityError as exc:

@@ -210,6 +210,24 @@ def test_margins_match_zonotope_facets(vehicle, failed):
             assert margin == pytest.approx((slack[acting] / size[acting]).min(), rel=1e-5, abs=1e-6)
 
 
+@pytest.mark.parametrize("failed", [(), (1,), (6,)])
+def test_surveyed_margins_match_zonotope_facets(vehicle, coarse_grid, failed):
+    """The survey's block LP of margins at every node against qhull's facets (NaN where infeasible)."""
+    act = cap.ActuatorSet.from_vehicle(vehicle, failed)
+    survey = cap.survey_attitudes(act, coarse_grid, margins=True)
+    facets = zonotope_facets(act)
+    normals, offsets = facets[:, :6], facets[:, 6]
+    wrenches = np.hstack([coarse_grid.up_body * act.weight, np.zeros((len(coarse_grid), 3))])
+    slack = -(wrenches @ normals.T + offsets)                        # (K, facets)
+    assert np.array_equal(np.isnan(survey.force_margin), ~survey.feasible)
+    for rows, margins in ((slice(0, 3), survey.force_margin), (slice(3, 6), survey.torque_margin)):
+        size = np.abs(normals[:, rows]).sum(axis=1)
+        acting = size > 1e-12
+        expected = (slack[:, acting] / size[acting]).min(axis=1)
+        np.testing.assert_allclose(margins[survey.feasible], np.maximum(expected[survey.feasible], 0.0),
+                                   rtol=1e-5, atol=1e-6)
+
+
 def test_axis_reach_matches_zonotope_facets(vehicle):
     act = cap.ActuatorSet.from_vehicle(vehicle, (0,))
     facets = zonotope_facets(act)

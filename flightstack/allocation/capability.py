@@ -141,30 +141,39 @@ def _solve(c, A_eq, b_eq, lower, upper, A_ub=None, b_ub=None) -> np.ndarray | No
 
 
 def max_along_rays(actuators: ActuatorSet, base: np.ndarray, directions: np.ndarray,
-                   shared: bool = False) -> np.ndarray | None:
+                   groups: np.ndarray | None = None) -> np.ndarray | None:
     """Largest s >= 0 with base_k + s d_k = A u_k attainable (u_k within the bounds), for K rays.
 
-    base (6,) or (K, 6), directions (K, 6). Each ray has its own s (K,), or with ``shared`` one s
-    for all of them (1,): by convexity of the attainable set, a box around ``base`` is attainable
-    iff its corners are, so a shared s over the corners is the box's largest size. One
-    block-diagonal LP for all rays; None if some base_k is not attainable at all.
+    base (6,) or (K, 6), directions (K, 6). Each ray has its own s (K,), or the rays of one group
+    (``groups`` (K,) of ids 0..G-1) share one s (G,): by convexity of the attainable set, a box
+    around a wrench is attainable iff its corners are, so a shared s over the corners is the box's
+    largest size. One block-diagonal LP for all rays; None if some base_k is not attainable at all.
     """
     A, n = actuators.allocation_matrix, actuators.motor_count
     directions = np.atleast_2d(np.asarray(directions, float))
     K = directions.shape[0]
     base = np.broadcast_to(np.asarray(base, float), (K, 6))
+    groups = np.arange(K) if groups is None else np.asarray(groups, int)
+    m = int(groups.max()) + 1
     blocks = scipy.sparse.kron(scipy.sparse.identity(K), scipy.sparse.csr_matrix(A))
-    if shared:
-        ray = scipy.sparse.csr_matrix(-directions.reshape(6 * K, 1))
-    else:
-        ray = scipy.sparse.csr_matrix((-directions.ravel(), (np.arange(6 * K), np.repeat(np.arange(K), 6))),
-                                      shape=(6 * K, K))
-    m = ray.shape[1]
+    ray = scipy.sparse.csr_matrix((-directions.ravel(), (np.arange(6 * K), np.repeat(groups, 6))), shape=(6 * K, m))
     c = np.concatenate([np.zeros(n * K), -np.ones(m)])
     lower = np.concatenate([np.tile(actuators.lower, K), np.zeros(m)])
     upper = np.concatenate([np.tile(actuators.upper, K), np.full(m, np.inf)])
     x = _solve(c, scipy.sparse.hstack([blocks, ray]).tocsc(), base.ravel(), lower, upper)
     return None if x is None else np.maximum(x[n * K:], 0.0)   # HiGHS may return -0 or -1e-12 at s = 0
+
+
+def box_margins(actuators: ActuatorSet, wrenches: np.ndarray, rows: slice) -> np.ndarray | None:
+    """For each wrench (K, 6), the largest s such that the wrench plus any extra in the box
+    |dw_i| <= s on ``rows`` (0:3 force [N], 3:6 torque [N m]; zero on the others) stays attainable.
+    One LP over the 8 corners of every box; None if some wrench is not attainable."""
+    wrenches = np.atleast_2d(np.asarray(wrenches, float))
+    corners = np.zeros((len(BOX_CORNERS), 6))
+    corners[:, rows] = BOX_CORNERS
+    K = len(wrenches)
+    return max_along_rays(actuators, np.repeat(wrenches, len(corners), axis=0), np.tile(corners, (K, 1)),
+                          groups=np.repeat(np.arange(K), len(corners)))
 
 
 def best_headroom(actuators: ActuatorSet, wrench: np.ndarray) -> tuple[float, np.ndarray] | None:
@@ -222,9 +231,7 @@ class HoverCheck:
 
 
 def _box_margin(actuators: ActuatorSet, wrench: np.ndarray, rows: slice) -> float:
-    corners = np.zeros((len(BOX_CORNERS), 6))
-    corners[:, rows] = BOX_CORNERS
-    s = max_along_rays(actuators, wrench, corners, shared=True)
+    s = box_margins(actuators, wrench, rows)
     return 0.0 if s is None else float(s[0])    # None: hover sits on the edge within HEADROOM_TOL
 
 
@@ -303,19 +310,46 @@ class AttitudeSurvey:
     fraction: float            # area-weighted: the fraction of all attitudes where hover is attainable
     node_fraction: float       # plain fraction of grid nodes
     min_tilt_deg: float | None  # smallest tilt of a feasible node (None: none)
+    min_tilt_index: int | None  # that node
     best_index: int            # node of the largest thrust ratio
+    force_margin: np.ndarray | None = None    # (K,) box margins of hover [N] (NaN: hover not attainable
+    torque_margin: np.ndarray | None = None   # (K,) [N m]  there); None: not surveyed (margins=False)
 
 
-def survey_attitudes(actuators: ActuatorSet, grid: AttitudeGrid) -> AttitudeSurvey:
-    """Zero-torque thrust along the hover direction at every grid node: one block-diagonal LP."""
+def _max_margin_index(survey: AttitudeSurvey) -> int | None:
+    """Node of the largest force margin (None: margins not surveyed or hover attainable nowhere)."""
+    if survey.force_margin is None or not survey.feasible.any():
+        return None
+    return int(np.nanargmax(survey.force_margin))
+
+
+def _survey_margins(actuators: ActuatorSet, grid: AttitudeGrid, ratio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Force and torque box margins of hover at the nodes where it is attainable (NaN elsewhere).
+    Nodes within THRUST_RATIO_TOL of the edge get 0 without an LP: one slightly unattainable base
+    wrench would make the whole block LP infeasible."""
+    margins = np.full((2, len(grid)), np.nan)
+    margins[:, ratio >= 1.0 - THRUST_RATIO_TOL] = 0.0
+    inside = np.flatnonzero(ratio > 1.0 + THRUST_RATIO_TOL)
+    if len(inside):
+        wrenches = np.hstack([grid.up_body[inside] * actuators.weight, np.zeros((len(inside), 3))])
+        for row, part in enumerate((slice(0, 3), slice(3, 6))):
+            margins[row, inside] = box_margins(actuators, wrenches, part)
+    return margins[0], margins[1]
+
+
+def survey_attitudes(actuators: ActuatorSet, grid: AttitudeGrid, margins: bool = False) -> AttitudeSurvey:
+    """Zero-torque thrust along the hover direction at every grid node (one block-diagonal LP) and,
+    with ``margins``, hover's force and torque box margins at every node (two more)."""
     rays = np.hstack([grid.up_body, np.zeros((len(grid), 3))])
     ratio = max_along_rays(actuators, np.zeros(6), rays) / actuators.weight
     feasible = ratio >= 1.0 - THRUST_RATIO_TOL
+    force_margin, torque_margin = _survey_margins(actuators, grid, ratio) if margins else (None, None)
+    least_tilted = int(np.argmin(np.where(feasible, grid.tilt_deg, np.inf))) if feasible.any() else None
     return AttitudeSurvey(
         grid=grid, thrust_ratio=ratio, feasible=feasible, fraction=float(grid.weight[feasible].sum()),
         node_fraction=float(feasible.mean()),
-        min_tilt_deg=float(grid.tilt_deg[feasible].min()) if feasible.any() else None,
-        best_index=int(np.argmax(ratio)))
+        min_tilt_deg=None if least_tilted is None else float(grid.tilt_deg[least_tilted]), min_tilt_index=least_tilted,
+        best_index=int(np.argmax(ratio)), force_margin=force_margin, torque_margin=torque_margin)
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,11 +407,21 @@ class FailureReport:
             "nullspace_dim": self.actuators.nullspace_dim, "verdict": self.verdict.name,
             "level": check(self.level), "best": check(self.best),
             "survey": {"step_deg": s.grid.step_deg, "fraction": s.fraction, "node_fraction": s.node_fraction,
-                       "min_tilt_deg": s.min_tilt_deg, "roll_deg": s.grid.roll_deg.tolist(),
+                       "min_tilt_deg": s.min_tilt_deg,
+                       "min_tilt_roll_pitch_deg": None if s.min_tilt_index is None else
+                       [s.grid.roll_deg[s.min_tilt_index], s.grid.pitch_deg[s.min_tilt_index]],
+                       "roll_deg": s.grid.roll_deg.tolist(),
                        "pitch_deg": s.grid.pitch_deg.tolist(),
-                       "thrust_ratio": np.round(s.thrust_ratio, 5).tolist()},
+                       "thrust_ratio": np.round(s.thrust_ratio, 5).tolist(),
+                       "force_margin_n": _json_array(s.force_margin), "torque_margin_nm": _json_array(s.torque_margin),
+                       "max_force_margin_node": _max_margin_index(s)},
             "reach_hover": reach(self.reach_hover), "reach_zero": reach(self.reach_zero),
         }
+
+
+def _json_array(values: np.ndarray | None) -> list | None:
+    """NaN (not attainable there) as null, so the file is strict JSON."""
+    return None if values is None else [None if math.isnan(v) else round(float(v), 5) for v in values]
 
 
 def _verdict(level: HoverCheck, survey: AttitudeSurvey) -> Survivability:
@@ -389,11 +433,12 @@ def _verdict(level: HoverCheck, survey: AttitudeSurvey) -> Survivability:
 
 
 def analyze(vehicle: VehicleParams, failed: tuple[int, ...] | list[int] = (), grid: AttitudeGrid | None = None,
-            lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> FailureReport:
-    """The capability of ``vehicle`` with the 0-based motors ``failed`` (bounds: the vehicle's)."""
+            lower: np.ndarray | None = None, upper: np.ndarray | None = None, margins: bool = False) -> FailureReport:
+    """The capability of ``vehicle`` with the 0-based motors ``failed`` (bounds: the vehicle's);
+    ``margins`` also surveys hover's box margins at every attitude (about 3x the time)."""
     actuators = ActuatorSet.from_vehicle(vehicle, failed, lower, upper)
     grid = AttitudeGrid.make() if grid is None else grid
-    survey = survey_attitudes(actuators, grid)
+    survey = survey_attitudes(actuators, grid, margins)
     level = check_hover(actuators)
     i = survey.best_index
     best = check_hover(actuators, grid.roll_deg[i], grid.pitch_deg[i])
@@ -409,10 +454,10 @@ def failure_sets(motor_count: int, max_failed: int = DEFAULT_MAX_FAILED) -> list
 
 
 def analyze_all(vehicle: VehicleParams, grid: AttitudeGrid | None = None,
-                max_failed: int = DEFAULT_MAX_FAILED) -> list[FailureReport]:
+                max_failed: int = DEFAULT_MAX_FAILED, margins: bool = False) -> list[FailureReport]:
     """The healthy vehicle, every single failure and every pair (8 + 28 for the OmniOcta)."""
     grid = AttitudeGrid.make() if grid is None else grid
-    return [analyze(vehicle, combo, grid) for combo in failure_sets(vehicle.rotor_count, max_failed)]
+    return [analyze(vehicle, combo, grid, margins=margins) for combo in failure_sets(vehicle.rotor_count, max_failed)]
 
 
 @dataclass(frozen=True)
@@ -432,13 +477,13 @@ class VehicleCapability:
 
 
 def vehicle_capability(path: str | Path = DEFAULT_VEHICLE, failed: list[int] | None = None,
-                       step_deg: float = DEFAULT_ATTITUDE_STEP_DEG) -> VehicleCapability:
+                       step_deg: float = DEFAULT_ATTITUDE_STEP_DEG, margins: bool = False) -> VehicleCapability:
     """The loader's capability analysis: load a vehicle file and analyze it with the 1-based motors
     ``failed`` off (after the healthy vehicle), or with every single and pair failure when None."""
     vehicle = load_vehicle(path)
     grid = AttitudeGrid.make(step_deg)
     if failed is None:
-        cases = analyze_all(vehicle, grid)
+        cases = analyze_all(vehicle, grid, margins=margins)
     else:
         n = vehicle.rotor_count
         if len(set(failed)) != len(failed):
@@ -446,7 +491,7 @@ def vehicle_capability(path: str | Path = DEFAULT_VEHICLE, failed: list[int] | N
         bad = [m for m in failed if not 1 <= m <= n]
         if bad:
             raise CapabilityError(f"motor {bad[0]} does not exist: {vehicle.name} has motors 1..{n}")
-        cases = [analyze(vehicle, (), grid), analyze(vehicle, tuple(m - 1 for m in failed), grid)]
+        cases = [analyze(vehicle, failed_set, grid, margins=margins) for failed_set in ((), tuple(m - 1 for m in failed))]
     return VehicleCapability(vehicle.name, vehicle.source, vehicle.mass * vehicle.gravity, grid, cases)
 
 
@@ -459,10 +504,12 @@ def _num(value: float | None, digits: int = 2) -> str:
 
 def format_survey_table(reports: list[FailureReport]) -> str:
     """One row per failure set: rank, hover level (ratio, margins), the survey and the verdict."""
+    surveyed = bool(reports) and reports[0].survey.force_margin is not None
     header = (f"{'failed':<8}{'rank':>5}{'null':>5}{'level':>7}{'T/W lvl':>9}{'F marg':>8}{'M marg':>8}"
-              f"{'attit.':>8}{'tilt':>6}{'T/W max':>9}{'at roll,pitch':>15}  verdict")
+              f"{'attit.':>8}{'tilt':>6}{'T/W max':>9}{'at roll,pitch':>15}"
+              + (f"{'F marg max':>11}{'M there':>8}{'at roll,pitch':>15}" if surveyed else "") + "  verdict")
     units = (f"{'motors':<8}{'':>5}{'dim':>5}{'hover':>7}{'[-]':>9}{'[N]':>8}{'[N m]':>8}"
-             f"{'[%]':>8}{'[deg]':>6}{'[-]':>9}{'[deg]':>15}")
+             f"{'[%]':>8}{'[deg]':>6}{'[-]':>9}{'[deg]':>15}" + (f"{'[N]':>11}{'[N m]':>8}{'[deg]':>15}" if surveyed else ""))
     lines = [header, units]
     for r in reports:
         s, lvl = r.survey, r.level
@@ -473,8 +520,16 @@ def format_survey_table(reports: list[FailureReport]) -> str:
             f"{failed:<8}{r.actuators.rank:>5}{r.actuators.nullspace_dim:>5}{'yes' if lvl.feasible else 'no':>7}"
             f"{lvl.thrust_ratio:>9.3f}{_num(lvl.force_margin):>8}{_num(lvl.torque_margin):>8}"
             f"{100 * s.fraction:>8.1f}{_num(s.min_tilt_deg, 0):>6}{s.thrust_ratio[s.best_index]:>9.3f}"
-            f"{best_at:>15}  {r.verdict.name}")
+            f"{best_at:>15}{_margin_columns(s) if surveyed else ''}  {r.verdict.name}")
     return "\n".join(lines)
+
+
+def _margin_columns(survey: AttitudeSurvey) -> str:
+    k = _max_margin_index(survey)
+    if k is None:
+        return f"{'-':>11}{'-':>8}{'-':>15}"
+    at = f"{survey.grid.roll_deg[k]:.0f},{survey.grid.pitch_deg[k]:.0f}"
+    return f"{survey.force_margin[k]:>11.2f}{survey.torque_margin[k]:>8.2f}{at:>15}"
 
 
 def format_reach_table(reports: list[FailureReport], around_hover: bool = True) -> str:
