@@ -242,6 +242,23 @@ def test_axis_reach_matches_zonotope_facets(vehicle):
             assert value == pytest.approx(expected, rel=1e-5, abs=1e-6)
 
 
+def test_every_axis_reachable_from_zero_iff_a_positive_internal_force_exists(vehicle):
+    """Zero is inside the attainable set (so a little of every wrench is reachable) iff ker A over the
+    working motors holds a strictly positive thrust; otherwise a supporting plane through zero cuts
+    off at least one signed axis. The loader's own test (effectiveness.positive_internal_force)."""
+    from flightstack.allocation.effectiveness import positive_internal_force
+    outcomes = set()
+    for failed in all_failure_sets(vehicle.rotor_count):
+        act = cap.ActuatorSet.from_vehicle(vehicle, failed)
+        reach = cap.axis_reach(act, np.zeros(6))
+        nullspace = scipy.linalg.null_space(vehicle.allocation_matrix[:, act.working])
+        internal = nullspace.shape[1] > 0 and positive_internal_force(nullspace) is not None
+        everywhere = bool(np.all(reach.positive > 1e-6) and np.all(reach.negative > 1e-6))
+        assert everywhere == internal
+        outcomes.add(internal)
+    assert outcomes == {True, False}
+
+
 def test_yaw_changes_nothing(vehicle):
     """Hover needs R^T e3 only, and a yaw about world z leaves it unchanged (a physics invariant)."""
     act = cap.ActuatorSet.from_vehicle(vehicle, (6,))
