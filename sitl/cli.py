@@ -411,7 +411,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 # --- capability: hover and wrench reach with failed motors (docs/capability.md) ---
-def _add_capability_parser(sub) -> None:
+def _add_capability_parser(sub: argparse._SubParsersAction) -> None:
     from flightstack.allocation.capability import DEFAULT_ATTITUDE_STEP_DEG
     cap = sub.add_parser("capability", help="which wrenches and hover attitudes remain attainable with failed "
                                              "motors (every single and pair failure by default)")

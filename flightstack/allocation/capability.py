@@ -80,7 +80,10 @@ class ActuatorSet:
     nullspace_dim: int = field(init=False)    # working motors - rank
 
     def __post_init__(self) -> None:
-        working = self.upper > self.lower
+        failed = list(self.failed)
+        if np.any(self.lower[failed] != 0.0) or np.any(self.upper[failed] != 0.0):
+            raise CapabilityError("a failed motor's bounds must be [0, 0]")
+        working = self.upper > self.lower          # a motor fixed at one thrust controls nothing
         object.__setattr__(self, "working", working)
         columns = self.allocation_matrix[:, working]
         singular = np.linalg.svd(columns, compute_uv=False) if columns.size else np.zeros(0)
@@ -485,12 +488,8 @@ def vehicle_capability(path: str | Path = DEFAULT_VEHICLE, failed: list[int] | N
     if failed is None:
         cases = analyze_all(vehicle, grid, margins=margins)
     else:
-        n = vehicle.rotor_count
         if len(set(failed)) != len(failed):
             raise CapabilityError(f"a motor is listed twice in --fail {failed}")
-        bad = [m for m in failed if not 1 <= m <= n]
-        if bad:
-            raise CapabilityError(f"motor {bad[0]} does not exist: {vehicle.name} has motors 1..{n}")
         cases = [analyze(vehicle, failed_set, grid, margins=margins) for failed_set in ((), tuple(m - 1 for m in failed))]
     return VehicleCapability(vehicle.name, vehicle.source, vehicle.mass * vehicle.gravity, grid, cases)
 
