@@ -420,7 +420,8 @@ def _add_capability_parser(sub: argparse._SubParsersAction) -> None:
                      help="failed motor, 1-based; repeat for several (default: the healthy vehicle, every "
                           "single failure and every pair)")
     cap.add_argument("--attitude-step", type=float, default=DEFAULT_ATTITUDE_STEP_DEG, metavar="DEG",
-                     help=f"roll/pitch spacing of the attitude survey, dividing 180 (default {DEFAULT_ATTITUDE_STEP_DEG:g})")
+                     help="roll/pitch spacing of the attitude survey, dividing 180 "
+                          f"(default {DEFAULT_ATTITUDE_STEP_DEG:g})")
     cap.add_argument("--margins", action="store_true",
                      help="also survey hover's force and torque margins at every attitude (about 3x the time)")
     cap.add_argument("--json", default=None, metavar="FILE", help="also write every number (and the survey maps) here")

@@ -280,7 +280,8 @@ class AttitudeGrid:
 
     @classmethod
     def make(cls, step_deg: float = DEFAULT_ATTITUDE_STEP_DEG) -> "AttitudeGrid":
-        if not (math.isfinite(step_deg) and 1.0 <= step_deg <= 90.0) or abs(180.0 / step_deg - round(180.0 / step_deg)) > 1e-9:
+        in_range = math.isfinite(step_deg) and 1.0 <= step_deg <= 90.0
+        if not in_range or abs(180.0 / step_deg - round(180.0 / step_deg)) > 1e-9:
             raise CapabilityError(f"attitude step must be in [1, 90] deg and divide 180, got {step_deg}")
         per_half_turn = round(180.0 / step_deg)
         rolls = -180.0 + step_deg * np.arange(2 * per_half_turn)
