@@ -331,3 +331,32 @@ def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity
         R = mm(R, so3_exp(phi))
         w = w_next
     return p, v, R, w
+
+
+@njit(**_JIT)
+def implied_body_wrench(v_prev, v, R_prev, w_prev, w, mass, inertia, gravity, dt):
+    """The body wrench (6,) [N, N m] that moved the rigid body from (v_prev, R_prev, w_prev) to
+    (v, w) over one step dt: the inverse of ``rigid_body_step`` (one sub-step).
+
+    Force: exact for the translation step, f_B = R_prev^T m ((v - v_prev) / dt + g e3).
+    Torque: Heun's step inverted with the predictor's rate replaced by w (error O(dt^2) of the
+    gyroscopic term), tau_B = J (w - w_prev) / dt + ((w_prev x J w_prev) + (w x J w)) / 2.
+    The motor-failure detector compares it with the wrench the motor observer says was made.
+    """
+    out = np.empty(6)
+    a = np.empty(3)
+    for i in range(3):
+        a[i] = mass * (v[i] - v_prev[i]) / dt
+    a[2] += mass * gravity
+    for i in range(3):
+        out[i] = R_prev[0, i] * a[0] + R_prev[1, i] * a[1] + R_prev[2, i] * a[2]
+    Jw0 = mv(inertia, w_prev)
+    Jw1 = mv(inertia, w)
+    g0 = cross(w_prev, Jw0)
+    g1 = cross(w, Jw1)
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            acc += inertia[i, j] * (w[j] - w_prev[j]) / dt
+        out[3 + i] = acc + 0.5 * (g0[i] + g1[i])
+    return out

@@ -171,3 +171,4 @@ class TelemetrySnapshot:
     tick_compute_s: float         # s, the last tick's flight-stack time
     mission_state: int = 0        # navigation.status.MissionState (MAVLink's MISSION_STATE)
     estimator: EstimatorReport | None = None
+    failed_motors: int = 0        # bit i: motor i (0-based) known failed (flightstack.failures)

@@ -126,6 +126,7 @@ class _Handoff:
     last_x: np.ndarray           # (k,) the last applied X
     preview: ReferencePreview
     previous: "_Plan | None"     # the latest plan collected (for a shifted warm start)
+    params: np.ndarray | None = None   # the model's data at the handoff (bounds may change later)
 
 
 @dataclass
@@ -137,6 +138,7 @@ class _Request:
     controls_init: np.ndarray    # (h, k)
     multipliers: np.ndarray | None
     kernel_cpu: float = 0.0      # s of thread CPU time in the compiled row and prediction kernels
+    params: np.ndarray | None = None   # the model's data for this solve (None: the planner's current)
 
 @dataclass
 class _Plan:
@@ -169,6 +171,8 @@ class CiLQRPlanner:
             raise ValueError("zero-latency mode needs lockstep: it stops the loop for every solve")
         self.realtime = realtime
         self.report = report or (lambda message: None)
+        self.u_min = np.array(vehicle.thrust_min, float)      # per-motor bounds [N] (a failed motor: [0, 0])
+        self.u_max = np.array(vehicle.thrust_max, float)
         self.params = rhno.pack_params(vehicle, s.model)
         self.problem = rhno.problem(vehicle)
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
@@ -206,6 +210,20 @@ class CiLQRPlanner:
         rhno.simulate(x, np.zeros((s.control_horizon, k)), np.ascontiguousarray(stage[:s.control_horizon]), self.params)
         hover.solve(x, np.zeros((2 * s.control_horizon, k)), stage, self.params)
 
+    # -- bounds and model (loop or bridge thread) ------------------------------------------------
+    def set_actuator_bounds(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
+        """Per-motor bounds (n,) [N] for the solves handed off from now on (a failed motor: [0, 0]).
+        A solve in progress keeps the bounds it started with (each handoff carries its params); the
+        plan-tracking QP enforces the new bounds on every tick meanwhile."""
+        params = rhno.pack_params(self.vehicle, self.settings.model, u_min, u_max)
+        self.u_min, self.u_max = np.array(u_min, float), np.array(u_max, float)
+        self.params = params
+
+    def repack(self, vehicle: VehicleParams, model: rhno.ModelOptions) -> None:
+        """New gains or model options (parameters set in flight), keeping the motor bounds."""
+        self.vehicle = vehicle
+        self.params = rhno.pack_params(vehicle, model, self.u_min, self.u_max)
+
     # -- NullspaceReferenceSource ------------------------------------------------------------
     def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None:
         hc = self.settings.control_horizon
@@ -231,7 +249,8 @@ class CiLQRPlanner:
                                 estimate.angular_velocity, integral, estimate.motor_thrust)
         preview = self.setpoints.preview_source(tick)
         if s.latency == "zero":
-            handoff = _Handoff(window, tick, x_now, None, self._last_applied.copy(), preview, self._previous)
+            handoff = _Handoff(window, tick, x_now, None, self._last_applied.copy(), preview, self._previous,
+                               self.params)
             self._install(tick, window, self._solve(self._prepare(handoff)))
             return
         self._install(tick, window, self._collect(window))
@@ -242,7 +261,7 @@ class CiLQRPlanner:
         else:
             gap_controls = np.tile(self._last_applied, (hc, 1))
         self._submit(_Handoff(window + 1, tick, x_now, gap_controls, gap_controls[-1].copy(), preview,
-                              self._previous))
+                              self._previous, self.params))
 
     def _install(self, tick: int, window: int, plan: _Plan | None) -> None:
         self._window_start = tick
@@ -266,17 +285,19 @@ class CiLQRPlanner:
         s = self.settings
         h, hc = s.horizon, s.control_horizon
         cpu0 = time.thread_time()
+        params = self.params if handoff.params is None else handoff.params
         if s.latency == "zero":
             stage = handoff.preview.rows(handoff.tick, h)
             x_start, start_tick = handoff.x_now, handoff.tick
         else:
             rows = handoff.preview.rows(handoff.tick, hc + h)
             states, _ = rhno.simulate(handoff.x_now, handoff.gap_controls, np.ascontiguousarray(rows[:hc]),
-                                      self.params)
+                                      params)
             stage, x_start, start_tick = rows[hc:], states[-1], handoff.tick + hc
         kernel_cpu = time.thread_time() - cpu0           # rows and prediction, not the warm start
         request = self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous)
         request.kernel_cpu = kernel_cpu
+        request.params = params
         return request
 
     def _make_request(self, window, start_tick, x_start, stage, last_x, prev) -> _Request:
@@ -378,7 +399,8 @@ class CiLQRPlanner:
 
     def run_solver(self, request: _Request) -> cilqr.Result:
         """The solve itself (a separate method so that tests can inject faults)."""
-        return self.solver.solve(request.x_start, request.controls_init, request.stage, self.params,
+        params = self.params if request.params is None else request.params
+        return self.solver.solve(request.x_start, request.controls_init, request.stage, params,
                                  multipliers=request.multipliers)
 
     def wait_idle(self, timeout: float | None = None) -> bool:

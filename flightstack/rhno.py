@@ -65,9 +65,20 @@ class ModelOptions:
             raise ValueError(f"wrench_weight must be a finite number >= 0, got {self.wrench_weight!r}")
 
 
-def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
-    """Flatten everything the model needs into one float64 vector (layout: ``_unpack``)."""
+def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray | None = None,
+                u_max: np.ndarray | None = None) -> np.ndarray:
+    """Flatten everything the model needs into one float64 vector (layout: ``_unpack``).
+
+    u_min, u_max: per-motor bounds (n,) [N] (default the vehicle's); a failed motor has [0, 0]. The
+    constraint rows keep u_min + margin <= u_cmd <= u_max, the margin never lifting a pinned motor
+    (the allocator's rule): with a motor pinned at 0 its two rows make u_cmd,i = 0, a line in the
+    2-D nullspace coordinates, so the problem keeps its dimensions and the solver the same kernels.
+    """
     n, k = vehicle.nullspace.shape
+    u_min = vehicle.thrust_min if u_min is None else np.asarray(u_min, float)
+    u_max = vehicle.thrust_max if u_max is None else np.asarray(u_max, float)
+    if u_min.shape != (n,) or u_max.shape != (n,) or np.any(u_min > u_max):
+        raise ValueError(f"motor bounds must be {n} values each with u_min <= u_max")
     g = vehicle.gains
     alpha_r, alpha_f = vehicle.motor_alphas()
     weights = np.ones(n) if options.increment_weights is None else np.asarray(options.increment_weights, float)
@@ -77,8 +88,8 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions) -> np.ndarray:
               g.position_error_max, g.velocity_error_max, options.wrench_weight]
     parts = [np.array(header, float), g.position_p, g.position_d, g.position_i, g.attitude_p, g.attitude_d,
              vehicle.inertia.ravel(), vehicle.inertia_inv.ravel(), vehicle.allocation_matrix.ravel(),
-             vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(), vehicle.thrust_min + options.thrust_margin,
-             vehicle.thrust_max, weights]
+             vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(),
+             np.minimum(u_min + options.thrust_margin, u_max), u_max, weights]
     return np.ascontiguousarray(np.concatenate(parts))
 
 

@@ -81,3 +81,18 @@ class TrajectorySetpoint:
 
     def preview_source(self, tick: int) -> ReferencePreview:
         return self._preview
+
+    def emergency_land(self, tick: int, reason: str = "") -> None:
+        """Leave the trajectory (a wrench the motors left cannot make, flightstack.failures): from
+        the reference of ``tick``, at rest, straight down to z = 0 at the landing speed
+        (MPC_LAND_SPEED), keeping the attitude, then hold there."""
+        from .navigation.navigator import PROFILE_PEAK_TO_MEAN
+        from .params import default
+
+        start = self.trajectory.sample(tick * self.dt)
+        p0 = np.asarray(start.position, float)
+        p1 = np.array([p0[0], p0[1], min(p0[2], 0.0)])
+        duration = max(self.dt, PROFILE_PEAK_TO_MEAN * float(p0[2] - p1[2]) / default("MPC_LAND_SPEED"))
+        self.trajectory = PoseTrajectory.through([(p0, np.zeros(3)), (p1, np.zeros(3))], [duration],
+                                                 attitude_start=start.attitude, t_start=tick * self.dt)
+        self._preview = TrajectoryPreview(self.trajectory, self.dt)

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 FORCE_MAGIC = 21196
 #: MAV_CMD_DO_PAUSE_CONTINUE's param1.
 PAUSE, CONTINUE = 0.0, 1.0
+#: MAV_CMD_INJECT_FAILURE's motor failure types -> restore (True: the motor works again).
+MOTOR_FAILURE_TYPES = {ML.FAILURE_TYPE_OFF: False, ML.FAILURE_TYPE_OK: True}
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,7 @@ class Commands:
             ML.MAV_CMD_DO_SET_MODE: self._do_set_mode,
             ML.MAV_CMD_DO_REPOSITION: self._reposition,
             ML.MAV_CMD_DO_PAUSE_CONTINUE: self._pause_continue,
+            ML.MAV_CMD_INJECT_FAILURE: self._inject_failure,
         }
 
     def add(self, handlers: dict[int, CommandHandler]) -> None:
@@ -169,3 +172,21 @@ class Commands:
             target_R = frames.level_attitude_from_ned_yaw(math.radians(p[3]))
             rotation = rotation_between(snap.attitude, target_R)
         return Ack.of(self.module.commander.reposition(target, rotation))
+
+    # -- failure injection (PX4: SYS_FAILURE_EN gates it; FailureInjector handles motors) ----------
+    def _inject_failure(self, link, p: list, is_int: bool) -> Ack:
+        """MAV_CMD_INJECT_FAILURE: param1 unit, param2 type, param3 instance (1-based, 0 all).
+        Motors only, OFF or OK (what PX4's FailureInjector supports for them)."""
+        commander = self.module.commander
+        if not commander.failure_injection_enabled:
+            return Ack(ML.MAV_RESULT_DENIED, "Failure injection disabled (SYS_FAILURE_EN 0)")
+        if not _all_finite(p[:3]):
+            return Ack(ML.MAV_RESULT_DENIED, "failure injection: non-finite parameters")
+        unit, failure_type, instance = (int(round(x)) for x in p[:3])
+        if unit != ML.FAILURE_UNIT_SYSTEM_MOTOR:
+            return Ack(ML.MAV_RESULT_UNSUPPORTED, f"failure injection: unit {unit} not supported (motors only)")
+        restore = MOTOR_FAILURE_TYPES.get(failure_type)
+        if restore is None:
+            return Ack(ML.MAV_RESULT_UNSUPPORTED, f"failure injection: type {failure_type} not supported (off, ok)")
+        return Ack.of(commander.inject_motor_failure(instance, restore))
+

@@ -357,6 +357,8 @@ class Streams:
             health &= ~ML.MAV_SYS_STATUS_GEOFENCE
         if self.battery is not None and self.battery.state.remaining <= 0.0:
             health &= ~ML.MAV_SYS_STATUS_SENSOR_BATTERY
+        if snap.failed_motors:
+            health &= ~ML.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS        # a motor failed (flightstack.failures)
         return present, enabled, health
 
     def _sys_status(self, snap: TelemetrySnapshot):

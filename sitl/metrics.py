@@ -102,3 +102,53 @@ def estimation_metrics(log: dict[str, np.ndarray]) -> dict:
         m[f"est_{name}_bias_err_final"] = float(err[-1]) if err.size else float("nan")
         m[f"est_{name}_bias_err_rms"] = _mean_rms(err)[1]
     return m
+
+
+#: Position error [m] below which a vehicle counts as recovered from a motor failure: the error
+#: must stay below it for the rest of the run. 5 cm is ~3x the fault-free MBNO paper-run mean
+#: error (README: Table I) and a tenth of the controller's position-error saturation (0.5 m).
+RECOVERY_POSITION_ERROR_M = 0.05
+
+
+def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
+    """The failure's time and motor, when the flight stack knew of it (and how), the position error
+    after it (mean, max over the rest of the run), the time to recover (first time after which the
+    error stays below RECOVERY_POSITION_ERROR_M, None if never) and the unallocated wrench after it.
+    ``injector``: sitl.failures.FailureInjector; ``monitor``: flightstack.failures.MotorFailureMonitor."""
+    first = injector.first_failure
+    dt = injector.dt
+    m: dict = {"failure_events": [{"motor": e.motor + 1, "t_s": e.tick * dt, "restore": e.restore}
+                                  for e in injector.applied]}
+    known = [{"motor": f.motor + 1, "t_s": f.tick * dt, "source": f.source.name.lower(),
+              "lost_thrust_N": None if np.isnan(f.lost_thrust) else f.lost_thrust} for f in monitor.failures]
+    m["failures_known"] = known
+    m["emergency_t_s"] = None if monitor.emergency_tick is None else monitor.emergency_tick * dt
+    m["emergency_reason"] = monitor.emergency_reason or None
+    if first is None:
+        return m
+    t_fail = first.tick * dt
+    m["failure_t_s"], m["failure_motor"] = t_fail, first.motor + 1
+    same = [f for f in monitor.failures if f.motor == first.motor and f.tick >= first.tick]
+    m["failure_known_t_s"] = same[0].tick * dt if same else None
+    m["failure_detection_delay_s"] = same[0].tick * dt - t_fail if same else None
+    after = log["t"] >= t_fail - 1e-9
+    err = np.linalg.norm(log["ref_position"][after] - log["position"][after], axis=1)
+    m["pos_err_after_failure_mean_m"] = float(err.mean()) if err.size else None
+    m["pos_err_after_failure_max_m"] = float(err.max()) if err.size else None
+    above = np.flatnonzero(err >= RECOVERY_POSITION_ERROR_M)
+    t_after = log["t"][after]
+    if err.size == 0 or above.size == 0:
+        m["time_to_recover_s"] = 0.0 if err.size else None
+    elif above[-1] + 1 < err.size:
+        m["time_to_recover_s"] = float(t_after[above[-1] + 1] - t_fail)
+    else:
+        m["time_to_recover_s"] = None                 # never back within the threshold
+    m["recovery_threshold_m"] = RECOVERY_POSITION_ERROR_M
+    un = log["unallocated"][after]
+    force, torque = np.linalg.norm(un[:, :3], axis=1), np.linalg.norm(un[:, 3:], axis=1)
+    m["unallocated_force_after_failure_mean_N"] = float(force.mean()) if force.size else None
+    m["unallocated_force_after_failure_max_N"] = float(force.max()) if force.size else None
+    m["unallocated_torque_after_failure_mean_Nm"] = float(torque.mean()) if torque.size else None
+    m["unallocated_torque_after_failure_max_Nm"] = float(torque.max()) if torque.size else None
+    m["ticks_unallocated_after_failure"] = int(np.sum((force > 1e-6) | (torque > 1e-6)))
+    return m

@@ -68,6 +68,17 @@ class Plant:
         self.noise = noise or SensorNoise()
         self._rng = np.random.default_rng(seed)
         self.alpha_rise, self.alpha_fall = vehicle.motor_alphas()
+        self.motor_failed = np.zeros(vehicle.rotor_count, dtype=bool)   # injected failures (sitl.failures)
+
+    # --- motor failures (sitl.failures) ---
+    def fail_motor(self, motor: int) -> None:
+        """Motor ``motor`` (0-based) stops now: no thrust from the next step on."""
+        self.motor_failed[motor] = True
+        self.state.motor_thrust = np.where(self.motor_failed, 0.0, self.state.motor_thrust)
+
+    def restore_motor(self, motor: int) -> None:
+        """The motor works again: it spins up from rest with its own time constant."""
+        self.motor_failed[motor] = False
 
     def sensors(self, tick: int) -> SensorData:
         s = self.state
@@ -92,6 +103,12 @@ class Plant:
         # The plant is the physical guard too: a motor cannot spin outside its range.
         u_cmd = np.clip(thrust_command, v.thrust_min, v.thrust_max)
         s.motor_thrust = motor_step(s.motor_thrust, u_cmd, self.alpha_rise, self.alpha_fall)
+        if self.motor_failed.any():
+            # A failed motor makes no thrust, forced to zero at once rather than decaying: a lost
+            # propeller or a seized motor (what the failure models) stops pushing within the tick,
+            # while a rotor coasting down with a dead ESC would take longer than tau_fall (21 ms is
+            # the active braking of a working ESC). Whatever it is commanded.
+            s.motor_thrust = np.where(self.motor_failed, 0.0, s.motor_thrust)
         wrench = v.allocation_matrix @ s.motor_thrust
         if self.wind is not None:
             # Wind and drag: a world force held over the step, as the motors' wrench.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import sys
 import time
@@ -14,6 +15,7 @@ import numpy as np
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
+from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
@@ -24,7 +26,8 @@ from flightstack.vehicle import VehicleParams, load_vehicle
 from .flight_log import MAV_TYPE_OCTOROTOR, SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
 from .log import TickLog, save_log
 from .loop import SimulationLoop
-from .metrics import compute_metrics, estimation_metrics
+from .failures import FailureEvent, FailureInjector
+from .metrics import compute_metrics, estimation_metrics, failure_metrics
 from .mismatch import Mismatch
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
@@ -70,7 +73,8 @@ class Progress:
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
           realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
-          sensors: SensorSpec | None = None, wind: WindSpec | None = None) -> tuple[FlightStack, Plant]:
+          sensors: SensorSpec | None = None, wind: WindSpec | None = None,
+          failure: FailureSettings | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
@@ -78,6 +82,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     estimator "ekf" puts the sensors (``sensors``, default the mocap preset) on the plant and the
     EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
     wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
+    failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
     """
     spec = allocator_spec(allocator)
     if estimator not in ESTIMATORS:
@@ -106,6 +111,9 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     if wind is None and scenario.wind is not None:
         wind = load_wind_spec(scenario.wind)
     field = None if wind is None or wind.name == "none" else WindField(wind, load_drag(truth or vehicle), vehicle.dt, seed)
+    # --- motor failures: the monitor reports through the allocator's report (the flight log) ---
+    stack.health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=lambda m: stack.allocator.report(m),
+                                       emergency=setpoints.emergency_land)
     return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite, wind=field)
 
 
@@ -116,18 +124,21 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  planner: PlannerSettings | None = None, mismatch: Mismatch | None = None,
                  ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT,
                  estimator: str = "truth", sensors: SensorSpec | None = None,
-                 wind: WindSpec | None = None) -> RunResult:
+                 wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
+                 failure: FailureSettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
-    estimator, sensors, wind: as for :func:`build`.
+    estimator, sensors, wind, failure: as for :func:`build`.
+    fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
     """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
                          truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                         sensors=sensors, wind=wind)
+                         sensors=sensors, wind=wind, failure=failure)
+    injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
     scheduling = None
@@ -158,7 +169,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     perf = time.perf_counter
     wall0 = perf()
     try:
-        SimulationLoop(stack, plant, clock, on_tick).run(ticks)
+        SimulationLoop(stack, plant, clock, on_tick, injector.before_tick).run(ticks)
     finally:
         realtime_scope.close()
         if planner is not None:
@@ -189,6 +200,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     })
     if mismatch is not None:
         metrics["mismatch"] = mismatch.record()
+    if injector.applied or stack.health.failures:
+        metrics.update(failure_metrics(arrays, injector, stack.health))
     if isinstance(stack.reference_source, CiLQRPlanner):
         planner_settings = stack.reference_source.settings
         metrics.update(stack.reference_source.stats.summary())

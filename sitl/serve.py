@@ -15,12 +15,12 @@ from typing import Callable
 
 import numpy as np
 
-from flightstack import rhno
 from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.estimation import EkfEstimator
+from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
@@ -32,6 +32,7 @@ from mavlink_bridge.params import Param, ParamError, ParamTable
 from mavlink_bridge.process import BridgeProcess
 from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
+from .failures import FailureInjector
 from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
                          profile_from_sdlog, sdlog_from_profile)
 from .loop import SimulationLoop
@@ -87,6 +88,9 @@ class ServeConfig:
     sensors: SensorSpec | None = None   # with "ekf" (default: the mocap preset)
     wind: WindSpec | None = None        # wind and drag on the plant (None: still air)
     seed: int = 0                       # seed of the sensors and the turbulence
+    # --- motor failures (flightstack.failures, sitl.failures) ---
+    fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
+    failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
 
 
 class SitlServer:
@@ -110,6 +114,10 @@ class SitlServer:
                            ground=True, sensor_suite=suite, wind=wind)
         self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
+        self.commander.motor_count = n
+        self.stack.health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
+                                                emergency=self.commander.emergency_land)
+        self.failures = FailureInjector(self.plant, self.stack.health, vehicle.dt, list(cfg.fail_motor))
         if cfg.allocator != "mbno":
             self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
             self.stack.allocator.algorithm = self._make_algorithm(cfg.allocator)
@@ -189,6 +197,13 @@ class SitlServer:
                                 self._make_algorithm(name))
         self.allocator = name
 
+    def _before_tick(self, tick: int) -> None:
+        """At the tick boundary: an allocator switched from the bridge, and motor failures."""
+        self._install_pending_source(tick)
+        for motor, restore in self.commander.take_failure_requests():
+            self.failures.request(motor, restore)
+        self.failures.before_tick(tick)
+
     def _install_pending_source(self, tick: int = 0) -> None:
         if self._pending_source is ...:
             return
@@ -209,7 +224,7 @@ class SitlServer:
         planner = self.stack.reference_source
         self.planner_settings.model = dataclasses.replace(self.planner_settings.model)
         if isinstance(planner, CiLQRPlanner):
-            planner.params = rhno.pack_params(self.vehicle, self.planner_settings.model)
+            planner.repack(self.vehicle, self.planner_settings.model)
 
     def _set_model(self, **changes) -> None:
         self.planner_settings.model = dataclasses.replace(self.planner_settings.model, **changes)
@@ -272,6 +287,25 @@ class SitlServer:
         }
         bindings.update({name: (getattr(cp, attr), commander_param(attr)) for name, attr in COMMANDER_FIELDS.items()})
         bindings.update({name: (getattr(cp.shaper, attr), shaper_param(attr)) for name, attr in SHAPER_FIELDS.items()})
+        # --- motor failure parameters ---
+        fs = self.stack.health.settings
+
+        def failure_setting(attr, kind=float):
+            return lambda v: setattr(fs, attr, kind(v))
+
+        def enable_injection(v):
+            self.commander.failure_injection_enabled = bool(int(v))
+
+        bindings.update({
+            "SYS_FAILURE_EN": (int(self.commander.failure_injection_enabled), enable_injection),
+            "FD_MOTOR_EN": (int(fs.mode), failure_setting("mode", lambda v: DetectionMode(int(v)))),
+            "FD_KNOWN_DELAY": (fs.known_delay_ticks, failure_setting("known_delay_ticks", int)),
+            "FD_MOT_THR": (fs.residual_threshold, failure_setting("residual_threshold")),
+            "FD_MOT_TTRI": (fs.residual_persistence, failure_setting("residual_persistence")),
+            "FD_UNALLOC_F": (fs.unallocated_force, failure_setting("unallocated_force")),
+            "FD_UNALLOC_M": (fs.unallocated_torque, failure_setting("unallocated_torque")),
+            "FD_UNALLOC_T": (fs.unallocated_time, failure_setting("unallocated_time")),
+        })
         return bindings
 
     def _build_params(self) -> ParamTable:
@@ -336,7 +370,7 @@ class SitlServer:
             self.tick, self.tick * self.vehicle.dt, pose.position.copy(), pose.velocity.copy(), pose.attitude.copy(),
             pose.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
             c.landed, c.mission_current, len(c.mission), self.allocator, compute_s,
-            mission_state=int(c.mission_state), estimator=report)
+            mission_state=int(c.mission_state), estimator=report, failed_motors=self.stack.health.failed_mask)
 
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)
@@ -350,7 +384,7 @@ class SitlServer:
 
     def _loop(self) -> None:
         self.scheduling = become_loop_thread()
-        loop = SimulationLoop(self.stack, self.plant, self.clock, self._on_tick, self._install_pending_source)
+        loop = SimulationLoop(self.stack, self.plant, self.clock, self._on_tick, self._before_tick)
         loop.run(stop=self._stop)
 
     def start(self) -> None:

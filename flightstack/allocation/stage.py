@@ -75,6 +75,11 @@ class AllocatorStage:
             raise ValueError(f"actuator bounds must satisfy thrust_min <= u_min <= u_max <= thrust_max, got {u_min}, {u_max}")
         self.actuator_min, self.actuator_max = u_min, u_max
         self._apply_bounds(self._algorithm)
+        # The command held after a rejected input must obey the new bounds too (a failed motor's
+        # command is 0 from the tick its bounds are [0, 0]).
+        last = self._last
+        self._last = ActuatorCommand(last.tick, np.clip(last.thrust, u_min, u_max), last.nullspace_coordinates,
+                                     last.nominal, last.status, last.source, last.unallocated_wrench)
 
     @property
     def last_command(self) -> ActuatorCommand:

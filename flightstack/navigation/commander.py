@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..messages import Reference, StateEstimate
+from ..params import default
 from ..setpoint import ReferencePreview
 from .land_detector import LandDetector, LandingChange
 from .navigator import MissionItem, Navigator
@@ -71,6 +72,10 @@ class Commander:
             DataLinkLossAction.DISARM: lambda: self._disarm_locked("Failsafe: disarmed"),
             DataLinkLossAction.TERMINATE: lambda: self._disarm_locked("Failsafe: flight termination"),
         }
+        # --- motor failures (MAV_CMD_INJECT_FAILURE, PX4's commander FailureInjector) ---
+        self.failure_injection_enabled = bool(default("SYS_FAILURE_EN"))   # SYS_FAILURE_EN
+        self.motor_count = 0                     # rotors an injection may name (set by the vehicle)
+        self._failure_requests: list[tuple[int, bool]] = []    # (motor 0-based, restore), for the loop
 
     # -- the parts' state, as the attributes the bridge, the server and the tests read ---------
     home = _part_attribute("status", "home")
@@ -216,6 +221,38 @@ class Commander:
         """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
         with self._lock:
             self.navigator.set_shaper_limits(**changes)
+
+    # -- motor failures (any thread; the SITL loop applies the requests at a tick boundary) -------
+    def inject_motor_failure(self, instance: int, restore: bool) -> CommandResult:
+        """Motor ``instance`` (1-based; 0 all) off, or working again (``restore``), if failure
+        injection is enabled (SYS_FAILURE_EN); PX4 denies it otherwise."""
+        with self._lock:
+            if not self.failure_injection_enabled:
+                return CommandResult(False, "Failure injection disabled (SYS_FAILURE_EN 0)")
+            if not 0 <= instance <= self.motor_count:
+                return CommandResult(False, f"Failure injection: motor {instance} not in 1..{self.motor_count} (0: all)")
+            motors = range(self.motor_count) if instance == 0 else (instance - 1,)
+            self._failure_requests.extend((m, restore) for m in motors)
+            which = "all motors" if instance == 0 else f"motor {instance}"
+            return CommandResult(True, f"Failure injection: {which} {'ok' if restore else 'off'}", warning=not restore)
+
+    def take_failure_requests(self) -> list[tuple[int, bool]]:
+        """The accepted injections since the last call, as (motor 0-based, restore)."""
+        with self._lock:
+            requests, self._failure_requests = self._failure_requests, []
+        return requests
+
+    def report(self, text: str) -> None:
+        """A message from another part of the flight stack (STATUSTEXT through the bridge)."""
+        with self._lock:
+            self.status.messages.append(text)
+
+    def emergency_land(self, tick: int, reason: str) -> None:
+        """The wrench is not achievable (flightstack.failures): say why and land where the vehicle is."""
+        with self._lock:
+            self.status.messages.append(reason)
+            if self.armed and not self.landed:
+                self.navigator.land()
 
     # -- loop side -----------------------------------------------------------------------------
     def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:

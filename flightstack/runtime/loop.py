@@ -18,6 +18,7 @@ from ..allocation.stage import AllocatorStage
 from ..controller import Controller
 from ..equations import rigid_body_step
 from ..estimator import Estimator
+from ..failures import BoundsChange, MotorFailureMonitor
 from ..messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
 from ..setpoint import SetpointSource
@@ -70,8 +71,35 @@ class FlightStack:
         self.estimator = Estimator(vehicle, initial_motor_thrust)
         self.setpoint_source = setpoint_source
         self.controller = Controller(vehicle)
+        self._reference_source = None
         self.reference_source = reference_source
         self.perf = PerfCounters(TICK_STAGES)
+        #: motor failures (flightstack.failures): None means none are ever considered
+        self.health: MotorFailureMonitor | None = None
+
+    @property
+    def reference_source(self) -> NullspaceReferenceSource | None:
+        return self._reference_source
+
+    @reference_source.setter
+    def reference_source(self, source: NullspaceReferenceSource | None) -> None:
+        """A new source (an allocator switched in flight) gets the allocator's motor bounds."""
+        self._reference_source = source
+        set_bounds = getattr(source, "set_actuator_bounds", None)
+        if set_bounds is not None and not (np.array_equal(self.allocator.actuator_min, self.vehicle.thrust_min)
+                                           and np.array_equal(self.allocator.actuator_max, self.vehicle.thrust_max)):
+            set_bounds(self.allocator.actuator_min, self.allocator.actuator_max)
+
+    def _apply_motor_bounds(self, change: BoundsChange, estimate: StateEstimate) -> StateEstimate:
+        """Failed motors get [0, 0] in every allocator (the stage's algorithm, the planner), and
+        the motor observer knows they are stopped; this tick's estimate says so too."""
+        self.allocator.set_actuator_bounds(change.u_min, change.u_max)
+        set_bounds = getattr(self._reference_source, "set_actuator_bounds", None)
+        if set_bounds is not None:
+            set_bounds(change.u_min, change.u_max)
+        self.estimator.motor_thrust = np.where(change.failed, 0.0, self.estimator.motor_thrust)
+        return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude,
+                             estimate.angular_velocity, self.estimator.motor_thrust)
 
     def tick(self, sensors: SensorData) -> TickOutput:
         clock = time.perf_counter
@@ -79,6 +107,10 @@ class FlightStack:
         k = sensors.tick
         t0 = clock()
         estimate = self.estimator.update(sensors)
+        if self.health is not None:
+            change = self.health.before_allocation(k, estimate)
+            if change is not None:
+                estimate = self._apply_motor_bounds(change, estimate)
         t1 = clock()
         reference = self.setpoint_source.update(k, estimate)
         t2 = clock()
@@ -99,6 +131,8 @@ class FlightStack:
         t4 = clock()
         command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust)
         self.controller.set_allocator_status(command.unallocated_wrench)
+        if self.health is not None:
+            self.health.after_allocation(k, command)
         self.estimator.observe_command(command.thrust)
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)

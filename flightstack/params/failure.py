@@ -1,0 +1,23 @@
+"""Motor-failure parameters: failure injection (PX4's SYS_FAILURE_EN), the failure detector, and
+the emergency of a failure the allocator cannot fly with (docs/failures.md)."""
+
+from . import ParamDecl, ParamType
+
+PARAMS = (
+    ParamDecl("SYS_FAILURE_EN", ParamType.INT32, 0, 0, 1, "",
+              "failure injection (MAV_CMD_INJECT_FAILURE): 0 denied, 1 enabled (PX4)"),
+    ParamDecl("FD_MOTOR_EN", ParamType.INT32, 0, 0, 1, "",
+              "motor failures: 0 known from the injection, 1 detected from the observer residual"),
+    ParamDecl("FD_KNOWN_DELAY", ParamType.INT32, 0, 0, 5000, "ticks",
+              "known failures: ticks between the failure and the flight stack knowing it"),
+    ParamDecl("FD_MOT_THR", ParamType.REAL32, 2.0, 0.1, 60.0, "N",
+              "detector: thrust the observer says a motor makes and the motion does not show"),
+    ParamDecl("FD_MOT_TTRI", ParamType.REAL32, 0.03, 0.002, 5.0, "s",
+              "detector: time the residual must point at the same motor"),
+    ParamDecl("FD_UNALLOC_F", ParamType.REAL32, 3.0, 0.01, 100.0, "N",
+              "emergency: unallocated force beyond this (with a motor failed) ..."),
+    ParamDecl("FD_UNALLOC_M", ParamType.REAL32, 0.3, 0.001, 10.0, "N m",
+              "... or unallocated torque beyond this ..."),
+    ParamDecl("FD_UNALLOC_T", ParamType.REAL32, 0.5, 0.002, 10.0, "s",
+              "... for this long: wrench not achievable, emergency landing"),
+)
