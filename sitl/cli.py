@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable
 
 from flightstack import rhno
+from flightstack.failures import DetectionMode, FailureSettings
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
@@ -18,7 +19,8 @@ from .mismatch import FIELDS as MISMATCH_FIELDS
 from .mismatch import MismatchError, load_mismatch, realize
 from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
 from .runner import ALLOCATORS, run_scenario, write_outputs
-from .scenarios import SCENARIOS
+from .failures import parse_failure_spec
+from .scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
 
 
 class CliError(Exception):
@@ -68,8 +70,9 @@ def format_metrics(metrics: dict) -> str:
 # --- realism options (issue 14): estimator, sensors, wind ---------------------------------------
 def _add_realism_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("sensors, estimator and wind")
-    group.add_argument("--estimator", default="truth",
-                       help="truth (ground truth, the paper's) or ekf (IMU + aids through the error-state EKF)")
+    group.add_argument("--estimator", default=None,
+                       help="truth (ground truth, the paper's; the default) or ekf (IMU + aids through the "
+                            "error-state EKF)")
     group.add_argument("--sensors", default=None,
                        help="with --estimator ekf: mocap, gnss or a sensor TOML file (default mocap)")
     group.add_argument("--wind", default=None,
@@ -82,6 +85,8 @@ def _realism_options(args: argparse.Namespace) -> dict:
     from .sensors import SensorConfigError, load_sensor_spec
     from .wind import load_wind_spec
 
+    if args.estimator is None:
+        args.estimator = "truth"
     if args.estimator not in ESTIMATORS:
         raise CliError(f"unknown estimator {args.estimator!r}; choose from {', '.join(ESTIMATORS)}")
     if args.sensors is not None and args.estimator != "ekf":
@@ -95,8 +100,7 @@ def _realism_options(args: argparse.Namespace) -> dict:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    if args.scenario not in SCENARIOS:
-        raise CliError(f"unknown scenario {args.scenario!r}; choose from {', '.join(sorted(SCENARIOS))}")
+    scenario = _scenario_of(args)
     if args.allocator not in ALLOCATORS:
         raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATORS)}")
     if args.duration is not None and not args.duration > 0:
@@ -114,6 +118,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    failures = _failure_options(args, vehicle)
     # --- model mismatch: the plant flies a perturbed truth vehicle (sitl.mismatch) ---
     mismatch = None
     if args.mismatch is not None:
@@ -133,11 +138,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             raise ValueError("--max-iterations and --planner-threads must be >= 1")
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    result = run_scenario(args.scenario, args.allocator, vehicle=vehicle, duration=args.duration,
+    result = run_scenario(scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
-                          log_profile=PROFILE_NAMES[args.log_profile], **realism)
+                          log_profile=PROFILE_NAMES[args.log_profile], **realism, **failures)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -146,6 +151,70 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if result.flight_log is not None and result.flight_log.error:
             print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
+
+
+# --- motor failures (issue 14): --fail-motor, detection, scenario files ------------------------
+def _add_failure_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("motor failures (docs/failures.md)")
+    group.add_argument("--fail-motor", action="append", default=None, metavar="I@T",
+                       help="motor I (1-based) stops at T seconds; repeat for more motors")
+    group.add_argument("--failure-detection", default=None, choices=tuple(m.name.lower() for m in DetectionMode),
+                       help="known: the injection tells the flight stack (default); residual: it detects the "
+                            "failure from the motor observer's residual (FD_MOTOR_EN)")
+    group.add_argument("--detection-delay", type=int, default=None, metavar="TICKS",
+                       help="known failures: ticks until the flight stack knows (FD_KNOWN_DELAY, default 0)")
+
+
+def _scenario_of(args: argparse.Namespace):
+    """The run's scenario: a built-in name, or a scenario file whose options fill the ones the
+    command line left unset (the command line's override the file's)."""
+    if not is_scenario_file(args.scenario):
+        if args.scenario not in SCENARIOS:
+            raise CliError(f"unknown scenario {args.scenario!r}; choose from {', '.join(sorted(SCENARIOS))} "
+                           "or a scenario .toml file")
+        return args.scenario
+    try:
+        found = load_scenario_file(args.scenario)
+    except ScenarioFileError as exc:
+        raise CliError(str(exc)) from None
+    for key in ("estimator", "sensors", "wind", "failure_detection", "detection_delay"):
+        if getattr(args, key) is None:
+            setattr(args, key, getattr(found, key))
+    if args.fail_motor is None and found.fail_motor:
+        args.fail_motor = list(found.fail_motor)
+    if args.failure_detection is not None and args.failure_detection not in FAILURE_DETECTION:
+        raise CliError(f"{args.scenario}: failure_detection must be one of {', '.join(FAILURE_DETECTION)}, "
+                       f"got {args.failure_detection!r}")
+    return found.scenario
+
+
+FAILURE_DETECTION = {m.name.lower(): m for m in DetectionMode}
+
+
+def _failure_options(args: argparse.Namespace, vehicle) -> dict:
+    """The failure schedule and the monitor's settings of the command line (CliError if bad)."""
+    events = []
+    for text in args.fail_motor or ():
+        try:
+            events.append(parse_failure_spec(text, vehicle.rotor_count))
+        except ValueError as exc:
+            raise CliError(f"--fail-motor: {exc}") from None
+    settings = FailureSettings()
+    if args.failure_detection is not None:
+        settings.mode = FAILURE_DETECTION[args.failure_detection]
+    if args.detection_delay is not None:
+        settings.known_delay_ticks = args.detection_delay
+    return {"fail_motor": tuple(events), "failure": settings}
+
+
+def _valid_failure_specs(specs: list) -> bool:
+    """Every I@T well formed (motor >= 1, time finite >= 0); the rotor count is checked with the vehicle."""
+    try:
+        for text in specs:
+            parse_failure_spec(text, 1 << 31)
+    except ValueError:
+        return False
+    return True
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -162,6 +231,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         vehicle = load_vehicle(args.vehicle)
     except VehicleConfigError as exc:
         raise CliError(f"vehicle: {exc}") from None
+    failures = _failure_options(args, vehicle)
     if args.log_dir:
         try:
             check_log_dir(args.log_dir)         # at start, before the slow warm-up
@@ -176,7 +246,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
                          lockstep=args.lockstep, bridge=args.bridge, signing_key=args.signing_key,
                          signed_only=args.signed_only, log_dir=args.log_dir or None, log_profile=args.log_profile,
-                         **realism)
+                         **realism, **failures)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
     from mavlink_bridge.signing import SigningKeyError
     try:
@@ -257,12 +327,17 @@ _ID = (_in_range(1, MAX_MAVLINK_ID), f"a MAVLink id in 1..{MAX_MAVLINK_ID}")
 _POSITIVE = (_finite_at_least(0.0, strict=True), "finite and > 0")
 _NON_NEGATIVE = (_finite_at_least(0.0), "finite and >= 0")
 _AT_LEAST_ONE = (_in_range(1, 1 << 31), ">= 1")
+_FAILURE_CHECKS: list[OptionCheck] = [
+    ("fail_motor", _valid_failure_specs, "I@T each: motor I 1-based, T seconds finite and >= 0, e.g. 3@20"),
+    ("detection_delay", _in_range(0, 1 << 31), "an integer >= 0 ticks"),
+]
 #: Every option that can hold a bad value, per subcommand (choices are argparse's own check).
 OPTION_CHECKS: dict[str, list[OptionCheck]] = {
     "run": [
         ("duration", *_POSITIVE), ("substeps", *_AT_LEAST_ONE), ("seed", _in_range(0, 2**32 - 1), "in 0..2^32-1"),
         ("max_iterations", *_AT_LEAST_ONE), ("wrench_weight", *_NON_NEGATIVE), ("smoothing", *_NON_NEGATIVE),
         ("thrust_margin", *_NON_NEGATIVE), ("planner_threads", *_AT_LEAST_ONE), ("time_budget", *_POSITIVE),
+        *_FAILURE_CHECKS,
     ],
     "serve": [
         ("speed", *_POSITIVE), ("duration", *_POSITIVE),
@@ -272,6 +347,7 @@ OPTION_CHECKS: dict[str, list[OptionCheck]] = {
         ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
         ("save_params", _writable_parent, "a file in a writable directory"),
         ("tlog", _writable_parent, "a file in a writable directory"),
+        *_FAILURE_CHECKS,
     ],
 }
 
@@ -342,7 +418,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="python -m sitl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in lockstep and write its log and metrics")
-    run.add_argument("--scenario", default="paper", help=f"one of: {', '.join(sorted(SCENARIOS))}")
+    run.add_argument("--scenario", default="paper",
+                     help=f"one of: {', '.join(sorted(SCENARIOS))}, or a scenario .toml file (docs/failures.md)")
     run.add_argument("--allocator", default="mbno", help=f"one of: {', '.join(ALLOCATORS)}")
     run.add_argument("--out", default=None, help="directory for log.npz and metrics.json")
     run.add_argument("--vehicle", default="omniocta", help="vehicle TOML file or built-in name")
@@ -373,6 +450,7 @@ def make_parser() -> argparse.ArgumentParser:
     cilqr.add_argument("--time-budget", type=float, default=None, help="per-solve time budget [s]")
     _add_log_options(run, serve=False)
     _add_realism_options(run)
+    _add_failure_options(run)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")
@@ -400,6 +478,7 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--quiet", action="store_true")
     _add_log_options(serve, serve=True)
     _add_realism_options(serve)
+    _add_failure_options(serve)
     serve.set_defaults(func=_cmd_serve)
     _add_security_options(sub, serve)
 

@@ -50,6 +50,18 @@ BAD_VALUES = [
     ("serve", ["--signed-only"], "--signing-key"),
     ("serve", ["--signing-key", "/nonexistent.key"], "cannot read signing key"),
     ("serve", ["--unknown-option"], "unrecognized"),
+    # motor failures (issue 14): motor 0 or beyond the rotor count, negative / NaN time, garbage
+    ("run", ["--fail-motor", "0@3"], "--fail-motor"),
+    ("run", ["--fail-motor", "9@3"], "motor must be in 1..8"),
+    ("run", ["--fail-motor", "1@-1"], "--fail-motor"),
+    ("run", ["--fail-motor", "1@nan"], "--fail-motor"),
+    ("run", ["--fail-motor", "1@3", "--fail-motor", "x@y"], "--fail-motor"),
+    ("run", ["--fail-motor", "garbage"], "--fail-motor"),
+    ("run", ["--detection-delay", "-1"], "--detection-delay"),
+    ("run", ["--failure-detection", "maybe"], "--failure-detection"),
+    ("run", ["--scenario", "/nonexistent.toml"], "scenario file"),
+    ("serve", ["--fail-motor", "9@1"], "motor must be in 1..8"),
+    ("serve", ["--fail-motor", "2@inf"], "--fail-motor"),
 ]
 
 
