@@ -248,9 +248,9 @@ class Commander:
             self.status.messages.append(text)
 
     def emergency_land(self, tick: int, reason: str) -> None:
-        """The wrench is not achievable (flightstack.failures): say why and land where the vehicle is."""
+        """The wrench is not achievable (flightstack.failures, which reported ``reason``): land where
+        the vehicle is."""
         with self._lock:
-            self.status.messages.append(reason)
             if self.armed and not self.landed:
                 self.navigator.land()
 
