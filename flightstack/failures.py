@@ -275,10 +275,11 @@ class MotorFailureMonitor:
         else:
             self._unallocated_ticks = 0
         if self._unallocated_ticks >= max(1, int(round(s.unallocated_time / self.vehicle.dt))):
-            motors = ", ".join(str(i + 1) for i in np.flatnonzero(self.failed))
+            motors = ",".join(str(i + 1) for i in np.flatnonzero(self.failed))
             self.emergency_tick = tick
-            self.emergency_reason = (f"Emergency: motor {motors} failed, wrench not achievable "
-                                     f"({force:.1f} N, {torque:.2f} Nm short): landing")
+            # Short enough for one STATUSTEXT (50 characters) with up to three motors; the numbers follow.
+            self.emergency_reason = f"Motor {motors} failed: wrench not achievable, landing"
             self.report(self.emergency_reason)
+            self.report(f"Emergency: {force:.1f} N, {torque:.2f} Nm unallocated for {s.unallocated_time:g} s")
             if self.emergency is not None:
                 self.emergency(tick, self.emergency_reason)

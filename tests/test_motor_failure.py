@@ -179,7 +179,7 @@ def test_two_adjacent_motors_off_end_in_an_emergency_landing(vehicle):
     assert np.all(u[k:, 1:3] == 0.0)
     assert health.emergency_tick is not None
     assert health.emergency_tick * DT - FAIL_T == pytest.approx(settings.unallocated_time, abs=2 * DT)
-    assert "motor 2, 3 failed" in health.emergency_reason and "not achievable" in health.emergency_reason
+    assert health.emergency_reason == "Motor 2,3 failed: wrench not achievable, landing"
     # the reference now descends from where it was
     ref_z = log["ref_position"][:, 2]
     e = health.emergency_tick
@@ -242,7 +242,8 @@ def _set_int_param(gcs, name: bytes, value: int):
     gcs.mav.param_set_send(1, 1, name, wire, ML.MAV_PARAM_TYPE_INT32)
 
 
-def test_inject_failure_over_mavlink(tmp_path):
+@pytest.mark.parametrize("bridge", ["thread", "process"])
+def test_inject_failure_over_mavlink(tmp_path, bridge):
     """pymavlink over real UDP: DENIED with a STATUSTEXT while SYS_FAILURE_EN is 0; after PARAM_SET 1,
     motor 1 off is ACCEPTED, ACTUATOR_OUTPUT_STATUS shows it at 0, SYS_STATUS clears the motor
     outputs' health and the vehicle keeps its altitude; then motors 2 and 3 off: the emergency's
@@ -250,7 +251,7 @@ def test_inject_failure_over_mavlink(tmp_path):
     from mavlink_helpers import latest, sim_wait, start_sitl, wait
     from mavlink_bridge.client import command
 
-    server, gcs = start_sitl(tmp_path, speed=2.0)
+    server, gcs = start_sitl(tmp_path, speed=2.0, bridge=bridge)
     try:
         wait(gcs, "HEARTBEAT")
         inject = ML.MAV_CMD_INJECT_FAILURE
@@ -284,8 +285,8 @@ def test_inject_failure_over_mavlink(tmp_path):
 
         assert command(gcs, inject, motor, ML.FAILURE_TYPE_OFF, 2).result == ML.MAV_RESULT_ACCEPTED
         assert command(gcs, inject, motor, ML.FAILURE_TYPE_OFF, 3).result == ML.MAV_RESULT_ACCEPTED
-        text = wait(gcs, "STATUSTEXT", lambda m: "Emergency" in m.text, timeout=10.0).text
-        assert "not achievable" in text
+        text = wait(gcs, "STATUSTEXT", lambda m: "not achievable" in m.text, timeout=10.0).text
+        assert text == "Motor 1,2,3 failed: wrench not achievable, landing"
         deadline = time.monotonic() + 5.0
         while server.commander.mode.value != "AUTO.LAND" and time.monotonic() < deadline:
             time.sleep(0.05)
