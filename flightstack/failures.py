@@ -28,7 +28,9 @@ from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
+from numba import njit
 
+from .allocation.base import all_finite
 from .equations import implied_body_wrench
 from .messages import ActuatorCommand, StateEstimate
 from .params import default
@@ -142,15 +144,15 @@ class ResidualDetector:
         v = self.vehicle
         states = (previous.velocity, estimate.velocity, previous.attitude, previous.angular_velocity,
                   estimate.angular_velocity, estimate.motor_thrust)
-        if not all(np.all(np.isfinite(x)) for x in states):
+        if not all(all_finite(x) for x in states):
             return None                      # a bad estimate must not feed the filter
-        implied = implied_body_wrench(previous.velocity, estimate.velocity, previous.attitude,
-                                      previous.angular_velocity, estimate.angular_velocity, v.mass, v.inertia,
-                                      v.gravity, v.dt)
-        raw = self._to_accel @ (v.allocation_matrix @ estimate.motor_thrust - implied)
-        self.residual += self._alpha * (raw - self.residual)
-        motor, lost = self._isolate(estimate.motor_thrust, failed)
-        if motor is None:
+        s = self.settings
+        motor, lost = residual_step(self.residual, self._alpha, previous.velocity, estimate.velocity,
+                                    previous.attitude, previous.angular_velocity, estimate.angular_velocity,
+                                    estimate.motor_thrust, failed, v.allocation_matrix, self._to_accel, self.columns,
+                                    self._column_sq, v.mass, v.inertia, v.gravity, v.dt, s.residual_threshold,
+                                    s.fit_tolerance)
+        if motor < 0:
             self.candidate, self.count = -1, 0
             return None
         self.count = self.count + 1 if motor == self.candidate else 1
@@ -158,22 +160,44 @@ class ResidualDetector:
         persist_ticks = max(1, int(round(self.settings.residual_persistence / self.vehicle.dt)))
         return motor if self.count >= persist_ticks else None
 
-    def _isolate(self, motor_thrust: np.ndarray, failed: np.ndarray) -> tuple[int | None, float]:
-        r = self.residual
-        norm = float(np.linalg.norm(r))
-        s = self.settings
-        if norm == 0.0:
-            return None, 0.0
-        lost = (self.columns.T @ r) / self._column_sq                 # thrust each column explains [N]
-        unexplained = np.linalg.norm(r[:, None] - self.columns * lost[None, :], axis=0) / norm
-        # A motor can lose at most what the observer says it makes; a failed one is already known.
-        eligible = (~failed) & (lost >= s.residual_threshold) & (motor_thrust >= s.residual_threshold)
-        if not eligible.any():
-            return None, 0.0
-        j = int(np.argmin(np.where(eligible, unexplained, np.inf)))
-        if unexplained[j] > s.fit_tolerance:
-            return None, 0.0
-        return j, float(lost[j])
+
+@njit(cache=True, nogil=True)
+def residual_step(residual, alpha, v_prev, v, R_prev, w_prev, w, motor_thrust, failed, A, to_accel, columns,
+                  column_sq, mass, inertia, gravity, dt, threshold, fit_tolerance):
+    """One tick of the detector, compiled (it runs in the 500 Hz loop): low-pass the residual
+    M^-1 (A u_obs - w_implied) in place, then fit it with each motor's column b_j = M^-1 a_j.
+    Returns (motor, lost thrust [N]): the motor whose column leaves the smallest unexplained share,
+    if that share is within ``fit_tolerance`` and the motor lost at least ``threshold`` of a thrust
+    the observer says it made; (-1, 0) otherwise."""
+    implied = implied_body_wrench(v_prev, v, R_prev, w_prev, w, mass, inertia, gravity, dt)
+    raw = to_accel @ (A @ motor_thrust - implied)
+    norm_sq = 0.0
+    for i in range(6):
+        residual[i] += alpha * (raw[i] - residual[i])
+        norm_sq += residual[i] * residual[i]
+    if norm_sq == 0.0:
+        return -1, 0.0
+    best, best_share, best_lost = -1, np.inf, 0.0
+    for j in range(columns.shape[1]):
+        # a failed motor is already known; a motor can lose at most what the observer says it makes
+        if failed[j] or motor_thrust[j] < threshold:
+            continue
+        lost = 0.0
+        for i in range(6):
+            lost += columns[i, j] * residual[i]
+        lost /= column_sq[j]
+        if lost < threshold:
+            continue
+        left = 0.0
+        for i in range(6):
+            e = residual[i] - columns[i, j] * lost
+            left += e * e
+        share = np.sqrt(left / norm_sq)
+        if share < best_share:
+            best, best_share, best_lost = j, share, lost
+    if best < 0 or best_share > fit_tolerance:
+        return -1, 0.0
+    return best, best_lost
 
 
 class MotorFailureMonitor:

@@ -180,6 +180,8 @@ def warm_up(vehicle: VehicleParams) -> None:
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
                                                     vehicle.dt))
+    from ..failures import DetectionMode, FailureSettings
+    stack.health = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))  # its compiled step
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
     # every allocator's compiled kernels (an in-flight CA_ALLOCATOR switch must not load them in the loop)
