@@ -299,3 +299,28 @@ def test_inject_failure_over_mavlink(tmp_path, bridge):
     finally:
         server.stop()
         gcs.close()
+
+
+def test_the_monitor_knows_after_its_delay_and_restores(vehicle):
+    """Known mode: bounds [0, 0] exactly at tick + FD_KNOWN_DELAY, back to the vehicle's after a
+    restore; residual mode ignores the injection's word (the detector has to find it)."""
+    from flightstack.failures import MotorFailureMonitor
+    from flightstack.messages import StateEstimate
+    est = [StateEstimate(k, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(vehicle.rotor_count))
+           for k in range(12)]
+    messages = []
+    monitor = MotorFailureMonitor(vehicle, FailureSettings(known_delay_ticks=3), report=messages.append)
+    monitor.notify_failure(4, 2)
+    assert [monitor.before_allocation(k, est[k]) for k in range(5)] == [None] * 5
+    change = monitor.before_allocation(5, est[5])
+    assert change.u_max[4] == change.u_min[4] == 0.0 and np.all(change.u_max[np.arange(8) != 4] == vehicle.thrust_max[0])
+    assert monitor.failed_mask == 1 << 4 and messages == ["Motor 5 failure reported: motor off, allocating with the others"]
+    monitor.notify_restored(4)
+    change = monitor.before_allocation(6, est[6])
+    np.testing.assert_array_equal(change.u_max, vehicle.thrust_max)
+    assert monitor.failed_mask == 0
+    with pytest.raises(ValueError):
+        monitor.notify_failure(8, 7)
+    residual = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))
+    residual.notify_failure(4, 0)
+    assert all(residual.before_allocation(k, est[k]) is None for k in range(12))
