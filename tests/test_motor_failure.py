@@ -258,7 +258,7 @@ def test_inject_failure_over_mavlink(tmp_path, bridge):
         motor = ML.FAILURE_UNIT_SYSTEM_MOTOR
         ack = command(gcs, inject, motor, ML.FAILURE_TYPE_OFF, 1)
         assert ack.result == ML.MAV_RESULT_DENIED
-        assert "Failure injection disabled" in wait(gcs, "STATUSTEXT").text
+        wait(gcs, "STATUSTEXT", lambda m: "Failure injection disabled" in m.text)
         _set_int_param(gcs, b"SYS_FAILURE_EN", 1)
         wait(gcs, "PARAM_VALUE", lambda m: m.param_id == "SYS_FAILURE_EN")
         assert server.commander.failure_injection_enabled
