@@ -80,5 +80,5 @@ def test_sys_status_load_is_the_tick_time_over_the_vehicle_period(rate_hz, compu
     from mavlink_bridge.streams import Streams
     commander = SimpleNamespace(dt=1.0 / rate_hz, within_envelope=lambda p: True)
     module = SimpleNamespace(commander=commander, counters={"rx_malformed": 0})
-    snap = SimpleNamespace(tick_compute_s=compute_s, armed=False, estimator=None, position=np.zeros(3))
+    snap = SimpleNamespace(tick_compute_s=compute_s, armed=False, estimator=None, position=np.zeros(3), failed_motors=0)
     assert Streams(module, 1.0)._sys_status(snap).load == load
