@@ -33,7 +33,7 @@ from . import cilqr, rhno
 from .messages import ActuatorCommand, StateEstimate
 from .params import default
 from .runtime.perf import SampleRing
-from .runtime.threads import lower_thread_priority, pin_thread
+from .runtime.threads import pin_thread
 from .setpoint import ReferencePreview, SetpointSource
 from .vehicle import VehicleParams
 
@@ -350,7 +350,6 @@ class CiLQRPlanner:
             # this thread's affinity, so it stays unpinned (the loop thread keeps its pin and, where
             # granted, SCHED_FIFO priority over them).
             pin_thread("planner")
-            lower_thread_priority()          # GIL holders on this core first (PLANNER_NICE says why)
         while True:
             with self._cv:
                 while self._pending is None and not self._stop:

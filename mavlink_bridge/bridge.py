@@ -216,11 +216,6 @@ class MavlinkBridge:
         self._thread = threading.Thread(target=self._run, name="mavlink-bridge", daemon=True)
         self._thread.start()
 
-    @property
-    def threads(self) -> list[threading.Thread]:
-        """The threads this bridge runs in this process (for the runtime to place them)."""
-        return [self._thread] if self._thread is not None else []
-
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:

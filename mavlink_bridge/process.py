@@ -329,11 +329,6 @@ class BridgeProcess:
     def pid(self) -> int:
         return self.process.pid
 
-    @property
-    def threads(self) -> list[threading.Thread]:
-        """The threads this bridge runs in this process (for the runtime to place them)."""
-        return list(self._threads)
-
     def start(self) -> None:
         for target, name in ((self._serve_calls, "bridge-calls"), (self._feed_bridge, "bridge-feed")):
             thread = threading.Thread(target=target, name=name, daemon=True)

@@ -535,11 +535,6 @@ class FlightLogger:
         self._thread = threading.Thread(target=self._run, name="ulog-writer", daemon=True)
         self._thread.start()
 
-    @property
-    def threads(self) -> list[threading.Thread]:
-        """The writer thread, once started (for the runtime to place it)."""
-        return [self._thread] if self._thread is not None else []
-
     def stop(self) -> None:
         """Write what is left and close the file (idempotent)."""
         self._stop.set()

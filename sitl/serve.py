@@ -25,7 +25,7 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
-from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, pin_thread, warm_up
+from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import Param, ParamError, ParamTable
@@ -397,11 +397,6 @@ class SitlServer:
         if self.flight_log is not None:
             self.flight_log.start()
         self.bridge.start()
-        # The I/O threads share the planner's core, never the loop's (the planner yields to them:
-        # flightstack.runtime.threads.PLANNER_NICE).
-        io_threads = self.bridge.threads + (self.flight_log.threads if self.flight_log is not None else [])
-        for thread in io_threads:
-            pin_thread("io", thread.native_id)
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()
 

@@ -6,7 +6,6 @@ import contextlib
 import gc
 import os
 import sys
-import threading
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -15,19 +14,9 @@ from typing import Iterator
 LOOP_FIFO_PRIORITY = 50
 
 
-#: Nice value of the planner thread in real time (0..19; an unprivileged thread may raise its own).
-#: Why: the planner computes for 10-20 ms of every 40 ms without the GIL on the core it shares with
-#: the bridge and the log writer, which take the GIL for short bursts. At equal priority the kernel
-#: may deschedule a GIL holder for a time slice (milliseconds) in favour of the planner's compute,
-#: and the loop thread then waits for the GIL on the other core. At nice 19 (weight 15 against
-#: 1024) a waking GIL holder preempts the compute at once and is not descheduled for it.
-PLANNER_NICE = 19
-
-
-def pin_thread(role: str, thread_id: int = 0) -> int | None:
-    """Pin a thread (``thread_id``: its native id; 0, the calling thread) to a core: "loop" to the
-    first allowed CPU, any other role ("planner", "io": the bridge and log writer) to the last.
-    Returns the CPU, or None where there is one CPU or no affinity API.
+def pin_thread(role: str) -> int | None:
+    """Pin the calling thread to a core of its own: "loop" to the first allowed CPU, "planner" to
+    the last. Returns the CPU, or None where there is one CPU or no affinity API.
 
     Measured here: unpinned, a planner thread that wakes every 40 ms sometimes lands on the loop's
     core, and the scheduler then delays the loop's wake-up by one or two scheduler ticks (1.9 and
@@ -41,23 +30,10 @@ def pin_thread(role: str, thread_id: int = 0) -> int | None:
         return None
     cpu = allowed[0] if role == "loop" else allowed[-1]
     try:
-        os.sched_setaffinity(thread_id, {cpu})        # Linux affinity is per thread
+        os.sched_setaffinity(0, {cpu})        # 0: the calling thread (Linux affinity is per thread)
     except OSError:
         return None
     return cpu
-
-
-def lower_thread_priority(nice: int = PLANNER_NICE, thread_id: int = 0) -> bool:
-    """Raise a thread's nice value (Linux: per thread, by native id; 0, the calling thread) so
-    that threads which hold the GIL briefly run before it on a shared core. Returns whether it
-    took effect (it never needs privileges)."""
-    if not hasattr(os, "setpriority"):
-        return False
-    try:
-        os.setpriority(os.PRIO_PROCESS, thread_id or threading.get_native_id(), nice)
-    except OSError:
-        return False
-    return True
 
 
 @dataclass(frozen=True)
