@@ -16,6 +16,11 @@ Budgets that travel between machines: before the real-time run, the same process
 machine's lockstep MBNO tick (the paper scenario, ``--baseline-seconds``, no pacing, no neighbours),
 and every real-time tick figure is reported also as a ratio to it. The budget's [ratios] section
 limits those ratios; the absolute 2 ms period limits stay.
+
+The platform's own floor, also in the same run (``--floor-seconds``): the loop's clock pacing
+empty ticks. On a VM the hypervisor can stop the vCPU for tens of ms, which no code can avoid;
+the overruns of that empty loop say how many of the flight stack's overruns the machine would
+cause anyway.
 """
 
 from __future__ import annotations
@@ -165,6 +170,28 @@ def lockstep_baseline(vehicle, seconds: float) -> dict:
             "max_ms": float(t.max())}
 
 
+def platform_floor(period: float, seconds: float) -> dict:
+    """This machine's own real-time floor, measured in the same run: the loop's clock
+    (RealTimeClock, the loop thread's pinning and SCHED_FIFO where granted) pacing empty ticks for
+    ``seconds``. Its overruns are the kernel's and the hypervisor's (a VM's vCPU can be stopped for
+    tens of ms), not the flight stack's; ``tools/platform_jitter.c`` measures the same in C."""
+    from flightstack.runtime import RealTimeClock, loop_thread_scope
+
+    previous = sys.getswitchinterval()
+    clock = RealTimeClock(period)
+    ticks = int(seconds / period)
+    try:
+        with loop_thread_scope() as scheduling:
+            for tick in range(ticks):
+                clock.wait_for_tick(tick)
+    finally:
+        sys.setswitchinterval(previous)
+    jitter = clock.perf.summary("start_jitter")
+    return {"seconds": seconds, "ticks": ticks, "overruns": clock.overruns, "overrun_rate": clock.overruns / max(1, ticks),
+            "start_jitter_p99_ms": jitter.get("p99_ms"), "start_jitter_max_ms": jitter.get("max_ms"),
+            "scheduling": scheduling.policy}
+
+
 def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]:
     """(what, measured, budget, ok) rows."""
     rows = []
@@ -196,12 +223,14 @@ def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]
 
 
 def run(allocator: str, duration: float, budget_path: Path, client: bool = False, load: bool = False,
-        plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread") -> tuple[dict, list]:
+        plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread",
+        floor_seconds: float = 30.0) -> tuple[dict, list]:
     budget = tomllib.loads(Path(budget_path).read_text())
     vehicle = load_vehicle()
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
         raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
     baseline = lockstep_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
+    floor = platform_floor(vehicle.dt, floor_seconds) if floor_seconds > 0 else None
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
                       api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"), bridge=bridge)
@@ -220,7 +249,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
             burner.terminate()
     perf = server.stack.perf
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
-              "baseline": baseline,
+              "baseline": baseline, "platform_floor": floor,
               "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
               "overrun_rate": server.clock.overruns / max(1, server.tick),
@@ -278,6 +307,11 @@ def print_report(report: dict, rows: list) -> None:
     if base:
         print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
               f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
+    floor = report.get("platform_floor")
+    if floor:
+        print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
+              f"overruns {floor['overruns']} ({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
+              f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
     print(f"loop thread scheduling: {report.get('loop_scheduling')}")
     print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}" + ("   p50 / p99 x baseline" if base else ""))
     for name, s in report["stages"].items():
@@ -285,7 +319,8 @@ def print_report(report: dict, rows: list) -> None:
             ratio = f"   {s['p50_ms'] / base['p50_ms']:5.2f} / {s['p99_ms'] / base['p99_ms']:5.2f}" \
                 if base and name == "tick" else ""
             print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}{ratio}")
-    print(f"ticks {report['ticks']}, overruns {report['overruns']}; start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
+    per_minute = 60 * report["overruns"] / report["duration_s"]
+    print(f"ticks {report['ticks']}, overruns {report['overruns']} ({per_minute:.1f} per minute); start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
           f"flight mode at the end: {report.get('final_mode')}")
     if "planner" in report:
         p = report["planner"]
@@ -313,6 +348,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
                     help="seconds of lockstep MBNO measured first as this machine's baseline (0: skip)")
+    ap.add_argument("--floor-seconds", type=float, default=30.0,
+                    help="seconds of empty ticks on the loop's clock measured first as this machine's own "
+                         "real-time floor (its overruns are the platform's; 0: skip)")
     args = ap.parse_args(argv)
     if not args.duration >= 10:
         print("error: --duration must be >= 10 s (take-off takes about 5 s)", file=sys.stderr)
@@ -324,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     if plot is not None:
         plot.parent.mkdir(parents=True, exist_ok=True)
     report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
-                       args.baseline_seconds, args.bridge)
+                       args.baseline_seconds, args.bridge, args.floor_seconds)
     print_report(report, rows)
     if args.json:
         Path(args.json).write_text(json.dumps({"report": report, "checks": [
