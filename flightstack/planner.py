@@ -129,7 +129,7 @@ class _Handoff:
     last_x: np.ndarray           # (k,) the last applied X
     preview: ReferencePreview
     previous: "_Plan | None"     # the latest plan collected (for a shifted warm start)
-    params: np.ndarray | None = None   # the model's data at the handoff (bounds may change later)
+    params: np.ndarray           # the model's data at the handoff (bounds may change later)
 
 
 @dataclass
@@ -140,8 +140,8 @@ class _Request:
     stage: np.ndarray            # (h, 24)
     controls_init: np.ndarray    # (h, k)
     multipliers: np.ndarray | None
+    params: np.ndarray           # the model's data for this solve (its handoff's)
     kernel_cpu: float = 0.0      # s of thread CPU time in the compiled row and prediction kernels
-    params: np.ndarray | None = None   # the model's data for this solve (None: the planner's current)
 
 @dataclass
 class _Plan:
@@ -288,7 +288,7 @@ class CiLQRPlanner:
         s = self.settings
         h, hc = s.horizon, s.control_horizon
         cpu0 = time.thread_time()
-        params = self.params if handoff.params is None else handoff.params
+        params = handoff.params
         if s.latency == "zero":
             stage = handoff.preview.rows(handoff.tick, h)
             x_start, start_tick = handoff.x_now, handoff.tick
@@ -298,12 +298,12 @@ class CiLQRPlanner:
                                       params)
             stage, x_start, start_tick = rows[hc:], states[-1], handoff.tick + hc
         kernel_cpu = time.thread_time() - cpu0           # rows and prediction, not the warm start
-        request = self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous)
+        request = self._make_request(handoff.window, start_tick, x_start, stage, handoff.last_x, handoff.previous,
+                                     params)
         request.kernel_cpu = kernel_cpu
-        request.params = params
         return request
 
-    def _make_request(self, window, start_tick, x_start, stage, last_x, prev) -> _Request:
+    def _make_request(self, window, start_tick, x_start, stage, last_x, prev, params) -> _Request:
         s = self.settings
         h, hc = s.horizon, s.control_horizon
         multipliers = None
@@ -314,7 +314,7 @@ class CiLQRPlanner:
             rng = np.random.default_rng([s.seed, window])
             controls = np.tile(last_x, (h, 1)) + rng.normal(0.0, s.warm_start_noise, (h, len(last_x)))
         return _Request(window, start_tick, np.ascontiguousarray(x_start), np.ascontiguousarray(stage),
-                        np.ascontiguousarray(controls), multipliers)
+                        np.ascontiguousarray(controls), multipliers, params)
 
     def _submit(self, handoff: _Handoff) -> None:
         self._due_windows.add(handoff.window)          # from here on, a missing plan is a fallback
@@ -402,8 +402,7 @@ class CiLQRPlanner:
 
     def run_solver(self, request: _Request) -> cilqr.Result:
         """The solve itself (a separate method so that tests can inject faults)."""
-        params = self.params if request.params is None else request.params
-        return self.solver.solve(request.x_start, request.controls_init, request.stage, params,
+        return self.solver.solve(request.x_start, request.controls_init, request.stage, request.params,
                                  multipliers=request.multipliers)
 
     def wait_idle(self, timeout: float | None = None) -> bool:
