@@ -85,18 +85,19 @@ class FlightStack:
     def reference_source(self, source: NullspaceReferenceSource | None) -> None:
         """A new source (an allocator switched in flight) gets the allocator's motor bounds."""
         self._reference_source = source
+        self._share_bounds(source)
+
+    def _share_bounds(self, source: NullspaceReferenceSource | None) -> None:
+        """The allocator stage's per-motor bounds, to a source whose model has them (the planner)."""
         set_bounds = getattr(source, "set_actuator_bounds", None)
-        if set_bounds is not None and not (np.array_equal(self.allocator.actuator_min, self.vehicle.thrust_min)
-                                           and np.array_equal(self.allocator.actuator_max, self.vehicle.thrust_max)):
+        if set_bounds is not None:
             set_bounds(self.allocator.actuator_min, self.allocator.actuator_max)
 
     def _apply_motor_bounds(self, change: BoundsChange, estimate: StateEstimate) -> StateEstimate:
         """Failed motors get [0, 0] in every allocator (the stage's algorithm, the planner), and
         the motor observer knows they are stopped; this tick's estimate says so too."""
         self.allocator.set_actuator_bounds(change.u_min, change.u_max)
-        set_bounds = getattr(self._reference_source, "set_actuator_bounds", None)
-        if set_bounds is not None:
-            set_bounds(change.u_min, change.u_max)
+        self._share_bounds(self._reference_source)
         self.estimator.motor_thrust = np.where(change.failed, 0.0, self.estimator.motor_thrust)
         return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude,
                              estimate.angular_velocity, self.estimator.motor_thrust)
