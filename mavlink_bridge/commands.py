@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import MissionState, NavMode, rotation_between
+from flightstack.commander import FAILURE_INJECTION_DISABLED, MissionState, NavMode, rotation_between
 
 from . import frames
 from .modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
@@ -179,7 +179,7 @@ class Commands:
         Motors only, OFF or OK (what PX4's FailureInjector supports for them)."""
         commander = self.module.commander
         if not commander.failure_injection_enabled:
-            return Ack(ML.MAV_RESULT_DENIED, "Failure injection disabled (SYS_FAILURE_EN 0)")
+            return Ack(ML.MAV_RESULT_DENIED, FAILURE_INJECTION_DISABLED)
         if not _all_finite(p[:3]):
             return Ack(ML.MAV_RESULT_DENIED, "failure injection: non-finite parameters")
         unit, failure_type, instance = (int(round(x)) for x in p[:3])

@@ -30,6 +30,8 @@ IDLE_CLIMB_MARGIN = 0.02
 AUTO_DISARM_MODES = (NavMode.LAND, NavMode.LOITER, NavMode.POSCTL)
 # Modes that only hold the current reference: switching to them ends any leg.
 HOLD_MODES = (NavMode.LOITER, NavMode.POSCTL, NavMode.MANUAL)
+#: The answer to a failure injection while SYS_FAILURE_EN is 0 (PX4 denies it, and says so).
+FAILURE_INJECTION_DISABLED = "Failure injection disabled (SYS_FAILURE_EN 0)"
 
 
 def _part_attribute(part: str, name: str, writable: bool = False) -> property:
@@ -228,7 +230,7 @@ class Commander:
         injection is enabled (SYS_FAILURE_EN); PX4 denies it otherwise."""
         with self._lock:
             if not self.failure_injection_enabled:
-                return CommandResult(False, "Failure injection disabled (SYS_FAILURE_EN 0)")
+                return CommandResult(False, FAILURE_INJECTION_DISABLED)
             if not 0 <= instance <= self.motor_count:
                 return CommandResult(False, f"Failure injection: motor {instance} not in 1..{self.motor_count} (0: all)")
             motors = range(self.motor_count) if instance == 0 else (instance - 1,)
