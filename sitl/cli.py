@@ -154,11 +154,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 # --- motor failures (issue 14): --fail-motor, detection, scenario files ------------------------
+#: --failure-detection's values (and a scenario file's failure_detection) -> FD_MOTOR_EN's modes.
+FAILURE_DETECTION = {m.name.lower(): m for m in DetectionMode}
+
+
 def _add_failure_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("motor failures (docs/failures.md)")
     group.add_argument("--fail-motor", action="append", default=None, metavar="I@T",
                        help="motor I (1-based) stops at T seconds; repeat for more motors")
-    group.add_argument("--failure-detection", default=None, choices=tuple(m.name.lower() for m in DetectionMode),
+    group.add_argument("--failure-detection", default=None, choices=tuple(FAILURE_DETECTION),
                        help="known: the injection tells the flight stack (default); residual: it detects the "
                             "failure from the motor observer's residual (FD_MOTOR_EN)")
     group.add_argument("--detection-delay", type=int, default=None, metavar="TICKS",
@@ -187,8 +191,6 @@ def _scenario_of(args: argparse.Namespace):
                        f"got {args.failure_detection!r}")
     return found.scenario
 
-
-FAILURE_DETECTION = {m.name.lower(): m for m in DetectionMode}
 
 
 def _failure_options(args: argparse.Namespace, vehicle) -> dict:

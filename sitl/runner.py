@@ -70,6 +70,30 @@ class Progress:
         sys.stderr.flush()
 
 
+def _check_estimator(estimator: str) -> None:
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
+
+
+def realism(vehicle: VehicleParams, estimator: str, sensors: SensorSpec | None, wind: WindSpec | None, seed: int,
+            position: np.ndarray, attitude: np.ndarray, motor_thrust: np.ndarray,
+            plant_vehicle: VehicleParams | None = None) -> tuple[EkfEstimator | None, SensorSuite | None, WindField | None]:
+    """The parts of a realistic flight, shared by ``sitl run`` and ``sitl serve``: with estimator
+    "ekf", the EKF (started at ``position``, ``attitude``, at rest, zero bias estimates, the motor
+    observer at ``motor_thrust``) and the plant's sensor suite (``sensors``, default the mocap
+    preset); the wind field on the plant (None in still air), with ``plant_vehicle``'s drag."""
+    _check_estimator(estimator)
+    ekf = suite = None
+    if estimator == "ekf":
+        spec = sensors or load_sensor_spec("mocap")
+        suite = SensorSuite(spec, vehicle.dt, vehicle.gravity, seed)
+        ekf = EkfEstimator(vehicle, ekf_params(spec, vehicle.dt), position, attitude, initial_motor_thrust=motor_thrust)
+    field = None
+    if wind is not None and wind.name != "none":
+        field = WindField(wind, load_drag(plant_vehicle or vehicle), vehicle.dt, seed)
+    return ekf, suite, field
+
+
 def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", substeps: int = 1,
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
           realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
@@ -85,8 +109,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
     """
     spec = allocator_spec(allocator)
-    if estimator not in ESTIMATORS:
-        raise ValueError(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
+    _check_estimator(estimator)
     setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     source = None
     planner = planner or PlannerSettings()
@@ -102,15 +125,12 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     stack.estimator.motor_thrust = hover.thrust.copy()
     state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
                        hover.thrust.copy())
-    suite = None
-    if estimator == "ekf":
-        sensor_spec = sensors or load_sensor_spec("mocap")
-        suite = SensorSuite(sensor_spec, vehicle.dt, vehicle.gravity, seed)
-        stack.estimator = EkfEstimator(vehicle, ekf_params(sensor_spec, vehicle.dt), scenario.initial_position, R0,
-                                       initial_motor_thrust=hover.thrust.copy())
     if wind is None and scenario.wind is not None:
         wind = load_wind_spec(scenario.wind)
-    field = None if wind is None or wind.name == "none" else WindField(wind, load_drag(truth or vehicle), vehicle.dt, seed)
+    ekf, suite, field = realism(vehicle, estimator, sensors, wind, seed, scenario.initial_position, R0,
+                                hover.thrust.copy(), truth or vehicle)
+    if ekf is not None:
+        stack.estimator = ekf
     # --- motor failures: the monitor reports through the allocator's report (the flight log) ---
     stack.health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=lambda m: stack.allocator.report(m),
                                        emergency=setpoints.emergency_land)

@@ -19,7 +19,6 @@ from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS, ParamType
-from flightstack.estimation import EkfEstimator
 from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -37,9 +36,9 @@ from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, Fli
                          profile_from_sdlog, sdlog_from_profile)
 from .loop import SimulationLoop
 from .plant import Plant, PlantState
-from .runner import ESTIMATORS
-from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
-from .wind import WindField, WindSpec, load_drag
+from .runner import realism
+from .sensors import SensorSpec
+from .wind import WindSpec
 
 #: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
 COMMANDER_FIELDS = {
@@ -167,17 +166,10 @@ class SitlServer:
 
     def _realism(self, vehicle: VehicleParams, cfg: ServeConfig):
         """Sensors + EKF (the EKF starts at home, level, at rest) and the wind, as configured."""
-        if cfg.estimator not in ESTIMATORS:
-            raise ValueError(f"unknown estimator {cfg.estimator!r}; choose from {', '.join(ESTIMATORS)}")
-        suite = None
-        if cfg.estimator == "ekf":
-            spec = cfg.sensors or load_sensor_spec("mocap")
-            suite = SensorSuite(spec, vehicle.dt, vehicle.gravity, cfg.seed)
-            self.stack.estimator = EkfEstimator(vehicle, ekf_params(spec, vehicle.dt), np.zeros(3), np.eye(3),
-                                                initial_motor_thrust=self.stack.estimator.motor_thrust)
-        wind = None
-        if cfg.wind is not None and cfg.wind.name != "none":
-            wind = WindField(cfg.wind, load_drag(vehicle), vehicle.dt, cfg.seed)
+        ekf, suite, wind = realism(vehicle, cfg.estimator, cfg.sensors, cfg.wind, cfg.seed, np.zeros(3), np.eye(3),
+                                   self.stack.estimator.motor_thrust)
+        if ekf is not None:
+            self.stack.estimator = ekf
         return suite, wind
 
     # -- allocator switching -------------------------------------------------------------------
