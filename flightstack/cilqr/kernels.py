@@ -560,10 +560,8 @@ def linearize_and_direction(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, lu
         wall = clock() - t_phase
         busy[0] += t[0]
         if first:                        # the terminal derivatives are in: start the recursion there
-            for a in range(NDX):
-                Vx[a] = lxT[a]
-                for b in range(NDX):
-                    Vxx[a, b] = lxxT[a, b]
+            Vx[:] = lxT
+            Vxx[:, :] = lxxT
         else:
             bp_lo = lin_lo
             # Per-step linearization time from this phase; the share that evens the two threads out.
@@ -579,10 +577,8 @@ def linearize_and_direction(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, lu
     if lin_lo == T:
         LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, T)  # noqa: F821
         lin_lo = 0
-        for a in range(NDX):
-            Vx[a] = lxT[a]
-            for b in range(NDX):
-                Vxx[a, b] = lxxT[a, b]
+        Vx[:] = lxT
+        Vxx[:, :] = lxxT
     if lin_lo > 0:
         LINEARIZE(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu, lxT, lxxT, 0, lin_lo)  # noqa: F821
     if bp_lo > 0 and flags[0] > 0.0:
