@@ -5,6 +5,11 @@ the stages in ``controller.py``, ``allocator.py``, ``sitl/plant.py``) and the pl
 prediction model call the very same code. Nothing here holds state: every input is an argument and
 every output a return value.
 
+Where the planner's prediction calls an equation 300 times per rollout, it has an ``*_into`` form
+that writes its result into arrays the caller owns and allocates nothing (numba heap-allocates every
+array, and the allocations, their zeroing and reference counts were a third of a linearization);
+the plain form allocates the result and calls the ``_into`` one, so each equation is still written once.
+
 Conventions: SI units; world frame z up (gravity along -z); body frame of the allocation matrix;
 ``R`` maps body to world. Shapes are given as (rows,) or (rows, cols).
 """
@@ -57,12 +62,21 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @njit(**_JIT)
 def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues).
+    """Exponential map: rotation vector phi (3,) [rad] -> rotation matrix (3, 3) (Rodrigues)."""
+    out = np.empty((3, 3))
+    so3_exp_into(out, phi)
+    return out
 
-    R = I + a K + b K^2, K = hat(phi) (``identity_plus_hat``; the planner calls this 300 times per
-    rollout, so it allocates nothing but the result).
-    """
-    x, y, z = phi[0], phi[1], phi[2]
+
+@njit(**_JIT)
+def so3_exp_into(out, phi):
+    """``so3_exp`` written into out (3, 3)."""
+    so3_exp_xyz_into(out, phi[0], phi[1], phi[2])
+
+
+@njit(**_JIT)
+def so3_exp_xyz_into(out, x, y, z):
+    """``so3_exp`` of phi = (x, y, z) written into out (3, 3): R = I + a K + b K^2, K = hat(phi)."""
     theta2 = x * x + y * y + z * z
     if theta2 < 1e-12:
         # Taylor terms keep full precision near zero, where sin(t)/t and (1-cos t)/t^2 cancel.
@@ -72,16 +86,22 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
         theta = np.sqrt(theta2)
         a = np.sin(theta) / theta
         b = (1.0 - np.cos(theta)) / theta2
-    return identity_plus_hat(phi, a, b)
+    identity_plus_hat_xyz_into(out, x, y, z, a, b)
 
 
 @njit(**_JIT)
 def identity_plus_hat(phi, a, b):
-    """I + a K + b K^2 (3, 3) with K = hat(phi), written out with K^2 = phi phi^T - |phi|^2 I so that
-    the only allocation is the result. so3_exp and the SO(3) Jacobians are of this form."""
-    x, y, z = phi[0], phi[1], phi[2]
-    theta2 = x * x + y * y + z * z
+    """I + a K + b K^2 (3, 3) with K = hat(phi). so3_exp and the SO(3) Jacobians are of this form."""
     out = np.empty((3, 3))
+    identity_plus_hat_xyz_into(out, phi[0], phi[1], phi[2], a, b)
+    return out
+
+
+@njit(**_JIT)
+def identity_plus_hat_xyz_into(out, x, y, z, a, b):
+    """``identity_plus_hat`` of phi = (x, y, z) written into out (3, 3), with
+    K^2 = phi phi^T - |phi|^2 I."""
+    theta2 = x * x + y * y + z * z
     d = 1.0 - b * theta2
     out[0, 0] = d + b * x * x
     out[1, 1] = d + b * y * y
@@ -93,7 +113,6 @@ def identity_plus_hat(phi, a, b):
     out[2, 0] = bxz - a * y
     out[1, 2] = byz - a * x
     out[2, 1] = byz + a * x
-    return out
 
 
 @njit(**_JIT)
@@ -149,13 +168,27 @@ def position_force(p, v, e_int, p_ref, v_ref, a_ref, mass, gravity, k_p, k_d, k_
     """
     f = np.empty(3)
     e_int_next = np.empty(3)
+    position_force_into(f, e_int_next, p, v, e_int, p_ref, v_ref, a_ref, mass, gravity, k_p, k_d, k_i,
+                        position_error_max, velocity_error_max, dt)
+    return f, e_int_next
+
+
+@njit(**_JIT)
+def position_force_into(f, e_int_next, p, v, e_int, p_ref, v_ref, a_ref, mass, gravity, k_p, k_d, k_i,
+                        position_error_max, velocity_error_max, dt):
+    """``position_force`` written into f (3,) and e_int_next (3,)."""
     for i in range(3):
         e_p = min(position_error_max, max(-position_error_max, p_ref[i] - p[i]))
         e_v = min(velocity_error_max, max(-velocity_error_max, v_ref[i] - v[i]))
         e_int_next[i] = e_int[i] + e_p * dt
         f[i] = mass * a_ref[i] + k_p[i] * e_p + k_d[i] * e_v + k_i[i] * e_int_next[i]
     f[2] += mass * gravity
-    return f, e_int_next
+
+
+@njit(**_JIT, inline="always")
+def mtm3(A, B, i, j):
+    """(A^T B)[i, j] of two (3, 3) matrices, summed in ``smallmat.mtm``'s order."""
+    return A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
 
 
 @njit(**_JIT)
@@ -168,35 +201,45 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
     The paper prints this law with mixed signs (docs/design.md, section 2.2); this is the consistent one.
     Inputs: R, R_ref (3, 3); w, w_ref, dw_ref (3,) body rates [rad/s, rad/s^2] (w_ref, dw_ref in
     the reference body frame); inertia (3, 3) [kg m^2]; k_R, k_w (3,) diagonal gains.
-    Returns tau_body (3,) [N m]. Written with scalar temporaries: the loop and the planner's
-    prediction call it every step, and numba does not elide the small arrays of vector expressions.
+    Returns tau_body (3,) [N m].
     """
-    Q = mtm(R, R_ref)                                  # R^T R_ref
-    e_R0 = 0.5 * (Q[1, 2] - Q[2, 1])                   # 1/2 (Q^T - Q)^vee
-    e_R1 = 0.5 * (Q[2, 0] - Q[0, 2])
-    e_R2 = 0.5 * (Q[0, 1] - Q[1, 0])
-    wd = np.empty(3)
-    y = np.empty(3)                                    # R^T R_ref dw_ref
-    for i in range(3):
-        wd[i] = Q[i, 0] * w_ref[0] + Q[i, 1] * w_ref[1] + Q[i, 2] * w_ref[2]
-        y[i] = Q[i, 0] * dw_ref[0] + Q[i, 1] * dw_ref[1] + Q[i, 2] * dw_ref[2]
+    out = np.empty(3)
+    attitude_torque_into(out, R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w)
+    return out
+
+
+@njit(**_JIT)
+def attitude_torque_into(out, R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
+    """``attitude_torque`` written into out (3,), with scalar temporaries only."""
+    # Q = R^T R_ref
+    q00, q01, q02 = mtm3(R, R_ref, 0, 0), mtm3(R, R_ref, 0, 1), mtm3(R, R_ref, 0, 2)
+    q10, q11, q12 = mtm3(R, R_ref, 1, 0), mtm3(R, R_ref, 1, 1), mtm3(R, R_ref, 1, 2)
+    q20, q21, q22 = mtm3(R, R_ref, 2, 0), mtm3(R, R_ref, 2, 1), mtm3(R, R_ref, 2, 2)
+    e_R0 = 0.5 * (q12 - q21)                           # 1/2 (Q^T - Q)^vee
+    e_R1 = 0.5 * (q20 - q02)
+    e_R2 = 0.5 * (q01 - q10)
+    wd0 = q00 * w_ref[0] + q01 * w_ref[1] + q02 * w_ref[2]     # w_d = Q w_ref
+    wd1 = q10 * w_ref[0] + q11 * w_ref[1] + q12 * w_ref[2]
+    wd2 = q20 * w_ref[0] + q21 * w_ref[1] + q22 * w_ref[2]
+    y0 = q00 * dw_ref[0] + q01 * dw_ref[1] + q02 * dw_ref[2]   # y = Q dw_ref
+    y1 = q10 * dw_ref[0] + q11 * dw_ref[1] + q12 * dw_ref[2]
+    y2 = q20 * dw_ref[0] + q21 * dw_ref[1] + q22 * dw_ref[2]
     # z = w x w_d - y ; Jw = J w
-    z0 = w[1] * wd[2] - w[2] * wd[1] - y[0]
-    z1 = w[2] * wd[0] - w[0] * wd[2] - y[1]
-    z2 = w[0] * wd[1] - w[1] * wd[0] - y[2]
+    z0 = w[1] * wd2 - w[2] * wd1 - y0
+    z1 = w[2] * wd0 - w[0] * wd2 - y1
+    z2 = w[0] * wd1 - w[1] * wd0 - y2
     Jw0 = inertia[0, 0] * w[0] + inertia[0, 1] * w[1] + inertia[0, 2] * w[2]
     Jw1 = inertia[1, 0] * w[0] + inertia[1, 1] * w[1] + inertia[1, 2] * w[2]
     Jw2 = inertia[2, 0] * w[0] + inertia[2, 1] * w[1] + inertia[2, 2] * w[2]
     gyro0 = w[1] * Jw2 - w[2] * Jw1
     gyro1 = w[2] * Jw0 - w[0] * Jw2
     gyro2 = w[0] * Jw1 - w[1] * Jw0
-    out = np.empty(3)
     e_R = (e_R0, e_R1, e_R2)
+    wd = (wd0, wd1, wd2)
     gyro = (gyro0, gyro1, gyro2)
     for i in range(3):
         feedforward = inertia[i, 0] * z0 + inertia[i, 1] * z1 + inertia[i, 2] * z2
         out[i] = -k_R[i] * e_R[i] - k_w[i] * (w[i] - wd[i]) + gyro[i] - feedforward
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,9 +249,17 @@ def attitude_torque(R, w, R_ref, w_ref, dw_ref, inertia, k_R, k_w):
 def body_wrench_request(R, f_world, tau_body):
     """Requested body wrench [R^T f_w*; tau_b*] (6,) [N, N m] from the controller's outputs."""
     out = np.empty(6)
-    out[:3] = mtv(R, f_world)
-    out[3:] = tau_body
+    body_wrench_request_into(out, R, f_world, tau_body)
     return out
+
+
+@njit(**_JIT)
+def body_wrench_request_into(out, R, f_world, tau_body):
+    """``body_wrench_request`` written into out (6,); tau_body may be out[3:] itself."""
+    for j in range(3):
+        out[j] = R[0, j] * f_world[0] + R[1, j] * f_world[1] + R[2, j] * f_world[2]
+    for j in range(3):
+        out[3 + j] = tau_body[j]
 
 
 @njit(**_JIT)
@@ -231,10 +282,16 @@ def motor_step(u_act_prev, u_cmd, alpha_rise, alpha_fall):
     vehicle file. Returns u_act,k (n,) [N].
     """
     out = np.empty_like(u_act_prev)
+    motor_step_into(out, u_act_prev, u_cmd, alpha_rise, alpha_fall)
+    return out
+
+
+@njit(**_JIT)
+def motor_step_into(out, u_act_prev, u_cmd, alpha_rise, alpha_fall):
+    """``motor_step`` written into out (n,)."""
     for i in range(u_act_prev.shape[0]):
         e = u_cmd[i] - u_act_prev[i]
         out[i] = u_act_prev[i] + (alpha_rise if e >= 0.0 else alpha_fall) * e
-    return out
 
 
 @njit(**_JIT)
@@ -263,39 +320,54 @@ def motor_gain_smooth(e, alpha_rise, alpha_fall, smoothing):
 def motor_step_smooth(u_act_prev, u_cmd, alpha_rise, alpha_fall, smoothing):
     """The motor model with the smoothed gain of ``motor_gain_smooth`` (planner only); (n,) [N]."""
     out = np.empty_like(u_act_prev)
+    motor_step_smooth_into(out, u_act_prev, u_cmd, alpha_rise, alpha_fall, smoothing)
+    return out
+
+
+@njit(**_JIT)
+def motor_step_smooth_into(out, u_act_prev, u_cmd, alpha_rise, alpha_fall, smoothing):
+    """``motor_step_smooth`` written into out (n,)."""
     for i in range(u_act_prev.shape[0]):
         e = u_cmd[i] - u_act_prev[i]
         alpha, _ = motor_gain_smooth(e, alpha_rise, alpha_fall, smoothing)
         out[i] = u_act_prev[i] + alpha * e
-    return out
 
 
 # --------------------------------------------------------------------------------------------
 # Rigid body (paper eqs. 1-2) on SO(3)
 # --------------------------------------------------------------------------------------------
+@njit(**_JIT, inline="always")
+def euler_rate(w0, w1, w2, tau_b, inertia, inertia_inv):
+    """dw/dt = J^-1 (tau - w x (J w)) at w = (w0, w1, w2), as three scalars."""
+    Jw0 = inertia[0, 0] * w0 + inertia[0, 1] * w1 + inertia[0, 2] * w2
+    Jw1 = inertia[1, 0] * w0 + inertia[1, 1] * w1 + inertia[1, 2] * w2
+    Jw2 = inertia[2, 0] * w0 + inertia[2, 1] * w1 + inertia[2, 2] * w2
+    r0 = tau_b[0] - (w1 * Jw2 - w2 * Jw1)
+    r1 = tau_b[1] - (w2 * Jw0 - w0 * Jw2)
+    r2 = tau_b[2] - (w0 * Jw1 - w1 * Jw0)
+    return (inertia_inv[0, 0] * r0 + inertia_inv[0, 1] * r1 + inertia_inv[0, 2] * r2,
+            inertia_inv[1, 0] * r0 + inertia_inv[1, 1] * r1 + inertia_inv[1, 2] * r2,
+            inertia_inv[2, 0] * r0 + inertia_inv[2, 1] * r1 + inertia_inv[2, 2] * r2)
+
+
 @njit(**_JIT)
 def heun_rates(w, tau_b, inertia, inertia_inv, h):
-    """w+ of Heun's method for J dw/dt = tau - w x (J w) over h (scalar temporaries, one allocation)."""
+    """w+ of Heun's method for J dw/dt = tau - w x (J w) over h (3,)."""
     w_next = np.empty(3)
-    wdot1 = np.empty(3)
-    r = np.empty(3)
-    for stage in range(2):
-        src = w if stage == 0 else w_next
-        Jw0 = inertia[0, 0] * src[0] + inertia[0, 1] * src[1] + inertia[0, 2] * src[2]
-        Jw1 = inertia[1, 0] * src[0] + inertia[1, 1] * src[1] + inertia[1, 2] * src[2]
-        Jw2 = inertia[2, 0] * src[0] + inertia[2, 1] * src[1] + inertia[2, 2] * src[2]
-        r[0] = tau_b[0] - (src[1] * Jw2 - src[2] * Jw1)
-        r[1] = tau_b[1] - (src[2] * Jw0 - src[0] * Jw2)
-        r[2] = tau_b[2] - (src[0] * Jw1 - src[1] * Jw0)
-        if stage == 0:
-            for i in range(3):
-                wdot1[i] = inertia_inv[i, 0] * r[0] + inertia_inv[i, 1] * r[1] + inertia_inv[i, 2] * r[2]
-                w_next[i] = w[i] + h * wdot1[i]            # the predictor
-        else:
-            for i in range(3):
-                wdot2 = inertia_inv[i, 0] * r[0] + inertia_inv[i, 1] * r[1] + inertia_inv[i, 2] * r[2]
-                w_next[i] = w[i] + 0.5 * h * (wdot1[i] + wdot2)
+    heun_rates_into(w_next, w, tau_b, inertia, inertia_inv, h)
     return w_next
+
+
+@njit(**_JIT)
+def heun_rates_into(w_next, w, tau_b, inertia, inertia_inv, h):
+    """``heun_rates`` written into w_next (3,), which may be w itself."""
+    w0, w1, w2 = w[0], w[1], w[2]
+    a0, a1, a2 = euler_rate(w0, w1, w2, tau_b, inertia, inertia_inv)
+    p0, p1, p2 = w0 + h * a0, w1 + h * a1, w2 + h * a2           # the predictor
+    b0, b1, b2 = euler_rate(p0, p1, p2, tau_b, inertia, inertia_inv)
+    w_next[0] = w0 + 0.5 * h * (a0 + b0)
+    w_next[1] = w1 + 0.5 * h * (a1 + b1)
+    w_next[2] = w2 + 0.5 * h * (a2 + b2)
 
 
 @njit(**_JIT)
@@ -311,13 +383,17 @@ def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity
     mass [kg]; inertia, inertia_inv (3, 3); gravity [m/s^2]; substeps >= 1.
     Returns (p, v, R, w) after the step.
     """
+    p_next, v_next, R_next, w_next = p.copy(), v.copy(), R.copy(), w.copy()
+    rigid_body_step_into(p_next, v_next, R_next, w_next, wrench_body, mass, inertia, inertia_inv, gravity, dt,
+                         substeps, np.empty((3, 3)))
+    return p_next, v_next, R_next, w_next
+
+
+@njit(**_JIT)
+def rigid_body_step_into(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity, dt, substeps, E):
+    """``rigid_body_step`` in place: p, v, R, w hold the state before and after; E (3, 3) is scratch."""
     h = dt / substeps
     tau_b = wrench_body[3:]
-    p = p.copy()
-    v = v.copy()
-    R = R.copy()
-    w = w.copy()
-    phi = np.empty(3)
     for _ in range(substeps):
         for i in range(3):
             a = (R[i, 0] * wrench_body[0] + R[i, 1] * wrench_body[1] + R[i, 2] * wrench_body[2]) / mass
@@ -325,12 +401,14 @@ def rigid_body_step(p, v, R, w, wrench_body, mass, inertia, inertia_inv, gravity
                 a -= gravity
             p[i] += v[i] * h + 0.5 * h * h * a
             v[i] += a * h
-        w_next = heun_rates(w, tau_b, inertia, inertia_inv, h)
-        for i in range(3):
-            phi[i] = 0.5 * h * (w[i] + w_next[i])
-        R = mm(R, so3_exp(phi))
-        w = w_next
-    return p, v, R, w
+        w0, w1, w2 = w[0], w[1], w[2]
+        heun_rates_into(w, w, tau_b, inertia, inertia_inv, h)
+        phi_x, phi_y, phi_z = 0.5 * h * (w0 + w[0]), 0.5 * h * (w1 + w[1]), 0.5 * h * (w2 + w[2])
+        so3_exp_xyz_into(E, phi_x, phi_y, phi_z)
+        for i in range(3):               # R <- R E, row by row
+            r0, r1, r2 = R[i, 0], R[i, 1], R[i, 2]
+            for j in range(3):
+                R[i, j] = r0 * E[0, j] + r1 * E[1, j] + r2 * E[2, j]
 
 
 @njit(**_JIT)

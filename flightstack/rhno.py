@@ -26,10 +26,10 @@ from numba import njit
 from numpy.lib.stride_tricks import as_strided
 
 from . import cilqr
-from .equations import (attitude_torque, body_wrench_request, motor_step, motor_step_smooth,
-                        nominal_allocation, position_force, rigid_body_step, so3_log)
-from .jacobians import (attitude_torque_jacobian, motor_step_jacobian, position_force_jacobian,
-                        rigid_body_step_jacobian)
+from .equations import (attitude_torque_into, body_wrench_request_into, motor_step_into, motor_step_smooth_into,
+                        position_force_into, rigid_body_step_into, so3_log)
+from .jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torque_jacobian_into, motor_step_jacobian_into,
+                        position_force_jacobian_into, rigid_body_step_jacobian_into)
 from .messages import Reference
 from .params import default
 from .setpoint import reference_row
@@ -43,6 +43,19 @@ HEADER = 11
 def aux_size(n: int) -> int:
     """Auxiliary numbers per step (stage -> derivatives): u_cmd (n), u_act,k+1 (n), body wrench (6)."""
     return 2 * n + 6
+
+
+def work_size(n: int) -> int:
+    """Scratch numbers the model's stage and derivatives need (the solver passes them in ``work``)."""
+    return _work_size(n)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _work_size(n):
+    # derivatives (the layout at their start): dfb, dtau (3 x 15 each), the controller's partials
+    # (4 x 3 + 2 x 9), A u_act+ (6), gp (n), du0 (n x 15), dW/dx (6 x (15 + n)), dW/dX (sized 6 x n >=
+    # 6 x k), the rigid-body Jacobian (12 x 18) and its scratch. The stage's 18 (f_w, A u_act+, Exp) fit in.
+    return 126 + n + 15 * n + 6 * (15 + n) + 6 * n + 216 + RIGID_BODY_JACOBIAN_WORK
 
 
 @dataclass(frozen=True)
@@ -142,39 +155,59 @@ def _split_stage(s):
 @njit(cache=True, nogil=True)
 def closed_loop_step(x, X, s, P):
     """One prediction step. Returns (x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_body (6,))."""
+    n = int(P[0])
+    x_next = np.empty_like(x)
+    u_cmd = np.empty(n)
+    u_act_next = np.empty(n)
+    wrench_req = np.empty(6)
+    closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, np.empty(_work_size(n)))
+    return x_next, u_cmd, u_act_next, wrench_req
+
+
+@njit(cache=True, nogil=True)
+def closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, work):
+    """``closed_loop_step`` written into x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_req (6,);
+    work: scratch (``work_size``)."""
     n, k, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W = _unpack(P)
     mass, gravity, dt = P[2], P[3], P[4]
     alpha_r, alpha_f, smoothing = P[5], P[6], P[7]
     p, v, R, w, e_int, u_act = _split(x, n)
     p_r, v_r, a_r, R_r, w_r, dw_r = _split_stage(s)
-    f_w, e_int_next = position_force(p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
-    tau = attitude_torque(R, w, R_r, w_r, dw_r, J, kR, kw)
-    wrench_req = body_wrench_request(R, f_w, tau)
-    u_cmd = nominal_allocation(wrench_req, Apinv)
+    f_w = work[0:3]
+    wrench_motors = work[3:9]
+    E = _matrix(work[9:18], 3, 3)
+    position_force_into(f_w, x_next[18:21], p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
+    attitude_torque_into(wrench_req[3:6], R, w, R_r, w_r, dw_r, J, kR, kw)
+    body_wrench_request_into(wrench_req, R, f_w, wrench_req[3:6])
     for i in range(n):
+        acc = 0.0                        # u_cmd = A^+ w_req + N X (the nominal allocation, then the nullspace)
+        for j in range(6):
+            acc += Apinv[i, j] * wrench_req[j]
         for j in range(k):
-            u_cmd[i] += N[i, j] * X[j]
+            acc += N[i, j] * X[j]
+        u_cmd[i] = acc
     if smoothing > 0.0:
-        u_act_next = motor_step_smooth(u_act, u_cmd, alpha_r, alpha_f, smoothing)
+        motor_step_smooth_into(u_act_next, u_act, u_cmd, alpha_r, alpha_f, smoothing)
     else:
-        u_act_next = motor_step(u_act, u_cmd, alpha_r, alpha_f)
-    p_n, v_n, R_n, w_n = rigid_body_step(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt, 1)
-    x_next = np.empty_like(x)
-    for i in range(3):
-        x_next[i] = p_n[i]
-        x_next[3 + i] = v_n[i]
-        x_next[15 + i] = w_n[i]
-        x_next[18 + i] = e_int_next[i]
-        for j in range(3):
-            x_next[6 + 3 * i + j] = R_n[i, j]
+        motor_step_into(u_act_next, u_act, u_cmd, alpha_r, alpha_f)
+    for r in range(6):
+        acc = 0.0
+        for i in range(n):
+            acc += A[r, i] * u_act_next[i]
+        wrench_motors[r] = acc
+    for i in range(18):                  # p, v, R, w: rigid_body_step_into advances them in place
+        x_next[i] = x[i]
     for i in range(n):
         x_next[21 + i] = u_act_next[i]
-    return x_next, u_cmd, u_act_next, wrench_req
+    rigid_body_step_into(x_next[0:3], x_next[3:6], _matrix(x_next[6:15], 3, 3), x_next[15:18], wrench_motors, mass,
+                         J, Jinv, gravity, dt, 1, E)
 
 
-def _stage(x, u, k, s, P, c_out, aux_out):
+def _stage(x, u, k, s, P, c_out, aux_out, x_next, work):
     n = int(P[0])
-    x_next, u_cmd, u_act_next, wrench_req = closed_loop_step(x, u, s, P)
+    u_cmd = aux_out[0:n]
+    u_act_next = aux_out[n:2 * n]
+    closed_loop_step_into(x_next, u_cmd, u_act_next, aux_out[2 * n:2 * n + 6], x, u, s, P, work)
     end = P.shape[0]
     weights = P[end - n:]
     cost = 0.0
@@ -183,22 +216,19 @@ def _stage(x, u, k, s, P, c_out, aux_out):
         cost += weights[i] * delta * delta
         c_out[i] = P[end - 3 * n + i] - u_cmd[i]          # u_min - u_cmd <= 0
         c_out[n + i] = u_cmd[i] - P[end - 2 * n + i]      # u_cmd - u_max <= 0
-        aux_out[i] = u_cmd[i]
-        aux_out[n + i] = u_act_next[i]
-    for i in range(6):
-        aux_out[2 * n + i] = wrench_req[i]
     if P[10] > 0.0:
         A = _matrix(P[HEADER + 33:HEADER + 33 + 6 * n], 6, n)
         miss = mv(A, u_cmd - u_act_next)
         cost += P[10] * (miss @ miss)
-    return x_next, cost
+    return cost
 
 
-def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
-    # Written as loops into the outputs: this runs 300 times per iteration, and the small arrays of
-    # matrix expressions (numba allocates each) cost more than the arithmetic. Block structure used:
-    # the nominal command u0 depends on (p, v, theta, w, e_int) only (tangent columns 0:15), and the
-    # motor block of the tangent (columns 15:) enters only through its own diagonal.
+def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work):
+    # Written as loops into the outputs and into views of work: this runs 300 times per iteration,
+    # and numba heap-allocates every array (with its zeroing and reference counts, a third of the
+    # time before). Block structure used: the nominal command u0 depends on (p, v, theta, w, e_int)
+    # only (tangent columns 0:15), and the motor block of the tangent (columns 15:) enters only
+    # through its own diagonal.
     n, nk, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W = _unpack(P)
     mass, gravity, dt = P[2], P[3], P[4]
     alpha_r, alpha_f, smoothing, rho = P[5], P[6], P[7], P[10]
@@ -209,30 +239,42 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
     u_cmd = aux[0:n]
     u_act_next = aux[n:2 * n]
     wrench_req = aux[2 * n:2 * n + 6]
-    # Controller: d f_w and d tau over the tangent columns 0:15; d e_int+ (3, 3).
-    df_dp, df_dv, df_di, di_dp = position_force_jacobian(p, v, p_r, v_r, kp, kd, ki, P[8], P[9], dt)
-    dtau_dth, dtau_dw = attitude_torque_jacobian(R, w, R_r, w_r, dw_r, J, kR, kw)
+    # Scratch (layout: _work_size).
+    dfb = _matrix(work[0:45], 3, 15)                  # f_b = R^T f_w
+    dtau = _matrix(work[45:90], 3, 15)
+    dpos = _matrix(work[90:102], 4, 3)                # diagonals of df/dp, df/dv, df/de_int, de_int+/dp
+    dtau_dth = _matrix(work[102:111], 3, 3)
+    dtau_dw = _matrix(work[111:120], 3, 3)
+    wrench_motors = work[120:126]                     # A u_act+
+    o = 126
+    gp = work[o:o + n]
+    o += n
+    du0 = _matrix(work[o:o + 15 * n], n, 15)          # d u0 / d x over columns 0:15
+    o += 15 * n
+    dW_dx = _matrix(work[o:o + 6 * ndx], 6, ndx)
+    o += 6 * ndx
+    dW_du = _matrix(work[o:o + 6 * nk], 6, nk)
+    o += 6 * n
+    Jrb = _matrix(work[o:o + 216], 12, 18)
+    o += 216
+    jac_work = work[o:o + RIGID_BODY_JACOBIAN_WORK]
+    # Controller: d f_w and d tau over the tangent columns 0:15; d e_int+ (3, 3), all diagonal.
+    position_force_jacobian_into(dpos, p, v, p_r, v_r, kp, kd, ki, P[8], P[9], dt)
+    attitude_torque_jacobian_into(dtau_dth, dtau_dw, R, w, R_r, w_r, dw_r, J, kR, kw)
     f_b = wrench_req[:3]
-    dfb = np.zeros((3, 15))             # f_b = R^T f_w
-    dtau = np.zeros((3, 15))
+    dfb[:, :] = 0.0
+    dtau[:, :] = 0.0
     for i in range(3):
         for j in range(3):
-            a_p = 0.0
-            a_v = 0.0
-            a_i = 0.0
-            for m in range(3):
-                a_p += R[m, i] * df_dp[m, j]
-                a_v += R[m, i] * df_dv[m, j]
-                a_i += R[m, i] * df_di[m, j]
-            dfb[i, j] = a_p
-            dfb[i, 3 + j] = a_v
-            dfb[i, 12 + j] = a_i
+            dfb[i, j] = R[j, i] * dpos[0, j]
+            dfb[i, 3 + j] = R[j, i] * dpos[1, j]
+            dfb[i, 12 + j] = R[j, i] * dpos[2, j]
             dtau[i, 6 + j] = dtau_dth[i, j]
             dtau[i, 9 + j] = dtau_dw[i, j]
     dfb[0, 7], dfb[0, 8] = -f_b[2], f_b[1]      # d(R^T f)/dtheta = hat(R^T f)
     dfb[1, 6], dfb[1, 8] = f_b[2], -f_b[0]
     dfb[2, 6], dfb[2, 7] = -f_b[1], f_b[0]
-    du0 = np.zeros((n, 15))             # d u0 / d x over columns 0:15
+    du0[:, :] = 0.0
     for i in range(n):
         for j in range(3):
             af = Apinv[i, j]
@@ -240,11 +282,12 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
             for c in range(15):
                 du0[i, c] += af * dfb[j, c] + at * dtau[j, c]
     # Motor: e = u_cmd - u_act; u_act+ = u_act + g(e); g' = gp. de/dx = [du0, -I].
-    gp = motor_step_jacobian(u_act, u_cmd, alpha_r, alpha_f, smoothing)
+    motor_step_jacobian_into(gp, u_act, u_cmd, alpha_r, alpha_f, smoothing)
     # Wrench of the motors: dW/dx = A du_act+/dx (6, ndx), dW/dX = A gp N (6, nk).
-    dW_dx = np.zeros((6, ndx))
-    dW_du = np.zeros((6, nk))
+    dW_dx[:, :] = 0.0
+    dW_du[:, :] = 0.0
     for r in range(6):
+        acc = 0.0
         for i in range(n):
             a = A[r, i] * gp[i]
             for c in range(15):
@@ -252,8 +295,10 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
             dW_dx[r, 15 + i] = A[r, i] * (1.0 - gp[i])
             for j in range(nk):
                 dW_du[r, j] += a * N[i, j]
+            acc += A[r, i] * u_act_next[i]
+        wrench_motors[r] = acc
     # Rigid body: fx[0:12] = Jrb[:, :12] (padded) + Jrb[:, 12:18] dW/dx.
-    Jrb = rigid_body_step_jacobian(p, v, R, w, mv(A, u_act_next), mass, J, Jinv, gravity, dt)
+    rigid_body_step_jacobian_into(Jrb, p, v, R, w, wrench_motors, mass, J, Jinv, gravity, dt, jac_work)
     fx[:, :] = 0.0
     fu[:, :] = 0.0
     for i in range(12):
@@ -268,8 +313,7 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
             for j in range(nk):
                 fu[i, j] += a * dW_du[r, j]
     for i in range(3):
-        for j in range(3):
-            fx[12 + i, j] = di_dp[i, j]
+        fx[12 + i, i] = dpos[3, i]
         fx[12 + i, 12 + i] = 1.0
     for i in range(n):
         for c in range(15):
@@ -368,7 +412,7 @@ def problem(vehicle: VehicleParams) -> cilqr.Problem:
     """The RHNO problem for a vehicle (dimensions only: the data travel in pack_params)."""
     n, k = vehicle.nullspace.shape
     return cilqr.make_problem("rhno", stage, derivatives, terminal, difference, nx=21 + n, ndx=15 + n, nu=k,
-                              nc=2 * n, naux=aux_size(n), version=_VERSION)
+                              nc=2 * n, naux=aux_size(n), nwork=work_size(n), version=_VERSION)
 
 
 def pack_state(position, velocity, attitude, angular_velocity, position_integral, motor_thrust) -> np.ndarray:

@@ -32,17 +32,18 @@ def _unpack(P):
     return A, B, Q, R, Qf, P[i], P[i + 1]
 
 
-def _stage_box(x, u, k, s, P, c, aux):
+def _stage_box(x, u, k, s, P, c, aux, x_next, work):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
     dx = x - s
     c[0] = u[0] - umax
     c[1] = -u[0] - umax
     c[2] = x[1] - vmax
     c[3] = -x[1] - vmax
-    return A @ x + B @ u, 0.5 * (dx @ (Q * dx) + u @ (R * u))
+    x_next[:] = A @ x + B @ u
+    return 0.5 * (dx @ (Q * dx) + u @ (R * u))
 
 
-def _deriv(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu):
+def _deriv(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work):
     A, B, Q, R, Qf, umax, vmax = _unpack(P)
     fx[:] = A
     fu[:] = B

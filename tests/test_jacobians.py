@@ -19,8 +19,10 @@ def _retract(x, dx, n):
 
 def _eval(x, u, s, P, nc):
     c = np.zeros(nc)
-    aux = np.zeros(rhno.aux_size(int(P[0])))
-    x_next, cost = rhno.stage(x, u, 0, s, P, c, aux)
+    n = int(P[0])
+    aux = np.zeros(rhno.aux_size(n))
+    x_next = np.empty_like(x)
+    cost = rhno.stage(x, u, 0, s, P, c, aux, x_next, np.empty(rhno.work_size(n)))
     return x_next, cost, c
 
 
@@ -53,8 +55,9 @@ def test_model_derivatives_match_finite_differences(vehicle, rng, options, t):
         lxx, luu, lux = np.zeros((ndx, ndx)), np.zeros((nu, nu)), np.zeros((nu, ndx))
         cx, cu = np.zeros((nc, ndx)), np.zeros((nc, nu))
         aux = np.zeros(rhno.aux_size(n))
-        rhno.stage(x, u, 0, s, P, np.zeros(nc), aux)       # derivatives read what the stage computed
-        rhno.derivatives(x, u, 0, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu)
+        work = np.full(rhno.work_size(n), np.nan)          # scratch: nothing may be read before written
+        rhno.stage(x, u, 0, s, P, np.zeros(nc), aux, np.empty_like(x), work)  # derivatives read what it computed
+        rhno.derivatives(x, u, 0, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work)
         eps = 1e-6
         fx_fd, lx_fd, cx_fd = np.zeros_like(fx), np.zeros_like(lx), np.zeros_like(cx)
         for j in range(ndx):

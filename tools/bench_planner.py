@@ -63,6 +63,8 @@ class ShootingNLP:
         g = np.empty(T * n)
         c = np.empty(p.nc)
         aux = np.empty(p.naux)
+        work = np.empty(p.nwork)
+        x_next = np.empty_like(x)
         if jacobian:
             S = np.zeros((p.ndx, T * k))           # d x_k / d U (tangent)
             df = np.zeros(T * k)
@@ -72,18 +74,18 @@ class ShootingNLP:
             lxx, luu, lux = np.zeros((p.ndx, p.ndx)), np.zeros((k, k)), np.zeros((k, p.ndx))
             cx, cu = np.zeros((p.nc, p.ndx)), np.zeros((p.nc, k))
         for t in range(T):
-            x_next, l = rhno.stage(x, U[t], t, self.S[t], self.P, c, aux)
+            l = rhno.stage(x, U[t], t, self.S[t], self.P, c, aux, x_next, work)
             f += l
             g[t * n:(t + 1) * n] = c[n:] + self.P[-2 * n:-n]      # u_cmd = (u_cmd - u_max) + u_max
             if jacobian:
-                rhno.derivatives(x, U[t], t, self.S[t], self.P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu)
+                rhno.derivatives(x, U[t], t, self.S[t], self.P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work)
                 df += lx @ S
                 df[t * k:(t + 1) * k] += lu
                 dg[t * n:(t + 1) * n] = cx[n:] @ S
                 dg[t * n:(t + 1) * n, t * k:(t + 1) * k] += cu[n:]
                 S = fx @ S
                 S[:, t * k:(t + 1) * k] += fu
-            x = x_next
+            x, x_next = x_next, x
         if self.rows is not None:
             g = g[self.rows]
             if jacobian:

@@ -86,10 +86,11 @@ _CONVERGED, _MAX_ITERATIONS, _TIME_BUDGET, _FAILED, _NON_FINITE = (int(s) for s 
  O_T_TOTAL, O_CPU_TOTAL) = range(int(Out.SIZE))
 OUT_SIZE = int(Out.SIZE)
 
-# The problem's tangent-state and control sizes, constants of the kernels bound by ``make_problem``
-# (it replaces these placeholders in each bound kernel's globals).
+# The problem's tangent-state, control and scratch sizes, constants of the kernels bound by
+# ``make_problem`` (it replaces these placeholders in each bound kernel's globals).
 NDX = 0
 NU = 0
+NWORK = 1
 
 #: Steps per chunk of ``linearize_and_direction``'s overlap: a phase costs one launch of the
 #: thread pool (microseconds), the last phase is the Riccati steps of one chunk alone.
@@ -126,25 +127,17 @@ def thread_cpu_clock() -> float:
 # ----------------------------------------------------------------------------------------------
 # Problem-independent steps
 # ----------------------------------------------------------------------------------------------
-@njit(**_JIT)
-def al_stage(c, lam, mu):
-    """Augmented-Lagrangian terms of one step: value, gradient weights, active penalties."""
-    value = 0.0
-    nc = c.shape[0]
-    grad_w = np.empty(nc)
-    act = np.empty(nc)
-    for i in range(nc):
-        active = c[i] > 0.0 or lam[i] > 0.0
-        m = mu[i] if active else 0.0
-        value += lam[i] * c[i] + 0.5 * m * c[i] * c[i]
-        grad_w[i] = lam[i] + m * c[i]
-        act[i] = m
-    return value, grad_w, act
+@njit(**_JIT, inline="always")
+def al_weights(c, lam, mu):
+    """One constraint's augmented-Lagrangian terms: (gradient weight lam + I_mu c, active penalty I_mu),
+    I_mu = mu when the constraint is violated or its multiplier positive, else 0."""
+    m = mu if (c > 0.0 or lam > 0.0) else 0.0
+    return lam + m * c, m
 
 
 @njit(**_JIT)
 def al_value(c, lam, mu):
-    """The value of ``al_stage`` alone (no arrays: the rollout needs only this)."""
+    """The augmented-Lagrangian value of one step, sum lam c + 1/2 I_mu c^2 (the rollout needs only this)."""
     value = 0.0
     for i in range(c.shape[0]):
         m = mu[i] if (c[i] > 0.0 or lam[i] > 0.0) else 0.0
@@ -153,39 +146,36 @@ def al_value(c, lam, mu):
 
 
 @njit(**_JIT)
-def augment(cx, cu, grad_w, act, lx, lu, lxx, luu, lux):
-    """Add the constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
+def augment(c, lam, mu, cx, cu, lx, lu, lxx, luu, lux):
+    """Add one step's constraint terms: grad += J_c^T (lam + I_mu c), hess += J_c^T I_mu J_c.
 
     Only constraints with a non-zero weight contribute, usually a handful of the nc rows, so the
-    rank-one updates are done row by row.
+    rank-one updates are done row by row (indexed in place: a row view costs two reference counts).
     """
     nc, ndx = cx.shape
     nu = cu.shape[1]
     for i in range(nc):
-        g = grad_w[i]
-        m = act[i]
+        g, m = al_weights(c[i], lam[i], mu[i])
         if g == 0.0 and m == 0.0:
             continue
-        cxi = cx[i]
-        cui = cu[i]
         for a in range(ndx):
-            lx[a] += cxi[a] * g
+            lx[a] += cx[i, a] * g
         for a in range(nu):
-            lu[a] += cui[a] * g
+            lu[a] += cu[i, a] * g
         if m == 0.0:
             continue
         for a in range(ndx):
-            ma = m * cxi[a]
+            ma = m * cx[i, a]
             if ma == 0.0:
                 continue
             for b in range(ndx):
-                lxx[a, b] += ma * cxi[b]
+                lxx[a, b] += ma * cx[i, b]
         for a in range(nu):
-            ma = m * cui[a]
+            ma = m * cu[i, a]
             for b in range(nu):
-                luu[a, b] += ma * cui[b]
+                luu[a, b] += ma * cu[i, b]
             for b in range(ndx):
-                lux[a, b] += ma * cxi[b]
+                lux[a, b] += ma * cx[i, b]
 
 
 @njit(**_JIT)
@@ -620,6 +610,7 @@ def rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, AUX, lxT, lxx
     J = 0.0
     Ja = 0.0
     vmax = -np.inf
+    work = np.empty(NWORK)               # the problem's scratch, one vector for the whole rollout
     closed_loop = alpha != 0.0 or K.shape[0] > 0
     for k in range(T):
         if closed_loop:
@@ -631,9 +622,7 @@ def rollout(x0, U_ref, S, P, lam, mu, X_ref, K, d, alpha, U, X, C, AUX, lxT, lxx
                 U[k, i] = u
         else:
             U[k] = U_ref[k]
-        x_next, l = STAGE(X[k], U[k], k, S[k], P, C[k], AUX[k])  # noqa: F821
-        X[k + 1] = x_next
-        J += l
+        J += STAGE(X[k], U[k], k, S[k], P, C[k], AUX[k], X[k + 1], work)  # noqa: F821
         Ja += al_value(C[k], lam[k], mu[k])
         for i in range(C.shape[1]):
             if C[k, i] > vmax:
@@ -655,10 +644,10 @@ def linearize(X, U, S, P, lam, mu, C, AUX, fx, fu, lx, lu, lxx, luu, lux, cx, cu
     the steps shared by the thread pool; they are independent)."""
     T = U.shape[0]
     for k in prange(k_begin, k_end):
-        _, grad_w, act = al_stage(C[k], lam[k], mu[k])
+        work = np.empty(NWORK)           # the problem's scratch (per step: prange's steps share no state)
         DERIVATIVES(X[k], U[k], k, S[k], P, AUX[k], fx[k], fu[k], lx[k], lu[k], lxx[k], luu[k],  # noqa: F821
-                    lux[k], cx[k], cu[k])
-        augment(cx[k], cu[k], grad_w, act, lx[k], lu[k], lxx[k], luu[k], lux[k])
+                    lux[k], cx[k], cu[k], work)
+        augment(C[k], lam[k], mu[k], cx[k], cu[k], lx[k], lu[k], lxx[k], luu[k], lux[k])
     if k_end == T:
         TERMINAL(X[T], P, lxT, lxxT)  # noqa: F821
 

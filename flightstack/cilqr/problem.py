@@ -33,14 +33,15 @@ _f8v = types.float64[::1]
 _f8m = types.float64[:, ::1]
 _JIT = dict(cache=True, nogil=True)
 
-#: stage(x, u, k, s, P, c_out, aux_out) -> (x_next (nx,), l); fills c_out (nc,) with the
-#: constraints (feasible: c <= 0) and aux_out (naux,) with what derivatives will need.
-STAGE_SIG = types.Tuple((_f8v, types.float64))(_f8v, _f8v, types.int64, _f8v, _f8v, _f8v, _f8v)
+#: stage(x, u, k, s, P, c_out, aux_out, x_next_out, work) -> l; writes x_{k+1} into x_next_out (nx,),
+#: the constraints into c_out (nc,) (feasible: c <= 0) and what derivatives will need into aux_out
+#: (naux,). work (nwork,) is scratch the caller owns, so that a step need allocate nothing.
+STAGE_SIG = types.float64(_f8v, _f8v, types.int64, _f8v, _f8v, _f8v, _f8v, _f8v, _f8v)
 #: derivatives(x, u, k, s, P, aux, fx (ndx, ndx), fu (ndx, nu), lx (ndx,), lu (nu,), lxx, luu (nu, nu),
-#: lux (nu, ndx), cx (nc, ndx), cu (nc, nu)) at (x, u), with aux as stage wrote it there; l's
-#: Hessians may be Gauss-Newton approximations.
+#: lux (nu, ndx), cx (nc, ndx), cu (nc, nu), work (nwork,)) at (x, u), with aux as stage wrote it there;
+#: l's Hessians may be Gauss-Newton approximations.
 DERIVATIVES_SIG = types.none(_f8v, _f8v, types.int64, _f8v, _f8v, _f8v, _f8m, _f8m, _f8v, _f8v, _f8m,
-                             _f8m, _f8m, _f8m, _f8m)
+                             _f8m, _f8m, _f8m, _f8m, _f8v)
 #: terminal(x, P, lx out, lxx out) -> l_T
 TERMINAL_SIG = types.float64(_f8v, _f8v, _f8v, _f8m)
 #: difference(x_a, x_b) -> x_a (-) x_b (ndx,)
@@ -61,6 +62,7 @@ class Problem:
     nu: int              # control size
     nc: int              # constraints per step
     naux: int            # auxiliary numbers per step
+    nwork: int           # scratch numbers stage and derivatives need (one vector per thread)
 
 
 def compile_problem_function(py_func, signature):
@@ -72,7 +74,7 @@ _BOUND: dict = {}
 
 
 def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, ndx: int, nu: int, nc: int,
-                 naux: int = 1, version: str = "") -> Problem:
+                 naux: int = 1, nwork: int = 1, version: str = "") -> Problem:
     """Bind the solver's kernels to a problem's compiled functions.
 
     name: identifies the problem in the kernels' cache; version: a string that changes whenever the
@@ -83,12 +85,12 @@ def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, n
 
     # The sizes are part of the name: they are compile-time constants of the bound kernels, and
     # numba's disk cache tells kernels apart by name and argument types only.
-    tag = re.sub(r"\W", "_", f"{name}_{version}_{ndx}x{nu}")
+    tag = re.sub(r"\W", "_", f"{name}_{version}_{ndx}x{nu}w{nwork}")
     key = (tag, stage, derivatives, terminal, difference)
     if key not in _BOUND:
         namespace = dict(vars(kernels))
         namespace.update(STAGE=stage, DERIVATIVES=derivatives, TERMINAL=terminal, DIFFERENCE=difference,
-                         NDX=ndx, NU=nu)
+                         NDX=ndx, NU=nu, NWORK=max(1, nwork))
         bound = {}
         # In dependency order: each bound kernel becomes a global of the ones after it.
         for global_name, kernel, parallel in kernels.BOUND_KERNELS:
@@ -98,7 +100,7 @@ def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, n
             bound[global_name] = namespace[global_name] = njit(parallel=parallel, **_JIT)(fn)
         _BOUND[key] = bound
     return Problem(stage, derivatives, terminal, difference, _BOUND[key], nx=nx, ndx=ndx, nu=nu, nc=nc,
-                   naux=max(1, naux))
+                   naux=max(1, naux), nwork=max(1, nwork))
 
 
 def source_version(*modules) -> str:
