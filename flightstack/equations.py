@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .smallmat import mm, mtm, mtv, mv
+from .smallmat import mv
 
 _JIT = dict(cache=True, nogil=True, fastmath=False)
 
