@@ -19,9 +19,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .jit import KERNEL
+
 from .smallmat import mv
 
-_JIT = dict(cache=True, nogil=True, fastmath=False)
+_JIT = dict(KERNEL, fastmath=False)
 
 
 # --------------------------------------------------------------------------------------------

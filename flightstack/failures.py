@@ -30,6 +30,8 @@ from typing import Callable, Protocol
 import numpy as np
 from numba import njit
 
+from .jit import KERNEL
+
 from .allocation.base import all_finite
 from .equations import implied_body_wrench
 from .messages import ActuatorCommand, StateEstimate
@@ -161,7 +163,7 @@ class ResidualDetector:
         return motor if self.count >= persist_ticks else None
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def residual_step(residual, alpha, v_prev, v, R_prev, w_prev, w, motor_thrust, failed, A, to_accel, columns,
                   column_sq, mass, inertia, gravity, dt, threshold, fit_tolerance):
     """One tick of the detector, compiled (it runs in the 500 Hz loop): low-pass the residual

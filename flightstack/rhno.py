@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+
+from .jit import KERNEL
 from numpy.lib.stride_tricks import as_strided
 
 from . import cilqr
@@ -50,7 +52,7 @@ def work_size(n: int) -> int:
     return _work_size(n)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(**KERNEL, inline='always')
 def _work_size(n):
     # derivatives (the layout at their start): dfb, dtau (3 x 15 each), the controller's partials
     # (4 x 3 + 2 x 9), A u_act+ (6), gp (n), du0 (n x 15), dW/dx (6 x (15 + n)), dW/dX (sized 6 x n >=
@@ -107,14 +109,14 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray
     return np.ascontiguousarray(np.concatenate(parts))
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(**KERNEL, inline='always')
 def _matrix(v, rows, cols):
     """The (rows, cols) row-major view of the contiguous vector v. Not v.reshape: numba's reshape
     calls a runtime helper (~70 ns), and a prediction step takes nine such views."""
     return as_strided(v, shape=(rows, cols), strides=(cols * v.itemsize, v.itemsize))
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(**KERNEL, inline='always')
 def _unpack(P):
     # Slices of a contiguous vector are contiguous views in numba: nothing is copied.
     n = int(P[0])
@@ -141,18 +143,18 @@ def _unpack(P):
     return n, k, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(**KERNEL, inline='always')
 def _split(x, n):
     """Views of the parts of a state (not to be written to)."""
     return x[0:3], x[3:6], _matrix(x[6:15], 3, 3), x[15:18], x[18:21], x[21:21 + n]
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(**KERNEL, inline='always')
 def _split_stage(s):
     return s[0:3], s[3:6], s[6:9], _matrix(s[9:18], 3, 3), s[18:21], s[21:24]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def closed_loop_step(x, X, s, P):
     """One prediction step. Returns (x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_body (6,))."""
     n = int(P[0])
@@ -164,7 +166,7 @@ def closed_loop_step(x, X, s, P):
     return x_next, u_cmd, u_act_next, wrench_req
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, work):
     """``closed_loop_step`` written into x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_req (6,);
     work: scratch (``work_size``)."""
@@ -426,7 +428,7 @@ def pack_stage(references: list[Reference]) -> np.ndarray:
     return np.array([reference_row(r) for r in references], dtype=float).reshape(len(references), STAGE_SIZE)
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def simulate(x0, U, S, P):
     """Roll the prediction model over U (T, k): states (T+1, nx), u_cmd (T, n)."""
     T = U.shape[0]

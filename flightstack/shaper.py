@@ -44,6 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .jit import KERNEL
+
 from .equations import so3_exp, so3_log
 from .params import default
 from .jacobians import so3_right_jacobian
@@ -91,7 +93,7 @@ class ShaperLimits:
                          self.acc_down_max, self.jerk_max, self.rate_max, self.rate_acc_max, self.rate_jerk_max])
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def braking_speed(distance: float, acc: float, jerk: float) -> float:
     """Speed [m/s] from which a stop with |a| <= acc and |j| <= jerk, starting at a = 0, takes
     ``distance``: v sqrt(v / j) below v = acc^2 / jerk, v^2 / 2a + v a / 2j above."""
@@ -103,7 +105,7 @@ def braking_speed(distance: float, acc: float, jerk: float) -> float:
     return -c + math.sqrt(c * c + 2.0 * acc * distance)
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def axis_step(x, v, a, mode, target, v_pos, v_neg, a_pos, a_neg, j_max, dt):
     """One tick of the 1-D shaper; ``target`` (3,) is [p, v, a] of the target (advanced here by one
     tick, at constant acceleration), ``mode`` an AxisMode. Limits: v in [-v_neg, v_pos],
@@ -143,7 +145,7 @@ def axis_step(x, v, a, mode, target, v_pos, v_neg, a_pos, a_neg, j_max, dt):
     return x_new, v_new, a_new, j
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def shaper_step(lin, ang, anchor, targets, modes, limits, dt):
     """Advance the shaper state by one tick in place. lin (3, 3): rows x, y, z; columns p, v, a.
     ang (3, 3): the same for phi about the anchor (3, 3). targets (6, 3), modes (6,): per axis
@@ -165,7 +167,7 @@ def shaper_step(lin, ang, anchor, targets, modes, limits, dt):
     return jerks
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def reanchor(lin, ang, anchor):
     """Move the anchor to the shaped attitude in place: phi = 0, its rates the body rates."""
     row = np.empty(24)
@@ -178,7 +180,7 @@ def reanchor(lin, ang, anchor):
         ang[r, 2] = row[21 + r]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def reference_row(lin, ang, anchor, out):
     """The shaped reference as a stage row (24,): [p, v, a, R (row-major), w, dw] (body rates)."""
     phi = np.empty(3)
@@ -198,7 +200,7 @@ def reference_row(lin, ang, anchor, out):
         out[21 + r] = Jr[r, 0] * ang[0, 2] + Jr[r, 1] * ang[1, 2] + Jr[r, 2] * ang[2, 2]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def shaper_rows(lin, ang, anchor, targets, modes, limits, dt, count, out):
     """Rows of ``count`` ticks into out (count, 24), row 0 the current state, each next row one
     shaper tick later: what the loop will track if the setpoint stays. Works on copies."""

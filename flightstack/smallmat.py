@@ -8,8 +8,10 @@ keep ``@``.
 import numpy as np
 from numba import njit
 
+from .jit import KERNEL
 
-@njit(cache=True, nogil=True)
+
+@njit(**KERNEL)
 def mv(A, x):
     """A @ x for A (m, n), x (n,)."""
     m, n = A.shape
@@ -22,7 +24,7 @@ def mv(A, x):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def mtv(A, x):
     """A.T @ x for A (m, n), x (m,)."""
     m, n = A.shape
@@ -34,7 +36,7 @@ def mtv(A, x):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def mm(A, B):
     """A @ B for A (m, n), B (n, p)."""
     m, n = A.shape
@@ -48,7 +50,7 @@ def mm(A, B):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def mtm(A, B):
     """A.T @ B for A (n, m), B (n, p)."""
     n, m = A.shape

@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .jit import KERNEL
+
 from .equations import so3_exp
 from .messages import Reference
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def rest_to_rest_profile(tau: float, duration: float) -> tuple[float, float, float]:
     """s, ds/dt [1/s], d2s/dt2 [1/s^2] of the 7th-order profile at normalized time tau in [0, 1]."""
     tau = min(1.0, max(0.0, tau))
@@ -29,7 +31,7 @@ def rest_to_rest_profile(tau: float, duration: float) -> tuple[float, float, flo
     return s, ds, dds
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def segment_rows(times, t_start, duration, position_start, position_end, attitude_start, rotation, out):
     """Stage rows of one segment at times (T,) [s] into out (T, 24):
     [p (3), v (3), a (3), R (9, row-major), w (3), dw (3)]. Compiled and GIL-free: the planner

@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
+from ..jit import KERNEL
+
 from ..messages import AllocationStatus
 from .exact_qp import SOLVED, nullspace_allocation
 from .mbno import MBNOAllocator
@@ -35,7 +37,7 @@ def predicted_change_cost(u_cmd: np.ndarray, u_act: np.ndarray, alpha_rise: floa
     return float(np.sum((np.where(e >= 0.0, alpha_rise, alpha_fall) * e) ** 2))
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def _change_cost(u, u_act, alpha_rise, alpha_fall):
     cost = 0.0
     for i in range(u.shape[0]):
@@ -45,7 +47,7 @@ def _change_cost(u, u_act, alpha_rise, alpha_fall):
     return cost
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def pattern_iteration(nominal, u_act, start, N, lower, upper, alpha_rise, alpha_fall, max_patterns):
     """The sign-pattern iteration with the exact solver (k <= 2). Returns (u, patterns used, certified)."""
     n, k = N.shape

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 from numba import njit
 
+from ..jit import KERNEL
+
 from ..equations import nominal_allocation
 from ..messages import AllocationStatus
 from .effectiveness import allocation_pinv, nullspace_basis
@@ -45,7 +47,7 @@ class Allocation:
     unallocated_wrench: np.ndarray     # (6,) w - A u_cmd [N, N m]
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def finish_allocation(wrench, thrust, nominal, A, nullspace, u_min, u_max):
     """Clip u to the bounds (against solver rounding), then A u, w - A u and N^T (u - u0)."""
     n = thrust.shape[0]
@@ -56,7 +58,7 @@ def finish_allocation(wrench, thrust, nominal, A, nullspace, u_min, u_max):
     return u, allocated, wrench - allocated, nullspace.T @ (u - nominal)
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def all_finite(x):
     for v in x.flat:
         if not np.isfinite(v):

@@ -16,7 +16,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-_JIT = dict(cache=True, nogil=True, fastmath=False)
+from ..jit import KERNEL
+
+_JIT = dict(KERNEL, fastmath=False)
 
 #: feasibility slack of a candidate [N]: a vertex computed from two lines sits ~1e-15 off them.
 FEASIBILITY_TOLERANCE = 1e-9

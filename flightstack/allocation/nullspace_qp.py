@@ -19,6 +19,8 @@ import numpy as np
 import piqp
 from numba import njit
 
+from ..jit import KERNEL
+
 
 @dataclass(slots=True)
 class QPResult:
@@ -72,7 +74,7 @@ class NullspaceQP:
                         np.clip(nominal, self.thrust_min, self.thrust_max), iterations)
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def polish_active_set(x, nominal, reference, dual_lower, dual_upper, nullspace, thrust_min, thrust_max):
     """Re-solve the QP exactly on the active set read off an interior-point solution x (k,).
 

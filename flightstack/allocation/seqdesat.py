@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..jit import KERNEL
+
 from .base import ControlAllocation
 from .px4_mix import PITCH, ROLL, THRUST_X, THRUST_Y, THRUST_Z, YAW, PX4Mix
 
@@ -22,7 +24,7 @@ WEAK_EFFECTIVENESS = 0.2
 YAW_HEADROOM = 0.15
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def desaturation_gain(direction, u, u_min, u_max):
     """PX4's computeDesaturationGain: k_min + k_max of the steps that bring each saturated motor to its bound."""
     k_min = 0.0
@@ -39,7 +41,7 @@ def desaturation_gain(direction, u, u_min, u_max):
     return k_min + k_max
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def desaturate(u, direction, u_min, u_max, decrease_only):
     """PX4's desaturateActuators, in place: a full step, then half of the remaining one
     (``decrease_only`` is PX4's ``increase_only``: no negative gain)."""
@@ -50,7 +52,7 @@ def desaturate(u, direction, u_min, u_max, decrease_only):
     u += 0.5 * desaturation_gain(direction, u, u_min, u_max) * direction
 
 
-@njit(cache=True, nogil=True)
+@njit(**KERNEL)
 def sequential_desaturation(trim, mix, control, u_min, u_max, yaw_max):
     """mixAirmodeDisabled then mixYaw; control is the normalized control minus its trim (PX4 axes)."""
     u = trim.copy()

@@ -21,7 +21,9 @@ from enum import IntEnum
 import numpy as np
 from numba import njit, prange, types
 
-_JIT = dict(cache=True, nogil=True)
+from ..jit import SOLVER_KERNEL
+
+_JIT = SOLVER_KERNEL
 
 
 class Status(IntEnum):

@@ -13,12 +13,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..jit import KERNEL
+
 from .generated.attitude_observation import attitude_observation
 from .generated.imu_step_jacobians import imu_step_jacobians
 from .generated.magnetometer_observation import magnetometer_observation
 from .generated.position_observation import position_observation
 
-_JIT = dict(cache=True, nogil=True, fastmath=False)
+_JIT = dict(KERNEL, fastmath=False)
 
 #: Slices of the nominal state and of the error state.
 P_, V_, Q_, BG_, BA_ = slice(0, 3), slice(3, 6), slice(6, 10), slice(10, 13), slice(13, 16)

@@ -114,8 +114,9 @@ def generate(out_dir: Path = OUT) -> list[Path]:
             src = Path(data.generated_files[0])
             target = out_dir / f"{name}.py"
             text = src.read_text()
-            # numba's cache keeps the compiled kernels between runs, as for the rest of the loop.
-            text = re.sub(r"@numba\.njit\b(\(\))?", "@numba.njit(cache=True, nogil=True)", text)
+            # numba's cache keeps the compiled kernels between runs, as for the rest of the loop; they
+            # keep the GIL, as the loop's kernels do (flightstack/jit.py says why).
+            text = re.sub(r"@numba\.njit\b(\(\))?", "@numba.njit(cache=True, nogil=False)", text)
             # Only plain arrays cross these functions: the runtime needs neither sym nor symforce.
             text = text.replace("import sym\n", "")
             target.write_text(text)

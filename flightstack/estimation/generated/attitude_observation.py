@@ -16,7 +16,7 @@ import numpy
 
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=False)
 def attitude_observation(
     q: numpy.ndarray, q_meas: numpy.ndarray, epsilon: float
 ) -> tuple[numpy.ndarray, numpy.ndarray]:

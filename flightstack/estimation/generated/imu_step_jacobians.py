@@ -16,7 +16,7 @@ import numpy
 
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=False)
 def imu_step_jacobians(
     p: numpy.ndarray,
     v: numpy.ndarray,

@@ -16,7 +16,7 @@ import numpy
 
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=False)
 def magnetometer_observation(
     q: numpy.ndarray, field_world: numpy.ndarray, epsilon: float
 ) -> tuple[numpy.ndarray, numpy.ndarray]:

@@ -16,7 +16,7 @@ import numpy
 
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=False)
 def position_observation(
     p: numpy.ndarray, q: numpy.ndarray, lever_arm: numpy.ndarray, epsilon: float
 ) -> tuple[numpy.ndarray, numpy.ndarray]:
