@@ -1,30 +1,36 @@
 #!/usr/bin/env python3
-"""A/B of the CiLQR solve, interleaved in one process: a baseline model and backward pass against
-the current ones, on the same OCP snapshots, alternately.
+"""A/B of the CiLQR solve, interleaved: a baseline revision's solver against this tree's, on the
+same OCP snapshots, alternately, each in a worker process of its own.
 
     python tools/bench_cilqr_ab.py [--baseline-rev main] [--snapshots 30,34] [--pairs 15] [--threads 1,2]
-                                   [--json FILE]
+                                   [--dense-baseline] [--json FILE]
 
-Baseline ("A"): the RHNO model of git revision ``--baseline-rev`` (its flightstack/rhno.py, loaded
-as a module of its own and bound as a problem of its own) with the reference dense backward pass
-(``Settings.dense_backward_pass``). Current ("B"): this tree's model and bound backward pass.
-Snapshots: the stored problem (tests/data, t = 34 s, thrust margin 0) and the planner's own at
-``--snapshots`` times of a lockstep paper run (default thrust margin). Per snapshot and thread
-count: ``--pairs`` A/B pairs of the flight-budget solve (the planner's iteration budget), each pair
-in alternating order; per-iteration time (compiled solve), its split, and the median of the
-per-pair ratios B/A (robust to the load of a shared machine; ``uptime`` is printed before and
-after). Then both solve the snapshot to convergence: the two converged costs and their difference.
+Baseline ("A"): git revision ``--baseline-rev``, exported with ``git archive`` (its flightstack
+package, cached per commit under the temp dir), whole: its own model, problem contract and solver
+with its default settings (``--dense-baseline``: its reference dense backward pass, where its
+``Settings`` has ``dense_backward_pass``). Current ("B"): this tree's flightstack. Each worker runs
+with ``cwd`` and ``PYTHONPATH`` at its tree, builds its own ``rhno.problem`` and ``rhno.pack_params``,
+and answers JSON lines on stdin/stdout (request: snapshot, threads, converge; reply: per-iteration
+ms and split, iterations, cost). Snapshots, built here once and handed over in an .npz: the stored
+problem (tests/data, t = 34 s, thrust margin 0) and the planner's own at ``--snapshots`` times of a
+lockstep paper run (default thrust margin). Per snapshot and thread count: ``--pairs`` A/B pairs of
+the flight-budget solve (the planner's iteration budget), each pair in alternating order;
+per-iteration time (compiled solve), its split, and the median of the per-pair ratios B/A (robust
+to the load of a shared machine; ``uptime`` is printed before and after). Then both solve the
+snapshot to convergence: the two converged costs and their difference.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import contextlib
+import io
 import json
 import os
-import re
+import shutil
 import subprocess
 import sys
+import tarfile
 import tempfile
 from pathlib import Path
 
@@ -33,38 +39,137 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from flightstack import cilqr, rhno  # noqa: E402
 from flightstack.planner import PlannerSettings  # noqa: E402
 from flightstack.vehicle import load_vehicle  # noqa: E402
 
 STORED = ROOT / "tests" / "data" / "rhno_ocp_paper_t34s.npz"
 SPLIT = ("linearize", "direction", "step", "multipliers")
+OCP_FIELDS = ("x_start", "stage", "controls_init")
+#: cilqr.Settings of the solve to convergence (the flight-budget one is the planner's budget).
+CONVERGED = dict(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6)
+
+#: A worker, run as ``python -c WORKER CONFIG`` in its tree: imports that tree's flightstack only.
+WORKER = r'''
+import json, os, sys
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+replies = os.fdopen(os.dup(1), "w")     # the protocol's channel; stray prints of the tree go to stderr
+os.dup2(2, 1)
+
+import flightstack
+from flightstack import cilqr, rhno
+from flightstack.vehicle import load_vehicle
+
+if not Path(flightstack.__file__).resolve().is_relative_to(Path.cwd().resolve()):
+    sys.exit(f"imported {flightstack.__file__}, not the flightstack of {Path.cwd()}")
+config = json.loads(sys.argv[1])
+data = np.load(config["snapshots"])
+vehicle = load_vehicle()
+problem = rhno.problem(vehicle)
+ocps = [([data[f"{name}_{i}"] for name in config["ocp_fields"]],
+         rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=float(margin))))
+        for i, margin in enumerate(data["thrust_margin"])]
+dense = config["dense_backward_pass"] and "dense_backward_pass" in {f.name for f in fields(cilqr.Settings)}
+extra = {"dense_backward_pass": True} if dense else {}
+
+for line in sys.stdin:
+    request = json.loads(line)
+    (x_start, stage, controls_init), params = ocps[request["snapshot"]]
+    settings = cilqr.Settings(**config["converged" if request["converge"] else "budget"],
+                              threads=request["threads"], **extra)
+    solver = cilqr.Solver(problem, stage.shape[0], settings)
+    try:
+        result = solver.solve(x_start, controls_init, stage, params)
+    finally:
+        solver.close()
+    per_iteration = 1e3 / max(1, result.iterations)
+    ms = {"total": per_iteration * result.profile["compiled_total"]}
+    ms.update({k: per_iteration * result.profile[k] for k in config["split"]})
+    replies.write(json.dumps({"ms": ms, "iterations": result.iterations, "cost": result.cost,
+                              "dense_backward_pass": dense}) + "\n")
+    replies.flush()
+'''
 
 
-def load_baseline_model(rev: str):
-    """flightstack/rhno.py of git revision rev, imported as the module ``rhno_baseline`` (its relative
-    imports pointed at this tree's flightstack package)."""
-    source = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:flightstack/rhno.py"], check=True,
-                            capture_output=True, text=True).stdout
-    source = re.sub(r"^from \.(\w*) import", lambda m: f"from flightstack{'.' + m.group(1) if m.group(1) else ''} import",
-                    source, flags=re.M)
-    folder = Path(tempfile.gettempdir()) / f"bench_cilqr_ab_{re.sub(r'[^0-9A-Za-z]', '_', rev)}"
-    folder.mkdir(exist_ok=True)
-    path = folder / "rhno_baseline.py"
-    if not path.exists() or path.read_text() != source:     # numba's disk cache keys on the file's stamp
-        path.write_text(source)
-    spec = importlib.util.spec_from_file_location("rhno_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["rhno_baseline"] = module
-    spec.loader.exec_module(module)
-    return module
+class WorkerError(RuntimeError):
+    """A worker died or answered nonsense."""
 
 
-def snapshots(vehicle, times: list[float]) -> list[tuple[str, dict, rhno.ModelOptions]]:
-    """(name, OCP, model options) of the stored problem and of a lockstep run's windows at times."""
+class Worker:
+    """One side's solver: a ``python -c WORKER`` process importing the flightstack of ``tree``."""
+
+    def __init__(self, name: str, tree: Path, config: dict) -> None:
+        self.name, self.tree = name, tree
+        self._stderr = tempfile.TemporaryFile("w+")        # a file, not a pipe: a chatty worker cannot block
+        self._process = subprocess.Popen(
+            [sys.executable, "-c", WORKER, json.dumps(config)], cwd=tree, env=dict(os.environ, PYTHONPATH=str(tree)),
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, text=True)
+
+    def request(self, snapshot: int, threads: int, converge: bool) -> dict:
+        """One solve: the worker's reply (ms per iteration and split, iterations, cost)."""
+        with contextlib.suppress(BrokenPipeError):
+            self._process.stdin.write(json.dumps({"snapshot": snapshot, "threads": threads, "converge": converge}) + "\n")
+            self._process.stdin.flush()
+        line = self._process.stdout.readline()
+        if not line:
+            raise WorkerError(self._failure(f"exited with code {self._process.wait()}"))
+        try:
+            return json.loads(line)
+        except json.JSONDecodeError:
+            raise WorkerError(self._failure(f"answered {line.strip()[:80]!r}")) from None
+
+    def _failure(self, what: str) -> str:
+        self._stderr.seek(0)
+        tail = [line.strip() for line in self._stderr.read().splitlines() if line.strip()][-3:]
+        return f"worker {self.name} ({self.tree}) {what}; stderr: {' | '.join(tail) or '(empty)'}"
+
+    def close(self) -> None:
+        """Close its stdin (the worker then exits) and wait for it."""
+        with contextlib.suppress(BrokenPipeError):
+            self._process.stdin.close()
+        try:
+            self._process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait()
+        self._process.stdout.close()
+        self._stderr.close()
+
+    def __enter__(self) -> Worker:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def export_revision(rev: str) -> Path:
+    """The flightstack package of git revision rev, exported once per commit under the temp dir."""
+    found = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet", f"{rev}^{{commit}}"],
+                           capture_output=True, text=True)
+    if found.returncode:
+        raise ValueError(f"--baseline-rev: {rev!r} is not a commit of {ROOT}")
+    tree = Path(tempfile.gettempdir()) / "bench_cilqr_ab" / found.stdout.strip()
+    if not (tree / "flightstack").is_dir():
+        tree.parent.mkdir(parents=True, exist_ok=True)
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", found.stdout.strip(), "flightstack"],
+                                 check=True, capture_output=True).stdout
+        staging = Path(tempfile.mkdtemp(dir=tree.parent))     # renamed when whole: a partial export is never reused
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(staging, filter="data")
+        try:
+            staging.rename(tree)
+        except OSError:                                        # another run exported it meanwhile
+            shutil.rmtree(staging)
+    return tree
+
+
+def snapshots(vehicle, times: list[float]) -> list[tuple[str, dict, float]]:
+    """(name, OCP, thrust margin) of the stored problem and of a lockstep run's windows at times."""
     data = np.load(STORED)
-    out = [("stored t=34 s, margin 0", {k: data[k] for k in ("x_start", "stage", "controls_init")},
-            rhno.ModelOptions(thrust_margin=0.0))]
+    out = [("stored t=34 s, margin 0", {k: data[k] for k in OCP_FIELDS}, 0.0)]
     if times:
         from sitl.runner import run_scenario
 
@@ -74,70 +179,94 @@ def snapshots(vehicle, times: list[float]) -> list[tuple[str, dict, rhno.ModelOp
         planner = run.flight_stack.reference_source
         for t, window in zip(times, settings.snapshot_windows):
             request = planner.snapshots[window]
-            out.append((f"lockstep t={t:g} s", {"x_start": request.x_start, "stage": request.stage,
-                                                 "controls_init": request.controls_init}, settings.model))
+            out.append((f"lockstep t={t:g} s", {k: getattr(request, k) for k in OCP_FIELDS},
+                        settings.model.thrust_margin))
     return out
 
 
-def solve(problem, params, ocp, settings: cilqr.Settings) -> cilqr.Result:
-    solver = cilqr.Solver(problem, ocp["stage"].shape[0], settings)
-    try:
-        return solver.solve(ocp["x_start"], ocp["controls_init"], ocp["stage"], params)
-    finally:
-        solver.close()
-
-
-def per_iteration_ms(result: cilqr.Result) -> dict:
-    it = max(1, result.iterations)
-    row = {"total": 1e3 * result.profile["compiled_total"] / it}
-    row.update({k: 1e3 * result.profile[k] / it for k in SPLIT})
-    return row
+def save_snapshots(path: Path, shots: list[tuple[str, dict, float]]) -> None:
+    np.savez(path, thrust_margin=np.array([margin for _, _, margin in shots]),
+             **{f"{k}_{i}": ocp[k] for i, (_, ocp, _) in enumerate(shots) for k in OCP_FIELDS})
 
 
 def uptime() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(text)
+    return value
+
+
+def positive_ints(text: str) -> list[int]:
+    return [positive_int(t) for t in text.split(",")]
+
+
+def times_list(text: str) -> list[float]:
+    values = [float(t) for t in text.split(",") if t.strip()]
+    if not all(np.isfinite(values)) or any(t <= 0.0 for t in values):
+        raise ValueError(text)
+    return values
+
+
+def median_row(replies: list[dict]) -> dict:
+    return {k: round(float(np.median([r["ms"][k] for r in replies])), 4) for k in ("total", *SPLIT)}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline-rev", default="main")
-    ap.add_argument("--snapshots", default="30,34", help="lockstep window times [s]; empty: the stored one only")
-    ap.add_argument("--pairs", type=int, default=15)
-    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--snapshots", type=times_list, default="30,34",
+                    help="lockstep window times [s]; empty: the stored one only")
+    ap.add_argument("--pairs", type=positive_int, default=15)
+    ap.add_argument("--threads", type=positive_ints, default="1,2")
+    ap.add_argument("--dense-baseline", action="store_true",
+                    help="A uses its reference dense backward pass (if its Settings has one)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    try:
+        baseline = export_revision(args.baseline_rev)
+    except ValueError as exc:
+        ap.error(str(exc))
     vehicle = load_vehicle()
-    baseline = load_baseline_model(args.baseline_rev)
-    variants = {"A": (baseline, True), "B": (rhno, False)}      # model module, dense backward pass
     budget = PlannerSettings()
     report = {"baseline_rev": args.baseline_rev, "load_before": uptime(), "snapshots": []}
     print(f"load average before: {report['load_before']}", flush=True)
-    for name, ocp, options in snapshots(vehicle, [float(t) for t in args.snapshots.split(",") if t]):
-        row = {"snapshot": name}
-        problems = {v: (mod.problem(vehicle), mod.pack_params(vehicle, options)) for v, (mod, _) in variants.items()}
-        for threads in (int(t) for t in args.threads.split(",")):
-            times = {v: [] for v in variants}
-            for pair in range(args.pairs + 1):                  # pair 0 warms both up, not counted
-                for v in (("A", "B") if pair % 2 else ("B", "A")):
-                    settings = cilqr.Settings(max_iterations=budget.max_iterations, max_outer=budget.max_outer,
-                                              threads=threads, dense_backward_pass=variants[v][1])
-                    result = solve(*problems[v], ocp, settings)
-                    if pair:
-                        times[v].append(per_iteration_ms(result))
-            ratio = [b["total"] / a["total"] for a, b in zip(times["A"], times["B"])]
-            row[f"threads_{threads}"] = {
-                v: {k: round(float(np.median([t[k] for t in times[v]])), 4) for k in ("total", *SPLIT)}
-                for v in variants} | {"ratio_B_over_A_median": round(float(np.median(ratio)), 4),
-                                      "ratio_B_over_A_p10_p90": [round(float(np.percentile(ratio, q)), 4) for q in (10, 90)]}
-            print(f"{name}, {threads} thread(s): per iteration ms {row[f'threads_{threads}']}", flush=True)
-        converged = cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6)
-        costs = {}
-        for v, (_, dense) in variants.items():
-            converged.dense_backward_pass = dense
-            costs[v] = solve(*problems[v], ocp, converged).cost
-        row["converged_cost"] = costs | {"rel_diff": abs(costs["B"] - costs["A"]) / abs(costs["A"])}
-        print(f"{name}: converged cost {row['converged_cost']}", flush=True)
-        report["snapshots"].append(row)
+    shots = snapshots(vehicle, args.snapshots)
+    with tempfile.TemporaryDirectory(prefix="bench_cilqr_ab_") as scratch, contextlib.ExitStack() as stack:
+        save_snapshots(Path(scratch) / "snapshots.npz", shots)
+        config = {"snapshots": str(Path(scratch) / "snapshots.npz"), "ocp_fields": OCP_FIELDS, "split": SPLIT,
+                  "budget": {"max_iterations": budget.max_iterations, "max_outer": budget.max_outer},
+                  "converged": CONVERGED}
+        workers = {v: stack.enter_context(Worker(v, tree, config | {"dense_backward_pass": dense}))
+                   for v, tree, dense in (("A", baseline, args.dense_baseline), ("B", ROOT, False))}
+        try:
+            for index, (name, _, _) in enumerate(shots):
+                row = {"snapshot": name}
+                for threads in args.threads:
+                    replies = {v: [] for v in workers}
+                    for pair in range(args.pairs + 1):                  # pair 0 warms both up, not counted
+                        for v in (("A", "B") if pair % 2 else ("B", "A")):
+                            reply = workers[v].request(index, threads, converge=False)
+                            if pair:
+                                replies[v].append(reply)
+                    report.setdefault("dense_baseline", replies["A"][0]["dense_backward_pass"])
+                    ratio = [b["ms"]["total"] / a["ms"]["total"] for a, b in zip(replies["A"], replies["B"])]
+                    row[f"threads_{threads}"] = {v: median_row(replies[v]) for v in workers} | {
+                        "ratio_B_over_A_median": round(float(np.median(ratio)), 4),
+                        "ratio_B_over_A_p10_p90": [round(float(np.percentile(ratio, q)), 4) for q in (10, 90)]}
+                    print(f"{name}, {threads} thread(s): per iteration ms {row[f'threads_{threads}']}", flush=True)
+                costs = {v: worker.request(index, 1, converge=True)["cost"] for v, worker in workers.items()}
+                row["converged_cost"] = costs | {"rel_diff": abs(costs["B"] - costs["A"]) / abs(costs["A"])}
+                print(f"{name}: converged cost {row['converged_cost']}", flush=True)
+                report["snapshots"].append(row)
+        except WorkerError as exc:
+            print(f"bench_cilqr_ab: error: {exc}", file=sys.stderr)
+            return 1
+    if args.dense_baseline and not report["dense_baseline"]:
+        print(f"note: {args.baseline_rev}'s cilqr.Settings has no dense_backward_pass; A ran its default")
     report["load_after"] = uptime()
     print(f"load average after: {report['load_after']}")
     if args.json:
