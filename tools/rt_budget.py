@@ -15,7 +15,9 @@ bridge's work per iteration. Saves a latency histogram, and exits 1 when a budge
 Budgets that travel between machines: before the real-time run, the same process measures this
 machine's lockstep MBNO tick (the paper scenario, ``--baseline-seconds``, no pacing, no neighbours),
 and every real-time tick figure is reported also as a ratio to it. The budget's [ratios] section
-limits those ratios; the absolute 2 ms period limits stay.
+limits those ratios; the absolute 2 ms period limits stay. It also flies the same MBNO flight
+paced by the real-time clock with no neighbours: the ratio that pacing alone costs on this machine
+(a tick after a sleep runs on cold caches), printed beside the real-time run's own.
 
 The platform's own floor, also in the same run (``--floor-seconds``): the loop's clock pacing
 empty ticks. On a VM the hypervisor can stop the vCPU for tens of ms, which no code can avoid;
@@ -170,6 +172,24 @@ def lockstep_baseline(vehicle, seconds: float) -> dict:
             "max_ms": float(t.max())}
 
 
+def paced_baseline(vehicle, seconds: float) -> dict:
+    """The same lockstep MBNO flight paced by the real-time clock, alone (no bridge, no planner, no
+    client): what pacing by itself costs a tick on this machine. Between ticks the core sleeps, and
+    a tick that starts after a sleep runs on cold caches (on a VM the vCPU may have been handed to
+    another guest); measured here, that alone puts the tick p99 at 3-4x the lockstep one. The
+    real-time run's ratio to this figure is what its neighbours add."""
+    from sitl.runner import run_scenario
+
+    previous = sys.getswitchinterval()
+    try:
+        result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds, realtime=True)
+    finally:
+        sys.setswitchinterval(previous)
+    t = result.log["tick_compute_s"][50:] * 1e3
+    return {"seconds": seconds, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
+            "max_ms": float(t.max())}
+
+
 def platform_floor(period: float, seconds: float) -> dict:
     """This machine's own real-time floor, measured in the same run: the loop's clock
     (RealTimeClock, the loop thread's pinning and SCHED_FIFO where granted) pacing empty ticks for
@@ -230,6 +250,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
         raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
     baseline = lockstep_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
+    paced = paced_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
     floor = platform_floor(vehicle.dt, floor_seconds) if floor_seconds > 0 else None
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
@@ -249,7 +270,7 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
             burner.terminate()
     perf = server.stack.perf
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
-              "baseline": baseline, "platform_floor": floor,
+              "baseline": baseline, "paced_baseline": paced, "platform_floor": floor,
               "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
               "overrun_rate": server.clock.overruns / max(1, server.tick),
@@ -307,6 +328,11 @@ def print_report(report: dict, rows: list) -> None:
     if base:
         print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
               f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
+    paced = report.get("paced_baseline")
+    if base and paced:
+        print(f"the same flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
+              f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms; pacing alone: p50 / p99 x baseline "
+              f"{paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
     floor = report.get("platform_floor")
     if floor:
         print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
@@ -318,6 +344,8 @@ def print_report(report: dict, rows: list) -> None:
         if s.get("count"):
             ratio = f"   {s['p50_ms'] / base['p50_ms']:5.2f} / {s['p99_ms'] / base['p99_ms']:5.2f}" \
                 if base and name == "tick" else ""
+            if ratio and paced:
+                ratio += f"   ({s['p50_ms'] / paced['p50_ms']:.2f} / {s['p99_ms'] / paced['p99_ms']:.2f} x paced alone)"
             print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}{ratio}")
     per_minute = 60 * report["overruns"] / report["duration_s"]
     print(f"ticks {report['ticks']}, overruns {report['overruns']} ({per_minute:.1f} per minute); start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
