@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
+from .jit import KERNEL, PLANNER_KERNEL
 
 from .equations import so3_exp, so3_log
 from .params import default
@@ -200,7 +200,8 @@ def reference_row(lin, ang, anchor, out):
         out[21 + r] = Jr[r, 0] * ang[0, 2] + Jr[r, 1] * ang[1, 2] + Jr[r, 2] * ang[2, 2]
 
 
-@njit(**KERNEL)
+# The planner's horizon (0.2 ms for 320 rows, on its thread): releases the GIL (flightstack/jit.py).
+@njit(**PLANNER_KERNEL)
 def shaper_rows(lin, ang, anchor, targets, modes, limits, dt, count, out):
     """Rows of ``count`` ticks into out (count, 24), row 0 the current state, each next row one
     shaper tick later: what the loop will track if the setpoint stays. Works on copies."""

@@ -21,9 +21,9 @@ from enum import IntEnum
 import numpy as np
 from numba import njit, prange, types
 
-from ..jit import SOLVER_KERNEL
+from ..jit import PLANNER_KERNEL
 
-_JIT = SOLVER_KERNEL
+_JIT = PLANNER_KERNEL
 
 
 class Status(IntEnum):

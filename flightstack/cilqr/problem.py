@@ -31,9 +31,9 @@ from numba import njit, types
 
 _f8v = types.float64[::1]
 _f8m = types.float64[:, ::1]
-from ..jit import SOLVER_KERNEL
+from ..jit import PLANNER_KERNEL
 
-_JIT = SOLVER_KERNEL
+_JIT = PLANNER_KERNEL
 
 #: stage(x, u, k, s, P, c_out, aux_out, x_next_out, work) -> l; writes x_{k+1} into x_next_out (nx,),
 #: the constraints into c_out (nc,) (feasible: c <= 0) and what derivatives will need into aux_out
