@@ -22,6 +22,11 @@ from .runner import ALLOCATORS, run_scenario, write_outputs
 from .failures import parse_failure_spec
 from .scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
 
+#: --low-latency-idle's help (run and serve).
+LOW_LATENCY_IDLE_HELP = ("keep idle CPUs polling instead of halting while the loop runs (Linux PM QoS, "
+                         "/dev/cpu_dma_latency = 0; root): faster, steadier ticks, at the cost of idle CPUs "
+                         "burning their time, machine-wide")
+
 
 class CliError(Exception):
     """Ends the program with a one-line message and exit code 2."""
@@ -134,12 +139,15 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                    thrust_margin=args.thrust_margin))
         if args.realtime and args.latency == "zero":
             raise ValueError("--latency zero needs lockstep (drop --realtime)")
+        if args.low_latency_idle and not args.realtime:
+            raise ValueError("--low-latency-idle is for real time (add --realtime)")
         if planner.max_iterations < 1 or (planner.threads is not None and planner.threads < 1):
             raise ValueError("--max-iterations and --planner-threads must be >= 1")
     except ValueError as exc:
         raise CliError(str(exc)) from None
     result = run_scenario(scenario, args.allocator, vehicle=vehicle, duration=args.duration,
                           realtime=args.realtime, substeps=args.substeps, seed=args.seed,
+                          low_latency_idle=args.low_latency_idle,
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
                           log_profile=PROFILE_NAMES[args.log_profile], **realism, **failures)
@@ -246,7 +254,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     config = ServeConfig(allocator=args.allocator, speed=args.speed, host=args.host, bind_host=args.bind,
                          gcs_port=args.gcs_port, gcs_local_port=args.gcs_local_port, api_port=args.api_port,
                          api_local_port=args.api_local_port, sysid=args.sysid, compid=args.compid, tlog=tlog,
-                         lockstep=args.lockstep, bridge=args.bridge, signing_key=args.signing_key,
+                         lockstep=args.lockstep, bridge=args.bridge, low_latency_idle=args.low_latency_idle,
+                         signing_key=args.signing_key,
                          signed_only=args.signed_only, log_dir=args.log_dir or None, log_profile=args.log_profile,
                          **realism, **failures)
     print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
@@ -429,6 +438,7 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--substeps", type=int, default=1, help="rigid-body sub-steps per 2 ms tick")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
+    run.add_argument("--low-latency-idle", action="store_true", help=LOW_LATENCY_IDLE_HELP)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--mismatch", default=None, metavar="FILE|SPEC",
                      help="fly a perturbed truth vehicle in the plant (the stack keeps the nominal one): a TOML "
@@ -462,6 +472,7 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     serve.add_argument("--lockstep", action="store_true",
                        help="the loop waits for every CiLQR plan (no late plans; --speed paces it when it can)")
+    serve.add_argument("--low-latency-idle", action="store_true", help=LOW_LATENCY_IDLE_HELP)
     serve.add_argument("--bridge", default="thread", choices=("thread", "process"),
                        help="run the MAVLink bridge in a thread of the flight-stack process, or in a process "
                             "of its own (never holding the loop's GIL)")

@@ -20,6 +20,7 @@ from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
+from flightstack.runtime import low_latency_idle as runtime_low_latency_idle
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -145,13 +146,15 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT,
                  estimator: str = "truth", sensors: SensorSpec | None = None,
                  wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
-                 failure: FailureSettings | None = None) -> RunResult:
+                 failure: FailureSettings | None = None, low_latency_idle: bool = False) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
     estimator, sensors, wind, failure: as for :func:`build`.
     fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
+    low_latency_idle: in real time, keep idle CPUs polling while the loop runs
+    (``flightstack.runtime.low_latency_idle``).
     """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
@@ -165,6 +168,10 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
     if realtime:
         scheduling = realtime_scope.enter_context(loop_thread_scope())
+        if low_latency_idle:
+            idle = realtime_scope.enter_context(runtime_low_latency_idle())
+            if not idle.granted:
+                print(idle.notice, file=sys.stderr, flush=True)
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)

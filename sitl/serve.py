@@ -8,7 +8,9 @@ Memory stays flat over hours: the .tlog and the per-flight ULog (sitl/flight_log
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import sys
 import threading
 from pathlib import Path
 from typing import Callable
@@ -24,7 +26,8 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
-from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, warm_up
+from flightstack.runtime import (FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle,
+                                 warm_up)
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import Param, ParamError, ParamTable
@@ -76,6 +79,7 @@ class ServeConfig:
     lockstep: bool = False              # the loop waits for each CiLQR plan (deterministic flight
                                         # software; ``speed`` still paces the ticks when it can)
     bridge: str = "thread"              # BRIDGE_KINDS: "thread" or "process"
+    low_latency_idle: bool = False      # keep idle CPUs polling while served (PM QoS; runtime.low_latency_idle)
     # --- security ---
     signing_key: str | None = None      # MAVLink 2 signing key file (32 bytes, mode 0600; None: no signing)
     signed_only: bool = False           # reject unsigned packets but HEARTBEAT and radio status
@@ -138,6 +142,8 @@ class SitlServer:
         self._stop = threading.Event()
         self._stopped = False
         self.scheduling = None
+        self.idle_latency = None             # runtime.IdleLatencyResult with config.low_latency_idle
+        self._scopes = contextlib.ExitStack()   # held while served (the low-latency idle request)
         self._loop_thread: threading.Thread | None = None
         self.bridge = BRIDGE_KINDS[cfg.bridge](
             self.commander, self.params, lambda: self._snapshot,
@@ -386,6 +392,10 @@ class SitlServer:
             # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
             self._make_planner().close()
         freeze_heap()
+        if self.config.low_latency_idle:
+            self.idle_latency = self._scopes.enter_context(low_latency_idle())
+            if not self.idle_latency.granted:
+                print(self.idle_latency.notice, file=sys.stderr, flush=True)
         if self.flight_log is not None:
             self.flight_log.start()
         self.bridge.start()
@@ -406,6 +416,7 @@ class SitlServer:
         source = self.stack.reference_source
         if isinstance(source, CiLQRPlanner):
             source.close()
+        self._scopes.close()
 
     def wait(self, seconds: float | None = None) -> None:
         """Block until stopped (or for ``seconds`` of wall time)."""

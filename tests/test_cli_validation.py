@@ -24,6 +24,7 @@ BAD_VALUES = [
     ("run", ["--time-budget", "-0.01"], "--time-budget"),
     ("run", ["--latency", "sometimes"], "--latency"),
     ("run", ["--warm-start", "cold"], "--warm-start"),
+    ("run", ["--low-latency-idle"], "--low-latency-idle"),
     ("run", ["--scenario", "nope"], "unknown scenario"),
     ("run", ["--allocator", "nope"], "unknown allocator"),
     ("run", ["--vehicle", "/nonexistent.toml"], "no such vehicle file"),

@@ -2,7 +2,7 @@
 """Check a configuration against a real-time budget, as PX4's perf counters would tell you.
 
     python tools/rt_budget.py --allocator {mbno,cilqr} --duration S --budget FILE [--client] [--load]
-                              [--plot FILE] [--json FILE]
+                              [--low-latency-idle] [--plot FILE] [--json FILE]
 
 Runs the served vehicle (plant + flight stack + MAVLink bridge streaming telemetry) in real time:
 it arms, takes off to 2 m and flies back and forth with full-pose turns for ``--duration`` seconds.
@@ -28,6 +28,7 @@ cause anyway.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing
@@ -45,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from flightstack.planner import CiLQRPlanner  # noqa: E402
-from flightstack.runtime import TICK_STAGES  # noqa: E402
+from flightstack.runtime import TICK_STAGES, low_latency_idle  # noqa: E402
 from flightstack.vehicle import load_vehicle  # noqa: E402
 from mavlink_bridge.client import free_udp_ports  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
@@ -338,7 +339,8 @@ def print_report(report: dict, rows: list) -> None:
         print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
               f"overruns {floor['overruns']} ({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
               f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
-    print(f"loop thread scheduling: {report.get('loop_scheduling')}")
+    print(f"loop thread scheduling: {report.get('loop_scheduling')}; idle CPUs "
+          f"{'kept polling (--low-latency-idle)' if report.get('low_latency_idle') else 'may halt'}")
     print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}" + ("   p50 / p99 x baseline" if base else ""))
     for name, s in report["stages"].items():
         if s.get("count"):
@@ -372,6 +374,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--load", action="store_true", help="keep one core busy with a second process")
     ap.add_argument("--bridge", choices=("thread", "process"), default="thread",
                     help="the MAVLink bridge in a thread of the flight-stack process or in its own process")
+    ap.add_argument("--low-latency-idle", action="store_true",
+                    help="keep idle CPUs polling for the whole run, baselines and floor included "
+                         "(flightstack.runtime.low_latency_idle; root)")
     ap.add_argument("--plot", default="runs/rt_budget.png")
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
@@ -389,8 +394,13 @@ def main(argv: list[str] | None = None) -> int:
     plot = Path(args.plot) if args.plot else None
     if plot is not None:
         plot.parent.mkdir(parents=True, exist_ok=True)
-    report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
-                       args.baseline_seconds, args.bridge, args.floor_seconds)
+    with contextlib.ExitStack() as scopes:
+        idle = scopes.enter_context(low_latency_idle()) if args.low_latency_idle else None
+        if idle is not None and not idle.granted:
+            print(idle.notice, file=sys.stderr)
+        report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
+                           args.baseline_seconds, args.bridge, args.floor_seconds)
+    report["low_latency_idle"] = bool(idle is not None and idle.granted)
     print_report(report, rows)
     if args.json:
         Path(args.json).write_text(json.dumps({"report": report, "checks": [

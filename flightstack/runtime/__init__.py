@@ -1,12 +1,13 @@
 """The runtime of the flight stack: the tick and its builder (``loop``), the clocks that pace it
-(``clock``), where its threads run (``threads``: pinning, SCHED_FIFO) and the perf counters
+(``clock``), where its threads run (``threads``: pinning, SCHED_FIFO, low-latency idle) and the perf counters
 (``perf``)."""
 
 from .clock import LockstepClock, RealTimeClock
 from .loop import TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up
 from .perf import PerfCounters
-from .threads import (SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope, pin_thread,
-                      request_realtime_priority)
+from .threads import (IdleLatencyResult, SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope,
+                      low_latency_idle, pin_thread, request_realtime_priority)
 
 __all__ = ["FlightStack", "LockstepClock", "NullspaceReferenceSource", "PerfCounters", "RealTimeClock",
-           "SchedulingResult", "TICK_STAGES", "become_loop_thread", "freeze_heap", "loop_thread_scope", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]
+           "IdleLatencyResult", "SchedulingResult", "TICK_STAGES", "become_loop_thread", "freeze_heap",
+           "loop_thread_scope", "low_latency_idle", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]

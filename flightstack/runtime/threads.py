@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import os
+import struct
 import sys
 from dataclasses import dataclass
 from typing import Iterator
@@ -98,6 +99,45 @@ def loop_thread_scope() -> Iterator[SchedulingResult]:
                 os.sched_setaffinity(0, affinity)
             except OSError:
                 pass
+
+
+#: Where Linux takes PM QoS requests for the CPUs' idle exit latency (an int32 in us, in force while
+#: the file stays open), and the latency the loop asks for: 0 leaves idle CPUs only the polling state.
+CPU_LATENCY_QOS_PATH = "/dev/cpu_dma_latency"
+LOW_LATENCY_IDLE_US = 0
+
+
+@dataclass(frozen=True)
+class IdleLatencyResult:
+    granted: bool
+    notice: str          # one line for the user
+
+
+@contextlib.contextmanager
+def low_latency_idle(path: str = CPU_LATENCY_QOS_PATH, latency_us: int = LOW_LATENCY_IDLE_US
+                     ) -> Iterator[IdleLatencyResult]:
+    """For the duration of a ``with`` block, ask the kernel to keep idle CPUs out of idle states that
+    take longer than ``latency_us`` to leave (Linux PM QoS; cyclictest makes the same request). With
+    0 an idle CPU polls instead of halting.
+
+    Why: a halted CPU (on a VM, a vCPU handed back to the hypervisor) wakes up slowly and on cold
+    caches. Measured on a 2-core VM: the MBNO loop paced in real time with nothing beside it ran its
+    tick in 0.06-0.11 ms (p50) and 0.19-0.22 ms (p99), against 0.039-0.041 / 0.12-0.15 ms with this
+    request. The cost: idle CPUs burn their time polling, machine-wide, while the request is held
+    (more power; a hypervisor sees busy vCPUs). So it is opt-in (``--low-latency-idle``).
+    Needs write access to ``path`` (root); otherwise a one-line notice and nothing changes.
+    """
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError as exc:
+        yield IdleLatencyResult(False, f"low-latency idle: {path} not writable ({exc.strerror or exc}); idle CPUs "
+                                       f"may halt (run as root to keep them polling)")
+        return
+    try:
+        os.write(fd, struct.pack("i", latency_us))
+        yield IdleLatencyResult(True, "")
+    finally:
+        os.close(fd)                  # closing the file withdraws the request
 
 
 def freeze_heap() -> int:
