@@ -2,7 +2,7 @@
 """Benchmark the CiLQR planner: solve-time distribution, and optimality against IPOPT.
 
     python tools/bench_planner.py [--out DIR] [--realtime-seconds 20] [--snapshots 10,30,34,50] [--no-ipopt]
-                                  [--thrust-margin N] [--threads K]
+                                  [--thrust-margin N] [--threads K] [--low-latency-idle]
 
 1. Solve times over the whole paper scenario in lockstep (the loop waits for each plan), and over
    ``--realtime-seconds`` of it in real time (the 500 Hz loop runs beside the planner; late plans
@@ -209,6 +209,8 @@ def main() -> int:
     ap.add_argument("--realtime-seconds", type=float, default=20.0, help="0 skips the real-time part")
     ap.add_argument("--snapshots", default="30,34", help="times [s] of the OCP snapshots (IPOPT: ~4 min each)")
     ap.add_argument("--no-ipopt", action="store_true")
+    ap.add_argument("--low-latency-idle", action="store_true",
+                    help="the real-time part with idle CPUs kept polling (flightstack.runtime.low_latency_idle; root)")
     ap.add_argument("--threads", type=int, default=None, help="default 1 (one compiled call per solve)")
     ap.add_argument("--thrust-margin", type=float, default=None,
                     help="planner thrust margin [N] (default: the planner's; 0 compares with the paper's bounds)")
@@ -241,7 +243,8 @@ def main() -> int:
     if args.realtime_seconds > 0:
         print(f"real time: {args.realtime_seconds:g} s of the paper scenario with CiLQR beside the loop ...", flush=True)
         rt = run_scenario("paper", "cilqr", vehicle=vehicle, duration=args.realtime_seconds, realtime=True,
-                          planner=PlannerSettings(threads=args.threads), progress=True)
+                          planner=PlannerSettings(threads=args.threads), progress=True,
+                          low_latency_idle=args.low_latency_idle)
         rt_planner = rt.flight_stack.reference_source
         rt_ms = rt_planner.stats.solve_times.values()[1:] * 1e3
         compute = rt.log["tick_compute_s"] * 1e3
