@@ -20,7 +20,6 @@ import numpy as np
 from numba import njit
 
 from .jit import KERNEL
-
 from .smallmat import mv
 
 _JIT = dict(KERNEL, fastmath=False)

@@ -30,10 +30,9 @@ from typing import Callable, Protocol
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
-
 from .allocation.base import all_finite
 from .equations import implied_body_wrench
+from .jit import KERNEL
 from .messages import ActuatorCommand, StateEstimate
 from .params import default
 from .vehicle import VehicleParams

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
 from numpy.lib.stride_tricks import as_strided
 
 from . import cilqr
@@ -32,6 +31,7 @@ from .equations import (attitude_torque_into, body_wrench_request_into, motor_st
                         position_force_into, rigid_body_step_into, so3_log)
 from .jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torque_jacobian_into, motor_step_jacobian_into,
                         position_force_jacobian_into, rigid_body_step_jacobian_into)
+from .jit import KERNEL
 from .messages import Reference
 from .params import default
 from .setpoint import reference_row

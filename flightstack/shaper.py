@@ -44,9 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL, PLANNER_KERNEL
-
 from .equations import so3_exp, so3_log
+from .jit import KERNEL, PLANNER_KERNEL
 from .params import default
 from .jacobians import so3_right_jacobian
 from .messages import Reference

@@ -14,9 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
-
 from .equations import so3_exp
+from .jit import KERNEL
 from .messages import Reference
 
 

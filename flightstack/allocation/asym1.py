@@ -22,7 +22,6 @@ import numpy as np
 from numba import njit
 
 from ..jit import KERNEL
-
 from ..messages import AllocationStatus
 from .exact_qp import SOLVED, nullspace_allocation
 from .mbno import MBNOAllocator

@@ -18,9 +18,8 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 from numba import njit
 
-from ..jit import KERNEL
-
 from ..equations import nominal_allocation
+from ..jit import KERNEL
 from ..messages import AllocationStatus
 from .effectiveness import allocation_pinv, nullspace_basis
 from .wrench_fit import BoundedWrenchFit

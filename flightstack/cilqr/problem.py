@@ -29,10 +29,10 @@ from pathlib import Path
 
 from numba import njit, types
 
-_f8v = types.float64[::1]
-_f8m = types.float64[:, ::1]
 from ..jit import PLANNER_KERNEL
 
+_f8v = types.float64[::1]
+_f8m = types.float64[:, ::1]
 _JIT = PLANNER_KERNEL
 
 #: stage(x, u, k, s, P, c_out, aux_out, x_next_out, work) -> l; writes x_{k+1} into x_next_out (nx,),

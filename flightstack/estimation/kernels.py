@@ -13,12 +13,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..jit import KERNEL
-
 from .generated.attitude_observation import attitude_observation
 from .generated.imu_step_jacobians import imu_step_jacobians
 from .generated.magnetometer_observation import magnetometer_observation
 from .generated.position_observation import position_observation
+from ..jit import KERNEL
 
 _JIT = dict(KERNEL, fastmath=False)
 
