@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from .jit import KERNEL
-from .smallmat import mv
+from .smallmat import mv, mv_into
 
 _JIT = dict(KERNEL, fastmath=False)
 
@@ -270,6 +270,12 @@ def nominal_allocation(wrench_body, allocation_pinv):
     allocation_pinv is A^+ (n, 6). u0 may be negative or above the bounds; the nullspace QP fixes it.
     """
     return mv(allocation_pinv, wrench_body)
+
+
+@njit(**_JIT)
+def nominal_allocation_into(out, wrench_body, allocation_pinv):
+    """``nominal_allocation`` written into out (n,)."""
+    mv_into(out, allocation_pinv, wrench_body)
 
 
 # --------------------------------------------------------------------------------------------

@@ -28,14 +28,14 @@ from numpy.lib.stride_tricks import as_strided
 
 from . import cilqr
 from .equations import (attitude_torque_into, body_wrench_request_into, motor_step_into, motor_step_smooth_into,
-                        position_force_into, rigid_body_step_into, so3_log)
+                        nominal_allocation_into, position_force_into, rigid_body_step_into, so3_log)
 from .jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torque_jacobian_into, motor_step_jacobian_into,
                         position_force_jacobian_into, rigid_body_step_jacobian_into)
 from .jit import KERNEL
 from .messages import Reference
 from .params import default
 from .setpoint import reference_row
-from .smallmat import mm, mtm, mtv, mv
+from .smallmat import mm, mtm, mtv, mv, mv_into
 from .vehicle import VehicleParams
 
 STAGE_SIZE = 24
@@ -47,16 +47,14 @@ def aux_size(n: int) -> int:
     return 2 * n + 6
 
 
+@njit(**KERNEL)
 def work_size(n: int) -> int:
-    """Scratch numbers the model's stage and derivatives need (the solver passes them in ``work``)."""
-    return _work_size(n)
+    """Scratch numbers the model's stage and derivatives need (the solver passes them in ``work``).
 
-
-@njit(**KERNEL, inline='always')
-def _work_size(n):
-    # derivatives (the layout at their start): dfb, dtau (3 x 15 each), the controller's partials
-    # (4 x 3 + 2 x 9), A u_act+ (6), gp (n), du0 (n x 15), dW/dx (6 x (15 + n)), dW/dX (sized 6 x n >=
-    # 6 x k), the rigid-body Jacobian (12 x 18) and its scratch. The stage's 18 (f_w, A u_act+, Exp) fit in.
+    The layout, at the derivatives' start: dfb, dtau (3 x 15 each), the controller's partials
+    (4 x 3 + 2 x 9), A u_act+ (6), gp (n), du0 (n x 15), dW/dx (6 x (15 + n)), dW/dX (sized 6 x n >=
+    6 x k), the rigid-body Jacobian (12 x 18) and its scratch. The stage's 18 (f_w, A u_act+, Exp) fit in.
+    """
     return 126 + n + 15 * n + 6 * (15 + n) + 6 * n + 216 + RIGID_BODY_JACOBIAN_WORK
 
 
@@ -162,7 +160,7 @@ def closed_loop_step(x, X, s, P):
     u_cmd = np.empty(n)
     u_act_next = np.empty(n)
     wrench_req = np.empty(6)
-    closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, np.empty(_work_size(n)))
+    closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, np.empty(work_size(n)))
     return x_next, u_cmd, u_act_next, wrench_req
 
 
@@ -181,22 +179,15 @@ def closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, wor
     position_force_into(f_w, x_next[18:21], p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
     attitude_torque_into(wrench_req[3:6], R, w, R_r, w_r, dw_r, J, kR, kw)
     body_wrench_request_into(wrench_req, R, f_w, wrench_req[3:6])
+    nominal_allocation_into(u_cmd, wrench_req, Apinv)
     for i in range(n):
-        acc = 0.0                        # u_cmd = A^+ w_req + N X (the nominal allocation, then the nullspace)
-        for j in range(6):
-            acc += Apinv[i, j] * wrench_req[j]
         for j in range(k):
-            acc += N[i, j] * X[j]
-        u_cmd[i] = acc
+            u_cmd[i] += N[i, j] * X[j]
     if smoothing > 0.0:
         motor_step_smooth_into(u_act_next, u_act, u_cmd, alpha_r, alpha_f, smoothing)
     else:
         motor_step_into(u_act_next, u_act, u_cmd, alpha_r, alpha_f)
-    for r in range(6):
-        acc = 0.0
-        for i in range(n):
-            acc += A[r, i] * u_act_next[i]
-        wrench_motors[r] = acc
+    mv_into(wrench_motors, A, u_act_next)
     for i in range(18):                  # p, v, R, w: rigid_body_step_into advances them in place
         x_next[i] = x[i]
     for i in range(n):
@@ -241,7 +232,7 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
     u_cmd = aux[0:n]
     u_act_next = aux[n:2 * n]
     wrench_req = aux[2 * n:2 * n + 6]
-    # Scratch (layout: _work_size).
+    # Scratch (layout: work_size).
     dfb = _matrix(work[0:45], 3, 15)                  # f_b = R^T f_w
     dtau = _matrix(work[45:90], 3, 15)
     dpos = _matrix(work[90:102], 4, 3)                # diagonals of df/dp, df/dv, df/de_int, de_int+/dp
@@ -289,7 +280,6 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
     dW_dx[:, :] = 0.0
     dW_du[:, :] = 0.0
     for r in range(6):
-        acc = 0.0
         for i in range(n):
             a = A[r, i] * gp[i]
             for c in range(15):
@@ -297,8 +287,7 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
             dW_dx[r, 15 + i] = A[r, i] * (1.0 - gp[i])
             for j in range(nk):
                 dW_du[r, j] += a * N[i, j]
-            acc += A[r, i] * u_act_next[i]
-        wrench_motors[r] = acc
+    mv_into(wrench_motors, A, u_act_next)
     # Rigid body: fx[0:12] = Jrb[:, :12] (padded) + Jrb[:, 12:18] dW/dx.
     rigid_body_step_jacobian_into(Jrb, p, v, R, w, wrench_motors, mass, J, Jinv, gravity, dt, jac_work)
     fx[:, :] = 0.0

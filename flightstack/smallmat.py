@@ -14,14 +14,20 @@ from .jit import KERNEL
 @njit(**KERNEL)
 def mv(A, x):
     """A @ x for A (m, n), x (n,)."""
+    out = np.empty(A.shape[0])
+    mv_into(out, A, x)
+    return out
+
+
+@njit(**KERNEL)
+def mv_into(out, A, x):
+    """out = A @ x for A (m, n), x (n,), out (m,) (allocates nothing)."""
     m, n = A.shape
-    out = np.zeros(m)
     for i in range(m):
         s = 0.0
         for j in range(n):
             s += A[i, j] * x[j]
         out[i] = s
-    return out
 
 
 @njit(**KERNEL)
