@@ -169,9 +169,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     if realtime:
         scheduling = realtime_scope.enter_context(loop_thread_scope())
         if low_latency_idle:
-            idle = realtime_scope.enter_context(runtime_low_latency_idle())
-            if not idle.granted:
-                print(idle.notice, file=sys.stderr, flush=True)
+            realtime_scope.enter_context(runtime_low_latency_idle())
         warm_up(vehicle)
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import sys
 import threading
 from pathlib import Path
 from typing import Callable
@@ -394,8 +393,6 @@ class SitlServer:
         freeze_heap()
         if self.config.low_latency_idle:
             self.idle_latency = self._scopes.enter_context(low_latency_idle())
-            if not self.idle_latency.granted:
-                print(self.idle_latency.notice, file=sys.stderr, flush=True)
         if self.flight_log is not None:
             self.flight_log.start()
         self.bridge.start()

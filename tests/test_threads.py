@@ -54,11 +54,12 @@ def test_low_latency_idle_writes_the_request_and_withdraws_it(tmp_path):
     assert _open_fds() == before
 
 
-def test_low_latency_idle_without_permission_says_so_and_changes_nothing(tmp_path):
+def test_low_latency_idle_without_permission_says_so_and_changes_nothing(tmp_path, capsys):
     missing = tmp_path / "no" / "such" / "device"
     with low_latency_idle(str(missing)) as result:
         assert not result.granted
         assert str(missing) in result.notice and "\n" not in result.notice
+    assert capsys.readouterr().err == result.notice + "\n"         # said once, on stderr
     assert not missing.exists()
 
 

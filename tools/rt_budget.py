@@ -163,30 +163,29 @@ class GcMonitor:
         return {f"gen{g}": {"count": len(p), "max_ms": 1e3 * max(p) if p else 0.0} for g, p in self.pauses.items()}
 
 
-def lockstep_baseline(vehicle, seconds: float) -> dict:
-    """This machine's lockstep MBNO tick [ms]: p50 / p99 / max of the flight-stack tick alone."""
-    from sitl.runner import run_scenario
-
-    result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds)
-    t = result.log["tick_compute_s"][50:] * 1e3          # the first ticks load caches
-    return {"seconds": seconds, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-            "max_ms": float(t.max())}
-
-
-def paced_baseline(vehicle, seconds: float) -> dict:
-    """The same lockstep MBNO flight paced by the real-time clock, alone (no bridge, no planner, no
-    client): what pacing by itself costs a tick on this machine. Between ticks the core sleeps, and
-    a tick that starts after a sleep runs on cold caches (on a VM the vCPU may have been handed to
-    another guest); measured here, that alone puts the tick p99 at 3-4x the lockstep one. The
-    real-time run's ratio to this figure is what its neighbours add."""
-    from sitl.runner import run_scenario
-
+@contextlib.contextmanager
+def switch_interval_kept():
+    """Restore the GIL switch interval after a block that builds a RealTimeClock (it sets its own)."""
     previous = sys.getswitchinterval()
     try:
-        result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds, realtime=True)
+        yield
     finally:
         sys.setswitchinterval(previous)
-    t = result.log["tick_compute_s"][50:] * 1e3
+
+
+def mbno_tick_baseline(vehicle, seconds: float, realtime: bool) -> dict:
+    """p50 / p99 / max [ms] of the flight-stack tick alone on the lockstep MBNO paper flight.
+
+    realtime=False: ticks back to back, this machine's lockstep tick. realtime=True: the same flight
+    paced by the real-time clock with no bridge, planner or client, i.e. what pacing by itself costs a
+    tick here: between ticks the core sleeps, and a tick after a sleep runs on cold caches (on a VM
+    the vCPU may have been halted); measured on our 2-core VM, 3.0-5.1x the lockstep p99. The
+    real-time run's ratio to it is what its neighbours add."""
+    from sitl.runner import run_scenario
+
+    with switch_interval_kept():
+        result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds, realtime=realtime)
+    t = result.log["tick_compute_s"][50:] * 1e3          # the first ticks load caches
     return {"seconds": seconds, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
             "max_ms": float(t.max())}
 
@@ -198,15 +197,12 @@ def platform_floor(period: float, seconds: float) -> dict:
     tens of ms), not the flight stack's; ``tools/platform_jitter.c`` measures the same in C."""
     from flightstack.runtime import RealTimeClock, loop_thread_scope
 
-    previous = sys.getswitchinterval()
-    clock = RealTimeClock(period)
     ticks = int(seconds / period)
-    try:
+    with switch_interval_kept():
+        clock = RealTimeClock(period)
         with loop_thread_scope() as scheduling:
             for tick in range(ticks):
                 clock.wait_for_tick(tick)
-    finally:
-        sys.setswitchinterval(previous)
     jitter = clock.perf.summary("start_jitter")
     return {"seconds": seconds, "ticks": ticks, "overruns": clock.overruns, "overrun_rate": clock.overruns / max(1, ticks),
             "start_jitter_p99_ms": jitter.get("p99_ms"), "start_jitter_max_ms": jitter.get("max_ms"),
@@ -250,8 +246,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
     vehicle = load_vehicle()
     if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
         raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
-    baseline = lockstep_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
-    paced = paced_baseline(vehicle, baseline_seconds) if baseline_seconds > 0 else None
+    baseline = mbno_tick_baseline(vehicle, baseline_seconds, realtime=False) if baseline_seconds > 0 else None
+    paced = mbno_tick_baseline(vehicle, baseline_seconds, realtime=True) if baseline_seconds > 0 else None
     floor = platform_floor(vehicle.dt, floor_seconds) if floor_seconds > 0 else None
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
@@ -396,8 +392,6 @@ def main(argv: list[str] | None = None) -> int:
         plot.parent.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as scopes:
         idle = scopes.enter_context(low_latency_idle()) if args.low_latency_idle else None
-        if idle is not None and not idle.granted:
-            print(idle.notice, file=sys.stderr)
         report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
                            args.baseline_seconds, args.bridge, args.floor_seconds)
     report["low_latency_idle"] = bool(idle is not None and idle.granted)

@@ -125,13 +125,16 @@ def low_latency_idle(path: str = CPU_LATENCY_QOS_PATH, latency_us: int = LOW_LAT
     tick in 0.06-0.11 ms (p50) and 0.19-0.22 ms (p99), against 0.039-0.041 / 0.12-0.15 ms with this
     request. The cost: idle CPUs burn their time polling, machine-wide, while the request is held
     (more power; a hypervisor sees busy vCPUs). So it is opt-in (``--low-latency-idle``).
-    Needs write access to ``path`` (root); otherwise a one-line notice and nothing changes.
+    Needs write access to ``path`` (root); otherwise the one-line notice goes to stderr (as
+    ``become_loop_thread``'s does) and nothing changes.
     """
     try:
         fd = os.open(path, os.O_WRONLY)
     except OSError as exc:
-        yield IdleLatencyResult(False, f"low-latency idle: {path} not writable ({exc.strerror or exc}); idle CPUs "
-                                       f"may halt (run as root to keep them polling)")
+        result = IdleLatencyResult(False, f"low-latency idle: {path} not writable ({exc.strerror or exc}); idle "
+                                          f"CPUs may halt (run as root to keep them polling)")
+        print(result.notice, file=sys.stderr, flush=True)
+        yield result
         return
     try:
         os.write(fd, struct.pack("i", latency_us))
