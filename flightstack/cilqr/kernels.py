@@ -142,7 +142,7 @@ def al_value(c, lam, mu):
     """The augmented-Lagrangian value of one step, sum lam c + 1/2 I_mu c^2 (the rollout needs only this)."""
     value = 0.0
     for i in range(c.shape[0]):
-        m = mu[i] if (c[i] > 0.0 or lam[i] > 0.0) else 0.0
+        _, m = al_weights(c[i], lam[i], mu[i])
         value += lam[i] * c[i] + 0.5 * m * c[i] * c[i]
     return value
 
