@@ -141,7 +141,6 @@ class SitlServer:
         self._stop = threading.Event()
         self._stopped = False
         self.scheduling = None
-        self.idle_latency = None             # runtime.IdleLatencyResult with config.low_latency_idle
         self._scopes = contextlib.ExitStack()   # held while served (the low-latency idle request)
         self._loop_thread: threading.Thread | None = None
         self.bridge = BRIDGE_KINDS[cfg.bridge](
@@ -392,7 +391,7 @@ class SitlServer:
             self._make_planner().close()
         freeze_heap()
         if self.config.low_latency_idle:
-            self.idle_latency = self._scopes.enter_context(low_latency_idle())
+            self._scopes.enter_context(low_latency_idle())
         if self.flight_log is not None:
             self.flight_log.start()
         self.bridge.start()
