@@ -70,6 +70,26 @@ class PlannerSettings:
             raise ValueError("need 1 <= control_horizon <= horizon")
 
 
+@dataclass(frozen=True, slots=True)
+class PlannerStatus:
+    """The planner's counters as they stood at one handoff (the loop thread takes it after the plan for
+    the window is collected and before the next solve starts: in lockstep, the same in every run)."""
+
+    tick: int
+    windows: int
+    plan_windows: int
+    fallback_windows: int
+    unplanned_windows: int
+    solves: int
+    late_plans: int
+    skipped_solves: int
+    failed_plans: int
+    last_solve_ms: float          # wall clock: differs between identical runs
+    last_iterations: int
+    last_slack_ms: float          # wall clock
+    plan_window: int              # the window whose plan runs from this handoff on; -1: MBNO
+
+
 @dataclass
 class PlannerStats:
     """Counters of the planner (PX4-style perf counters)."""
@@ -96,6 +116,13 @@ class PlannerStats:
     # Where the solves spent their time, summed [s] (cilqr.Result.profile), and their iterations.
     profile: dict = field(default_factory=dict)
     profiled_iterations: int = 0
+
+    def status(self, tick: int, plan_window: int) -> PlannerStatus:
+        return PlannerStatus(tick, self.windows, self.plan_windows, self.fallback_windows, self.unplanned_windows,
+                             self.solves, self.late_plans, self.skipped_solves, self.failed_plans,
+                             self.solve_times.last() * 1e3 if self.solve_times else float("nan"),
+                             int(self.iterations.last()) if self.iterations else 0,
+                             self.slack.last() * 1e3 if self.slack else float("nan"), plan_window)
 
     def summary(self) -> dict:
         t = self.solve_times.values() * 1e3
@@ -183,6 +210,8 @@ class CiLQRPlanner:
             time_budget=s.time_budget if s.time_budget is not None else (0.019 if realtime else None),
             threads=s.threads or (1 if realtime else 2)))
         self.stats = PlannerStats()
+        #: The counters at the latest handoff (the flight log's rhno_planner_status), or None before one.
+        self.status: PlannerStatus | None = None
         self.snapshots: dict[int, _Request] = {}    # window -> the OCP solved for it (benchmarks)
         k = vehicle.nullspace.shape[1]
         self._last_applied = np.zeros(k)
@@ -255,8 +284,10 @@ class CiLQRPlanner:
             handoff = _Handoff(window, tick, x_now, None, self._last_applied.copy(), preview, self._previous,
                                self.params)
             self._install(tick, window, self._solve(self._prepare(handoff)))
+            self._publish_status(tick)
             return
         self._install(tick, window, self._collect(window))
+        self._publish_status(tick)
         # The solve for window j + 1 starts from the state predicted over window j with the X in
         # force there: the plan's rows, or the last applied X held where MBNO runs.
         if self._window_controls is not None:
@@ -265,6 +296,11 @@ class CiLQRPlanner:
             gap_controls = np.tile(self._last_applied, (hc, 1))
         self._submit(_Handoff(window + 1, tick, x_now, gap_controls, gap_controls[-1].copy(), preview,
                               self._previous, self.params))
+
+    def _publish_status(self, tick: int) -> None:
+        """Between the collected plan and the next solve's start, so that no planner-thread update can
+        fall on either side of it in lockstep."""
+        self.status = self.stats.status(tick, self._window_plan_id if self._window_controls is not None else -1)
 
     def _install(self, tick: int, window: int, plan: _Plan | None) -> None:
         self._window_start = tick

@@ -163,7 +163,9 @@ class MavlinkBridge:
         self.counters: Counter[str] = Counter()
         self.signing = signing
         self.link_loss_s = LINK_LOSS_S
-        self.perf = PerfCounters(("bridge_work",))     # time of each bridge iteration's work [s]
+        # Each bridge iteration's work [s]: wall time, and the thread's CPU time (without the waits for
+        # the GIL or for a stopped vCPU: the bridge's own share, tools/rt_budget.py).
+        self.perf = PerfCounters(("bridge_work", "bridge_cpu"))
         self.tlog = TlogWriter(tlog_path) if tlog_path else None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -234,6 +236,7 @@ class MavlinkBridge:
             except (OSError, ValueError):
                 break
             work_start = time.perf_counter()
+            cpu_start = time.thread_time()
             saturated = False
             for sock in readable:
                 saturated |= self._receive(next(link for link in self.links if link.sock is sock))
@@ -253,6 +256,7 @@ class MavlinkBridge:
                 last_flush = now
             work = time.perf_counter() - work_start
             self.perf.record(0, work)
+            self.perf.record(1, time.thread_time() - cpu_start)
             if saturated:
                 self._stop.wait(max(RX_FLOOD_PAUSE, work * (1.0 / RX_FLOOD_DUTY - 1.0)))
 

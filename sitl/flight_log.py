@@ -400,12 +400,14 @@ def topics_for(vehicle: VehicleParams) -> tuple[Topic, ...]:
     )
 
 
-#: The planner's statistics, this project's own topic (sampled once per writer block).
+#: The planner's counters at each handoff (``CiLQRPlanner.status``), this project's own topic: taken on
+#: the loop thread, so a lockstep run logs the same records every time.
 PLANNER_TOPIC = "rhno_planner_status"
 PLANNER_FIELDS = _fields(
     "uint32_t windows", "uint32_t plan_windows", "uint32_t fallback_windows", "uint32_t unplanned_windows",
     "uint32_t solves", "uint32_t late_plans", "uint32_t skipped_solves", "uint32_t failed_plans",
     "float last_solve_ms", "uint16_t last_iterations", "float last_slack_ms", "int32_t plan_window")
+PLANNER_FIELD_NAMES = tuple(name for _, name in PLANNER_FIELDS)
 
 
 def _interval_ticks(interval_ms: int, dt: float) -> int:
@@ -455,7 +457,8 @@ class FlightLogger:
     """The loop side (:meth:`record`, :meth:`log_message`) and the writer thread of ULog logging.
 
     params: called by the writer at each file's start: [(name, int | float)] (a ParamTable's values).
-    planner: called by the writer once per block: the CiLQR planner, or None (MBNO).
+    planner: called on the loop thread at each tick a row is recorded: the CiLQR planner, or None
+        (MBNO); its ``status`` at each new handoff becomes an rhno_planner_status record.
     opener: opens a file for writing (injectable: tests simulate a full disk).
     """
 
@@ -485,6 +488,9 @@ class FlightLogger:
         self._always = config.mode == LogMode.ALWAYS
         self._tick = 0
         self._messages: collections.deque = collections.deque(maxlen=10_000)
+        # planner statuses taken by the loop, for the writer (at 25 per second, 40 s of them)
+        self._planner_statuses: collections.deque = collections.deque(maxlen=1000)
+        self._last_status_tick = -1
         # writer state
         self.state = LoggerState.IDLE
         self.news: collections.deque[LogNews] = collections.deque(maxlen=100)
@@ -517,6 +523,10 @@ class FlightLogger:
             self._last_armed = armed             # an arming edge always gets its row: files start/stop there
         elif not armed or tick % self._row_every or self.state == LoggerState.FAILED:
             return
+        status = getattr(self._planner(), "status", None)
+        if status is not None and status.tick != self._last_status_tick:
+            self._last_status_tick = status.tick
+            self._planner_statuses.append(status)
         est, ref, cmd = out.estimate, out.reference, out.command
         np.concatenate((
             (tick, armed, NAV_STATE[mode], landed, compute_s, cmd.status, cmd.source, plan_window),
@@ -674,30 +684,29 @@ class FlightLogger:
             ticks.append(sel.tick)
         for column in {c for t in self.topics for c in t.on_change}:
             self._last_change[column] = rows[column][-1]
-        planner = self._planner_record(int(rows.tick[-1]))
-        if planner is not None:
-            chunks.append(planner)
-            ticks.append(rows.tick[-1:])
+        statuses = self._take_planner_statuses(int(rows.tick[-1]))
+        if statuses:
+            chunks.extend(self._planner_record(status) for status in statuses)
+            ticks.append(np.array([status.tick for status in statuses]))
         if chunks:
             order = np.argsort(np.concatenate(ticks), kind="stable")
             self._writer.write_block(b"".join([chunks[i] for i in order]))
             self.records_written += len(chunks)
         self._file.flush()
 
-    def _planner_record(self, tick: int) -> bytes | None:
-        planner = self._planner()
-        stats = getattr(planner, "stats", None)
-        if stats is None:
-            return None
+    def _take_planner_statuses(self, last_tick: int) -> list:
+        """The statuses the loop took up to ``last_tick`` (later ones wait for their rows' block)."""
+        taken = []
+        queue = self._planner_statuses
+        while queue and queue[0].tick <= last_tick:
+            taken.append(queue.popleft())
+        return taken
+
+    def _planner_record(self, status) -> bytes:
         rec = self._writer.data_block(self._msg_ids[PLANNER_TOPIC], 1)
-        rec["timestamp"] = tick * self.dt_us
-        for name in ("windows", "plan_windows", "fallback_windows", "unplanned_windows", "solves", "late_plans",
-                     "skipped_solves", "failed_plans"):
-            rec[name] = getattr(stats, name)
-        rec["last_solve_ms"] = stats.solve_times.last() * 1e3 if stats.solve_times else np.nan
-        rec["last_iterations"] = int(stats.iterations.last()) if stats.iterations else 0
-        rec["last_slack_ms"] = stats.slack.last() * 1e3 if stats.slack else np.nan
-        rec["plan_window"] = getattr(planner, "plan_window", -1)
+        rec["timestamp"] = status.tick * self.dt_us
+        for name in PLANNER_FIELD_NAMES:
+            rec[name] = getattr(status, name)
         return rec.tobytes()
 
     def _write_messages(self, messages: list | None) -> None:

@@ -17,6 +17,7 @@ from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
 from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.messages import AllocationSource
+from flightstack.navigation.params import CommanderParams
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
@@ -24,12 +25,13 @@ from flightstack.runtime import low_latency_idle as runtime_low_latency_idle
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
-from .flight_log import MAV_TYPE_OCTOROTOR, SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile, sdlog_from_profile
+from .flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .failures import FailureEvent, FailureInjector
 from .metrics import compute_metrics, estimation_metrics, failure_metrics
 from .mismatch import Mismatch
+from .parameters import log_values, parameter_values
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
 from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
@@ -249,12 +251,13 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
 def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path: Path, profile: LogProfile,
                          scenario: str, allocator: str) -> FlightLogger:
     """A started ULog writer for a scenario run: one file, the allocator's and planner's reports as
-    logged warnings, and the run's settings as parameters (PX4 names where PX4 has one)."""
-    params: list[tuple[str, int | float]] = [
-        ("CA_ALLOCATOR", ALLOCATORS.index(allocator)), ("SDLOG_MODE", int(LogMode.ALWAYS)),
-        ("SDLOG_PROFILE", sdlog_from_profile(profile)), ("MAV_TYPE", MAV_TYPE_OCTOROTOR)]
-    if planner is not None:
-        params.append(("RHNO_MAX_ITER", planner.settings.max_iterations))
+    logged warnings, and every declared parameter as the run used it."""
+    # Every declared parameter with the value this run used (a scenario run has no commander: its
+    # parameters are the defaults the served vehicle would start with), and SDLOG_MODE as PX4 logs it.
+    settings = planner.settings if planner is not None else PlannerSettings()
+    params = log_values(parameter_values(allocator, stack.controller.gains, settings, CommanderParams(),
+                                         stack.health.settings, profile))
+    params.append(("SDLOG_MODE", int(LogMode.ALWAYS)))
     ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),
                         params=lambda: params, planner=lambda: planner)
     warn = lambda message: ulog.log_message(message, LogLevel.WARNING)  # noqa: E731

@@ -19,7 +19,7 @@ import numpy as np
 from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
-from flightstack.params import DECLARATIONS, ParamType
+from flightstack.params import DECLARATIONS
 from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -34,28 +34,15 @@ from mavlink_bridge.process import BridgeProcess
 from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
 from .failures import FailureInjector
-from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
-                         profile_from_sdlog, sdlog_from_profile)
+from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
+                         profile_from_sdlog)
 from .loop import SimulationLoop
+from .parameters import COMMANDER_FIELDS, FAILURE_FIELDS, SHAPER_FIELDS, log_values, parameter_values
 from .plant import Plant, PlantState
 from .runner import realism
 from .sensors import SensorSpec
 from .wind import WindSpec
 
-#: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
-COMMANDER_FIELDS = {
-    "COM_OF_LOSS_T": "offboard_loss_timeout", "COM_OBL_LAND_T": "offboard_hold_then_land",
-    "COM_DISARM_LAND": "disarm_after_land", "COM_DISARM_PRFLT": "disarm_preflight",
-    "MIS_TAKEOFF_ALT": "takeoff_altitude", "MPC_LAND_SPEED": "land_speed", "MPC_XY_CRUISE": "cruise_speed",
-    "RTL_RETURN_ALT": "rtl_altitude", "GF_MAX_HOR_DIST": "max_distance", "GF_MAX_VER_DIST": "max_altitude",
-    "COM_DL_LOSS_T": "datalink_loss_timeout", "NAV_ACC_RAD": "acceptance_radius",
-    "NAV_MC_ALT_RAD": "altitude_acceptance",
-}
-SHAPER_FIELDS = {
-    "MPC_XY_VEL_MAX": "xy_vel_max", "MPC_Z_VEL_MAX_DN": "z_vel_max_dn", "MPC_ACC_HOR_MAX": "acc_hor_max",
-    "MPC_ACC_UP_MAX": "acc_up_max", "MPC_ACC_DOWN_MAX": "acc_down_max", "MPC_JERK_MAX": "jerk_max",
-    "SHP_ATT_RATE_MAX": "rate_max", "SHP_ATT_ACC_MAX": "rate_acc_max", "SHP_ATT_JERK_MAX": "rate_jerk_max",
-}
 #: Where the MAVLink bridge runs: a thread of this process, or a process of its own (its Python
 #: then never holds the loop's GIL; see mavlink_bridge/process.py).
 BRIDGE_KINDS = {"thread": MavlinkBridge, "process": BridgeProcess}
@@ -235,12 +222,11 @@ class SitlServer:
         if isinstance(planner, CiLQRPlanner):
             planner.solver.settings.max_iterations = int(value)
 
-    def _param_bindings(self) -> dict[str, tuple[float, Callable[[float], None] | None]]:
-        """Each declared parameter's value now and what setting it does (``flightstack.params``
-        declares name, type, default, range, unit and description; this is only the wiring)."""
-        g = self.vehicle.gains
+    def _param_setters(self) -> dict[str, Callable[[float], None] | None]:
+        """What setting each declared parameter does (``flightstack.params`` declares name, type,
+        default, range, unit and description, ``sitl.parameters`` where its value lives; this is only
+        the wiring). None: read only."""
         cp = self.commander.params
-        s = self.planner_settings
 
         def commander_param(attr):
             return lambda v: setattr(cp, attr, float(v))
@@ -259,63 +245,50 @@ class SitlServer:
             cp.climb_speed = float(v)
             self.commander.set_shaper_limits(z_vel_max_up=float(v))
 
-        bindings = {
-            "CA_ALLOCATOR": (ALLOCATOR_NAMES.index(self.allocator), lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)])),
-            "CTL_POS_P": (g.position_p[0], gain3("position_p", (0, 1, 2))),
-            "CTL_POS_D": (g.position_d[0], gain3("position_d", (0, 1, 2))),
-            "CTL_POS_I": (g.position_i[0], gain3("position_i", (0, 1, 2))),
-            "CTL_ATT_P_XY": (g.attitude_p[0], gain3("attitude_p", (0, 1))),
-            "CTL_ATT_P_Z": (g.attitude_p[2], gain3("attitude_p", (2,))),
-            "CTL_ATT_D_XY": (g.attitude_d[0], gain3("attitude_d", (0, 1))),
-            "CTL_ATT_D_Z": (g.attitude_d[2], gain3("attitude_d", (2,))),
-            "RHNO_MAX_ITER": (s.max_iterations, self._set_max_iterations),
-            "RHNO_SMOOTH": (s.model.smoothing, lambda v: self._set_model(smoothing=float(v))),
-            "RHNO_WRENCH_W": (s.model.wrench_weight, lambda v: self._set_model(wrench_weight=float(v))),
-            "RHNO_THR_MARGIN": (s.model.thrust_margin, lambda v: self._set_model(thrust_margin=float(v))),
-            "MPC_Z_VEL_MAX_UP": (cp.climb_speed, climb),
-            "NAV_DLL_ACT": (cp.datalink_loss_action, self._set_datalink_loss_action),
-            "MAV_SYS_ID": (self.config.sysid, None),
-            "MAV_TYPE": (MAV_TYPE_OCTOROTOR, None),
-            "SDLOG_PROFILE": (sdlog_from_profile(PROFILE_NAMES[self.config.log_profile]), self._set_log_profile),
-            "LNDMC_GND_HGT": (cp.land_detector.max_ground_height, self._land_threshold("max_ground_height")),
-            "LNDMC_GND_SPD": (cp.land_detector.max_ground_speed, self._land_threshold("max_ground_speed")),
-            "LNDMC_TKO_HGT": (cp.land_detector.takeoff_height, self._land_threshold("takeoff_height")),
-        }
-        bindings.update({name: (getattr(cp, attr), commander_param(attr)) for name, attr in COMMANDER_FIELDS.items()})
-        bindings.update({name: (getattr(cp.shaper, attr), shaper_param(attr)) for name, attr in SHAPER_FIELDS.items()})
-        # --- motor failure parameters ---
-        fs = self.stack.health.settings
-
-        def failure_setting(attr, kind=float):
-            return lambda v: setattr(fs, attr, kind(v))
+        def failure_setting(attr, kind):
+            convert = (lambda v: DetectionMode(int(v))) if attr == "mode" else kind
+            return lambda v: setattr(self.stack.health.settings, attr, convert(v))
 
         def enable_injection(v):
             self.commander.failure_injection_enabled = bool(int(v))
 
-        bindings.update({
-            "SYS_FAILURE_EN": (int(self.commander.failure_injection_enabled), enable_injection),
-            "FD_MOTOR_EN": (int(fs.mode), failure_setting("mode", lambda v: DetectionMode(int(v)))),
-            "FD_KNOWN_DELAY": (fs.known_delay_ticks, failure_setting("known_delay_ticks", int)),
-            "FD_MOT_THR": (fs.residual_threshold, failure_setting("residual_threshold")),
-            "FD_MOT_TTRI": (fs.residual_persistence, failure_setting("residual_persistence")),
-            "FD_UNALLOC_F": (fs.unallocated_force, failure_setting("unallocated_force")),
-            "FD_UNALLOC_M": (fs.unallocated_torque, failure_setting("unallocated_torque")),
-            "FD_UNALLOC_T": (fs.unallocated_time, failure_setting("unallocated_time")),
-        })
-        return bindings
+        setters = {
+            "CA_ALLOCATOR": lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)]),
+            "CTL_POS_P": gain3("position_p", (0, 1, 2)), "CTL_POS_D": gain3("position_d", (0, 1, 2)),
+            "CTL_POS_I": gain3("position_i", (0, 1, 2)), "CTL_ATT_P_XY": gain3("attitude_p", (0, 1)),
+            "CTL_ATT_P_Z": gain3("attitude_p", (2,)), "CTL_ATT_D_XY": gain3("attitude_d", (0, 1)),
+            "CTL_ATT_D_Z": gain3("attitude_d", (2,)),
+            "RHNO_MAX_ITER": self._set_max_iterations,
+            "RHNO_SMOOTH": lambda v: self._set_model(smoothing=float(v)),
+            "RHNO_WRENCH_W": lambda v: self._set_model(wrench_weight=float(v)),
+            "RHNO_THR_MARGIN": lambda v: self._set_model(thrust_margin=float(v)),
+            "MPC_Z_VEL_MAX_UP": climb, "NAV_DLL_ACT": self._set_datalink_loss_action,
+            "MAV_SYS_ID": None, "MAV_TYPE": None, "SDLOG_PROFILE": self._set_log_profile,
+            "LNDMC_GND_HGT": self._land_threshold("max_ground_height"),
+            "LNDMC_GND_SPD": self._land_threshold("max_ground_speed"),
+            "LNDMC_TKO_HGT": self._land_threshold("takeoff_height"),
+            "SYS_FAILURE_EN": enable_injection,
+        }
+        setters.update({name: commander_param(attr) for name, attr in COMMANDER_FIELDS.items()})
+        setters.update({name: shaper_param(attr) for name, attr in SHAPER_FIELDS.items()})
+        setters.update({name: failure_setting(attr, kind) for name, (attr, kind) in FAILURE_FIELDS.items()})
+        return setters
 
     def _build_params(self) -> ParamTable:
         """The served table, in the declarations' order. A parameter bound without a setter is read
         only: its range is its value."""
         self.commander.set_shaper_limits(z_vel_max_up=self.commander.params.climb_speed)
-        bindings = self._param_bindings()
-        unbound = [d.name for d in DECLARATIONS if d.name not in bindings]
-        undeclared = sorted(bindings.keys() - {d.name for d in DECLARATIONS})
+        values = parameter_values(self.allocator, self.vehicle.gains, self.planner_settings, self.commander.params,
+                                  self.stack.health.settings, PROFILE_NAMES[self.config.log_profile],
+                                  self.config.sysid, self.commander.failure_injection_enabled)
+        setters = self._param_setters()
+        unbound = [d.name for d in DECLARATIONS if d.name not in setters]
+        undeclared = sorted(setters.keys() - {d.name for d in DECLARATIONS})
         if unbound or undeclared:
             raise RuntimeError(f"parameters declared but not bound: {unbound}; bound but not declared: {undeclared}")
         t = ParamTable()
         for decl in DECLARATIONS:
-            value, apply = bindings[decl.name]
+            value, apply = values[decl.name], setters[decl.name]
             lo, hi = (decl.minimum, decl.maximum) if apply is not None else (value, value)
             t.add(Param(decl.name, int(decl.type), float(value), lo, hi, decl.unit, decl.description, apply))
         return t
@@ -343,11 +316,7 @@ class SitlServer:
 
     def _param_values(self) -> list[tuple[str, int | float]]:
         """The parameters as a flight log's start records them (writer thread)."""
-        values = []
-        for name in self.params.names():
-            p = self.params.get(name)
-            values.append((name, int(p.value) if p.type == ParamType.INT32 else float(p.value)))
-        return values
+        return log_values({name: self.params.get(name).value for name in self.params.names()})
 
     def _planner(self) -> CiLQRPlanner | None:
         source = self.stack.reference_source

@@ -1,34 +1,42 @@
 #!/usr/bin/env python3
 """Check a configuration against a real-time budget, as PX4's perf counters would tell you.
 
-    python tools/rt_budget.py --allocator {mbno,cilqr} --duration S --budget FILE [--client] [--load]
+    python tools/rt_budget.py --allocator {mbno,cilqr} --duration S [--client] [--load] [--absolute]
+                              [--inject-stall STAGE:MS] [--budget FILE] [--absolute-budget FILE]
                               [--low-latency-idle] [--plot FILE] [--json FILE]
 
 Runs the served vehicle (plant + flight stack + MAVLink bridge streaming telemetry) in real time:
 it arms, takes off to 2 m and flies back and forth with full-pose turns for ``--duration`` seconds.
 ``--client`` attaches a pymavlink ground station, in a process of its own, that streams 6-DoF
-offboard setpoints at 50 Hz (the vehicle then flies offboard); ``--load`` keeps one core busy with a second process (a loaded
-companion computer). Prints, per stage, median / p99 / max against its budget with a verdict; tick
-overruns and start jitter; planner solve p50/p99/max against its cadence and fallback windows; the
-bridge's work per iteration. Saves a latency histogram, and exits 1 when a budget is exceeded.
+offboard setpoints at 50 Hz (the vehicle then flies offboard); ``--load`` keeps one core busy with a
+second process (a loaded companion computer).
 
-Budgets that travel between machines: before the real-time run, the same process measures this
-machine's lockstep MBNO tick (the paper scenario, ``--baseline-seconds``, no pacing, no neighbours),
-and every real-time tick figure is reported also as a ratio to it. The budget's [ratios] section
-limits those ratios; the absolute 2 ms period limits stay. It also flies the same MBNO flight
-paced by the real-time clock with no neighbours: the ratio that pacing alone costs on this machine
-(a tick after a sleep runs on cold caches), printed beside the real-time run's own.
+Two verdicts, both printed:
 
-The platform's own floor, also in the same run (``--floor-seconds``): the loop's clock pacing
-empty ticks. On a VM the hypervisor can stop the vCPU for tens of ms, which no code can avoid;
-the overruns of that empty loop say how many of the flight stack's overruns the machine would
-cause anyway.
+- **the stack's share** (enforced by default; tools/budgets/default.toml): what the flight stack adds on
+  this machine. Before the served run the same process measures its references: the lockstep MBNO
+  tick (this machine's speed), the same allocator flying the paper scenario paced by the real-time
+  clock with no bridge and no client (what pacing alone costs: a tick after a sleep runs on cold caches),
+  and the platform floor (the loop's clock pacing empty ticks: the kernel's and hypervisor's overruns).
+  Each stage's p99 and the tick's must stay within a ratio of the paced-alone flight's; the overruns
+  beyond the floor and the planner's fallback windows beyond the paced-alone flight's are judged by an
+  exact one-sided test of two Poisson rates at alpha = 0.001 (a clean run on a stationary platform fails
+  it with probability 0.001); the bridge's CPU time per iteration against the lockstep tick. Each row's
+  headroom is the least stall that would fail it.
+- **the platform's absolute figures** against the 2 ms period (tools/budgets/absolute.toml; enforced with
+  ``--absolute``, for a real-time machine such as PREEMPT_RT with isolated cores). Each failure says
+  whether the platform alone (paced-alone flight, floor) fails it too.
+
+Exits 1 only when the enforced verdict fails, and says which checks. ``--inject-stall STAGE:MS``
+busy-waits MS ms in every call of one loop stage (flightstack/runtime/stall.py): a test of the test.
+Saves a latency histogram.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -37,6 +45,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -47,11 +56,13 @@ import numpy as np  # noqa: E402
 
 from flightstack.planner import CiLQRPlanner  # noqa: E402
 from flightstack.runtime import TICK_STAGES, low_latency_idle  # noqa: E402
+from flightstack.runtime.stall import STAGE_CALLS, inject_stall, parse_stall  # noqa: E402
 from flightstack.vehicle import load_vehicle  # noqa: E402
 from mavlink_bridge.client import free_udp_ports  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
 
-DEFAULT_BUDGET = ROOT / "tools" / "budgets" / "default.toml"
+DEFAULT_BUDGET = ROOT / "tools" / "budgets" / "default.toml"         # the stack's share
+ABSOLUTE_BUDGET = ROOT / "tools" / "budgets" / "absolute.toml"       # the platform's, against the period
 
 
 def _burn(stop_at: float) -> None:
@@ -173,21 +184,49 @@ def switch_interval_kept():
         sys.setswitchinterval(previous)
 
 
-def mbno_tick_baseline(vehicle, seconds: float, realtime: bool) -> dict:
-    """p50 / p99 / max [ms] of the flight-stack tick alone on the lockstep MBNO paper flight.
-
-    realtime=False: ticks back to back, this machine's lockstep tick. realtime=True: the same flight
-    paced by the real-time clock with no bridge, planner or client, i.e. what pacing by itself costs a
-    tick here: between ticks the core sleeps, and a tick after a sleep runs on cold caches (on a VM
-    the vCPU may have been halted); measured on our 2-core VM, 3.0-5.1x the lockstep p99. The
-    real-time run's ratio to it is what its neighbours add."""
+def mbno_tick_baseline(vehicle, seconds: float) -> dict:
+    """p50 / p99 / max [ms] of the flight-stack tick alone on the lockstep MBNO paper flight: ticks
+    back to back, no pacing, no neighbours; this machine's speed, the unit of the ratios that travel."""
     from sitl.runner import run_scenario
 
     with switch_interval_kept():
-        result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds, realtime=realtime)
-    t = result.log["tick_compute_s"][50:] * 1e3          # the first ticks load caches
+        result = run_scenario("paper", "mbno", vehicle=vehicle, duration=seconds, realtime=False)
+    t = result.log["tick_compute_s"][WARM_TICKS:] * 1e3
     return {"seconds": seconds, "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
             "max_ms": float(t.max())}
+
+
+#: The first ticks of a flight load caches; the baselines leave them out.
+WARM_TICKS = 50
+
+
+def _stage_summaries(perf) -> dict:
+    return {name: perf.summary(name) for name in TICK_STAGES}
+
+
+def paced_alone(vehicle, allocator: str, seconds: float) -> dict:
+    """The same allocator flying the paper scenario paced by the real-time clock with no bridge and no
+    client: what pacing by itself costs each stage here (between ticks the core sleeps, and a tick after
+    a sleep runs on cold caches; on our 2-core VM 3.0-5.1x the lockstep p99). The served run's ratio to
+    it is what its neighbours and any slower code add. Per stage summaries, overruns and the planner's."""
+    from sitl.runner import run_scenario
+
+    with switch_interval_kept():
+        result = run_scenario("paper", allocator, vehicle=vehicle, duration=seconds, realtime=True)
+    stack = result.flight_stack
+    t = result.log["tick_compute_s"][WARM_TICKS:] * 1e3
+    out = {"seconds": seconds, "allocator": allocator, "ticks": len(result.log["tick_compute_s"]),
+           "overruns": int(result.metrics["tick_overruns"]), "stages": _stage_summaries(stack.perf),
+           "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max())}
+    if isinstance(stack.reference_source, CiLQRPlanner):
+        out["planner"] = _planner_summary(stack.reference_source)
+    return out
+
+
+def _planner_summary(planner: CiLQRPlanner) -> dict:
+    summary = planner.stats.summary()
+    summary["fallback_rate"] = summary["planner_fallback_windows"] / max(1, summary["planner_windows"])
+    return summary
 
 
 def platform_floor(period: float, seconds: float) -> dict:
@@ -209,46 +248,150 @@ def platform_floor(period: float, seconds: float) -> dict:
             "scheduling": scheduling.policy}
 
 
-def evaluate(report: dict, budget: dict) -> list[tuple[str, float, float, bool]]:
-    """(what, measured, budget, ok) rows."""
+@dataclass(frozen=True)
+class Check:
+    """One row of a verdict. ``headroom`` is how much more the measured figure may grow before the check
+    fails, in its unit (for a stage, the least stall per call that fails it [ms]); ``note`` says why."""
+
+    verdict: str            # STACK or PLATFORM
+    what: str
+    measured: float
+    limit: float
+    ok: bool
+    note: str = ""
+
+    @property
+    def headroom(self) -> float:
+        return self.limit - self.measured
+
+
+STACK, PLATFORM = "stack's share", "platform (absolute)"
+
+
+def excess_events_p_value(events: int, exposure: float, reference_events: int, reference_exposure: float) -> float:
+    """One-sided p-value that ``events`` in ``exposure`` come at a higher rate than ``reference_events`` in
+    ``reference_exposure``, both Poisson: conditional on the total k, the run's count is Binomial(k,
+    exposure / (exposure + reference_exposure)) under equal rates (the exact conditional test of two
+    Poisson rates, Przyborowski and Wilenski 1940). 1.0 when there are no events at all."""
+    from scipy.stats import binomtest
+
+    total = events + reference_events
+    if total == 0 or events == 0:
+        return 1.0
+    share = exposure / (exposure + reference_exposure)
+    return float(binomtest(events, total, share, alternative="greater").pvalue)
+
+
+def _ratio_check(what: str, measured_ms: float, reference_ms: float, ratio: float) -> Check:
+    """measured <= ratio x reference, shown in ms (limit = ratio x reference), so its headroom is a stall."""
+    limit = ratio * reference_ms
+    return Check(STACK, what, measured_ms, limit, measured_ms <= limit,
+                 f"{measured_ms / reference_ms:.2f}x paced alone (budget {ratio:g}x)" if reference_ms > 0 else "")
+
+
+def _events_check(what: str, events: int, exposure: float, ref_events: int, ref_exposure: float, alpha: float,
+                  reference: str) -> Check:
+    p = excess_events_p_value(events, exposure, ref_events, ref_exposure)
+    return Check(STACK, what, events, float("nan"), p >= alpha,
+                 f"{events} in {exposure:g} against {ref_events} in {ref_exposure:g} ({reference}): "
+                 f"p = {p:.2g} (fails below alpha {alpha:g})")
+
+
+def stack_share_checks(report: dict, budget: dict) -> list[Check]:
+    """The stack's share: each stage, the tick, the overruns, the planner and the bridge against the same
+    run's paced-alone flight, platform floor and lockstep tick."""
+    share = budget["stack"]
+    alpha = float(share["alpha"])
+    paced = report["paced_alone"]
     rows = []
-    base = report.get("baseline")
+    for stage, ratio in share["stage_p99_ratio"].items():
+        run_stage, ref_stage = report["stages"][stage], paced["stages"][stage]
+        if run_stage.get("count") and ref_stage.get("count"):
+            rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio)))
+    floor = report["platform_floor"]
+    rows.append(_events_check("tick overruns beyond the floor", report["overruns"], report["ticks"],
+                              floor["overruns"], floor["ticks"], alpha, "ticks; the floor's empty ticks"))
+    if report.get("planner") and paced.get("planner"):
+        run_p, ref_p = report["planner"], paced["planner"]
+        if run_p["planner_solve_ms_p99"] is not None and ref_p["planner_solve_ms_p99"] is not None:
+            rows.append(_ratio_check("planner solve p99 [ms]", run_p["planner_solve_ms_p99"],
+                                     ref_p["planner_solve_ms_p99"], float(share["planner"]["solve_p99_ratio"])))
+        rows.append(_events_check("planner fallback windows", run_p["planner_fallback_windows"],
+                                  run_p["planner_windows"], ref_p["planner_fallback_windows"],
+                                  ref_p["planner_windows"], alpha, "windows; paced alone"))
+    cpu = report["bridge_cpu"]
+    if cpu.get("count"):
+        per_tick = float(share["bridge"]["cpu_p99_per_lockstep_tick"])
+        base = report["baseline"]["p50_ms"]
+        rows.append(Check(STACK, "bridge CPU p99 [ms]", cpu["p99_ms"], per_tick * base, cpu["p99_ms"] <= per_tick * base,
+                          f"{cpu['p99_ms'] / base:.1f}x the lockstep tick p50 (budget {per_tick:g}x)"))
+    return rows
+
+
+def platform_checks(report: dict, budget: dict) -> list[Check]:
+    """The platform's absolute figures against the 2 ms period (tools/budgets/absolute.toml), each failure
+    told whether the platform alone (the paced-alone flight, the floor's empty ticks) already fails it."""
+    paced, floor, base = report["paced_alone"], report["platform_floor"], report["baseline"]
+    rows = []
+
+    def row(what, measured, limit, floor_figure=None, floor_name=""):
+        ok = float(measured) <= float(limit)
+        note = ""
+        if not ok and floor_figure is not None:
+            note = (f"the platform floor explains it: {floor_name} {floor_figure:.4g} is over budget too"
+                    if floor_figure > float(limit) else f"not explained by the floor ({floor_name} {floor_figure:.4g})")
+        rows.append(Check(PLATFORM, what, float(measured), float(limit), ok, note))
+
     ratios = budget.get("ratios", {})
-    if base:
-        tick = report["stages"]["tick"]
-        limit = ratios.get(f"tick_p99_{report['allocator']}")
-        if limit is not None:
-            rows.append(("tick p99 / lockstep p99", tick["p99_ms"] / base["p99_ms"], limit))
-        limit = ratios.get(f"tick_p50_{report['allocator']}")
-        if limit is not None:
-            rows.append(("tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit))
-    for stage in ("estimator", "setpoint", "controller", "handoff", "allocator"):
-        if stage in budget.get("stages", {}) and report["stages"][stage].get("count"):
-            rows.append((f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], budget["stages"][stage]))
-    tick = budget["tick"]
-    rows.append(("tick p99 [ms]", report["stages"]["tick"]["p99_ms"], tick["p99_ms"]))
-    rows.append(("tick max [ms]", report["stages"]["tick"]["max_ms"], tick["max_ms"]))
-    rows.append(("tick overrun rate", report["overrun_rate"], tick["max_overrun_rate"]))
-    rows.append(("tick start jitter p99 [ms]", report["start_jitter"]["p99_ms"], tick["start_jitter_p99_ms"]))
+    tick = report["stages"]["tick"]
+    limit = ratios.get(f"tick_p99_{report['allocator']}")
+    if limit is not None:
+        row("tick p99 / lockstep p99", tick["p99_ms"] / base["p99_ms"], limit,
+            paced["p99_ms"] / base["p99_ms"], "paced alone")
+    limit = ratios.get(f"tick_p50_{report['allocator']}")
+    if limit is not None:
+        row("tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit,
+            paced["p50_ms"] / base["p50_ms"], "paced alone")
+    for stage, limit in budget.get("stages", {}).items():
+        if report["stages"][stage].get("count"):
+            row(f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], limit,
+                paced["stages"][stage].get("p99_ms"), "paced alone")
+    t = budget["tick"]
+    row("tick p99 [ms]", tick["p99_ms"], t["p99_ms"], paced["p99_ms"], "paced alone")
+    row("tick max [ms]", tick["max_ms"], t["max_ms"], floor["start_jitter_max_ms"], "the floor's start jitter max")
+    row("tick overrun rate", report["overrun_rate"], t["max_overrun_rate"], floor["overrun_rate"], "the floor's")
+    row("tick start jitter p99 [ms]", report["start_jitter"]["p99_ms"], t["start_jitter_p99_ms"],
+        floor["start_jitter_p99_ms"], "the floor's")
     if report.get("planner"):
         p, b = report["planner"], budget["planner"]
-        rows.append(("planner solve p99 [ms]", p["planner_solve_ms_p99"] or 0.0, b["solve_p99_ms"]))
-        rows.append(("planner solve max [ms]", p["planner_solve_ms_max"] or 0.0, b["cadence_ms"]))
-        rows.append(("planner fallback rate", p["fallback_rate"], b["max_fallback_rate"]))
-    rows.append(("bridge work p99 [ms]", report["bridge"]["p99_ms"], budget["bridge"]["work_p99_ms"]))
-    return [(what, float(v), float(lim), float(v) <= float(lim)) for what, v, lim in rows]
+        ref = paced.get("planner", {})
+        row("planner solve p99 [ms]", p["planner_solve_ms_p99"] or 0.0, b["solve_p99_ms"],
+            ref.get("planner_solve_ms_p99"), "paced alone")
+        row("planner solve max [ms]", p["planner_solve_ms_max"] or 0.0, b["cadence_ms"],
+            ref.get("planner_solve_ms_max"), "paced alone")
+        row("planner fallback rate", p["fallback_rate"], b["max_fallback_rate"], ref.get("fallback_rate"), "paced alone")
+    row("bridge work p99 [ms]", report["bridge"]["p99_ms"], budget["bridge"]["work_p99_ms"],
+        report["bridge_cpu"].get("p99_ms"), "its own CPU time")
+    return rows
 
 
-def run(allocator: str, duration: float, budget_path: Path, client: bool = False, load: bool = False,
-        plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread",
-        floor_seconds: float = 30.0) -> tuple[dict, list]:
+def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, client: bool = False,
+        load: bool = False, plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread",
+        floor_seconds: float = 30.0, absolute_budget_path: Path = ABSOLUTE_BUDGET,
+        stall: tuple[str, float] | None = None) -> tuple[dict, list[Check]]:
+    """Measure the references (lockstep tick, paced-alone flight, platform floor), then the served run
+    (with ``stall`` = (stage, seconds) injected, if given); return the report and both verdicts' checks."""
     budget = tomllib.loads(Path(budget_path).read_text())
+    absolute = tomllib.loads(Path(absolute_budget_path).read_text())
     vehicle = load_vehicle()
-    if abs(budget["tick"]["period_ms"] - vehicle.dt * 1e3) > 1e-9:
-        raise SystemExit(f"error: budget tick period {budget['tick']['period_ms']} ms, vehicle's is {vehicle.dt * 1e3} ms")
-    baseline = mbno_tick_baseline(vehicle, baseline_seconds, realtime=False) if baseline_seconds > 0 else None
-    paced = mbno_tick_baseline(vehicle, baseline_seconds, realtime=True) if baseline_seconds > 0 else None
-    floor = platform_floor(vehicle.dt, floor_seconds) if floor_seconds > 0 else None
+    for name, period in (("budget", budget["stack"]["period_ms"]), ("absolute budget", absolute["tick"]["period_ms"])):
+        if abs(period - vehicle.dt * 1e3) > 1e-9:
+            raise SystemExit(f"error: {name} tick period {period} ms, the vehicle's is {vehicle.dt * 1e3} ms")
+    if baseline_seconds <= 0 or floor_seconds <= 0:
+        raise SystemExit("error: the stack's share needs its references: --baseline-seconds and --floor-seconds > 0")
+    baseline = mbno_tick_baseline(vehicle, baseline_seconds)
+    paced = paced_alone(vehicle, allocator, baseline_seconds)
+    floor = platform_floor(vehicle.dt, floor_seconds)
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
                       api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"), bridge=bridge)
@@ -257,6 +400,8 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
         burner = multiprocessing.Process(target=_burn, args=(time.time() + duration + 30,), daemon=True)
         burner.start()
     server = SitlServer(vehicle, cfg)
+    if stall is not None:
+        inject_stall(server.stack, *stall)
     server.start()
     try:
         with GcMonitor() as gc_monitor:
@@ -265,27 +410,31 @@ def run(allocator: str, duration: float, budget_path: Path, client: bool = False
         server.stop()
         if burner is not None:
             burner.terminate()
-    perf = server.stack.perf
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
-              "baseline": baseline, "paced_baseline": paced, "platform_floor": floor,
+              "stall": None if stall is None else {"stage": stall[0], "ms": 1e3 * stall[1]},
+              "baseline": baseline, "paced_alone": paced, "platform_floor": floor,
               "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
               "overrun_rate": server.clock.overruns / max(1, server.tick),
-              "stages": {name: perf.summary(name) for name in TICK_STAGES},
+              "stages": _stage_summaries(server.stack.perf),
               "start_jitter": server.clock.perf.summary("start_jitter"),
               "bridge": server.bridge.perf.summary("bridge_work"),
+              "bridge_cpu": server.bridge.perf.summary("bridge_cpu"),
               "bridge_counters": dict(server.bridge.counters),
               "garbage_collections": gc_monitor.summary(),
               "final_mode": server.commander.mode.name}
     planner = server.stack.reference_source
     if isinstance(planner, CiLQRPlanner):
-        summary = planner.stats.summary()
-        summary["fallback_rate"] = summary["planner_fallback_windows"] / max(1, summary["planner_windows"])
-        report["planner"] = summary
-    rows = evaluate(report, budget)
+        report["planner"] = _planner_summary(planner)
+    checks = stack_share_checks(report, budget) + platform_checks(report, absolute)
     if plot is not None:
-        _plot(server, planner, plot, budget)
-    return report, rows
+        _plot(server, planner, plot, absolute)
+    return report, checks
+
+
+def verdict(checks: list[Check], which: str) -> list[Check]:
+    """The failed checks of one verdict (STACK or PLATFORM)."""
+    return [c for c in checks if c.verdict == which and not c.ok]
 
 
 def _plot(server, planner, path: Path, budget: dict) -> None:
@@ -318,33 +467,27 @@ def _plot(server, planner, path: Path, budget: dict) -> None:
     plt.close(fig)
 
 
-def print_report(report: dict, rows: list) -> None:
+def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> None:
     print(f"real-time budget: allocator {report['allocator']}, {report['duration_s']:g} s, "
-          f"client {'attached' if report['client'] else 'none'}, load {'one core busy' if report['load'] else 'none'}")
-    base = report.get("baseline")
-    if base:
-        print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
-              f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
-    paced = report.get("paced_baseline")
-    if base and paced:
-        print(f"the same flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
-              f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms; pacing alone: p50 / p99 x baseline "
-              f"{paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
-    floor = report.get("platform_floor")
-    if floor:
-        print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
-              f"overruns {floor['overruns']} ({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
-              f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
+          f"client {'attached' if report['client'] else 'none'}, load {'one core busy' if report['load'] else 'none'}"
+          + (f", stall {report['stall']['ms']:g} ms injected in {report['stall']['stage']}" if report.get("stall") else ""))
+    base, paced, floor = report["baseline"], report["paced_alone"], report["platform_floor"]
+    print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
+          f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
+    print(f"the same allocator paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
+          f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms, {paced['overruns']} overruns; pacing alone: "
+          f"p50 / p99 x lockstep {paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
+    print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
+          f"overruns {floor['overruns']} ({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
+          f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
     print(f"loop thread scheduling: {report.get('loop_scheduling')}; idle CPUs "
           f"{'kept polling (--low-latency-idle)' if report.get('low_latency_idle') else 'may halt'}")
-    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}" + ("   p50 / p99 x baseline" if base else ""))
+    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}   p99 paced alone [ms]")
     for name, s in report["stages"].items():
         if s.get("count"):
-            ratio = f"   {s['p50_ms'] / base['p50_ms']:5.2f} / {s['p99_ms'] / base['p99_ms']:5.2f}" \
-                if base and name == "tick" else ""
-            if ratio and paced:
-                ratio += f"   ({s['p50_ms'] / paced['p50_ms']:.2f} / {s['p99_ms'] / paced['p99_ms']:.2f} x paced alone)"
-            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}{ratio}")
+            ref = paced["stages"][name]
+            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}   "
+                  + (f"{ref['p99_ms']:9.4f}" if ref.get("count") else "        -"))
     per_minute = 60 * report["overruns"] / report["duration_s"]
     print(f"ticks {report['ticks']}, overruns {report['overruns']} ({per_minute:.1f} per minute); start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
           f"flight mode at the end: {report.get('final_mode')}")
@@ -353,19 +496,38 @@ def print_report(report: dict, rows: list) -> None:
         print(f"planner: solves {p['planner_solves']}, solve p50/p99/max {p['planner_solve_ms_p50']:.1f}/"
               f"{p['planner_solve_ms_p99']:.1f}/{p['planner_solve_ms_max']:.1f} ms, late {p['planner_late_plans']}, "
               f"fallback windows {p['planner_fallback_windows']} of {p['planner_windows']}")
-    print(f"bridge ({report['bridge_kind']}): work p99 {report['bridge']['p99_ms']:.3f} ms, {report['bridge_counters'].get('tx_packets', 0)} packets out")
+    cpu = report["bridge_cpu"]
+    print(f"bridge ({report['bridge_kind']}): work p99 {report['bridge']['p99_ms']:.3f} ms"
+          + (f" (CPU p99 {cpu['p99_ms']:.3f} ms)" if cpu.get("count") else "")
+          + f", {report['bridge_counters'].get('tx_packets', 0)} packets out")
     print("garbage collections: " + ", ".join(f"{g} {v['count']} (max {v['max_ms']:.2f} ms)"
                                               for g, v in report["garbage_collections"].items()))
-    print(f"{'check':<30} {'measured':>10} {'budget':>10}  verdict")
-    for what, v, lim, ok in rows:
-        print(f"{what:<30} {v:10.4f} {lim:10.4f}  {'PASS' if ok else 'FAIL'}")
+    for which in (STACK, PLATFORM):
+        print(f"\n{which} verdict{' (enforced)' if which == enforced else ' (printed, not enforced)'}")
+        print(f"{'check':<32} {'measured':>10} {'budget':>10} {'headroom':>10}  verdict  note")
+        for c in checks:
+            if c.verdict == which:
+                budget = "" if math.isnan(c.limit) else f"{c.limit:10.4f}"
+                headroom = "" if math.isnan(c.limit) else f"{c.headroom:10.4f}"
+                print(f"{c.what:<32} {c.measured:10.4f} {budget:>10} {headroom:>10}  {'PASS' if c.ok else 'FAIL':<7}  {c.note}")
+    for which in (STACK, PLATFORM):
+        failed = verdict(checks, which)
+        print(f"{which}: " + ("PASS" if not failed else f"FAIL ({', '.join(c.what for c in failed)})")
+              + (" <- enforced" if which == enforced else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--allocator", choices=("mbno", "cilqr"), default="cilqr")
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--budget", default=str(DEFAULT_BUDGET))
+    ap.add_argument("--budget", default=str(DEFAULT_BUDGET), help="the stack's-share budget file")
+    ap.add_argument("--absolute-budget", default=str(ABSOLUTE_BUDGET), help="the platform's absolute budget file")
+    ap.add_argument("--absolute", action="store_true",
+                    help="enforce the platform's absolute figures against the 2 ms period (a real-time machine: "
+                         "PREEMPT_RT, isolated cores) instead of the stack's share")
+    ap.add_argument("--inject-stall", default=None, metavar="STAGE:MS",
+                    help=f"busy-wait MS ms in every call of one loop stage ({', '.join(STAGE_CALLS)}), "
+                         "to see which check catches a slow stage")
     ap.add_argument("--client", action="store_true", help="attach a pymavlink client streaming offboard setpoints")
     ap.add_argument("--load", action="store_true", help="keep one core busy with a second process")
     ap.add_argument("--bridge", choices=("thread", "process"), default="thread",
@@ -376,32 +538,53 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", default="runs/rt_budget.png")
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
-                    help="seconds of lockstep MBNO measured first as this machine's baseline (0: skip)")
+                    help="seconds of the lockstep MBNO flight (this machine's speed) and of the paced-alone flight")
     ap.add_argument("--floor-seconds", type=float, default=30.0,
                     help="seconds of empty ticks on the loop's clock measured first as this machine's own "
-                         "real-time floor (its overruns are the platform's; 0: skip)")
+                         "real-time floor (its overruns are the platform's)")
     args = ap.parse_args(argv)
     if not args.duration >= 10:
         print("error: --duration must be >= 10 s (take-off takes about 5 s)", file=sys.stderr)
         return 2
-    if not Path(args.budget).exists():
-        print(f"error: no budget file {args.budget}", file=sys.stderr)
+    for path in (args.budget, args.absolute_budget):
+        if not Path(path).exists():
+            print(f"error: no budget file {path}", file=sys.stderr)
+            return 2
+    if not (args.baseline_seconds > 0 and args.floor_seconds > 0):
+        print("error: --baseline-seconds and --floor-seconds must be > 0 (the stack's share is judged against them)",
+              file=sys.stderr)
         return 2
+    stall = None
+    if args.inject_stall is not None:
+        try:
+            stall = parse_stall(args.inject_stall)
+        except ValueError as exc:
+            print(f"error: --inject-stall: {exc}", file=sys.stderr)
+            return 2
+        if stall[0] == "handoff" and args.allocator != "cilqr":
+            print("error: --inject-stall handoff needs --allocator cilqr (with mbno the handoff stage runs nothing)",
+                  file=sys.stderr)
+            return 2
     plot = Path(args.plot) if args.plot else None
     if plot is not None:
         plot.parent.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as scopes:
         idle = scopes.enter_context(low_latency_idle()) if args.low_latency_idle else None
-        report, rows = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
-                           args.baseline_seconds, args.bridge, args.floor_seconds)
+        report, checks = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
+                             args.baseline_seconds, args.bridge, args.floor_seconds, Path(args.absolute_budget), stall)
     report["low_latency_idle"] = bool(idle is not None and idle.granted)
-    print_report(report, rows)
+    enforced = PLATFORM if args.absolute else STACK
+    print_report(report, checks, enforced)
     if args.json:
-        Path(args.json).write_text(json.dumps({"report": report, "checks": [
-            {"check": w, "measured": v, "budget": b, "ok": ok} for w, v, b, ok in rows]}, indent=2))
+        Path(args.json).write_text(json.dumps({"report": report, "enforced": enforced, "checks": [
+            dataclasses.asdict(c) | {"headroom": c.headroom} for c in checks]}, indent=2))
     if plot is not None:
         print(f"histograms: {plot}")
-    return 0 if all(ok for *_, ok in rows) else 1
+    failed = verdict(checks, enforced)
+    if failed:
+        print(f"exit 1: the {enforced} verdict failed: {', '.join(c.what for c in failed)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
