@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import threading
+from collections import Counter
 from pathlib import Path
 from typing import Callable
 
@@ -25,6 +26,7 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
+from flightstack.runtime.perf import PerfCounters
 from flightstack.runtime import (FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle,
                                  warm_up)
 from flightstack.vehicle import VehicleParams
@@ -45,7 +47,23 @@ from .wind import WindSpec
 
 #: Where the MAVLink bridge runs: a thread of this process, or a process of its own (its Python
 #: then never holds the loop's GIL; see mavlink_bridge/process.py).
-BRIDGE_KINDS = {"thread": MavlinkBridge, "process": BridgeProcess}
+class NoBridge:
+    """No MAVLink at all: the loop and its parts alone (tools/rt_budget.py flies it as the paced-alone
+    reference of a served run). MavlinkBridge's interface with nothing behind it."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.counters: Counter[str] = Counter()
+        self.perf = PerfCounters(("bridge_work", "bridge_cpu"))
+        self.statustext_listeners: list = []
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+BRIDGE_KINDS = {"thread": MavlinkBridge, "process": BridgeProcess, "none": NoBridge}
 
 
 @dataclasses.dataclass

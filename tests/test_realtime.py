@@ -1,9 +1,11 @@
-"""Opt-in real-time budget check (wall-clock dependent): ``pytest -m realtime``.
+"""Opt-in real-time budget checks (wall-clock dependent): ``pytest -m realtime``.
 
-Runs the served vehicle in real time with CiLQR and the MAVLink bridge for a short flight and
-checks the default budget file (tools/budgets/default.toml), ratio limits included (each real-
-time tick figure against the same run's lockstep MBNO tick on this machine). Not part of the default suite:
-CI machines are noisy, and a budget is a property of the machine, not of the code.
+Runs the served vehicle in real time with the MAVLink bridge and checks the stack's share of the budget
+(tools/budgets/default.toml): each stage and the tick against the same run's paced-alone flight, the
+overruns against the same run's platform floor. It passes on an ordinary VM when the stack adds nothing,
+and a 0.5 ms stall injected in any one stage fails it, naming the stage. The platform's absolute figures
+(tools/budgets/absolute.toml) are a property of the machine, so they are printed by tools/rt_budget.py
+and enforced only there, with --absolute. Not part of the default suite: it takes minutes of wall time.
 """
 
 import sys
@@ -14,14 +16,27 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))
 
+from flightstack.runtime.stall import STAGE_CALLS  # noqa: E402
+
 
 @pytest.mark.realtime
 @pytest.mark.parametrize("allocator", ["mbno", "cilqr"])
-def test_short_flight_fits_the_default_budget(allocator):
+def test_the_stack_adds_nothing_beyond_the_platform(allocator):
     import rt_budget
-    report, rows = rt_budget.run(allocator, 15.0, ROOT / "tools" / "budgets" / "default.toml")
-    failed = [(what, measured, budget) for what, measured, budget, ok in rows if not ok]
+    report, checks = rt_budget.run(allocator, 15.0)
     assert report["ticks"] > 7000
-    # The ratio budgets (against this run's own lockstep baseline) are among the checks.
-    assert any(what.startswith("tick p99 / lockstep") for what, *_ in rows)
-    assert not failed, f"over budget: {failed}"
+    assert any(c.what == "tick p99 [ms]" for c in checks if c.verdict == rt_budget.STACK)
+    failed = rt_budget.verdict(checks, rt_budget.STACK)
+    assert not failed, "over the stack's share: " + "; ".join(f"{c.what} {c.measured:.4g} > {c.limit:.4g} ({c.note})"
+                                                              for c in failed)
+
+
+@pytest.mark.realtime
+@pytest.mark.parametrize("stage", list(STAGE_CALLS))
+def test_a_half_millisecond_stall_in_any_stage_fails_it_naming_the_stage(stage):
+    """Shorter references than the default (a 0.5 ms stall is many times the noise of a p99)."""
+    import rt_budget
+    report, checks = rt_budget.run("cilqr", 10.0, baseline_seconds=3.0, floor_seconds=5.0, paced_seconds=10.0,
+                                   stall=(stage, 5e-4))
+    failed = {c.what for c in rt_budget.verdict(checks, rt_budget.STACK)}
+    assert f"{stage} p99 [ms]" in failed, failed

@@ -115,8 +115,8 @@ def test_overruns_beyond_the_floor_fail_and_the_headroom_of_a_stage_is_the_stall
     failed = rt_budget.verdict(rt_budget.stack_share_checks(report, budget), rt_budget.STACK)
     assert [c.what for c in failed] == ["tick overruns beyond the floor"]
     check = next(c for c in rt_budget.stack_share_checks(_report(), budget) if c.what == "controller p99 [ms]")
-    ratio = budget["stack"]["stage_p99_ratio"]["controller"]
-    assert check.headroom == pytest.approx(ratio * 0.03 - 0.03)
+    ratio, slack = budget["stack"]["stage_p99_ratio"]["controller"], budget["stack"]["stage_slack_ms"]
+    assert check.headroom == pytest.approx(max(ratio * 0.03, 0.03 + slack) - 0.03)
     just_over = _report("controller", check.headroom * 1.01)
     assert "controller p99 [ms]" in {c.what for c in rt_budget.verdict(rt_budget.stack_share_checks(just_over, budget),
                                                                        rt_budget.STACK)}

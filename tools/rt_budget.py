@@ -15,8 +15,9 @@ Two verdicts, both printed:
 
 - **the stack's share** (enforced by default; tools/budgets/default.toml): what the flight stack adds on
   this machine. Before the served run the same process measures its references: the lockstep MBNO
-  tick (this machine's speed), the same allocator flying the paper scenario paced by the real-time
-  clock with no bridge and no client (what pacing alone costs: a tick after a sleep runs on cold caches),
+  tick (this machine's speed), the same served vehicle and allocator flying the same program paced by
+  the real-time clock with no bridge and no client (what pacing alone costs: a tick after a sleep runs on
+  cold caches),
   and the platform floor (the loop's clock pacing empty ticks: the kernel's and hypervisor's overruns).
   Each stage's p99 and the tick's must stay within a ratio of the paced-alone flight's; the overruns
   beyond the floor and the planner's fallback windows beyond the paced-alone flight's are judged by an
@@ -205,21 +206,25 @@ def _stage_summaries(perf) -> dict:
 
 
 def paced_alone(vehicle, allocator: str, seconds: float) -> dict:
-    """The same allocator flying the paper scenario paced by the real-time clock with no bridge and no
-    client: what pacing by itself costs each stage here (between ticks the core sleeps, and a tick after
-    a sleep runs on cold caches; on our 2-core VM 3.0-5.1x the lockstep p99). The served run's ratio to
-    it is what its neighbours and any slower code add. Per stage summaries, overruns and the planner's."""
-    from sitl.runner import run_scenario
-
+    """The served vehicle with the same allocator flying the same flight program (take-off, then
+    full-pose repositions) on the same real-time clock, with no MAVLink bridge and no client: what the
+    loop costs here with nothing beside it (between ticks the core sleeps, and a tick after a sleep runs
+    on cold caches; on our 2-core VM 3.0-5.1x the lockstep p99). The served run's ratio to it is what
+    its neighbours, and any slower code, add. Per stage summaries, overruns and the planner's."""
+    server = SitlServer(vehicle, ServeConfig(allocator=allocator, bridge="none"))
     with switch_interval_kept():
-        result = run_scenario("paper", allocator, vehicle=vehicle, duration=seconds, realtime=True)
-    stack = result.flight_stack
-    t = result.log["tick_compute_s"][WARM_TICKS:] * 1e3
-    out = {"seconds": seconds, "allocator": allocator, "ticks": len(result.log["tick_compute_s"]),
-           "overruns": int(result.metrics["tick_overruns"]), "stages": _stage_summaries(stack.perf),
+        server.start()
+        try:
+            fly(server, seconds)
+        finally:
+            server.stop()
+    t = server.tick_compute[WARM_TICKS:min(server.tick, server.tick_compute.size)] * 1e3
+    out = {"seconds": seconds, "allocator": allocator, "ticks": server.tick, "overruns": server.clock.overruns,
+           "stages": _stage_summaries(server.stack.perf),
            "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max())}
-    if isinstance(stack.reference_source, CiLQRPlanner):
-        out["planner"] = _planner_summary(stack.reference_source)
+    planner = server.stack.reference_source
+    if isinstance(planner, CiLQRPlanner):
+        out["planner"] = _planner_summary(planner)
     return out
 
 
@@ -282,11 +287,13 @@ def excess_events_p_value(events: int, exposure: float, reference_events: int, r
     return float(binomtest(events, total, share, alternative="greater").pvalue)
 
 
-def _ratio_check(what: str, measured_ms: float, reference_ms: float, ratio: float) -> Check:
-    """measured <= ratio x reference, shown in ms (limit = ratio x reference), so its headroom is a stall."""
-    limit = ratio * reference_ms
+def _ratio_check(what: str, measured_ms: float, reference_ms: float, ratio: float, slack_ms: float = 0.0) -> Check:
+    """measured <= max(ratio x reference, reference + slack), shown in ms, so that its headroom is a
+    stall; the slack keeps microsecond-scale noise of a tiny stage from failing it."""
+    limit = max(ratio * reference_ms, reference_ms + slack_ms)
     return Check(STACK, what, measured_ms, limit, measured_ms <= limit,
-                 f"{measured_ms / reference_ms:.2f}x paced alone (budget {ratio:g}x)" if reference_ms > 0 else "")
+                 f"{measured_ms / reference_ms:.2f}x paced alone (budget {ratio:g}x or +{slack_ms:g} ms)"
+                 if reference_ms > 0 else "")
 
 
 def _events_check(what: str, events: int, exposure: float, ref_events: int, ref_exposure: float, alpha: float,
@@ -304,10 +311,11 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
     alpha = float(share["alpha"])
     paced = report["paced_alone"]
     rows = []
+    slack = float(share["stage_slack_ms"])
     for stage, ratio in share["stage_p99_ratio"].items():
         run_stage, ref_stage = report["stages"][stage], paced["stages"][stage]
         if run_stage.get("count") and ref_stage.get("count"):
-            rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio)))
+            rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio), slack))
     floor = report["platform_floor"]
     rows.append(_events_check("tick overruns beyond the floor", report["overruns"], report["ticks"],
                               floor["overruns"], floor["ticks"], alpha, "ticks; the floor's empty ticks"))
@@ -378,7 +386,7 @@ def platform_checks(report: dict, budget: dict) -> list[Check]:
 def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, client: bool = False,
         load: bool = False, plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread",
         floor_seconds: float = 30.0, absolute_budget_path: Path = ABSOLUTE_BUDGET,
-        stall: tuple[str, float] | None = None) -> tuple[dict, list[Check]]:
+        stall: tuple[str, float] | None = None, paced_seconds: float = 20.0) -> tuple[dict, list[Check]]:
     """Measure the references (lockstep tick, paced-alone flight, platform floor), then the served run
     (with ``stall`` = (stage, seconds) injected, if given); return the report and both verdicts' checks."""
     budget = tomllib.loads(Path(budget_path).read_text())
@@ -387,10 +395,11 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
     for name, period in (("budget", budget["stack"]["period_ms"]), ("absolute budget", absolute["tick"]["period_ms"])):
         if abs(period - vehicle.dt * 1e3) > 1e-9:
             raise SystemExit(f"error: {name} tick period {period} ms, the vehicle's is {vehicle.dt * 1e3} ms")
-    if baseline_seconds <= 0 or floor_seconds <= 0:
-        raise SystemExit("error: the stack's share needs its references: --baseline-seconds and --floor-seconds > 0")
+    if baseline_seconds <= 0 or floor_seconds <= 0 or paced_seconds < 10:
+        raise SystemExit("error: the stack's share needs its references: --baseline-seconds and --floor-seconds > 0, "
+                         "--paced-seconds >= 10")
     baseline = mbno_tick_baseline(vehicle, baseline_seconds)
-    paced = paced_alone(vehicle, allocator, baseline_seconds)
+    paced = paced_alone(vehicle, allocator, paced_seconds)
     floor = platform_floor(vehicle.dt, floor_seconds)
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
@@ -474,7 +483,7 @@ def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> No
     base, paced, floor = report["baseline"], report["paced_alone"], report["platform_floor"]
     print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
           f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
-    print(f"the same allocator paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
+    print(f"the same vehicle and flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
           f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms, {paced['overruns']} overruns; pacing alone: "
           f"p50 / p99 x lockstep {paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
     print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
@@ -538,7 +547,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", default="runs/rt_budget.png")
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
-                    help="seconds of the lockstep MBNO flight (this machine's speed) and of the paced-alone flight")
+                    help="seconds of the lockstep MBNO flight measured first (this machine's speed)")
+    ap.add_argument("--paced-seconds", type=float, default=20.0,
+                    help="seconds of the paced-alone flight (the same vehicle and program, no bridge, no client)")
     ap.add_argument("--floor-seconds", type=float, default=30.0,
                     help="seconds of empty ticks on the loop's clock measured first as this machine's own "
                          "real-time floor (its overruns are the platform's)")
@@ -550,9 +561,9 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).exists():
             print(f"error: no budget file {path}", file=sys.stderr)
             return 2
-    if not (args.baseline_seconds > 0 and args.floor_seconds > 0):
-        print("error: --baseline-seconds and --floor-seconds must be > 0 (the stack's share is judged against them)",
-              file=sys.stderr)
+    if not (args.baseline_seconds > 0 and args.floor_seconds > 0 and args.paced_seconds >= 10):
+        print("error: --baseline-seconds and --floor-seconds must be > 0 and --paced-seconds >= 10 "
+              "(the stack's share is judged against them)", file=sys.stderr)
         return 2
     stall = None
     if args.inject_stall is not None:
@@ -571,7 +582,8 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.ExitStack() as scopes:
         idle = scopes.enter_context(low_latency_idle()) if args.low_latency_idle else None
         report, checks = run(args.allocator, args.duration, Path(args.budget), args.client, args.load, plot,
-                             args.baseline_seconds, args.bridge, args.floor_seconds, Path(args.absolute_budget), stall)
+                             args.baseline_seconds, args.bridge, args.floor_seconds, Path(args.absolute_budget), stall,
+                             args.paced_seconds)
     report["low_latency_idle"] = bool(idle is not None and idle.granted)
     enforced = PLATFORM if args.absolute else STACK
     print_report(report, checks, enforced)
