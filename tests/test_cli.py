@@ -32,16 +32,25 @@ def test_run_writes_log_and_metrics(tmp_path, capsys):
     assert "position error mean" in capsys.readouterr().out
 
 
+# Every bad input README's `sitl run` reference lists ends with one line on stderr and exit code 2.
 @pytest.mark.parametrize("args, message", [
     (["--scenario", "nope"], "unknown scenario"),
     (["--allocator", "nope"], "unknown allocator"),
     (["--duration", "-1"], "--duration"),
     (["--vehicle", "/nonexistent.toml"], "no such vehicle file"),
+    (["--allocator", "cilqr", "--realtime", "--latency", "zero"], "lockstep"),
+    (["--substeps", "0"], "--substeps"),
+    (["--allocator", "cilqr", "--smoothing", "-1"], "--smoothing"),
+    (["--allocator", "cilqr", "--thrust-margin", "-0.5"], "--thrust-margin"),
 ])
-def test_bad_arguments_give_one_line_error(args, message, capsys):
-    assert main(["run", "--quiet"] + args) != 0
+def test_bad_arguments_give_one_line_error_and_exit_code_2(args, message, capsys):
+    try:
+        code = main(["run", "--quiet"] + args)
+    except SystemExit as exc:          # argparse's own errors
+        code = exc.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
+    assert message in err and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
@@ -49,7 +58,7 @@ def test_unwritable_out_dir(tmp_path, capsys):
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
-    assert main(["run", "--quiet", "--out", str(locked / "sub")]) != 0
+    assert main(["run", "--quiet", "--out", str(locked / "sub")]) == 2
 
 
 def test_out_dir_that_is_a_file_fails_cleanly(tmp_path):
@@ -57,6 +66,6 @@ def test_out_dir_that_is_a_file_fails_cleanly(tmp_path):
     blocker.write_text("x")
     proc = subprocess.run([sys.executable, "-m", "sitl", "run", "--quiet", "--out", str(blocker / "sub")],
                           capture_output=True, text=True)
-    assert proc.returncode != 0
+    assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot create output directory" in lines[0]
