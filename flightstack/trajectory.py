@@ -30,6 +30,11 @@ def rest_to_rest_profile(tau: float, duration: float) -> tuple[float, float, flo
     return s, ds, dds
 
 
+#: The profile's peak speed over its mean speed: ds/dt peaks at tau = 1/2, at 35/16 of 1/T. A leg of
+#: length d flown in T peaks at 2.1875 d / T, so a speed limit v needs T >= 2.1875 d / v.
+PROFILE_PEAK_TO_MEAN = 35.0 / 16.0
+
+
 @njit(**KERNEL)
 def segment_rows(times, t_start, duration, position_start, position_end, attitude_start, rotation, out):
     """Stage rows of one segment at times (T,) [s] into out (T, 24):

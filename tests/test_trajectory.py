@@ -1,6 +1,7 @@
 """The 7th-order rest-to-rest profile and pose segments: boundary conditions and derivatives."""
 
 import numpy as np
+import pytest
 
 from flightstack.equations import so3_log
 from flightstack.trajectory import paper_trajectory, rest_to_rest_profile
@@ -38,3 +39,12 @@ def test_vectorized_rows_equal_scalar_samples():
     rows = traj.sample_rows(t)
     scalar = rhno.pack_stage([traj.sample(x) for x in t])
     assert np.max(np.abs(rows - scalar)) < 1e-12
+
+
+def test_profile_peak_to_mean_is_the_profiles_own_peak_speed():
+    """The constant the navigator sizes its legs with is the rest-to-rest profile's peak speed times T."""
+    from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, rest_to_rest_profile
+
+    duration = 3.0
+    peak = max(rest_to_rest_profile(tau, duration)[1] for tau in np.linspace(0.0, 1.0, 10001)) * duration
+    assert PROFILE_PEAK_TO_MEAN == pytest.approx(peak, rel=1e-9)

@@ -21,13 +21,12 @@ from ..equations import so3_exp, so3_log
 from ..messages import Reference, StateEstimate
 from ..setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
 from ..shaper import SetpointShaper
-from ..trajectory import PoseSegment, PoseTrajectory
+from ..trajectory import PROFILE_PEAK_TO_MEAN, PoseSegment, PoseTrajectory
 from .land_detector import LandDetector
 from .offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 from .params import MAX_CRUISE_SPEED, CommanderParams
 from .status import CommandResult, MissionState, NavMode, VehicleStatus
 
-PROFILE_PEAK_TO_MEAN = 2.1875      # the 7th-order rest-to-rest profile peaks at this times its mean speed
 MIN_LEG_DURATION = 1.0             # s   shortest leg, so that tiny moves are not violent
 LAND_TARGET_DEPTH = 0.3            # m   a landing aims below the ground so that contact, not the profile, ends it
 TAKEOFF_COMPLAIN_MARGIN = 0.1      # m   a takeoff altitude this much below MIS_TAKEOFF_ALT is warned about (PX4)
