@@ -75,7 +75,7 @@ def _report(stall_stage: str | None = None, stall_ms: float = 0.5, planner: bool
         "paced_alone": {"stages": {name: _stage(v, 5000) for name, v in paced.items()}, "p50_ms": 0.08,
                         "p99_ms": 0.25, "max_ms": 1.0, "overruns": 1, "ticks": 5000},
         "platform_floor": {"ticks": 15000, "overruns": 4, "overrun_rate": 4 / 15000, "start_jitter_p99_ms": 0.6,
-                           "start_jitter_max_ms": 12.0},
+                           "start_jitter_max_ms": 12.0, "overruns_before_after": (2, 2)},
         "baseline": {"p50_ms": 0.04, "p99_ms": 0.07, "max_ms": 0.5},
         "start_jitter": {"p99_ms": 0.7}, "bridge": {"p99_ms": 3.0}, "bridge_cpu": _stage(0.4),
     }

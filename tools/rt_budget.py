@@ -55,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from flightstack.navigation.status import NavMode  # noqa: E402
 from flightstack.planner import CiLQRPlanner  # noqa: E402
 from flightstack.runtime import TICK_STAGES, low_latency_idle  # noqa: E402
 from flightstack.runtime.stall import STAGE_CALLS, inject_stall, parse_stall  # noqa: E402
@@ -72,8 +73,35 @@ def _burn(stop_at: float) -> None:
         x += 1
 
 
-def fly(server: SitlServer, duration: float, client: "OffboardClient | None" = None) -> None:
-    """Arm, take off, then alternate full-pose repositions (or let the client fly offboard)."""
+def offboard_leg(t: float) -> tuple[float, float]:
+    """The offboard client's program, t s after it starts: the north position [m, NED, at 2 m height]
+    and half the pitch angle [rad] of the attitude setpoint; a step of both every 6 s."""
+    first = int(t // 6.0) % 2 == 0
+    return (0.5, 0.25) if first else (-0.5, -0.25)
+
+
+def _stream_offboard_in_process(server: SitlServer, end: float) -> None:
+    """The client's program fed to the commander directly at 50 Hz (no MAVLink), OFFBOARD requested once
+    airborne: the paced-alone flight of a ``--client`` run flies what the client flies."""
+    from mavlink_bridge import frames
+
+    c = server.commander
+    start = time.monotonic()
+    requested = False
+    while time.monotonic() < end:
+        north, half = offboard_leg(time.monotonic() - start)
+        attitude = frames.attitude_from_ned(frames.quaternion_to_rotation([math.cos(half), 0.0, math.sin(half), 0.0]))
+        c.offboard_setpoint(frames.ned_to_enu(np.array([north, 0.0, -2.0])) + c.home, attitude)
+        if not requested and not c.landed:
+            c.set_mode(NavMode.OFFBOARD)
+            requested = True
+        time.sleep(0.02)
+
+
+def fly(server: SitlServer, duration: float, client: "OffboardClient | None" = None,
+        offboard_in_process: bool = False) -> None:
+    """Arm, take off, then alternate full-pose repositions, or let the client fly offboard (or, with
+    ``offboard_in_process``, feed its program to the commander directly)."""
     c = server.commander
     while server.telemetry() is None:
         time.sleep(0.01)
@@ -85,6 +113,9 @@ def fly(server: SitlServer, duration: float, client: "OffboardClient | None" = N
         while time.monotonic() < end:
             time.sleep(0.1)
         client.stop()
+        return
+    if offboard_in_process:
+        _stream_offboard_in_process(server, end)
         return
     leg = 0
     next_leg = time.monotonic() + 5.0
@@ -109,12 +140,9 @@ def _offboard_client(api_port: int, duration: float, stop) -> None:
     start = time.monotonic()
     mode_requested = False
     while not stop.is_set() and time.monotonic() - start < duration + 5.0:
-        t = time.monotonic() - start
-        leg = int(t // 6.0)
-        x = 0.5 if leg % 2 == 0 else -0.5
+        x, half = offboard_leg(time.monotonic() - start)
         conn.mav.set_position_target_local_ned_send(0, 1, 1, ML.MAV_FRAME_LOCAL_NED, 0b110111111000,
                                                     x, 0.0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0)
-        half = 0.25 if leg % 2 == 0 else -0.25
         conn.mav.set_attitude_target_send(0, 1, 1, 0b111, [math.cos(half), 0.0, math.sin(half), 0.0], 0, 0, 0, 0.5)
         while (msg := conn.recv_match(blocking=False)) is not None:
             if not mode_requested and msg.get_type() == "EXTENDED_SYS_STATE" and \
@@ -205,9 +233,10 @@ def _stage_summaries(perf) -> dict:
     return {name: perf.summary(name) for name in TICK_STAGES}
 
 
-def paced_alone(vehicle, allocator: str, seconds: float) -> dict:
+def paced_alone(vehicle, allocator: str, seconds: float, offboard: bool = False) -> dict:
     """The served vehicle with the same allocator flying the same flight program (take-off, then
-    full-pose repositions) on the same real-time clock, with no MAVLink bridge and no client: what the
+    full-pose repositions, or with ``offboard`` the client's setpoints fed to the commander directly)
+    on the same real-time clock, with no MAVLink bridge and no client: what the
     loop costs here with nothing beside it (between ticks the core sleeps, and a tick after a sleep runs
     on cold caches; on our 2-core VM 3.0-5.1x the lockstep p99). The served run's ratio to it is what
     its neighbours, and any slower code, add. Per stage summaries, overruns and the planner's."""
@@ -215,7 +244,7 @@ def paced_alone(vehicle, allocator: str, seconds: float) -> dict:
     with switch_interval_kept():
         server.start()
         try:
-            fly(server, seconds)
+            fly(server, seconds, offboard_in_process=offboard)
         finally:
             server.stop()
     t = server.tick_compute[WARM_TICKS:min(server.tick, server.tick_compute.size)] * 1e3
@@ -251,6 +280,16 @@ def platform_floor(period: float, seconds: float) -> dict:
     return {"seconds": seconds, "ticks": ticks, "overruns": clock.overruns, "overrun_rate": clock.overruns / max(1, ticks),
             "start_jitter_p99_ms": jitter.get("p99_ms"), "start_jitter_max_ms": jitter.get("max_ms"),
             "scheduling": scheduling.policy}
+
+
+def merged_floor(a: dict, b: dict) -> dict:
+    """Two floor measurements as one: counts summed, jitter the worse of the two."""
+    ticks, overruns = a["ticks"] + b["ticks"], a["overruns"] + b["overruns"]
+    return {"seconds": a["seconds"] + b["seconds"], "ticks": ticks, "overruns": overruns,
+            "overrun_rate": overruns / max(1, ticks), "overruns_before_after": (a["overruns"], b["overruns"]),
+            "start_jitter_p99_ms": max(a["start_jitter_p99_ms"] or 0.0, b["start_jitter_p99_ms"] or 0.0),
+            "start_jitter_max_ms": max(a["start_jitter_max_ms"] or 0.0, b["start_jitter_max_ms"] or 0.0),
+            "scheduling": a["scheduling"]}
 
 
 @dataclass(frozen=True)
@@ -399,8 +438,10 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
         raise SystemExit("error: the stack's share needs its references: --baseline-seconds and --floor-seconds > 0, "
                          "--paced-seconds >= 10")
     baseline = mbno_tick_baseline(vehicle, baseline_seconds)
-    paced = paced_alone(vehicle, allocator, paced_seconds)
-    floor = platform_floor(vehicle.dt, floor_seconds)
+    paced = paced_alone(vehicle, allocator, paced_seconds, offboard=client)
+    # The floor in two halves, before and after the served run, so that a platform whose noise drifts
+    # (a neighbour VM, a CI runner's other jobs) is sampled on both sides of it.
+    floor_before = platform_floor(vehicle.dt, floor_seconds / 2)
     gcs, gcs_local, api, api_local = free_udp_ports(4)
     cfg = ServeConfig(allocator=allocator, gcs_port=gcs, gcs_local_port=gcs_local, api_port=api,
                       api_local_port=api_local, tlog=str(Path(tempfile.mkdtemp()) / "rt_budget.tlog"), bridge=bridge)
@@ -419,6 +460,7 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
         server.stop()
         if burner is not None:
             burner.terminate()
+    floor = merged_floor(floor_before, platform_floor(vehicle.dt, floor_seconds / 2))
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
               "stall": None if stall is None else {"stage": stall[0], "ms": 1e3 * stall[1]},
               "baseline": baseline, "paced_alone": paced, "platform_floor": floor,
@@ -486,8 +528,9 @@ def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> No
     print(f"the same vehicle and flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
           f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms, {paced['overruns']} overruns; pacing alone: "
           f"p50 / p99 x lockstep {paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
-    print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s, {floor['scheduling']}, this run): "
-          f"overruns {floor['overruns']} ({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
+    print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s in halves before and after the flight, "
+          f"{floor['scheduling']}, this run): overruns {floor['overruns']} {tuple(floor['overruns_before_after'])} "
+          f"({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
           f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
     print(f"loop thread scheduling: {report.get('loop_scheduling')}; idle CPUs "
           f"{'kept polling (--low-latency-idle)' if report.get('low_latency_idle') else 'may halt'}")
