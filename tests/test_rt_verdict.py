@@ -75,7 +75,8 @@ def _report(stall_stage: str | None = None, stall_ms: float = 0.5, planner: bool
         "paced_alone": {"stages": {name: _stage(v, 5000) for name, v in paced.items()}, "p50_ms": 0.08,
                         "p99_ms": 0.25, "max_ms": 1.0, "overruns": 1, "ticks": 5000},
         "platform_floor": {"ticks": 15000, "overruns": 4, "overrun_rate": 4 / 15000, "start_jitter_p99_ms": 0.6,
-                           "start_jitter_max_ms": 12.0, "overruns_before_after": (2, 2)},
+                           "start_jitter_max_ms": 12.0, "overruns_before_after": (2, 2),
+                           "unit_p50_ms": 0.05, "unit_p99_ms": 0.1},
         "baseline": {"p50_ms": 0.04, "p99_ms": 0.07, "max_ms": 0.5},
         "start_jitter": {"p99_ms": 0.7}, "bridge": {"p99_ms": 3.0}, "bridge_cpu": _stage(0.4),
     }
@@ -105,7 +106,22 @@ def test_a_clean_run_passes_the_stack_share_and_the_platform_explains_its_absolu
 def test_a_half_millisecond_stall_in_any_stage_fails_that_stage_and_the_tick(stage):
     budget, _ = _budgets()
     failed = {c.what for c in rt_budget.verdict(rt_budget.stack_share_checks(_report(stage), budget), rt_budget.STACK)}
-    assert failed == {f"{stage} p99 [ms]", "tick p99 [ms]"}
+    assert failed == {f"{stage} p99 [ms]", "tick p99 [ms]", f"{stage} p99 in platform units",
+                      "tick p99 in platform units"}
+
+
+@pytest.mark.parametrize("stage", list(STAGE_CALLS))
+def test_a_stage_twice_as_slow_in_both_flights_fails_in_platform_units_only(stage):
+    """A regression in the stack's own code slows the paced-alone reference too: the ratio to it stays
+    1, the platform units see it."""
+    budget, _ = _budgets()
+    report = _report()
+    units = budget["stack"]["stage_p99_units"][stage]
+    slow = units * report["platform_floor"]["unit_p99_ms"] * 1.2
+    for stages in (report["stages"], report["paced_alone"]["stages"]):
+        stages[stage] = _stage(slow, stages[stage]["count"])
+    failed = {c.what for c in rt_budget.verdict(rt_budget.stack_share_checks(report, budget), rt_budget.STACK)}
+    assert failed == {f"{stage} p99 in platform units"}
 
 
 def test_overruns_beyond_the_floor_fail_and_the_headroom_of_a_stage_is_the_stall_it_tolerates():

@@ -263,23 +263,46 @@ def _planner_summary(planner: CiLQRPlanner) -> dict:
     return summary
 
 
+_REFERENCE_MATRIX = np.linspace(-1.0, 1.0, 64).reshape(8, 8)
+
+
+def reference_work() -> float:
+    """A fixed piece of work in the shape of a loop stage (small numpy arrays and Python glue, about
+    20-60 us), none of it the flight stack's code: timed on every tick of the platform floor, it is this
+    machine's unit for a paced stage, cold caches after each sleep included. A stage that really gets
+    slower moves against it; a slower machine moves both."""
+    x = np.ones(8)
+    for _ in range(10):
+        x = _REFERENCE_MATRIX @ x
+        x = x / (1.0 + np.abs(x).max())
+    return float(x[0])
+
+
 def platform_floor(period: float, seconds: float) -> dict:
     """This machine's own real-time floor, measured in the same run: the loop's clock
-    (RealTimeClock, the loop thread's pinning and SCHED_FIFO where granted) pacing empty ticks for
-    ``seconds``. Its overruns are the kernel's and the hypervisor's (a VM's vCPU can be stopped for
-    tens of ms), not the flight stack's; ``tools/platform_jitter.c`` measures the same in C."""
+    (RealTimeClock, the loop thread's pinning and SCHED_FIFO where granted) pacing ticks that do only
+    ``reference_work`` for ``seconds``. Its overruns are the kernel's and the hypervisor's (a VM's vCPU
+    can be stopped for tens of ms), not the flight stack's (``tools/platform_jitter.c`` measures the same
+    in C); the reference work's time per tick is the platform's unit for the stages."""
     from flightstack.runtime import RealTimeClock, loop_thread_scope
 
     ticks = int(seconds / period)
+    work = np.zeros(ticks)
+    clock_now = time.perf_counter
     with switch_interval_kept():
         clock = RealTimeClock(period)
         with loop_thread_scope() as scheduling:
             for tick in range(ticks):
                 clock.wait_for_tick(tick)
+                t0 = clock_now()
+                reference_work()
+                work[tick] = clock_now() - t0
     jitter = clock.perf.summary("start_jitter")
+    work_ms = work[WARM_TICKS:] * 1e3
     return {"seconds": seconds, "ticks": ticks, "overruns": clock.overruns, "overrun_rate": clock.overruns / max(1, ticks),
             "start_jitter_p99_ms": jitter.get("p99_ms"), "start_jitter_max_ms": jitter.get("max_ms"),
-            "scheduling": scheduling.policy}
+            "scheduling": scheduling.policy, "unit_p50_ms": float(np.percentile(work_ms, 50)),
+            "unit_p99_ms": float(np.percentile(work_ms, 99))}
 
 
 def merged_floor(a: dict, b: dict) -> dict:
@@ -289,7 +312,8 @@ def merged_floor(a: dict, b: dict) -> dict:
             "overrun_rate": overruns / max(1, ticks), "overruns_before_after": (a["overruns"], b["overruns"]),
             "start_jitter_p99_ms": max(a["start_jitter_p99_ms"] or 0.0, b["start_jitter_p99_ms"] or 0.0),
             "start_jitter_max_ms": max(a["start_jitter_max_ms"] or 0.0, b["start_jitter_max_ms"] or 0.0),
-            "scheduling": a["scheduling"]}
+            "scheduling": a["scheduling"], "unit_p50_ms": 0.5 * (a["unit_p50_ms"] + b["unit_p50_ms"]),
+            "unit_p99_ms": 0.5 * (a["unit_p99_ms"] + b["unit_p99_ms"])}
 
 
 @dataclass(frozen=True)
@@ -356,6 +380,14 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
         if run_stage.get("count") and ref_stage.get("count"):
             rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio), slack))
     floor = report["platform_floor"]
+    unit = floor["unit_p99_ms"]
+    for stage, units in share.get("stage_p99_units", {}).items():
+        run_stage = report["stages"][stage]
+        if run_stage.get("count"):
+            limit = float(units) * unit
+            rows.append(Check(STACK, f"{stage} p99 in platform units", run_stage["p99_ms"], limit,
+                              run_stage["p99_ms"] <= limit,
+                              f"{run_stage['p99_ms'] / unit:.2f} units of {unit:.4f} ms (budget {float(units):g})"))
     rows.append(_events_check("tick overruns beyond the floor", report["overruns"], report["ticks"],
                               floor["overruns"], floor["ticks"], alpha, "ticks; the floor's empty ticks"))
     if report.get("planner") and paced.get("planner"):
@@ -528,10 +560,15 @@ def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> No
     print(f"the same vehicle and flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
           f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms, {paced['overruns']} overruns; pacing alone: "
           f"p50 / p99 x lockstep {paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
-    print(f"platform floor (empty ticks on the loop's clock, {floor['seconds']:g} s in halves before and after the flight, "
+    print(f"platform floor (ticks of reference work only on the loop's clock, {floor['seconds']:g} s in halves before and after the flight, "
           f"{floor['scheduling']}, this run): overruns {floor['overruns']} {tuple(floor['overruns_before_after'])} "
           f"({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
-          f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms")
+          f"p99 {floor['start_jitter_p99_ms']:.3f} max {floor['start_jitter_max_ms']:.1f} ms; the platform unit "
+          f"(reference work per paced tick) p50 {floor['unit_p50_ms']:.4f} p99 {floor['unit_p99_ms']:.4f} ms")
+    before, after = floor["overruns_before_after"]
+    half = floor["ticks"] // 2
+    print(f"the overrun test on the floor's own halves, after against before (nothing differs but the time: a "
+          f"false-failure sample): p = {excess_events_p_value(after, half, before, half):.2g}")
     print(f"loop thread scheduling: {report.get('loop_scheduling')}; idle CPUs "
           f"{'kept polling (--low-latency-idle)' if report.get('low_latency_idle') else 'may halt'}")
     print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}   p99 paced alone [ms]")
