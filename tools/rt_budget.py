@@ -18,7 +18,8 @@ Two verdicts, both printed:
   tick (this machine's speed), the same served vehicle and allocator flying the same program paced by
   the real-time clock with no bridge and no client (what pacing alone costs: a tick after a sleep runs on
   cold caches),
-  and the platform floor (the loop's clock pacing empty ticks: the kernel's and hypervisor's overruns).
+  and the platform floor (the loop's clock pacing ticks of a fixed reference work only: the kernel's and
+  hypervisor's overruns, and the unit a paced stage is measured in).
   Each stage's p99 and the tick's must stay within a ratio of the paced-alone flight's; the overruns
   beyond the floor and the planner's fallback windows beyond the paced-alone flight's are judged by an
   exact one-sided test of two Poisson rates at alpha = 0.001 (a clean run on a stationary platform fails
@@ -389,7 +390,7 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
                               run_stage["p99_ms"] <= limit,
                               f"{run_stage['p99_ms'] / unit:.2f} units of {unit:.4f} ms (budget {float(units):g})"))
     rows.append(_events_check("tick overruns beyond the floor", report["overruns"], report["ticks"],
-                              floor["overruns"], floor["ticks"], alpha, "ticks; the floor's empty ticks"))
+                              floor["overruns"], floor["ticks"], alpha, "ticks; the floor's"))
     if report.get("planner") and paced.get("planner"):
         run_p, ref_p = report["planner"], paced["planner"]
         if run_p["planner_solve_ms_p99"] is not None and ref_p["planner_solve_ms_p99"] is not None:
@@ -409,7 +410,7 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
 
 def platform_checks(report: dict, budget: dict) -> list[Check]:
     """The platform's absolute figures against the 2 ms period (tools/budgets/absolute.toml), each failure
-    told whether the platform alone (the paced-alone flight, the floor's empty ticks) already fails it."""
+    told whether the platform alone (the paced-alone flight, the floor) already fails it."""
     paced, floor, base = report["paced_alone"], report["platform_floor"], report["baseline"]
     rows = []
 
@@ -631,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--paced-seconds", type=float, default=20.0,
                     help="seconds of the paced-alone flight (the same vehicle and program, no bridge, no client)")
     ap.add_argument("--floor-seconds", type=float, default=30.0,
-                    help="seconds of empty ticks on the loop's clock measured first as this machine's own "
+                    help="seconds of reference-work ticks on the loop's clock, half before and half after the flight, as this machine's own "
                          "real-time floor (its overruns are the platform's)")
     args = ap.parse_args(argv)
     if not args.duration >= 10:
