@@ -31,7 +31,6 @@ import socket
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -42,6 +41,7 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
 from flightstack.vehicle import VehicleParams
 
+from .link import Link, LinkConfig, TokenBucket  # noqa: F401  (LinkConfig: the public import path)
 from .commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
 from .log_protocol import LogProtocol, LogSource
 from .ftp import Ftp
@@ -81,54 +81,6 @@ ANSWER_RATE = 200.0
 #: carries on (PX4's NAV_DLL_ACT 0: a mission in progress is flown to its end); the loss is
 #: counted and announced, and so is the link's return.
 LINK_LOSS_S = 10.0
-
-
-@dataclass
-class LinkConfig:
-    name: str
-    local_port: int           # port we bind
-    remote_port: int          # where we send until a peer writes to us
-    remote_host: str = "127.0.0.1"
-    bind_host: str = "127.0.0.1"
-
-
-class TokenBucket:
-    """At most ``burst`` tokens at once, refilled at ``rate`` per second."""
-
-    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
-        self.rate, self.burst = rate, burst
-        self.tokens = float(burst)
-        self._clock = clock
-        self._last = clock()
-
-    def ready(self) -> bool:
-        """Is a token there (refilling first)?"""
-        now = self._clock()
-        self.tokens = min(self.burst, self.tokens + (now - self._last) * self.rate)
-        self._last = now
-        return self.tokens >= 1.0
-
-    def take(self) -> bool:
-        if not self.ready():
-            return False
-        self.tokens -= 1.0
-        return True
-
-
-@dataclass
-class _Link:
-    config: LinkConfig
-    sock: socket.socket
-    mav: ML.MAVLink
-    remote: tuple
-    answers: TokenBucket
-    last_rx: float = 0.0
-    param_list: int | None = None          # index of the next PARAM_VALUE of a list in progress
-    peer: tuple[int, int] = (0, 0)         # (system, component) of the message being handled: answers
-                                           # are addressed to it (MAVProxy drops requests not for it)
-    link_id: int = 0                       # MAVLink 2 signing's link id (the link's index)
-    lost: bool = False                     # quiet for LINK_LOSS_S after having talked
-    parser: ML.MAVLink | None = None       # when signing, a parser apart from the signing packer
 
 
 class MavlinkBridge:
@@ -185,7 +137,7 @@ class MavlinkBridge:
                      Offboard(self), Timesync(self), Ftp(self), SetupSigning(self)):
             self.receiver.add(part.message_handlers())
         self.commands.add(self.streams.command_handlers())
-        self.links: list[_Link] = []
+        self.links: list[Link] = []
         for cfg in links:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -194,7 +146,7 @@ class MavlinkBridge:
             sock.setblocking(False)
             mav = ML.MAVLink(None, srcSystem=sysid, srcComponent=compid)
             mav.robust_parsing = True
-            link = _Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port), TokenBucket(answer_rate, answer_burst),
+            link = Link(cfg, sock, mav, (cfg.remote_host, cfg.remote_port), TokenBucket(answer_rate, answer_burst),
                          link_id=len(self.links))
             if signing is not None:
                 # pymavlink's parser would check signatures itself once its packer has a key (and
@@ -261,7 +213,7 @@ class MavlinkBridge:
                 self._stop.wait(max(RX_FLOOD_PAUSE, work * (1.0 / RX_FLOOD_DUTY - 1.0)))
 
     # The steps of an iteration, callable one at a time by tests on an unstarted bridge.
-    def _receive(self, link: _Link) -> bool:
+    def _receive(self, link: Link) -> bool:
         return self.receiver.receive(link)
 
     def _check_link_loss(self, now: float) -> None:
@@ -288,7 +240,7 @@ class MavlinkBridge:
         if self.tlog is not None:
             self.tlog.write(buf)
 
-    def send(self, link: _Link, msg) -> None:
+    def send(self, link: Link, msg) -> None:
         try:
             if self.signing is not None:
                 self.signing.stamp(link.mav)
@@ -304,7 +256,7 @@ class MavlinkBridge:
         for link in self.links:
             self.send(link, msg)
 
-    def answer(self, link: _Link, msg) -> None:
+    def answer(self, link: Link, msg) -> None:
         """Send an answer to a request, if the link's answer budget allows (telemetry is not one)."""
         if not link.answers.take():
             self.counters["tx_answers_suppressed"] += 1
@@ -312,7 +264,7 @@ class MavlinkBridge:
         self.counters["tx_answers"] += 1
         self.send(link, msg)
 
-    def statustext(self, text: str, severity: int = ML.MAV_SEVERITY_INFO, link: _Link | None = None) -> None:
+    def statustext(self, text: str, severity: int = ML.MAV_SEVERITY_INFO, link: Link | None = None) -> None:
         """To every link (news of the vehicle), or to one as an answer (about its request)."""
         msg = ML.MAVLink_statustext_message(severity, text[:STATUSTEXT_LEN].encode())
         if link is None:

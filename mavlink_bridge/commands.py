@@ -20,7 +20,7 @@ from . import frames
 from .modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge
+    from .link import BridgeServices
     from .receiver import MessageHandler
 
 #: MAV_CMD_COMPONENT_ARM_DISARM's param2 that forces a disarm in flight (PX4's and ArduPilot's value).
@@ -61,7 +61,7 @@ def _all_finite(values) -> bool:
 class Commands:
     """The command table of a bridge and the ACKs."""
 
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
         self.handlers: dict[int, CommandHandler] = {
             ML.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,

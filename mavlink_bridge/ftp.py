@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge
+    from .link import BridgeServices
     from .receiver import MessageHandler
 
 #: The FTP header inside FILE_TRANSFER_PROTOCOL.payload: seq_number, session, opcode, size,
@@ -53,7 +53,7 @@ def ftp_reply(request: bytes) -> bytes:
 class Ftp:
     """A bridge's FTP server with no files."""
 
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
 
     def message_handlers(self) -> dict[int, MessageHandler]:

@@ -22,8 +22,10 @@ from typing import TYPE_CHECKING, BinaryIO, Protocol
 
 from pymavlink.dialects.v20 import common as ML
 
+from .link import TokenBucket
+
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge, _Link
+    from .link import BridgeServices, Link
     from .receiver import MessageHandler
 
 #: LOG_DATA payload [bytes] (the message's data field).
@@ -93,8 +95,7 @@ class _Transfer:
 class LogProtocol:
     """A bridge's log download (one list and one transfer per link, as PX4 has per instance)."""
 
-    def __init__(self, module: MavlinkBridge, logs: LogSource | None = None) -> None:
-        from .bridge import TokenBucket  # the bridge module imports this one
+    def __init__(self, module: BridgeServices, logs: LogSource | None = None) -> None:
 
         self.module = module
         self.logs = logs
@@ -103,7 +104,7 @@ class LogProtocol:
         self._listings: dict[str, _Listing] = {}
         self._transfers: dict[str, _Transfer] = {}
         self._buckets: dict[str, object] = {}
-        self._links: dict[str, _Link] = {}
+        self._links: dict[str, Link] = {}
 
     def message_handlers(self) -> dict[int, MessageHandler]:
         return {

@@ -17,7 +17,7 @@ from .mission import MissionError, to_mission
 from .streams import mission_current
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge, _Link
+    from .link import BridgeServices, Link
     from .receiver import MessageHandler
 
 #: Items a mission may have (a larger MISSION_COUNT is answered MAV_MISSION_NO_SPACE).
@@ -37,7 +37,7 @@ def _mission_type(msg) -> int:
 
 @dataclass
 class _Upload:
-    link: _Link
+    link: Link
     count: int
     items: list = field(default_factory=list)
     next_seq: int = 0
@@ -48,7 +48,7 @@ class _Upload:
 class MissionProtocol:
     """A bridge's mission: the items as uploaded (for download) and the upload in progress."""
 
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
         self.items: list = []                    # as received, for download
         self.upload: _Upload | None = None

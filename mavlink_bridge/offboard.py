@@ -32,7 +32,7 @@ from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSet
 from . import frames
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge
+    from .link import BridgeServices
     from .receiver import MessageHandler
 
 #: How long an attitude setpoint overrides the yaw of position setpoints, and a position setpoint
@@ -119,7 +119,7 @@ def thrust_body_of(msg) -> tuple[float, float, float]:
 class Offboard:
     """The offboard setpoints a bridge receives."""
 
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
         self._last_attitude_setpoint = -math.inf      # monotonic time of the last SET_ATTITUDE_TARGET
         self._last_position_setpoint = -math.inf      # ... and SET_POSITION_TARGET_LOCAL_NED

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as ML
 from .params import ParamError, ParamTable, decode_value, encode_value
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge, _Link
+    from .link import BridgeServices, Link
     from .receiver import MessageHandler
 
 #: PARAM_VALUEs of a list in progress sent per link per iteration: a list is paced over a few
@@ -31,7 +31,7 @@ def param_name(msg) -> str:
 class ParamProtocol:
     """A bridge's parameter requests (the table is the flight stack's)."""
 
-    def __init__(self, module: MavlinkBridge, params: ParamTable) -> None:
+    def __init__(self, module: BridgeServices, params: ParamTable) -> None:
         self.module = module
         self.params = params
 
@@ -55,7 +55,7 @@ class ParamProtocol:
             return
         link.param_list = 0
 
-    def continue_lists(self, links: list[_Link]) -> None:
+    def continue_lists(self, links: list[Link]) -> None:
         """Send the next batch of each link's list in progress (once per bridge iteration)."""
         if all(link.param_list is None for link in links):
             return

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as ML
 from .signing import AUTH_COUNTERS, Authentication, Signing
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge, _Link
+    from .link import BridgeServices, Link
 
 #: Datagrams parsed per link per bridge iteration. Parsing and dispatch cost 10-50 us of Python each,
 #: holding the GIL the 500 Hz loop needs: 64 bound an iteration's work to a few ms however hard a
@@ -31,7 +31,7 @@ BAD_DATA_COUNTERS = (("Bad prefix", "rx_garbage"), ("invalid MAVLink CRC", "rx_b
 BROADCAST_SYSTEM = 0
 
 #: (link, message) -> None; a handler answers through the bridge.
-MessageHandler = Callable[["_Link", ML.MAVLink_message], None]
+MessageHandler = Callable[["Link", ML.MAVLink_message], None]
 
 
 def parse_datagram(parser: ML.MAVLink, data: bytes) -> tuple[list, bool]:
@@ -52,7 +52,7 @@ def parse_datagram(parser: ML.MAVLink, data: bytes) -> tuple[list, bool]:
 class Receiver:
     """Reads the bridge's links and hands each message to the handler of its id."""
 
-    def __init__(self, module: MavlinkBridge, rx_budget: int = RX_BUDGET) -> None:
+    def __init__(self, module: BridgeServices, rx_budget: int = RX_BUDGET) -> None:
         self.module = module
         self.rx_budget = rx_budget
         self.handlers: dict[int, MessageHandler] = {ML.MAVLINK_MSG_ID_HEARTBEAT: self.on_heartbeat}
@@ -64,7 +64,7 @@ class Receiver:
         assert not overlap, f"message ids handled twice: {sorted(overlap)}"
         self.handlers.update(handlers)
 
-    def receive(self, link: _Link) -> bool:
+    def receive(self, link: Link) -> bool:
         """Parse up to ``rx_budget`` datagrams, then read and drop what else is queued. True when
         the budget was used up (the link is flooded)."""
         counters = self.module.counters
@@ -81,7 +81,7 @@ class Receiver:
         self._drop_excess(link)
         return True
 
-    def _drop_excess(self, link: _Link) -> None:
+    def _drop_excess(self, link: Link) -> None:
         dropped = 0
         try:
             while dropped < RX_DRAIN_MAX:
@@ -97,7 +97,7 @@ class Receiver:
         self.module.counters["rx_malformed"] += 1
         self.module.counters[counter] += 1
 
-    def _datagram(self, link: _Link, data: bytes, addr: tuple) -> None:
+    def _datagram(self, link: Link, data: bytes, addr: tuple) -> None:
         self.module.log(data)
         try:
             msgs, truncated = parse_datagram(link.parser or link.mav, data)
@@ -134,7 +134,7 @@ class Receiver:
         self.module.counters["rx_rejected_unsigned"] += 1
         return False
 
-    def _dispatch(self, link: _Link, msg) -> None:
+    def _dispatch(self, link: Link, msg) -> None:
         counters = self.module.counters
         counters["rx_messages"] += 1
         target = getattr(msg, "target_system", None)

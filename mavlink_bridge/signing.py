@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Callable
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge, _Link
+    from .link import BridgeServices, Link
     from .receiver import MessageHandler
 
 SECRET_KEY_LENGTH = 32
@@ -225,13 +225,13 @@ class SetupSigning:
     key and is addressed to us. Clearing the key (all zeros) is refused: a vehicle that requires
     signing would lose its only authenticated link; restart without ``--signing-key`` instead."""
 
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
 
     def message_handlers(self) -> dict[int, MessageHandler]:
         return {ML.MAVLINK_MSG_ID_SETUP_SIGNING: self.on_setup_signing}
 
-    def on_setup_signing(self, link: _Link, msg) -> None:
+    def on_setup_signing(self, link: Link, msg) -> None:
         signing, counters = self.module.signing, self.module.counters
         key = bytes(msg.secret_key)
         if signing is None or not msg.get_signed():

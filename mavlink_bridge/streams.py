@@ -28,7 +28,7 @@ from .commands import Ack, CommandHandler
 from .modes import NAV_TO_FLIGHT, FlightMode
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge
+    from .link import BridgeServices
     from .receiver import MessageHandler
 
 #: Default telemetry rates [Hz] per message (SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM change them).
@@ -250,7 +250,7 @@ def _needs_snapshot(encode: Callable[[TelemetrySnapshot], object]) -> Encoder:
 class Streams:
     """The telemetry streams of a bridge, and the requests about them."""
 
-    def __init__(self, module: MavlinkBridge, thrust_max: float, battery: BatteryParams | None = None,
+    def __init__(self, module: BridgeServices, thrust_max: float, battery: BatteryParams | None = None,
                  gravity: float = STANDARD_GRAVITY) -> None:
         self.module = module
         self.thrust_max = thrust_max              # N, to normalize ACTUATOR_OUTPUT_STATUS to [0, 1]

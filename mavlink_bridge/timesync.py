@@ -9,12 +9,12 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .bridge import MavlinkBridge
+    from .link import BridgeServices
     from .receiver import MessageHandler
 
 
 class Timesync:
-    def __init__(self, module: MavlinkBridge) -> None:
+    def __init__(self, module: BridgeServices) -> None:
         self.module = module
 
     def message_handlers(self) -> dict[int, MessageHandler]:
