@@ -59,6 +59,8 @@ class PlannerSettings:
                                         # 1 in real time (the loop keeps its core to itself)
     violation_tolerance: float = 0.5    # N; a plan whose u_cmd leaves the bounds by more is "failed"
     snapshot_windows: tuple = ()        # windows whose OCP (start state, stage rows, initial guess) to keep
+    keep_predictions: bool = False      # keep every plan's predicted trajectory (CiLQRPlanner.predictions;
+                                        # the 3D view of a run, sitl/viz.py); the latest is always kept
     model: rhno.ModelOptions = field(default_factory=rhno.ModelOptions)
 
     def __post_init__(self) -> None:
@@ -116,6 +118,18 @@ class PlannerStats:
             "planner_gil_hold_us_p50": float(np.percentile(gil, 50) * 1e6) if gil.size else None,
             "planner_gil_hold_us_p99": float(np.percentile(gil, 99) * 1e6) if gil.size else None,
         }
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A valid plan's predicted trajectory: the positions the prediction model expects over the
+    horizon from the plan's first tick (what the 3D view draws; sitl/viz.py)."""
+
+    window: int                  # the window the plan was solved for
+    start_tick: int              # the tick the predicted trajectory starts at (the window's first)
+    positions: np.ndarray        # (h + 1, 3) m, world
+    solve_time_s: float          # s, the solve's wall time
+    iterations: int
 
 
 @dataclass
@@ -190,6 +204,10 @@ class CiLQRPlanner:
         self._window_start = 0
         self._window_plan_id = -1
         self.plan_window = -1        # id of the window whose plan runs this tick; -1: MBNO
+        # The latest valid plan's trajectory (replaced whole by the planner thread, so any thread
+        # may read it), and with settings.keep_predictions all of them.
+        self.prediction: Prediction | None = None
+        self.predictions: list[Prediction] | None = [] if s.keep_predictions else None
         self._previous: _Plan | None = None
         self._due_windows: set[int] = set()             # windows a solve was started (or skipped) for
         # Worker thread: one request at a time, handed over under a condition variable.
@@ -397,8 +415,17 @@ class CiLQRPlanner:
             self.stats.failed_plans += 1
             self.report(f"planner: plan for window {request.window} rejected "
                         f"({result.status_name}, max violation {result.max_violation:.3g} N)")
+        if valid:
+            self._keep_prediction(request, result)
         return _Plan(request.window, result.controls, result.multipliers, valid,
                      compiled_cpu=result.profile.get("compiled_cpu", 0.0))
+
+    def _keep_prediction(self, request: _Request, result: cilqr.Result) -> None:
+        prediction = Prediction(request.window, request.start_tick, result.states[:, :3].copy(),
+                                result.solve_time, result.iterations)
+        self.prediction = prediction
+        if self.predictions is not None:
+            self.predictions.append(prediction)
 
     def run_solver(self, request: _Request) -> cilqr.Result:
         """The solve itself (a separate method so that tests can inject faults)."""

@@ -114,6 +114,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--substeps must be >= 1, got {args.substeps}")
     realism = _realism_options(args)
     out = _check_out_dir(args.out) if args.out else None
+    if args.viz:
+        _check_viz(out)
     if out is not None:
         try:
             check_log_dir(out)                   # log.ulg goes there: a probe write, as root passes os.access
@@ -135,6 +137,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         planner = PlannerSettings(
             latency=args.latency, warm_start=args.warm_start, max_iterations=args.max_iterations,
             threads=args.planner_threads, time_budget=args.time_budget, seed=args.seed,
+            keep_predictions=args.viz,
             model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight,
                                    thrust_margin=args.thrust_margin))
         if args.realtime and args.latency == "zero":
@@ -156,9 +159,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if out is not None:
         write_outputs(result, out)
         print(f"wrote {out / 'log.npz'}, {out / 'log.ulg'} and {out / 'metrics.json'}")
+        if args.viz:
+            _write_run_recording(result, vehicle, out / "recording.rrd", args.scenario)
         if result.flight_log is not None and result.flight_log.error:
             print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
+
+
+def _check_viz(out: Path | None) -> None:
+    """--viz before the run: a directory to write into, and Rerun installed."""
+    from .viz import VizUnavailable, import_rerun
+    if out is None:
+        raise CliError("--viz writes DIR/recording.rrd: give --out DIR")
+    try:
+        import_rerun()
+    except VizUnavailable as exc:
+        raise CliError(str(exc)) from None
+
+
+def _write_run_recording(result, vehicle, path: Path, name: str) -> None:
+    """--viz: the run's 3D view as a Rerun recording (sitl/viz.py), made from its log after the run."""
+    from .viz import VehicleGeometry, VizUnavailable, track_from_run, write_recording
+    planner = result.flight_stack.reference_source
+    try:
+        track = track_from_run(result.log, getattr(planner, "predictions", None), vehicle.dt, name=name)
+        write_recording(track, VehicleGeometry.of(vehicle), path)
+    except VizUnavailable as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path} (open it: rerun {path}, or docs/viz.md)")
 
 
 # --- motor failures (issue 14): --fail-motor, detection, scenario files ------------------------
@@ -440,6 +468,8 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
     run.add_argument("--low-latency-idle", action="store_true", help=LOW_LATENCY_IDLE_HELP)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--viz", action="store_true",
+                     help="also write DIR/recording.rrd, the flight's 3D view (Rerun; the viz extra, docs/viz.md)")
     run.add_argument("--mismatch", default=None, metavar="FILE|SPEC",
                      help="fly a perturbed truth vehicle in the plant (the stack keeps the nominal one): a TOML "
                           "file or an inline table body, e.g. 'mass = 0.1, thrust_gain = {uniform = [-0.05, 0.05]}'; "

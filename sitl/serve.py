@@ -366,7 +366,9 @@ class SitlServer:
             self.tick, self.tick * self.vehicle.dt, pose.position.copy(), pose.velocity.copy(), pose.attitude.copy(),
             pose.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
             c.landed, c.mission_current, len(c.mission), self.allocator, compute_s,
-            mission_state=int(c.mission_state), estimator=report, failed_motors=self.stack.health.failed_mask)
+            mission_state=int(c.mission_state), estimator=report, failed_motors=self.stack.health.failed_mask,
+            ref_position=out.reference.position.copy(), ref_attitude=out.reference.attitude.copy(),
+            allocation_source=int(out.command.source))
 
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)
