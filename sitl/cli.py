@@ -310,6 +310,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
           f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}; flight logs {args.log_dir or 'off'}. "
           "Ctrl-C stops.", flush=True)
+    view = _start_live_view(server, args) if args.viz else None
     t0 = __import__("time").monotonic()
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
@@ -321,6 +322,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                 sys.stderr.write(f"\rt={snap.time_s:7.1f} s  {snap.mode:<13} {'ARMED' if snap.armed else 'disarmed':<8} "
                                  f"p=({p[0]:+.2f}, {p[1]:+.2f}, {p[2]:+.2f}) m  overruns {server.clock.overruns}  ")
                 sys.stderr.flush()
+    if view is not None:
+        view.stop()
     server.stop()
     if args.save_params:
         server.params.save_qgc(args.save_params, args.sysid, args.compid)
@@ -328,6 +331,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     print(f"\nstopped after {server.tick} ticks ({wall:.1f} s wall), tick overruns {server.clock.overruns}, "
           f"bridge {dict(server.bridge.counters)}; tlog {tlog}")
     return 0
+
+
+def _start_live_view(server, args: argparse.Namespace):
+    """--viz: the live 3D view (sitl/viz.py) in a thread of its own, reading the bridge's snapshots."""
+    from .viz import LiveView, VizUnavailable
+    try:
+        view = LiveView(server.vehicle, server.telemetry, lambda: getattr(server._planner(), "prediction", None),
+                        grpc_port=args.viz_grpc_port, web_port=args.viz_web_port)
+        endpoints = view.start()
+    except VizUnavailable as exc:
+        server.stop()
+        raise CliError(str(exc)) from None
+    print(f"3D view: open {endpoints.web_url} in a browser (or: rerun {endpoints.grpc_url})", flush=True)
+    return view
 
 
 # --- security: option validation, signing keys -------------------------------------------------
@@ -386,6 +403,7 @@ OPTION_CHECKS: dict[str, list[OptionCheck]] = {
         ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
         ("save_params", _writable_parent, "a file in a writable directory"),
         ("tlog", _writable_parent, "a file in a writable directory"),
+        ("viz_grpc_port", *_PORT), ("viz_web_port", *_PORT),
         *_FAILURE_CHECKS,
     ],
 }
@@ -519,6 +537,11 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
+    viz = serve.add_argument_group("3D view (Rerun; the viz extra, docs/viz.md)")
+    viz.add_argument("--viz", action="store_true",
+                     help="stream the vehicle live to a Rerun web viewer served on --viz-web-port (prints its URL)")
+    viz.add_argument("--viz-grpc-port", type=int, default=9876, help="Rerun's gRPC port (default 9876)")
+    viz.add_argument("--viz-web-port", type=int, default=9090, help="the web viewer's HTTP port (default 9090)")
     _add_log_options(serve, serve=True)
     _add_realism_options(serve)
     _add_failure_options(serve)
@@ -529,6 +552,8 @@ def make_parser() -> argparse.ArgumentParser:
     from .sweep.cli import add_sweep_parser
     add_sweep_parser(sub)
     _add_capability_parser(sub)
+    from .replay import add_replay_parser
+    add_replay_parser(sub)
     return parser
 
 
