@@ -75,6 +75,7 @@ SOLVE_TIME = "plots/solve_time_ms"
 
 TRAIL_S = 3.0                 # s of trail behind the vehicle
 ARROW_LENGTH_M = 0.4          # m, the arrow of a motor at u_max
+GROUND_HALF_M = 2.5           # m, half the side of the ground grid (0.5 m squares)
 DEFAULT_RATE_HZ = 50.0        # 3D frames per simulated second of a recording
 LIVE_RATE_HZ = 25.0           # how often the live view reads the snapshot (wall clock)
 GRPC_PORT = 9876              # Rerun's default ports
@@ -255,8 +256,9 @@ def log_static(rec: rr.RecordingStream, geometry: VehicleGeometry, thrust_label:
     """The frame convention, the ground grid, the vehicle's hub, arms and rotors, and series names."""
     import rerun as rr
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    ticks = np.arange(-5.0, 5.01, 1.0)
-    grid = [[[x, -5.0, 0.0], [x, 5.0, 0.0]] for x in ticks] + [[[-5.0, y, 0.0], [5.0, y, 0.0]] for y in ticks]
+    ticks = np.arange(-GROUND_HALF_M, GROUND_HALF_M + 0.01, 0.5)
+    grid = [[[x, -GROUND_HALF_M, 0.0], [x, GROUND_HALF_M, 0.0]] for x in ticks] + \
+        [[[-GROUND_HALF_M, y, 0.0], [GROUND_HALF_M, y, 0.0]] for y in ticks]
     rec.log(GROUND, rr.LineStrips3D(grid, radii=0.004, colors=[[120, 120, 120]]), static=True)
     arms = [[[0.0, 0.0, 0.0], list(p)] for p in geometry.rotor_positions]
     rec.log(BODY, rr.LineStrips3D(arms, radii=0.012, colors=[[70, 70, 80]]), rr.Boxes3D(half_sizes=[[0.07, 0.07, 0.04]],
