@@ -68,7 +68,7 @@ class ModelOptions:
     thrust_margin: float = default("RHNO_THR_MARGIN")      # N; idle band above u_min the constraints keep u_cmd out of
                                     # (u_min + margin <= u_cmd); the allocator applies the same bound.
                                     # 0.5 N (0.9 % of u_max): the smallest margin of the measured
-                                    # trade-off (README) that costs no tracking; 0 = the paper's bounds
+                                    # trade-off (docs/paper.md) that costs no tracking; 0 = the paper's bounds
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.thrust_margin) and self.thrust_margin >= 0.0):

@@ -74,7 +74,7 @@ ALLOCATION_SOURCE = "plots/allocation_source"
 SOLVE_TIME = "plots/solve_time_ms"
 
 TRAIL_S = 3.0                 # s of trail behind the vehicle
-ARROW_LENGTH_M = 0.4          # m, the arrow of a motor at u_max
+ARROW_LENGTH_M = 1.0          # m, the arrow of a motor at u_max
 GROUND_HALF_M = 2.5           # m, half the side of the ground grid (0.5 m squares)
 DEFAULT_RATE_HZ = 50.0        # 3D frames per simulated second of a recording
 LIVE_RATE_HZ = 25.0           # how often the live view reads the snapshot (wall clock)
@@ -267,8 +267,9 @@ def log_static(rec: rr.RecordingStream, geometry: VehicleGeometry, thrust_label:
     rec.log(ROTORS, rr.Cylinders3D(lengths=np.full(n, 0.01), radii=np.full(n, geometry.rotor_radius),
                                    centers=geometry.rotor_positions,
                                    quaternions=[rr.Quaternion(xyzw=_quaternion_z_to(a)) for a in geometry.rotor_axes],
-                                   colors=[[90, 120, 200, 120]], labels=[f"{i + 1}" for i in range(n)]), static=True)
-    rec.log(THRUST, rr.Arrows3D.from_fields(origins=geometry.rotor_positions, radii=0.01), static=True)
+                                   colors=[[70, 110, 230, 170]], fill_mode="solid",
+                                   labels=[f"{i + 1}" for i in range(n)]), static=True)
+    rec.log(THRUST, rr.Arrows3D.from_fields(origins=geometry.rotor_positions, radii=0.02), static=True)
     rec.log(REFERENCE, rr.TransformAxes3D(0.3), static=True)
     rec.log(U_ACT, rr.SeriesLines(names=[f"{thrust_label} {i + 1}" for i in range(n)]), static=True)
     rec.log(ALLOCATION_SOURCE, rr.SeriesPoints(markers="circle", marker_sizes=2.0), static=True)

@@ -1,5 +1,5 @@
 """Parameters are declared once (flightstack/params/): the served table, docs/parameters.md and the
-README's list are made from the declarations and must say what a ground station reads."""
+list in docs/clients.md are made from the declarations and must say what a ground station reads."""
 
 import sys
 from pathlib import Path
@@ -24,8 +24,9 @@ def test_parameter_reference_matches_the_served_table():
 
 def test_readme_list_matches_the_declarations():
     import gen_params
-    text = (ROOT / "README.md").read_text()
-    assert text == gen_params.readme_with_list(text), "README.md's parameter list is out of date: run python tools/gen_params.py"
+    text = (ROOT / "docs" / "clients.md").read_text()
+    assert text == gen_params.readme_with_list(text), \
+        "docs/clients.md's parameter list is out of date: run python tools/gen_params.py"
 
 
 def test_every_served_parameter_is_documented_with_range_and_description():

@@ -235,7 +235,7 @@ def _vehicle_pixels(png: bytes) -> int:
     h, w, _ = image.shape
     panel = image[int(0.08 * h):int(0.60 * h), int(0.16 * w):int(0.52 * w)]
     saturation = panel.max(axis=2) - panel.min(axis=2)
-    return int((saturation > 80).sum())
+    return int((saturation > 60).sum())
 
 
 @pytest.mark.slow
@@ -253,14 +253,14 @@ def test_the_web_viewer_shows_the_vehicle(cilqr_run):
         assert viz.wait_for_port("127.0.0.1", view.web_port)
         with HeadlessChromium(timeout=60) as browser:
             browser.navigate(endpoints.web_url)
-            deadline, pixels, png = time.monotonic() + 240, 0, b""
-            while time.monotonic() < deadline and pixels < 400:
-                time.sleep(5)
+            deadline, pixels, png = time.monotonic() + 300, 0, b""
+            while time.monotonic() < deadline and pixels < 1500:
+                time.sleep(10)
                 png = browser.screenshot()
                 pixels = _vehicle_pixels(png)
         if os.environ.get("VIZ_SCREENSHOT"):
             Path(os.environ["VIZ_SCREENSHOT"]).write_bytes(png)
         assert view.frames > 0
-        assert pixels >= 400, f"the 3D panel shows no vehicle ({pixels} coloured pixels)"
+        assert pixels >= 1500, f"the 3D panel shows no vehicle ({pixels} coloured pixels)"
     finally:
         view.stop()
