@@ -338,7 +338,7 @@ def _start_live_view(server, args: argparse.Namespace):
     from .viz import LiveView, VizUnavailable
     try:
         view = LiveView(server.vehicle, server.telemetry, lambda: getattr(server._planner(), "prediction", None),
-                        grpc_port=args.viz_grpc_port, web_port=args.viz_web_port)
+                        host=args.bind, grpc_port=args.viz_grpc_port, web_port=args.viz_web_port, save_to=args.viz_rrd)
         endpoints = view.start()
     except VizUnavailable as exc:
         server.stop()
@@ -404,6 +404,7 @@ OPTION_CHECKS: dict[str, list[OptionCheck]] = {
         ("save_params", _writable_parent, "a file in a writable directory"),
         ("tlog", _writable_parent, "a file in a writable directory"),
         ("viz_grpc_port", *_PORT), ("viz_web_port", *_PORT),
+        ("viz_rrd", _writable_parent, "a file in a writable directory"),
         *_FAILURE_CHECKS,
     ],
 }
@@ -542,6 +543,7 @@ def make_parser() -> argparse.ArgumentParser:
                      help="stream the vehicle live to a Rerun web viewer served on --viz-web-port (prints its URL)")
     viz.add_argument("--viz-grpc-port", type=int, default=9876, help="Rerun's gRPC port (default 9876)")
     viz.add_argument("--viz-web-port", type=int, default=9090, help="the web viewer's HTTP port (default 9090)")
+    viz.add_argument("--viz-rrd", default=None, metavar="FILE", help="also record the live view to this .rrd file")
     _add_log_options(serve, serve=True)
     _add_realism_options(serve)
     _add_failure_options(serve)

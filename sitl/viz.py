@@ -41,7 +41,6 @@ import sys
 import threading
 import time
 import uuid
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -290,8 +289,10 @@ def _send_series(rec: rr.RecordingStream, entity: str, series: Series | None) ->
                          columns=rr.Scalars.columns(scalars=np.asarray(series.values, float)))
 
 
-def send_track(rec: rr.RecordingStream, track: FlightTrack, geometry: VehicleGeometry) -> None:
-    """Every entity of a track, in columns (one call per entity and component)."""
+def send_track(rec: rr.RecordingStream, track: FlightTrack, geometry: VehicleGeometry,
+               trail_before: Series | None = None) -> None:
+    """Every entity of a track, in columns (one call per entity and component). ``trail_before``:
+    positions flown before the track (a live view's earlier batches), for the trail's start."""
     import rerun as rr
 
     def index(t):
@@ -314,7 +315,10 @@ def send_track(rec: rr.RecordingStream, track: FlightTrack, geometry: VehicleGeo
     if track.ref_attitude is not None:
         rec.send_columns(REFERENCE, indexes=index(track.ref_attitude.t),
                          columns=rr.Transform3D.columns(mat3x3=track.ref_attitude.values))
-    strips = _trail_strips(track.position.t, np.asarray(track.position.values, float), track.position.t)
+    flown_t, flown = track.position.t, np.asarray(track.position.values, float)
+    if trail_before is not None and len(trail_before.t):
+        flown_t, flown = np.concatenate([trail_before.t, flown_t]), np.concatenate([trail_before.values, flown])
+    strips = _trail_strips(flown_t, flown, track.position.t)
     rec.send_columns(TRAIL, indexes=index(track.position.t), columns=[
         *rr.LineStrips3D.columns(strips=[s if len(s) > 1 else np.repeat(s, 2, axis=0) for s in strips]),
         *rr.LineStrips3D.columns(colors=np.tile([[240, 140, 30]], (len(strips), 1)),
@@ -358,22 +362,28 @@ class LiveView:
     """Streams a served vehicle to Rerun from a thread of its own.
 
     Reads ``telemetry()`` (the snapshot the bridge reads, published by the loop every few ticks)
-    and ``prediction()`` at ``rate_hz`` of wall time; the loop thread does nothing for it. Start
-    serves gRPC and the web viewer and returns their URLs; both return at once (no display needed).
+    and ``prediction()`` at ``rate_hz`` of wall time, and sends them every ``batch`` frames in
+    columns (:func:`send_track`, as a recording is written: a tenth of the CPU of one call per
+    entity and frame). The loop thread does nothing for it. ``start`` serves gRPC and the web viewer
+    and returns their URLs at once (no display needed).
     """
 
     def __init__(self, vehicle: VehicleParams, telemetry: Callable[[], object],
                  prediction: Callable[[], Prediction | None] = lambda: None, rate_hz: float = LIVE_RATE_HZ,
                  host: str = "127.0.0.1", grpc_port: int = GRPC_PORT, web_port: int = WEB_PORT,
-                 web_viewer: bool = True) -> None:
+                 web_viewer: bool = True, batch: int = 10, save_to: str | Path | None = None) -> None:
         self.rr = import_rerun()
         self.geometry = VehicleGeometry.of(vehicle)
         self.dt = vehicle.dt
         self.telemetry, self.prediction = telemetry, prediction
         self.period = 1.0 / rate_hz
+        self.batch = batch
         self.host, self.grpc_port, self.web_port, self.web_viewer = host, grpc_port, web_port, web_viewer
+        self.save_to = None if save_to is None else Path(save_to)
         self.frames = 0                            # snapshots sent (tests, the closing line)
-        self._trail: deque = deque(maxlen=max(2, int(TRAIL_S * rate_hz)))
+        self._snapshots: list = []
+        self._predictions: list = []
+        self._trail = Series(np.zeros(0), np.zeros((0, 3)))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_tick = -1
@@ -386,7 +396,13 @@ class LiveView:
         analytics_off_unless_chosen()
         self.rec = rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"serve-{uuid.uuid4().hex[:8]}")
         try:
-            grpc_url = rec.serve_grpc(grpc_port=self.grpc_port, default_blueprint=blueprint())
+            # On the given address only (Rerun's own default is every interface), and to a file too if asked.
+            sinks = [rr.GrpcServerSink(bind_ip=self.host, port=self.grpc_port)]
+            if self.save_to is not None:
+                self.save_to.parent.mkdir(parents=True, exist_ok=True)
+                sinks.append(rr.FileSink(str(self.save_to)))
+            rec.set_sinks(*sinks, default_blueprint=blueprint())
+            grpc_url = sinks[0].uri
             if self.web_viewer:
                 rr.serve_web_viewer(web_port=self.web_port, open_browser=False, connect_to=grpc_url)
         except Exception as exc:                      # noqa: BLE001: a taken port, mostly
@@ -404,45 +420,65 @@ class LiveView:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         if self.rec is not None:
+            self.flush()
             self.rec.flush()
             self.rec.disconnect()
 
     def _run(self) -> None:
         while not self._stop.wait(self.period):
             try:
-                self.send_once()
+                if self.read_once() and len(self._snapshots) >= self.batch:
+                    self.flush()
             except Exception as exc:                  # noqa: BLE001: the view must never stop the vehicle
                 print(f"3D view: {type(exc).__name__}: {exc}; the live view stops", file=sys.stderr)
                 return
 
-    def send_once(self) -> bool:
-        """Send the latest snapshot if it is new (and a new prediction); True if one was sent."""
+    def read_once(self) -> bool:
+        """Keep the latest snapshot if it is new (and a new prediction); True if there was one."""
         snap = self.telemetry()
         if snap is None or snap.tick == self._last_tick:
             return False
         self._last_tick = snap.tick
-        rr, rec, g = self.rr, self.rec, self.geometry
-        rec.set_time(TIMELINE, duration=snap.time_s)
-        rec.log(VEHICLE, rr.Transform3D(translation=snap.position, mat3x3=snap.attitude))
-        u = np.asarray(snap.motor_thrust, float)
-        rec.log(THRUST, rr.Arrows3D.from_fields(vectors=g.thrust_vectors(u), colors=g.thrust_colours(u)))
-        rec.log(U_ACT, rr.Scalars(u))
-        self._trail.append(np.asarray(snap.position, float))
-        if len(self._trail) > 1:
-            rec.log(TRAIL, rr.LineStrips3D([np.array(self._trail)], radii=0.008, colors=[[240, 140, 30]]))
-        if snap.ref_position is not None:
-            rec.log(REFERENCE, rr.Transform3D(translation=snap.ref_position, mat3x3=snap.ref_attitude))
-            rec.log(POSITION_ERROR, rr.Scalars(float(np.linalg.norm(snap.ref_position - snap.position))))
-        if snap.allocation_source >= 0:
-            rec.log(ALLOCATION_SOURCE, rr.Scalars(float(snap.allocation_source)))
+        self._snapshots.append(snap)
         prediction = self.prediction()
         if prediction is not None and prediction.window != self._last_window:
             self._last_window = prediction.window
-            rec.set_time(TIMELINE, duration=prediction.start_tick * self.dt)
-            rec.log(PREDICTION, rr.LineStrips3D([prediction.positions], radii=0.006, colors=[[170, 80, 220]]))
-            rec.log(SOLVE_TIME, rr.Scalars(prediction.solve_time_s * 1e3))
-        self.frames += 1
+            self._predictions.append(prediction)
         return True
+
+    def flush(self) -> None:
+        """Send the snapshots kept so far as one batch of columns."""
+        snaps, self._snapshots = self._snapshots, []
+        if not snaps:
+            return
+        t = np.array([s.time_s for s in snaps])
+
+        def series(values, keep=None):
+            keep = np.ones(len(snaps), bool) if keep is None else keep
+            return Series(t[keep], np.array([v for v, k in zip(values, keep) if k]))
+
+        position = series([s.position for s in snaps])
+        has_ref = np.array([s.ref_position is not None for s in snaps])
+        has_source = np.array([s.allocation_source >= 0 for s in snaps])
+        track = FlightTrack(position, series([s.attitude for s in snaps]), series([s.motor_thrust for s in snaps]),
+                            dt=self.dt, name="live")
+        if has_ref.any():
+            track.ref_position = series([s.ref_position for s in snaps], has_ref)
+            track.ref_attitude = series([s.ref_attitude for s in snaps], has_ref)
+            track.position_error = Series(track.ref_position.t, np.linalg.norm(
+                track.ref_position.values - position.values[has_ref], axis=1))
+        if has_source.any():
+            track.allocation_source = series([float(s.allocation_source) for s in snaps], has_source)
+        predictions, self._predictions = self._predictions, []
+        if predictions:
+            track.predictions = predictions
+            track.solve_time_ms = Series(np.array([p.start_tick * self.dt for p in predictions]),
+                                         np.array([p.solve_time_s * 1e3 for p in predictions]))
+        send_track(self.rec, track, self.geometry, trail_before=self._trail)
+        keep = np.concatenate([self._trail.t, t]) > t[-1] - TRAIL_S
+        self._trail = Series(np.concatenate([self._trail.t, t])[keep],
+                             np.concatenate([self._trail.values, position.values])[keep])
+        self.frames += len(snaps)
 
 
 def wait_for_port(host: str, port: int, timeout: float = 10.0) -> bool:

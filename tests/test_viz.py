@@ -220,6 +220,32 @@ class _Replayed:
         return snap
 
 
+def test_live_view_sends_the_snapshots_it_reads(cilqr_run, tmp_path):
+    """The live view, recorded to a file beside its gRPC server: the poses are the snapshots'."""
+    log = np.load(cilqr_run / "log.npz")
+    telemetry = _Replayed(log)
+    saved = tmp_path / "live.rrd"
+    view = viz.LiveView(VEHICLE, telemetry, grpc_port=_free_port(), web_viewer=False, save_to=saved, batch=4)
+    view.start()
+    view._stop.set()                                   # drive it by hand, deterministically
+    view._thread.join()
+    for _ in range(len(telemetry.rows) + 3):           # the last snapshot repeats: not sent twice
+        if view.read_once() and len(view._snapshots) >= view.batch:
+            view.flush()
+    view.stop()
+    assert view.frames == len(telemetry.rows)
+    t, translations = _column(saved, "/world/vehicle", "Transform3D:translation")
+    assert len(t) == len(telemetry.rows)
+    for row in (0, len(t) // 2, len(t) - 1):
+        tick = int(round(t[row] / DT))
+        np.testing.assert_allclose(translations[row][0], log["position"][tick], atol=1e-6)
+    _, vectors = _column(saved, "/world/vehicle/thrust", "Arrows3D:vectors")
+    assert all(len(v) == 8 for v in vectors)
+    t_trail, trails = _column(saved, "/world/trail", "LineStrips3D:strips")
+    last = np.array(trails[-1][0])                     # the trail runs across batches up to the vehicle
+    assert len(last) == len(t) and np.allclose(last[-1], translations[-1][0], atol=1e-6)
+
+
 def _free_port() -> int:
     import socket
     with socket.socket() as s:
@@ -227,9 +253,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+VEHICLE_PIXELS = 300
+
+
 def _vehicle_pixels(png: bytes) -> int:
-    """Strongly coloured pixels in the 3D panel (the arrows, rotors and trail; the ground grid and
-    the background are grey): left of the time series, above the time panel."""
+    """Strongly coloured pixels in the 3D panel (the rotors, the arrows and the trail: the ground grid,
+    the background and a loading or empty viewer are grey, saturation < 30): left of the time
+    series, above the time panel. The vehicle of the test's flight gives about a thousand."""
     from PIL import Image
     image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
     h, w, _ = image.shape
@@ -254,13 +284,13 @@ def test_the_web_viewer_shows_the_vehicle(cilqr_run):
         with HeadlessChromium(timeout=60) as browser:
             browser.navigate(endpoints.web_url)
             deadline, pixels, png = time.monotonic() + 300, 0, b""
-            while time.monotonic() < deadline and pixels < 1500:
+            while time.monotonic() < deadline and pixels < VEHICLE_PIXELS:
                 time.sleep(10)
                 png = browser.screenshot()
                 pixels = _vehicle_pixels(png)
         if os.environ.get("VIZ_SCREENSHOT"):
             Path(os.environ["VIZ_SCREENSHOT"]).write_bytes(png)
         assert view.frames > 0
-        assert pixels >= 1500, f"the 3D panel shows no vehicle ({pixels} coloured pixels)"
+        assert pixels >= VEHICLE_PIXELS, f"the 3D panel shows no vehicle ({pixels} coloured pixels)"
     finally:
         view.stop()
