@@ -51,6 +51,10 @@ BAD_VALUES = [
     ("serve", ["--signed-only"], "--signing-key"),
     ("serve", ["--signing-key", "/nonexistent.key"], "cannot read signing key"),
     ("serve", ["--unknown-option"], "unrecognized"),
+    ("serve", ["--viz", "--viz-web-port", "0"], "--viz-web-port"),              # the 3D view (docs/viz.md)
+    ("serve", ["--viz", "--viz-grpc-port", "70000"], "--viz-grpc-port"),
+    ("serve", ["--viz", "--viz-rrd", "/etc/passwd/x.rrd"], "--viz-rrd"),
+    ("run", ["--viz"], "give --out DIR"),
     # motor failures (issue 14): motor 0 or beyond the rotor count, negative / NaN time, garbage
     ("run", ["--fail-motor", "0@3"], "--fail-motor"),
     ("run", ["--fail-motor", "9@3"], "motor must be in 1..8"),
