@@ -114,6 +114,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise CliError(f"--substeps must be >= 1, got {args.substeps}")
     realism = _realism_options(args)
     out = _check_out_dir(args.out) if args.out else None
+    if args.viz:
+        _check_viz(out)
     if out is not None:
         try:
             check_log_dir(out)                   # log.ulg goes there: a probe write, as root passes os.access
@@ -135,6 +137,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         planner = PlannerSettings(
             latency=args.latency, warm_start=args.warm_start, max_iterations=args.max_iterations,
             threads=args.planner_threads, time_budget=args.time_budget, seed=args.seed,
+            keep_predictions=args.viz,
             model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight,
                                    thrust_margin=args.thrust_margin))
         if args.realtime and args.latency == "zero":
@@ -156,9 +159,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if out is not None:
         write_outputs(result, out)
         print(f"wrote {out / 'log.npz'}, {out / 'log.ulg'} and {out / 'metrics.json'}")
+        if args.viz:
+            _write_run_recording(result, vehicle, out / "recording.rrd", args.scenario)
         if result.flight_log is not None and result.flight_log.error:
             print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
+
+
+def _check_viz(out: Path | None) -> None:
+    """--viz before the run: a directory to write into, and Rerun installed."""
+    from .viz import VizUnavailable, import_rerun
+    if out is None:
+        raise CliError("--viz writes DIR/recording.rrd: give --out DIR")
+    try:
+        import_rerun()
+    except VizUnavailable as exc:
+        raise CliError(str(exc)) from None
+
+
+def _write_run_recording(result, vehicle, path: Path, name: str) -> None:
+    """--viz: the run's 3D view as a Rerun recording (sitl/viz.py), made from its log after the run."""
+    from .viz import VehicleGeometry, VizUnavailable, track_from_run, write_recording
+    planner = result.flight_stack.reference_source
+    try:
+        track = track_from_run(result.log, getattr(planner, "predictions", None), vehicle.dt, name=name)
+        write_recording(track, VehicleGeometry.of(vehicle), path)
+    except VizUnavailable as exc:
+        raise CliError(str(exc)) from None
+    print(f"wrote {path} (open it: rerun {path}, or docs/viz.md)")
 
 
 # --- motor failures (issue 14): --fail-motor, detection, scenario files ------------------------
@@ -282,6 +310,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
           f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}; flight logs {args.log_dir or 'off'}. "
           "Ctrl-C stops.", flush=True)
+    view = _start_live_view(server, args) if args.viz else None
     t0 = __import__("time").monotonic()
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
@@ -293,6 +322,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                 sys.stderr.write(f"\rt={snap.time_s:7.1f} s  {snap.mode:<13} {'ARMED' if snap.armed else 'disarmed':<8} "
                                  f"p=({p[0]:+.2f}, {p[1]:+.2f}, {p[2]:+.2f}) m  overruns {server.clock.overruns}  ")
                 sys.stderr.flush()
+    if view is not None:
+        view.stop()
     server.stop()
     if args.save_params:
         server.params.save_qgc(args.save_params, args.sysid, args.compid)
@@ -300,6 +331,20 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     print(f"\nstopped after {server.tick} ticks ({wall:.1f} s wall), tick overruns {server.clock.overruns}, "
           f"bridge {dict(server.bridge.counters)}; tlog {tlog}")
     return 0
+
+
+def _start_live_view(server, args: argparse.Namespace):
+    """--viz: the live 3D view (sitl/viz.py) in a thread of its own, reading the bridge's snapshots."""
+    from .viz import LiveView, VizUnavailable
+    try:
+        view = LiveView(server.vehicle, server.telemetry, lambda: getattr(server._planner(), "prediction", None),
+                        host=args.bind, grpc_port=args.viz_grpc_port, web_port=args.viz_web_port, save_to=args.viz_rrd)
+        endpoints = view.start()
+    except VizUnavailable as exc:
+        server.stop()
+        raise CliError(str(exc)) from None
+    print(f"3D view: open {endpoints.web_url} in a browser (or: rerun {endpoints.grpc_url})", flush=True)
+    return view
 
 
 # --- security: option validation, signing keys -------------------------------------------------
@@ -358,6 +403,8 @@ OPTION_CHECKS: dict[str, list[OptionCheck]] = {
         ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
         ("save_params", _writable_parent, "a file in a writable directory"),
         ("tlog", _writable_parent, "a file in a writable directory"),
+        ("viz_grpc_port", *_PORT), ("viz_web_port", *_PORT),
+        ("viz_rrd", _writable_parent, "a file in a writable directory"),
         *_FAILURE_CHECKS,
     ],
 }
@@ -440,6 +487,8 @@ def make_parser() -> argparse.ArgumentParser:
     run.add_argument("--realtime", action="store_true", help="pace ticks by the wall clock")
     run.add_argument("--low-latency-idle", action="store_true", help=LOW_LATENCY_IDLE_HELP)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--viz", action="store_true",
+                     help="also write DIR/recording.rrd, the flight's 3D view (Rerun; the viz extra, docs/viz.md)")
     run.add_argument("--mismatch", default=None, metavar="FILE|SPEC",
                      help="fly a perturbed truth vehicle in the plant (the stack keeps the nominal one): a TOML "
                           "file or an inline table body, e.g. 'mass = 0.1, thrust_gain = {uniform = [-0.05, 0.05]}'; "
@@ -489,6 +538,12 @@ def make_parser() -> argparse.ArgumentParser:
     serve.add_argument("--save-params", default=None, help="write the parameters here on exit")
     serve.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     serve.add_argument("--quiet", action="store_true")
+    viz = serve.add_argument_group("3D view (Rerun; the viz extra, docs/viz.md)")
+    viz.add_argument("--viz", action="store_true",
+                     help="stream the vehicle live to a Rerun web viewer served on --viz-web-port (prints its URL)")
+    viz.add_argument("--viz-grpc-port", type=int, default=9876, help="Rerun's gRPC port (default 9876)")
+    viz.add_argument("--viz-web-port", type=int, default=9090, help="the web viewer's HTTP port (default 9090)")
+    viz.add_argument("--viz-rrd", default=None, metavar="FILE", help="also record the live view to this .rrd file")
     _add_log_options(serve, serve=True)
     _add_realism_options(serve)
     _add_failure_options(serve)
@@ -499,6 +554,8 @@ def make_parser() -> argparse.ArgumentParser:
     from .sweep.cli import add_sweep_parser
     add_sweep_parser(sub)
     _add_capability_parser(sub)
+    from .replay import add_replay_parser
+    add_replay_parser(sub)
     return parser
 
 
