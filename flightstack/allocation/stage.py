@@ -2,7 +2,9 @@
 module). It picks the nullspace reference (zero for MBNO, or the planner's X_plan for the tick),
 runs the allocation algorithm (any ``ControlAllocation``), publishes the unallocated wrench (PX4's
 control_allocator_status) and guarantees a finite, in-bounds command on every tick: a rejected input
-holds the previous command and is counted and reported.
+holds the previous command and is counted and reported. When the request cannot be made, whatever
+the algorithm, the command keeps the vehicle in the air first (``best_effort``: lift against
+gravity, then attitude, then the rest).
 """
 
 from __future__ import annotations
@@ -13,11 +15,19 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ..messages import ActuatorCommand, AllocationSource, AllocationStatus, WrenchRequest
-from .base import ControlAllocation, NonFiniteInputError, all_finite
+from .base import Allocation, ControlAllocation, NonFiniteInputError, all_finite, finish_allocation
+from .best_effort import LiftFirstAllocation
 from .mbno import MBNOAllocator
 
 if TYPE_CHECKING:
     from ..vehicle import VehicleParams
+
+
+#: statuses whose command is the best-effort one whatever its lift (the algorithm found no exact allocation)
+UNMADE = (AllocationStatus.WRENCH_INFEASIBLE, AllocationStatus.SOLVER_FAILED)
+#: a clipped or desaturated command (SATURATED) whose lift falls short of the achievable by more
+#: than this [N] is replaced by the best-effort one
+LIFT_SHORTFALL_TOLERANCE = 1e-6
 
 
 class AllocatorStage:
@@ -49,6 +59,9 @@ class AllocatorStage:
                                      np.zeros(6))
         self.status_counts: Counter[AllocationStatus] = Counter()
         self.report = report or (lambda message: None)
+        self._best_effort: LiftFirstAllocation | None = None
+        #: ticks whose command came from the best-effort allocation
+        self.best_effort_ticks = 0
 
     @property
     def algorithm(self) -> ControlAllocation:
@@ -86,9 +99,34 @@ class AllocatorStage:
         """The command of the latest tick (the hover allocation before the first)."""
         return self._last
 
+    def _lift_first(self) -> LiftFirstAllocation:
+        """The best-effort allocation for the algorithm's effectiveness and bounds (rebuilt when they change)."""
+        a, be = self._algorithm, self._best_effort
+        if (be is None or not np.array_equal(be.A, a.effectiveness) or not np.array_equal(be.lo, a.u_min)
+                or not np.array_equal(be.hi, a.u_max)):
+            be = self._best_effort = LiftFirstAllocation(a.effectiveness, a.u_min, a.u_max)
+        return be
+
+    def _keep_lift(self, wrench: np.ndarray, result: Allocation, up_body: np.ndarray | None) -> Allocation:
+        """The algorithm's result, or the best-effort one when the wrench was not made and the
+        result is infeasible or gives less lift than the motors can at this attitude."""
+        if up_body is None or result.status not in UNMADE + (AllocationStatus.SATURATED,):
+            return result
+        best = self._lift_first()
+        if result.status not in UNMADE and best.lift(result.thrust, up_body) >= \
+                best.target_lift(wrench, up_body) - LIFT_SHORTFALL_TOLERANCE:
+            return result
+        a = self._algorithm
+        u, allocated, unallocated, coordinates = finish_allocation(wrench, best.solve(wrench, up_body), result.nominal,
+                                                                   a.effectiveness, a.nullspace, a.u_min, a.u_max)
+        self.best_effort_ticks += 1
+        return Allocation(u, coordinates, result.nominal, result.status, result.qp_iterations, allocated, unallocated)
+
     def update(self, tick: int, wrench: WrenchRequest, nullspace_reference: np.ndarray | None = None,
-               motor_thrust: np.ndarray | None = None) -> ActuatorCommand:
-        """motor_thrust: the estimator's u_act (n,) [N], for the algorithms that model the motors."""
+               motor_thrust: np.ndarray | None = None, up_body: np.ndarray | None = None) -> ActuatorCommand:
+        """motor_thrust: the estimator's u_act (n,) [N], for the algorithms that model the motors.
+        up_body: the world's up direction in the body frame, R^T e3 (3,) (the estimate's): with it,
+        a request that cannot be made gets the lift-first best effort (``best_effort``)."""
         if nullspace_reference is not None and not np.all(np.isfinite(nullspace_reference)):
             self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
             self.report(f"allocator: non-finite plan at tick {tick} rejected, MBNO used")
@@ -108,6 +146,8 @@ class AllocatorStage:
                                       AllocationStatus.INPUT_REJECTED, last.source, np.zeros(6))
             self._last = command
             return command
+        if up_body is not None and all_finite(up_body):
+            result = self._keep_lift(np.asarray(wrench.wrench_body, float), result, up_body)
         self.status_counts[result.status] += 1
         command = ActuatorCommand(tick, result.thrust, result.nullspace_coordinates, result.nominal,
                                   result.status, source, result.unallocated_wrench)

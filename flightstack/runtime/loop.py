@@ -130,7 +130,7 @@ class FlightStack:
             # outside: MBNO allocates it (the planner still sees the tick, through after_tick).
             x_ref = None
         t4 = clock()
-        command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust)
+        command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust, estimate.attitude[2])
         self.controller.set_allocator_status(command.unallocated_wrench)
         if self.health is not None:
             self.health.after_allocation(k, command)
