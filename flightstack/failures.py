@@ -231,6 +231,9 @@ class MotorFailureMonitor:
         self.emergency_tick: int | None = None
         self.emergency_reason = ""
         self.max_unallocated = np.zeros(2)              # (force N, torque N m) since the first failure
+        #: True while the emergency must wait (the recovery turning to a hover-feasible attitude:
+        #: flightstack.recovery); None: never
+        self.holds_emergency: Callable[[], bool] | None = None
 
     # -- told from outside (the loop thread, at a tick boundary) ---------------------------------
     def notify_failure(self, motor: int, tick: int) -> None:
@@ -295,7 +298,9 @@ class MotorFailureMonitor:
         force = float(np.linalg.norm(command.unallocated_wrench[:3]))
         torque = float(np.linalg.norm(command.unallocated_wrench[3:]))
         self.max_unallocated = np.maximum(self.max_unallocated, (force, torque))
-        if force > s.unallocated_force or torque > s.unallocated_torque:
+        if self.holds_emergency is not None and self.holds_emergency():
+            self._unallocated_ticks = 0
+        elif force > s.unallocated_force or torque > s.unallocated_torque:
             self._unallocated_ticks += 1
         else:
             self._unallocated_ticks = 0

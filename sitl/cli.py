@@ -13,6 +13,7 @@ from typing import Callable
 from flightstack import rhno
 from flightstack.failures import DetectionMode, FailureSettings
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
+from flightstack.recovery import RecoverySettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
 from .mismatch import FIELDS as MISMATCH_FIELDS
@@ -175,6 +176,9 @@ def _add_failure_options(parser: argparse.ArgumentParser) -> None:
                             "failure from the motor observer's residual (FD_MOTOR_EN)")
     group.add_argument("--detection-delay", type=int, default=None, metavar="TICKS",
                        help="known failures: ticks until the flight stack knows (FD_KNOWN_DELAY, default 0)")
+    group.add_argument("--recovery", default=None, choices=("on", "off"),
+                       help="on a failure fly at an attitude where hover is feasible (FD_REC_EN, default on) "
+                            "or keep the setpoint's attitude (off)")
 
 
 def _scenario_of(args: argparse.Namespace):
@@ -214,7 +218,10 @@ def _failure_options(args: argparse.Namespace, vehicle) -> dict:
         settings.mode = FAILURE_DETECTION[args.failure_detection]
     if args.detection_delay is not None:
         settings.known_delay_ticks = args.detection_delay
-    return {"fail_motor": tuple(events), "failure": settings}
+    recovery = RecoverySettings()
+    if getattr(args, "recovery", None) is not None:
+        recovery.enabled = args.recovery == "on"
+    return {"fail_motor": tuple(events), "failure": settings, "recovery": recovery}
 
 
 def _valid_failure_specs(specs: list) -> bool:

@@ -110,11 +110,14 @@ def estimation_metrics(log: dict[str, np.ndarray]) -> dict:
 RECOVERY_POSITION_ERROR_M = 0.05
 
 
-def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
+def failure_metrics(log: dict[str, np.ndarray], injector, monitor, contacts=()) -> dict:
     """The failure's time and motor, when the flight stack knew of it (and how), the position error
     after it (mean, max over the rest of the run), the time to recover (first time after which the
     error stays below RECOVERY_POSITION_ERROR_M, None if never) and the unallocated wrench after it.
-    ``injector``: sitl.failures.FailureInjector; ``monitor``: flightstack.failures.MotorFailureMonitor."""
+    ``injector``: sitl.failures.FailureInjector; ``monitor``: flightstack.failures.MotorFailureMonitor;
+    ``contacts``: the plant's touchdowns (sitl.plant.GroundContact), for ``touchdown_speed_mps``
+    (the downward speed at the first one at or after the failure; None if none) and
+    ``touchdown_t_s``; ``min_altitude_after_failure_m`` is the lowest true z after it."""
     first = injector.first_failure
     dt = injector.dt
     m: dict = {"failure_events": [{"motor": e.motor + 1, "t_s": e.tick * dt, "restore": e.restore}
@@ -144,6 +147,10 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
     else:
         m["time_to_recover_s"] = None                 # never back within the threshold
     m["recovery_threshold_m"] = RECOVERY_POSITION_ERROR_M
+    m["min_altitude_after_failure_m"] = float(log["position"][after, 2].min()) if err.size else None
+    touchdown = next((c for c in contacts if c.step >= first.tick), None)
+    m["touchdown_speed_mps"] = None if touchdown is None else touchdown.vertical_speed
+    m["touchdown_t_s"] = None if touchdown is None else (touchdown.step + 1) * dt
     un = log["unallocated"][after]
     force, torque = np.linalg.norm(un[:, :3], axis=1), np.linalg.norm(un[:, 3:], axis=1)
     m["unallocated_force_after_failure_mean_N"] = float(force.mean()) if force.size else None

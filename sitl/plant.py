@@ -32,6 +32,19 @@ class SensorNoise:
         return any(x > 0 for x in (self.position, self.velocity, self.attitude, self.angular_velocity))
 
 
+@dataclass(frozen=True)
+class GroundContact:
+    """The plant's record of a touchdown: the step that reached the ground and the velocity it hit with."""
+
+    step: int                     # the plant step (= control tick) at whose end the vehicle was at z <= 0
+    velocity: np.ndarray          # (3,) m/s, world, just before contact stopped it
+
+    @property
+    def vertical_speed(self) -> float:
+        """Downward speed at contact [m/s] (>= 0 for a vehicle coming down)."""
+        return float(-self.velocity[2])
+
+
 @dataclass
 class PlantState:
     position: np.ndarray          # (3,) m, world
@@ -69,6 +82,10 @@ class Plant:
         self._rng = np.random.default_rng(seed)
         self.alpha_rise, self.alpha_fall = vehicle.motor_alphas()
         self.motor_failed = np.zeros(vehicle.rotor_count, dtype=bool)   # injected failures (sitl.failures)
+        self.steps = 0                               # steps taken (the tick of the next step)
+        #: every touchdown from the air (``ground``), in order: a vehicle resting on the ground adds none
+        self.contacts: list[GroundContact] = []
+        self._airborne = not (ground and state.position[2] <= 0.0)
 
     # --- motor failures (sitl.failures) ---
     def fail_motor(self, motor: int) -> None:
@@ -118,9 +135,15 @@ class Plant:
             s.position, s.velocity, s.attitude, s.angular_velocity, wrench,
             v.mass, v.inertia, v.inertia_inv, v.gravity, v.dt, self.substeps)
         if self.ground and s.position[2] <= 0.0:
+            if self._airborne:
+                self.contacts.append(GroundContact(self.steps, s.velocity.copy()))
+                self._airborne = False
             s.position[2] = 0.0
             s.velocity = np.zeros(3)
             s.angular_velocity = np.zeros(3)
+        elif s.position[2] > 0.0:
+            self._airborne = True
+        self.steps += 1
 
     @property
     def on_ground(self) -> bool:

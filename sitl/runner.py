@@ -21,6 +21,7 @@ from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
 from flightstack.runtime import low_latency_idle as runtime_low_latency_idle
+from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
@@ -99,7 +100,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
           realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
           sensors: SensorSpec | None = None, wind: WindSpec | None = None,
-          failure: FailureSettings | None = None) -> tuple[FlightStack, Plant]:
+          failure: FailureSettings | None = None,
+          recovery: RecoverySettings | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
@@ -108,10 +110,13 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
     wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
     failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
+    recovery: the feasible-attitude recovery's settings (flightstack.recovery; default the parameters').
     """
     spec = allocator_spec(allocator)
     _check_estimator(estimator)
-    setpoints = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
+    trajectory = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
+    # After a motor failure the attitude comes from the recovery, the position from the trajectory.
+    setpoints = FeasibleAttitudeRecovery(trajectory, vehicle, settings=recovery)
     source = None
     planner = planner or PlannerSettings()
     if spec.plans:
@@ -133,9 +138,15 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     if ekf is not None:
         stack.estimator = ekf
     # --- motor failures: the monitor reports through the allocator's report (the flight log) ---
-    stack.health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=lambda m: stack.allocator.report(m),
+    report = lambda m: stack.allocator.report(m)  # noqa: E731  (the flight log's, once it is set)
+    stack.health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=report,
                                        emergency=setpoints.emergency_land)
-    return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite, wind=field)
+    stack.health.holds_emergency = setpoints.holds_emergency
+    stack.recovery = setpoints
+    setpoints.report = report
+    # The ground at z = 0, as in serve: a vehicle that comes down stops there (sitl.plant.GroundContact).
+    return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite,
+                        wind=field, ground=True)
 
 
 def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
@@ -146,12 +157,13 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT,
                  estimator: str = "truth", sensors: SensorSpec | None = None,
                  wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
-                 failure: FailureSettings | None = None, low_latency_idle: bool = False) -> RunResult:
+                 failure: FailureSettings | None = None, low_latency_idle: bool = False,
+                 recovery: RecoverySettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
-    estimator, sensors, wind, failure: as for :func:`build`.
+    estimator, sensors, wind, failure, recovery: as for :func:`build`.
     fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
     low_latency_idle: in real time, keep idle CPUs polling while the loop runs
     (``flightstack.runtime.low_latency_idle``).
@@ -160,7 +172,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
                          truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                         sensors=sensors, wind=wind, failure=failure)
+                         sensors=sensors, wind=wind, failure=failure, recovery=recovery)
     injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
@@ -226,7 +238,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     if mismatch is not None:
         metrics["mismatch"] = mismatch.record()
     if injector.applied or stack.health.failures:
-        metrics.update(failure_metrics(arrays, injector, stack.health))
+        metrics.update(failure_metrics(arrays, injector, stack.health, plant.contacts))
     if isinstance(stack.reference_source, CiLQRPlanner):
         planner_settings = stack.reference_source.settings
         metrics.update(stack.reference_source.stats.summary())

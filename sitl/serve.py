@@ -23,6 +23,7 @@ from flightstack.params import DECLARATIONS, ParamType
 from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
 from flightstack.runtime import (FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle,
@@ -93,6 +94,7 @@ class ServeConfig:
     # --- motor failures (flightstack.failures, sitl.failures) ---
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
+    recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
 
 
 class SitlServer:
@@ -110,7 +112,11 @@ class SitlServer:
         n = vehicle.rotor_count
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
-        self.stack = FlightStack(vehicle, self.commander)
+        # After a motor failure the attitude comes from the recovery, the rest from the commander.
+        self.recovery = FeasibleAttitudeRecovery(self.commander, vehicle, report=self.commander.report,
+                                                 settings=cfg.recovery or RecoverySettings())
+        self.stack = FlightStack(vehicle, self.recovery)
+        self.stack.recovery = self.recovery
         suite, wind = self._realism(vehicle, cfg)
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
@@ -118,7 +124,8 @@ class SitlServer:
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
         self.commander.motor_count = n
         self.stack.health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
-                                                emergency=self.commander.emergency_land)
+                                                emergency=self.recovery.emergency_land)
+        self.stack.health.holds_emergency = self.recovery.holds_emergency
         self.failures = FailureInjector(self.plant, self.stack.health, vehicle.dt, list(cfg.fail_motor))
         if cfg.allocator != "mbno":
             self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
@@ -178,7 +185,7 @@ class SitlServer:
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
-        return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
+        return CiLQRPlanner(self.vehicle, self.recovery, self.planner_settings, realtime=not self.config.lockstep)
 
     def _make_algorithm(self, name: str) -> ControlAllocation:
         """The allocation algorithm for an allocator: CiLQR's plan tracking keeps its thrust margin."""
@@ -301,6 +308,17 @@ class SitlServer:
             "FD_UNALLOC_F": (fs.unallocated_force, failure_setting("unallocated_force")),
             "FD_UNALLOC_M": (fs.unallocated_torque, failure_setting("unallocated_torque")),
             "FD_UNALLOC_T": (fs.unallocated_time, failure_setting("unallocated_time")),
+        })
+        rs = self.recovery.settings
+
+        def recovery_setting(attr, kind=float):
+            return lambda v: setattr(rs, attr, kind(v))
+
+        bindings.update({
+            "FD_REC_EN": (int(rs.enabled), recovery_setting("enabled", lambda v: bool(int(v)))),
+            "FD_REC_MARG_F": (rs.force_margin, recovery_setting("force_margin")),
+            "FD_REC_MARG_M": (rs.torque_margin, recovery_setting("torque_margin")),
+            "FD_REC_SETTLE": (rs.settle_time, recovery_setting("settle_time")),
         })
         return bindings
 

@@ -1,5 +1,6 @@
 """Motor-failure parameters: failure injection (PX4's SYS_FAILURE_EN), the failure detector, and
-the emergency of a failure the allocator cannot fly with (docs/failures.md)."""
+the emergency of a failure the allocator cannot fly with, and the feasible-attitude recovery
+(flightstack/recovery.py; docs/failures.md)."""
 
 from . import ParamDecl, ParamType
 
@@ -20,4 +21,12 @@ PARAMS = (
               "... or unallocated torque beyond this ..."),
     ParamDecl("FD_UNALLOC_T", ParamType.REAL32, 0.5, 0.002, 10.0, "s",
               "... for this long: wrench not achievable, emergency landing"),
+    ParamDecl("FD_REC_EN", ParamType.INT32, 1, 0, 1, "",
+              "recovery: on a motor failure fly at an attitude where hover is feasible (1) or keep the setpoint's (0)"),
+    ParamDecl("FD_REC_MARG_F", ParamType.REAL32, 3.0, 0.0, 50.0, "N",
+              "recovery: hover's force box margin the recovery attitude keeps (nearest such attitude)"),
+    ParamDecl("FD_REC_MARG_M", ParamType.REAL32, 0.3, 0.0, 10.0, "N m",
+              "recovery: hover's torque box margin the recovery attitude keeps"),
+    ParamDecl("FD_REC_SETTLE", ParamType.REAL32, 1.0, 0.0, 10.0, "s",
+              "recovery: emergency held off while turning to the recovery attitude and this long after"),
 )

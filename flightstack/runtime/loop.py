@@ -76,6 +76,9 @@ class FlightStack:
         self.perf = PerfCounters(TICK_STAGES)
         #: motor failures (flightstack.failures): None means none are ever considered
         self.health: MotorFailureMonitor | None = None
+        #: told when the known failed motors change (flightstack.recovery.FeasibleAttitudeRecovery,
+        #: the setpoint source that flies a hover-feasible attitude after a failure); None: nothing is
+        self.recovery = None
 
     @property
     def reference_source(self) -> NullspaceReferenceSource | None:
@@ -112,6 +115,8 @@ class FlightStack:
             change = self.health.before_allocation(k, estimate)
             if change is not None:
                 estimate = self._apply_motor_bounds(change, estimate)
+                if self.recovery is not None:
+                    self.recovery.motors_changed(k, change.failed, estimate)
         t1 = clock()
         reference = self.setpoint_source.update(k, estimate)
         t2 = clock()

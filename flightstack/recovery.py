@@ -1,0 +1,313 @@
+"""Feasible-attitude recovery: after a motor failure, fly at an attitude where hover exists.
+
+An omnidirectional vehicle can fly at any attitude, and the capability analysis
+(``flightstack/allocation/capability.py``) says at which ones the motors that are left can still
+hold the weight with zero torque. Most single failures of the OmniOcta make level hover impossible
+but leave 17-55 % of attitudes (docs/capability.md), so on a failure the flight stack turns there
+instead of falling (docs/failures.md, "Feasible-attitude recovery"):
+
+1. **choose** (``RecoveryAttitudes.choose``): over the capability survey of the failure set (10 deg
+   grid, hover's force and torque box margins at every node, computed once per failure set and
+   cached), the node nearest the current attitude (the angle between the body-frame up directions;
+   yaw changes nothing) among those with a force margin of at least FD_REC_MARG_F and a torque
+   margin of at least FD_REC_MARG_M; if none has both, the node of the largest force margin. Where
+   no attitude hovers at all, the node of the largest thrust ratio (the most lift), and the
+   vehicle descends at once (a controlled descent with the most lift, reported);
+2. **shape** the attitude reference from the vehicle's attitude and rates to the target with the
+   offboard shaper's limits (SHP_ATT_RATE_MAX, SHP_ATT_ACC_MAX, SHP_ATT_JERK_MAX), the smallest
+   turn that brings the target's up direction into the body frame, keeping the heading otherwise;
+3. **hold** the setpoint source's position (the scenario's trajectory, the commander's hold, return
+   or landing, offboard and mission position setpoints) at that attitude: only the attitude and its
+   rates are overridden, with a STATUSTEXT. An attitude setpoint the failure leaves flyable (its
+   nearest node has both margins) is followed until it is not, then the recovery takes over.
+
+While the reference turns and for FD_REC_SETTLE after, the failure monitor's emergency
+(unallocated wrench for FD_UNALLOC_T) is held off: the turn is expected to leave wrench
+unallocated. If the wrench is still not made after that, the emergency lands the vehicle, at the
+recovery attitude.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .allocation.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
+from .equations import so3_exp, so3_log
+from .messages import Reference, StateEstimate
+from .params import default
+from .setpoint import ReferencePreview, SetpointSource
+from .shaper import SetpointShaper, ShaperLimits, ShaperPreview
+from .vehicle import VehicleParams
+
+#: grid step of the surveys [deg] (the capability module's default: 614 attitudes)
+RECOVERY_GRID_STEP_DEG = 10.0
+#: the shaped attitude counts as arrived within this [rad] of the target, at rates below this [rad/s]
+ARRIVED_ANGLE_RAD = 1e-3
+ARRIVED_RATE_RADPS = 1e-3
+#: after the settle time, the emergency stays held while the vehicle is within this of the recovery attitude [rad]
+HELD_ATTITUDE_RAD = np.radians(15.0)
+
+
+@dataclass
+class RecoverySettings:
+    """The recovery's settings; defaults are the declarations' (flightstack/params/failure.py)."""
+
+    enabled: bool = bool(default("FD_REC_EN"))
+    force_margin: float = default("FD_REC_MARG_F")        # N: hover's force box margin the target keeps
+    torque_margin: float = default("FD_REC_MARG_M")       # N m: its torque box margin
+    settle_time: float = default("FD_REC_SETTLE")         # s: emergency held off after the turn ends
+
+    def __post_init__(self) -> None:
+        for name in ("force_margin", "torque_margin", "settle_time"):
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"recovery setting {name} must be a finite number >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RecoveryAttitude:
+    """The attitude chosen for a failure set: a grid node of its survey."""
+
+    failed: tuple[int, ...]       # 0-based motors
+    up_body: np.ndarray           # (3,) the world's up direction in the body frame at the target
+    roll_deg: float               # the node's angles (ZYX, yaw 0)
+    pitch_deg: float
+    hovers: bool                  # hover is attainable there (False: no attitude hovers)
+    force_margin: float | None    # N, hover's force box margin there (None: no hover)
+    torque_margin: float | None   # N m
+    thrust_ratio: float           # zero-torque thrust along the up direction / weight
+    margins_met: bool             # both FD_REC_MARG_F and FD_REC_MARG_M hold there
+
+
+def up_direction(attitude: np.ndarray) -> np.ndarray:
+    """R^T e3 (3,): the world's up direction in the body frame of attitude R (body to world)."""
+    return np.array(attitude[2], dtype=float)
+
+
+def nearest_with_up(attitude: np.ndarray, up_body: np.ndarray) -> np.ndarray:
+    """The attitude nearest R (geodesically) whose up direction in the body frame is ``up_body``:
+    R Q with Q the smallest rotation taking up_body to R^T e3 (Q^T R^T e3 = up_body)."""
+    current = up_direction(attitude)
+    target = np.asarray(up_body, float) / np.linalg.norm(up_body)
+    axis = np.cross(target, current)
+    s, c = np.linalg.norm(axis), float(np.clip(target @ current, -1.0, 1.0))
+    if s < 1e-12:
+        if c > 0.0:
+            return np.array(attitude, dtype=float)
+        # opposite: any axis orthogonal to the up direction turns it by pi
+        helper = np.eye(3)[int(np.argmin(np.abs(target)))]
+        axis = np.cross(target, helper)
+        s = np.linalg.norm(axis)
+    Q = so3_exp(axis / s * np.arctan2(s, c))
+    return np.asarray(attitude, float) @ Q
+
+
+class RecoveryAttitudes:
+    """Per failure set, the capability survey (with margins) and the recovery attitude choice.
+
+    A survey costs 1-3.5 s (HiGHS, loaded 2-core machine; docs/failures.md): computed at the first
+    failure of a set and kept (``precompute`` does every set up to a size beforehand)."""
+
+    def __init__(self, vehicle: VehicleParams, settings: RecoverySettings | None = None,
+                 step_deg: float = RECOVERY_GRID_STEP_DEG) -> None:
+        self.vehicle = vehicle
+        self.settings = settings or RecoverySettings()
+        self.grid = AttitudeGrid.make(step_deg)
+        self._surveys: dict[tuple[int, ...], AttitudeSurvey] = {}
+
+    def survey(self, failed: tuple[int, ...]) -> AttitudeSurvey:
+        key = tuple(sorted(failed))
+        if key not in self._surveys:
+            self._surveys[key] = survey_attitudes(ActuatorSet.from_vehicle(self.vehicle, key), self.grid, margins=True)
+        return self._surveys[key]
+
+    def precompute(self, failure_sets) -> None:
+        for failed in failure_sets:
+            self.survey(tuple(failed))
+
+    def _met(self, survey: AttitudeSurvey) -> np.ndarray:
+        s = self.settings
+        force = np.nan_to_num(survey.force_margin, nan=-1.0)
+        torque = np.nan_to_num(survey.torque_margin, nan=-1.0)
+        return survey.feasible & (force >= s.force_margin) & (torque >= s.torque_margin)
+
+    def flyable(self, failed: tuple[int, ...], attitude: np.ndarray) -> bool:
+        """Whether the grid node nearest R's up direction hovers with both margins."""
+        survey = self.survey(failed)
+        node = int(np.argmax(self.grid.up_body @ up_direction(attitude)))
+        return bool(self._met(survey)[node])
+
+    def choose(self, failed: tuple[int, ...], attitude: np.ndarray) -> RecoveryAttitude:
+        """The recovery attitude for this failure set from attitude R (module docstring, step 1)."""
+        survey = self.survey(failed)
+        closeness = self.grid.up_body @ up_direction(attitude)       # cos of the turn to each node
+        met = self._met(survey)
+        if met.any():
+            node = int(np.argmax(np.where(met, closeness, -np.inf)))
+        elif survey.feasible.any():
+            node = int(np.nanargmax(np.where(survey.feasible, survey.force_margin, np.nan)))
+        else:
+            node = int(survey.best_index)
+        g = self.grid
+        hovers = bool(survey.feasible[node])
+        return RecoveryAttitude(tuple(sorted(failed)), g.up_body[node].copy(), float(g.roll_deg[node]),
+                                float(g.pitch_deg[node]), hovers,
+                                float(survey.force_margin[node]) if hovers else None,
+                                float(survey.torque_margin[node]) if hovers else None,
+                                float(survey.thrust_ratio[node]), bool(met[node]))
+
+
+@dataclass(frozen=True)
+class AttitudeOverridePreview:
+    """The inner source's rows with the attitude columns (R, w, dw) of the shaper's, R turned by
+    the heading the loop used at the snapshot (a world yaw: the body rates stay)."""
+
+    inner: ReferencePreview
+    attitude: ShaperPreview
+    heading: np.ndarray        # (3, 3)
+
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        rows = np.array(self.inner.rows(tick, count), dtype=float)
+        shaped = self.attitude.rows(tick, count)
+        rows[:, 9:] = shaped[:, 9:]
+        rows[:, 9:18] = np.einsum("ij,kjl->kil", self.heading, shaped[:, 9:18].reshape(-1, 3, 3)).reshape(-1, 9)
+        return rows
+
+
+class FeasibleAttitudeRecovery:
+    """A setpoint source around another (the scenario's trajectory, the commander): its references
+    pass through until a motor failure is known, then the attitude is the recovery's (module
+    docstring). period: every tick.
+
+    Args:
+        inner: the setpoint source whose position (and actions) the vehicle keeps following.
+        vehicle: the vehicle (its allocation matrix, bounds and weight for the surveys).
+        report: callable(str) for STATUSTEXT messages.
+        settings: thresholds (default: the declared parameters).
+        limits: the attitude shaping limits (default: the shaper's, SHP_ATT_*).
+    """
+
+    period_ticks = 1
+
+    def __init__(self, inner: SetpointSource, vehicle: VehicleParams, report: Callable[[str], None] | None = None,
+                 settings: RecoverySettings | None = None, limits: ShaperLimits | None = None,
+                 attitudes: RecoveryAttitudes | None = None) -> None:
+        self.inner = inner
+        self.vehicle = vehicle
+        self.report = report or (lambda message: None)
+        self.settings = settings or RecoverySettings()
+        self.attitudes = attitudes or RecoveryAttitudes(vehicle, self.settings)
+        self.shaper = SetpointShaper(vehicle.dt, limits)
+        self.failed: tuple[int, ...] = ()
+        self.target: RecoveryAttitude | None = None       # the attitude flown (None: the inner one)
+        self.target_attitude: np.ndarray | None = None
+        self.descending = False                            # no attitude hovers: landing with the most lift
+        self.arrived_tick: int | None = None               # the shaped attitude reached the target
+        self.started_tick: int | None = None               # the override began
+        self._estimate: StateEstimate | None = None
+        self._inner_attitude: np.ndarray | None = None     # the inner source's latest attitude setpoint
+        self._heading = np.eye(3)                          # world yaw from the shaped attitude to the reference
+        self._tick = 0
+        #: what was chosen, in order (for metrics and tests): (tick, RecoveryAttitude)
+        self.history: list[tuple[int, RecoveryAttitude]] = []
+
+    # -- told by the flight stack ------------------------------------------------------------------
+    def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None:
+        """The known failed motors changed (FlightStack, at the tick their bounds change)."""
+        self.failed = tuple(int(i) for i in np.flatnonzero(failed))
+        self._estimate = estimate
+        if not self.settings.enabled:
+            return
+        if not self.failed:
+            self.target = self.target_attitude = None     # restored: the inner attitude again
+            self.descending = False
+            return
+        survey = self.attitudes.survey(self.failed)
+        if not survey.feasible.any():
+            self._override(tick, estimate.attitude)
+            self.descending = True
+            motors = ",".join(str(i + 1) for i in self.failed)
+            self.report(f"Motor {motors} failed: no attitude hovers, descending")
+            self.inner.emergency_land(tick, "no attitude hovers")
+            return
+        inner = self._inner_attitude
+        if self.target is None and inner is not None and self.attitudes.flyable(self.failed, inner):
+            return                                         # the setpoint's attitude still flies
+        self._override(tick, estimate.attitude)
+
+    def _override(self, tick: int, attitude: np.ndarray) -> None:
+        choice = self.attitudes.choose(self.failed, attitude)
+        self.target = choice
+        self.target_attitude = nearest_with_up(attitude, choice.up_body)
+        e = self._estimate
+        rates = np.zeros(3) if e is None else e.angular_velocity
+        self.shaper.sync_angular(attitude, rates, np.zeros(3), clip=True)
+        self.shaper.set_angular(self.target_attitude, np.zeros(3))
+        self.arrived_tick = None
+        self.started_tick = tick
+        self.history.append((tick, choice))
+        motors = ",".join(str(i + 1) for i in self.failed)
+        # one STATUSTEXT (50 characters): the override and where to
+        self.report(f"Motor {motors} off: attitude r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f} "
+                    f"{'hovers' if choice.hovers else 'most lift'}")
+
+    # -- the setpoint source -----------------------------------------------------------------------
+    def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:
+        self._tick = tick
+        if estimate is not None:
+            self._estimate = estimate
+        ref = self.inner.update(tick, estimate)
+        self._inner_attitude = ref.attitude
+        if self.failed and self.target is None and self.settings.enabled and not ref.idle and estimate is not None \
+                and not self.attitudes.flyable(self.failed, ref.attitude):
+            self._override(tick, estimate.attitude)        # the setpoint's attitude stops flying
+        if self.target is None or ref.idle:
+            return ref
+        shaped = self.shaper.step()
+        if self.arrived_tick is None and self._arrived(shaped):
+            self.arrived_tick = tick
+        attitude = shaped.attitude
+        if self._estimate is not None:
+            # Heading is free: hover depends on the up direction alone, and a failed motor's
+            # torque often yaws the vehicle. The reference is the attitude nearest the vehicle's
+            # with the shaped up direction, a world yaw of the shaped one (same body rates), so
+            # the attitude loop spends no torque turning the heading back.
+            attitude = nearest_with_up(self._estimate.attitude, up_direction(shaped.attitude))
+            self._heading = attitude @ shaped.attitude.T
+        return Reference(ref.position, ref.velocity, ref.acceleration, attitude, shaped.angular_velocity,
+                         shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body)
+
+    def _arrived(self, shaped: Reference) -> bool:
+        error = np.linalg.norm(so3_log(np.ascontiguousarray(self.target_attitude.T @ shaped.attitude)))
+        return error < ARRIVED_ANGLE_RAD and np.linalg.norm(shaped.angular_velocity) < ARRIVED_RATE_RADPS
+
+    def preview_source(self, tick: int) -> ReferencePreview:
+        inner = self.inner.preview_source(tick)
+        if self.target is None:
+            return inner
+        return AttitudeOverridePreview(inner, self.shaper.preview(), self._heading.copy())
+
+    def emergency_land(self, tick: int, reason: str = "") -> None:
+        """The monitor's emergency: the inner source lands (at the recovery attitude, if one is flown)."""
+        if not self.descending:
+            self.descending = True
+            self.inner.emergency_land(tick, reason)
+
+    def holds_emergency(self) -> bool:
+        """Whether the monitor's emergency is held off now: the reference is turning to a recovery
+        attitude where hover is attainable, arrived less than FD_REC_SETTLE ago, or the vehicle
+        flies within HELD_ATTITUDE_RAD of it since. There the motors can hold the weight, so a wrench
+        left unallocated is the position loop asking more than the margin (its anti-windup holds),
+        not a vehicle that cannot fly; the emergency stays for a vehicle that does not get there."""
+        if self.target is None or self.descending or not self.target.hovers:
+            return False
+        if self.arrived_tick is None or (self._tick - self.arrived_tick) * self.vehicle.dt < self.settings.settle_time:
+            return True
+        e = self._estimate
+        if e is None:
+            return False
+        error = np.linalg.norm(so3_log(np.ascontiguousarray(self.target_attitude.T @ e.attitude)))
+        return bool(error < HELD_ATTITUDE_RAD)
