@@ -213,6 +213,8 @@ class FeasibleAttitudeRecovery:
         self._tick = 0
         #: what was chosen, in order (for metrics and tests): (tick, RecoveryAttitude)
         self.history: list[tuple[int, RecoveryAttitude]] = []
+        #: every message reported, in order
+        self.reports: list[str] = []
 
     # -- told by the flight stack ------------------------------------------------------------------
     def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None:
@@ -230,7 +232,7 @@ class FeasibleAttitudeRecovery:
             self._override(tick, estimate.attitude)
             self.descending = True
             motors = ",".join(str(i + 1) for i in self.failed)
-            self.report(f"Motor {motors} failed: no attitude hovers, descending")
+            self._say(f"Motor {motors} failed: no attitude hovers, descending")
             self.inner.emergency_land(tick, "no attitude hovers")
             return
         inner = self._inner_attitude
@@ -251,8 +253,12 @@ class FeasibleAttitudeRecovery:
         self.history.append((tick, choice))
         motors = ",".join(str(i + 1) for i in self.failed)
         # one STATUSTEXT (50 characters): the override and where to
-        self.report(f"Motor {motors} off: attitude r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f} "
-                    f"{'hovers' if choice.hovers else 'most lift'}")
+        self._say(f"Motor {motors} off: attitude r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f} "
+                  f"{'hovers' if choice.hovers else 'most lift'}")
+
+    def _say(self, text: str) -> None:
+        self.reports.append(text)
+        self.report(text)
 
     # -- the setpoint source -----------------------------------------------------------------------
     def update(self, tick: int, estimate: StateEstimate | None = None) -> Reference:
