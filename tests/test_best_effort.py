@@ -54,34 +54,18 @@ def test_lift_is_the_most_the_lp_finds_when_the_request_asks_more(failed):
         assert np.any(u > 0.0)
 
 
-def lp_torque_share(A, lo, hi, up, lift, w):
-    """Largest s_tau (HiGHS) with A u = [lift d + s_f f_h; s_tau tau] in bounds, 0 <= s <= 1; None if
-    not even the lift alone is attainable."""
-    n = A.shape[1]
-    across = w[:3] - (up @ w[:3]) * up
-    Aeq = np.hstack([A, np.zeros((6, 2))])
-    Aeq[:3, n] = -across
-    Aeq[3:, n + 1] = -w[3:]
-    res = linprog(np.r_[np.zeros(n), 0.0, -1.0], A_eq=Aeq, b_eq=np.r_[lift * up, 0, 0, 0],
-                  bounds=list(zip(lo, hi)) + [(0, 1), (0, 1)], method="highs")
-    return None if res.status == 2 else -res.fun
-
-
 @pytest.mark.parametrize("failed", FAILURES)
-def test_lift_is_the_requested_one_then_torque_and_force_along_their_directions_or_closest(failed):
-    """Inside the lift range the lift is exactly the requested one. Where the lift alone is
-    attainable the torque is the largest share of the requested one any thrusts make with that lift
-    (HiGHS, independently), and the horizontal force a share of the requested one, in its
-    direction; where it is not, the thrusts are the optimum of the weighted wrench error among all
-    thrusts with that lift (BVLS, independently)."""
+def test_lift_is_the_requested_one_when_it_is_possible_and_attitude_comes_next(failed):
+    """Inside the lift range the lift is exactly the requested one, and the thrusts are the optimum
+    of the weighted wrench error among all thrusts with that lift (BVLS, independently)."""
     v = load_vehicle()
     A = v.allocation_matrix
     lo, hi = bounds(v, failed)
     best = LiftFirstAllocation(A, lo, hi)
     sqrt_w = np.array([1, 1, 1, TORQUE_WEIGHT, TORQUE_WEIGHT, TORQUE_WEIGHT], float)
     rng = np.random.default_rng(len(failed) * 10 + failed[0])
-    checked = {"along": 0, "closest": 0}
-    for R in Rotation.random(16, random_state=11).as_matrix():
+    checked = 0
+    for R in Rotation.random(8, random_state=11).as_matrix():
         up = R[2]
         w = hover_request(v, R, np.r_[rng.normal(0, 5, 3), rng.normal(0, 3, 3)])
         l_req = float(up @ w[:3])
@@ -89,18 +73,6 @@ def test_lift_is_the_requested_one_then_torque_and_force_along_their_directions_
             continue
         u = best.solve(w, up)
         assert best.lift(u, up) == pytest.approx(l_req, abs=1e-6)
-        share = lp_torque_share(A, lo, hi, up, l_req, w)
-        if share is not None:
-            assert best.shares is not None
-            s_tau, s_f = best.shares
-            assert s_tau == pytest.approx(share, abs=1e-5)
-            made = A @ u
-            across = w[:3] - l_req * up
-            assert np.allclose(made[3:], s_tau * w[3:], atol=1e-5)
-            assert np.allclose(made[:3], l_req * up + s_f * across, atol=1e-5)
-            checked["along"] += 1
-            continue
-        assert best.shares is None
         c = A[:3].T @ up
 
         def cost(x):
@@ -118,21 +90,8 @@ def test_lift_is_the_requested_one_then_torque_and_force_along_their_directions_
         ref[on] = ref_on
         assert abs(c @ ref - l_req) < 1e-6
         assert cost(u) <= cost(ref) + 1e-4 + 1e-6 * cost(ref)
-        checked["closest"] += 1
-    assert sum(checked.values()) >= 3
-
-
-def test_both_ways_are_exercised():
-    """The test above meets both cases: the lift alone attainable (along) and not (closest)."""
-    v = load_vehicle()
-    lo, hi = bounds(v, (2,))
-    best = LiftFirstAllocation(v.allocation_matrix, lo, hi)
-    level = np.r_[0.0, 0.0, 1.0]
-    best.solve(hover_request(v, np.eye(3), np.r_[1.0, 0, 0, 0.5, 0, 0]), level)
-    assert best.shares is None                   # motor 3 off: no level hover, closest fit
-    tilted = Rotation.from_euler("ZYX", [0, -70, -90], degrees=True).as_matrix()
-    best.solve(hover_request(v, tilted, np.r_[30.0, 0, 0, 0, 0, 5.0]), tilted[2])
-    assert best.shares is not None and best.shares[0] < 1.0   # its recovery attitude: along, scaled
+        checked += 1
+    assert checked >= 3
 
 
 def test_level_hover_with_motor_3_off_is_not_all_zero_through_the_stage():

@@ -164,8 +164,9 @@ def test_no_false_detection_in_the_fault_free_paper_maneuver():
 
 # --- the unsurvivable failure ---------------------------------------------------------------------
 def test_two_adjacent_motors_off_end_in_an_emergency_landing(vehicle):
-    """Motors 2 and 3 off in the level hover: no thrusts of the other six make the hover wrench (the
-    allocator's bounded fit leaves ~30 N unallocated), so after FD_UNALLOC_T the stage lands."""
+    """Motors 2 and 3 off in the level hover: no thrusts of the other six make the hover wrench at
+    any attitude, so the recovery descends at once and, after FD_UNALLOC_T, the monitor reports the
+    emergency."""
     settings = FailureSettings()
     events = [FailureEvent(1, FAIL_T), FailureEvent(2, FAIL_T)]
     result = run_scenario("hover", "mbno", duration=4.0, fail_motor=events, failure=settings)
@@ -180,10 +181,12 @@ def test_two_adjacent_motors_off_end_in_an_emergency_landing(vehicle):
     assert health.emergency_tick is not None
     assert health.emergency_tick * DT - FAIL_T == pytest.approx(settings.unallocated_time, abs=2 * DT)
     assert health.emergency_reason == "Motor 2,3 failed: wrench not achievable, landing"
-    # the reference now descends from where it was
+    # no attitude hovers with 2 and 3 off (docs/capability.md), so the recovery descends at once
+    # with the most lift: the reference leaves 3 m from the failure on, and keeps going down
     ref_z = log["ref_position"][:, 2]
     e = health.emergency_tick
-    assert ref_z[e - 1] == pytest.approx(3.0) and ref_z[-1] < ref_z[e] - 0.1
+    assert ref_z[k - 1] == pytest.approx(3.0) and ref_z[k + 50] < 3.0 and ref_z[-1] < ref_z[e] - 0.1
+    assert result.flight_stack.setpoint_source.descending
     assert result.metrics["emergency_t_s"] == pytest.approx(e * DT)
 
 
