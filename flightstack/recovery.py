@@ -47,7 +47,8 @@ RECOVERY_GRID_STEP_DEG = 10.0
 #: the shaped attitude counts as arrived within this [rad] of the target, at rates below this [rad/s]
 ARRIVED_ANGLE_RAD = 1e-3
 ARRIVED_RATE_RADPS = 1e-3
-#: after the settle time, the emergency stays held while the vehicle is within this of the recovery attitude [rad]
+#: after the settle time, the emergency stays held while the vehicle's up direction is within this of the
+#: recovery attitude's [rad]
 HELD_ATTITUDE_RAD = np.radians(15.0)
 
 
@@ -315,5 +316,6 @@ class FeasibleAttitudeRecovery:
         e = self._estimate
         if e is None:
             return False
-        error = np.linalg.norm(so3_log(np.ascontiguousarray(self.target_attitude.T @ e.attitude)))
+        # the up directions' angle: the heading is free (``update``)
+        error = np.arccos(np.clip(up_direction(e.attitude) @ self.target.up_body, -1.0, 1.0))
         return bool(error < HELD_ATTITUDE_RAD)

@@ -111,3 +111,45 @@ def test_touchdown_speed_is_the_plants_contact_event():
     assert abs(-vz[k] - first.vertical_speed) <= a_max * v.dt
     assert m["min_altitude_after_failure_m"] == 0.0
     assert any("no attitude hovers" in text for text in result.flight_stack.setpoint_source.reports)
+
+
+# --- closed loop: hover at 3 m, the failure at 1 s, told at once ----------------------------------
+RECOVERY_FAIL_T = 1.0
+RECOVERY_DURATION = 8.0
+
+
+def _quasi_static_excursion(v, failed):
+    """tools/recovery_excursion.py's estimate for a turn on the shaped profile with zero torque."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import recovery_excursion
+    return recovery_excursion.excursion(v, failed, RecoveryAttitudes(v))["zero_torque"]["excursion_m"]
+
+
+@pytest.mark.parametrize("failed", [(m,) for m in range(8)] + [(0, 4)])
+def test_hover_recovers_at_a_feasible_attitude(failed):
+    """Every single failure and the pair 1 + 5: no ground contact, at most 0.5 m of height lost
+    (lift first), the vehicle ends at the recovery attitude (up direction within 15 deg), and the
+    largest position error at most the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque; tools/
+    recovery_excursion.py) where level hover is lost; where it is not, the wrench made on the last
+    0.5 s and 0.15 m (test_motor_failure's bound). (The issue's 0.5 / 1.5 m are not met: docs/failures.md.)"""
+    v = load_vehicle()
+    result = run_scenario("hover", "mbno", duration=RECOVERY_DURATION,
+                          fail_motor=[FailureEvent(m, RECOVERY_FAIL_T) for m in failed])
+    m, log = result.metrics, result.log
+    recovery = result.flight_stack.setpoint_source
+    assert m["touchdown_speed_mps"] is None and not result.plant.contacts
+    assert m["min_altitude_after_failure_m"] > 3.0 - 0.5
+    u = log["u_cmd"]
+    assert np.all(np.isfinite(u)) and np.all(u >= 0.0) and np.all(u <= v.thrust_max)
+    k = int(RECOVERY_FAIL_T / v.dt)
+    assert np.all(u[k:, list(failed)] == 0.0)
+    if recovery.target is None:                  # level hover still flies: the setpoint's attitude
+        end = log["t"] >= RECOVERY_DURATION - 0.5
+        assert np.all(log["alloc_status"][end] == 0), "the wrench is not made at the end"
+        assert m["pos_err_after_failure_max_m"] < 0.15
+        return
+    up_end = log["attitude"][-1][2]
+    assert np.degrees(np.arccos(np.clip(up_end @ recovery.target.up_body, -1, 1))) < 15.0
+    assert m["pos_err_after_failure_max_m"] <= _quasi_static_excursion(v, failed)
