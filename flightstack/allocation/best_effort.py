@@ -12,8 +12,8 @@ decides whether the vehicle stays in the air, so the priority is fixed (docs/fai
    and least lift any thrusts in bounds make at this attitude (a box: the extremes are per motor).
    A hard equality: the vehicle never gets less lift than it could have at its attitude, so it is
    never all-zero while the request asks for lift and some is possible;
-2. **attitude**: among the thrusts with that lift, the torque error, weighted 10x the force error
-   (``TORQUE_WEIGHT``, the bounded wrench fit's "attitude first");
+2. **attitude**: among the thrusts with that lift, the torque error, weighted 2x the force error
+   (``TORQUE_WEIGHT``; docs/failures.md says how it was chosen);
 3. **the rest**: the force error. Its part along d is fixed by 1, so what is traded is the
    horizontal force.
 
@@ -32,8 +32,11 @@ from __future__ import annotations
 import numpy as np
 import piqp
 
-#: W's torque/force ratio (the bounded wrench fit's): attitude before the horizontal force.
-TORQUE_WEIGHT = 10.0
+#: W's torque/force ratio [N per N m]: attitude before the horizontal force. Chosen by a sweep of
+#: {1, 2, 3, 10, 30} over the eight single failures in hover (docs/failures.md): 10 (the bounded
+#: wrench fit's) lets the turn to a feasible attitude cost metres of horizontal force, 1 loses the
+#: attitude and the vehicle falls.
+TORQUE_WEIGHT = 2.0
 #: eps of the regularization (N^-2 in the W norm): picks one u among equally good ones.
 REGULARIZATION = 1e-6
 #: |c_i| below this [1] counts as a motor that makes no lift (it stays free at an extreme lift).
