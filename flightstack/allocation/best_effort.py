@@ -106,13 +106,25 @@ class LiftFirstAllocation:
         return np.clip(u, self.lo, self.hi)
 
     def _qp(self, wrench_body, lo, hi, equality) -> np.ndarray | None:
-        # Set up afresh each time: an 8-variable dense setup costs microseconds, and piqp's update
-        # path (a changed equality row) was measured to stall at its iteration limit where a fresh
-        # setup converges in ~30 iterations.
-        Ceq, beq = (None, None) if equality is None else equality
-        self._solver.setup(np.asfortranarray(self._hessian), -(self._AtW @ wrench_body), Ceq, beq, None, None, None,
-                           lo, hi)
+        # Motors pinned to one thrust (a failed motor, a lifting motor at an extreme lift) are not
+        # variables: piqp was measured to call a feasible problem with a [0, 0] motor primal
+        # infeasible. Set up afresh each time: a dense setup of 8 variables costs microseconds, and
+        # piqp's update path (a changed equality row) was measured to stall at its iteration limit
+        # where a fresh setup converges in ~30 iterations.
+        free = hi > lo
+        u = lo.copy()
+        if not free.any():
+            return u
+        H = self._hessian
+        g = -(self._AtW @ wrench_body) + H[:, ~free] @ lo[~free]
+        Ceq, beq = None, None
+        if equality is not None:
+            row, target = equality
+            Ceq = np.asfortranarray(row[:, free])
+            beq = target - row[:, ~free] @ lo[~free]
+        self._solver.setup(np.asfortranarray(H[np.ix_(free, free)]), g[free], Ceq, beq, None, None, None,
+                           lo[free], hi[free])
         if self._solver.solve() != piqp.PIQP_SOLVED:
             return None
-        u = np.array(self._solver.result.x)
+        u[free] = np.array(self._solver.result.x)
         return u if np.all(np.isfinite(u)) else None
