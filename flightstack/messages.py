@@ -120,7 +120,7 @@ class AllocationStatus(enum.IntEnum):
     """What the allocator did on a tick. Logged as an integer."""
 
     OK = 0                  # wrench made exactly, bounds hold
-    WRENCH_INFEASIBLE = 1   # no thrusts in bounds make the wrench: bounded fit, attitude first
+    WRENCH_INFEASIBLE = 1   # no thrusts in bounds make the wrench: the stage's lift-first best effort
     INPUT_REJECTED = 2      # non-finite wrench request: previous command held
     SOLVER_FAILED = 3       # QP solver failed on a feasible-looking problem: bounded fit used
     MARGIN_RELAXED = 4      # wrench made exactly, but only with a motor inside the thrust margin
