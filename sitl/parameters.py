@@ -6,8 +6,10 @@ PX4's logger records every parameter at a log's start (Flight Review reads the c
 
 from __future__ import annotations
 
+from typing import Callable
+
 from flightstack.allocation import ALLOCATOR_NAMES
-from flightstack.failures import FailureSettings
+from flightstack.failures import DetectionMode
 from flightstack.navigation.params import CommanderParams
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.planner import PlannerSettings
@@ -29,20 +31,30 @@ SHAPER_FIELDS = {
     "MPC_ACC_UP_MAX": "acc_up_max", "MPC_ACC_DOWN_MAX": "acc_down_max", "MPC_JERK_MAX": "jerk_max",
     "SHP_ATT_RATE_MAX": "rate_max", "SHP_ATT_ACC_MAX": "rate_acc_max", "SHP_ATT_JERK_MAX": "rate_jerk_max",
 }
-#: Parameters that set a FailureSettings field (flightstack.failures), with the field's type.
-FAILURE_FIELDS = {
-    "FD_MOTOR_EN": ("mode", int), "FD_KNOWN_DELAY": ("known_delay_ticks", int),
-    "FD_MOT_THR": ("residual_threshold", float), "FD_MOT_TTRI": ("residual_persistence", float),
-    "FD_UNALLOC_F": ("unallocated_force", float), "FD_UNALLOC_M": ("unallocated_torque", float),
-    "FD_UNALLOC_T": ("unallocated_time", float),
+#: Parameters that set a field of one of the settings dataclasses the parts hold: name -> (the group,
+#: the field, the field's value from the parameter's). The groups: "failure" (flightstack.failures'
+#: FailureSettings), "recovery" (flightstack.recovery's RecoverySettings).
+SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
+    "FD_MOTOR_EN": ("failure", "mode", lambda v: DetectionMode(int(v))),
+    "FD_KNOWN_DELAY": ("failure", "known_delay_ticks", int),
+    "FD_MOT_THR": ("failure", "residual_threshold", float),
+    "FD_MOT_TTRI": ("failure", "residual_persistence", float),
+    "FD_UNALLOC_F": ("failure", "unallocated_force", float),
+    "FD_UNALLOC_M": ("failure", "unallocated_torque", float),
+    "FD_UNALLOC_T": ("failure", "unallocated_time", float),
+    "FD_REC_EN": ("recovery", "enabled", lambda v: bool(int(v))),
+    "FD_REC_MARG_F": ("recovery", "force_margin", float),
+    "FD_REC_MARG_M": ("recovery", "torque_margin", float),
+    "FD_REC_SETTLE": ("recovery", "settle_time", float),
 }
 
 
 def parameter_values(allocator: str, gains: ControllerGains, planner: PlannerSettings, commander: CommanderParams,
-                     failure: FailureSettings, log_profile: LogProfile, sysid: int = 1,
+                     settings: dict[str, object], log_profile: LogProfile, sysid: int = 1,
                      failure_injection_enabled: bool = False) -> dict[str, float]:
-    """{name: value} of every declaration, in their order. RuntimeError if a declaration has no value
-    here or a value names no declaration (a parameter added to one side only)."""
+    """{name: value} of every declaration, in their order. settings: the groups of SETTINGS_FIELDS by
+    name. RuntimeError if a declaration has no value here or a value names no declaration (a parameter
+    added to one side only)."""
     values: dict[str, float] = {
         "CA_ALLOCATOR": ALLOCATOR_NAMES.index(allocator),
         "CTL_POS_P": gains.position_p[0], "CTL_POS_D": gains.position_d[0], "CTL_POS_I": gains.position_i[0],
@@ -59,7 +71,7 @@ def parameter_values(allocator: str, gains: ControllerGains, planner: PlannerSet
     }
     values.update({name: getattr(commander, attr) for name, attr in COMMANDER_FIELDS.items()})
     values.update({name: getattr(commander.shaper, attr) for name, attr in SHAPER_FIELDS.items()})
-    values.update({name: kind(getattr(failure, attr)) for name, (attr, kind) in FAILURE_FIELDS.items()})
+    values.update({name: float(getattr(settings[group], attr)) for name, (group, attr, _) in SETTINGS_FIELDS.items()})
     unbound = [d.name for d in DECLARATIONS if d.name not in values]
     undeclared = sorted(values.keys() - {d.name for d in DECLARATIONS})
     if unbound or undeclared:

@@ -21,9 +21,10 @@ from flightstack.logging import LogLevel
 from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS
-from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
+from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
 from flightstack.runtime.perf import PerfCounters
@@ -39,7 +40,7 @@ from .failures import FailureInjector
 from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
                          profile_from_sdlog)
 from .loop import SimulationLoop
-from .parameters import COMMANDER_FIELDS, FAILURE_FIELDS, SHAPER_FIELDS, log_values, parameter_values
+from .parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
 from .plant import Plant, PlantState
 from .runner import realism
 from .sensors import SensorSpec
@@ -98,6 +99,7 @@ class ServeConfig:
     # --- motor failures (flightstack.failures, sitl.failures) ---
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
+    recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
 
 
 class SitlServer:
@@ -115,7 +117,11 @@ class SitlServer:
         n = vehicle.rotor_count
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
-        self.stack = FlightStack(vehicle, self.commander)
+        # After a motor failure the attitude comes from the recovery, the rest from the commander.
+        self.recovery = FeasibleAttitudeRecovery(self.commander, vehicle, report=self.commander.report,
+                                                 settings=cfg.recovery or RecoverySettings())
+        self.stack = FlightStack(vehicle, self.recovery)
+        self.stack.recovery = self.recovery
         suite, wind = self._realism(vehicle, cfg)
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
@@ -123,7 +129,8 @@ class SitlServer:
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
         self.commander.motor_count = n
         self.stack.health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
-                                                emergency=self.commander.emergency_land)
+                                                emergency=self.recovery.emergency_land)
+        self.stack.health.holds_emergency = self.recovery.holds_emergency
         self.failures = FailureInjector(self.plant, self.stack.health, vehicle.dt, list(cfg.fail_motor))
         if cfg.allocator != "mbno":
             self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
@@ -183,7 +190,7 @@ class SitlServer:
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:
-        return CiLQRPlanner(self.vehicle, self.commander, self.planner_settings, realtime=not self.config.lockstep)
+        return CiLQRPlanner(self.vehicle, self.recovery, self.planner_settings, realtime=not self.config.lockstep)
 
     def _make_algorithm(self, name: str) -> ControlAllocation:
         """The allocation algorithm for an allocator: CiLQR's plan tracking keeps its thrust margin."""
@@ -263,9 +270,8 @@ class SitlServer:
             cp.climb_speed = float(v)
             self.commander.set_shaper_limits(z_vel_max_up=float(v))
 
-        def failure_setting(attr, kind):
-            convert = (lambda v: DetectionMode(int(v))) if attr == "mode" else kind
-            return lambda v: setattr(self.stack.health.settings, attr, convert(v))
+        def settings_setter(group, attr, kind):
+            return lambda v: setattr(group(), attr, kind(v))
 
         def enable_injection(v):
             self.commander.failure_injection_enabled = bool(int(v))
@@ -289,15 +295,22 @@ class SitlServer:
         }
         setters.update({name: commander_param(attr) for name, attr in COMMANDER_FIELDS.items()})
         setters.update({name: shaper_param(attr) for name, attr in SHAPER_FIELDS.items()})
-        setters.update({name: failure_setting(attr, kind) for name, (attr, kind) in FAILURE_FIELDS.items()})
+        groups = self._settings_groups()
+        setters.update({name: settings_setter(groups[group], attr, kind)
+                        for name, (group, attr, kind) in SETTINGS_FIELDS.items()})
         return setters
+
+    def _settings_groups(self) -> dict[str, Callable[[], object]]:
+        """The settings objects of sitl.parameters.SETTINGS_FIELDS' groups, read when a parameter is set."""
+        return {"failure": lambda: self.stack.health.settings, "recovery": lambda: self.recovery.settings}
 
     def _build_params(self) -> ParamTable:
         """The served table, in the declarations' order. A parameter bound without a setter is read
         only: its range is its value."""
         self.commander.set_shaper_limits(z_vel_max_up=self.commander.params.climb_speed)
+        settings = {group: get() for group, get in self._settings_groups().items()}
         values = parameter_values(self.allocator, self.vehicle.gains, self.planner_settings, self.commander.params,
-                                  self.stack.health.settings, PROFILE_NAMES[self.config.log_profile],
+                                  settings, PROFILE_NAMES[self.config.log_profile],
                                   self.config.sysid, self.commander.failure_injection_enabled)
         setters = self._param_setters()
         unbound = [d.name for d in DECLARATIONS if d.name not in setters]
