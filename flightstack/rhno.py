@@ -393,15 +393,26 @@ _compile = cilqr.compile_problem_function
 from . import equations as _equations, jacobians as _jacobians, smallmat as _smallmat  # noqa: E402
 import sys as _sys  # noqa: E402
 _VERSION = cilqr.source_version(_sys.modules[__name__], _equations, _jacobians, _smallmat)
-stage = _compile(_stage, cilqr.STAGE_SIG)
-derivatives = _compile(_derivatives, cilqr.DERIVATIVES_SIG)
-terminal = _compile(_terminal, cilqr.TERMINAL_SIG)
-difference = _compile(_difference, cilqr.DIFFERENCE_SIG)
+#: The problem functions with their fixed signatures, compiled at their first use (``rhno.stage``,
+#: ``problem()``), not at import: with an empty cache they take most of a minute, which an import
+#: of the planner by a program that flies MBNO (``sitl serve``) must not pay.
+_PROBLEM_FUNCTIONS = {"stage": (_stage, cilqr.STAGE_SIG), "derivatives": (_derivatives, cilqr.DERIVATIVES_SIG),
+                      "terminal": (_terminal, cilqr.TERMINAL_SIG), "difference": (_difference, cilqr.DIFFERENCE_SIG)}
+
+
+def __getattr__(name: str):
+    """``rhno.stage``, ``rhno.derivatives``, ``rhno.terminal``, ``rhno.difference``: compiled on first access."""
+    if name not in _PROBLEM_FUNCTIONS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    compiled = globals()[name] = _compile(*_PROBLEM_FUNCTIONS[name])
+    return compiled
 
 
 def problem(vehicle: VehicleParams) -> cilqr.Problem:
     """The RHNO problem for a vehicle (dimensions only: the data travel in pack_params)."""
     n, k = vehicle.nullspace.shape
+    module = _sys.modules[__name__]
+    stage, derivatives, terminal, difference = (getattr(module, name) for name in _PROBLEM_FUNCTIONS)
     return cilqr.make_problem("rhno", stage, derivatives, terminal, difference, nx=21 + n, ndx=15 + n, nu=k,
                               nc=2 * n, naux=aux_size(n), nwork=work_size(n), version=_VERSION)
 
