@@ -172,3 +172,4 @@ class TelemetrySnapshot:
     mission_state: int = 0        # navigation.status.MissionState (MAVLink's MISSION_STATE)
     estimator: EstimatorReport | None = None
     failed_motors: int = 0        # bit i: motor i (0-based) known failed (flightstack.failures)
+    booting: bool = False         # kernels still loading: arming denied (HEARTBEAT MAV_STATE_BOOT)

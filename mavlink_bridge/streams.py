@@ -136,7 +136,11 @@ def heartbeat(snap: TelemetrySnapshot | None):
     base = ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | ML.MAV_MODE_FLAG_STABILIZE_ENABLED
     if armed:
         base |= ML.MAV_MODE_FLAG_SAFETY_ARMED
-    state = ML.MAV_STATE_ACTIVE if armed else ML.MAV_STATE_STANDBY
+    # Before the loop's first tick, and while the kernels load, the vehicle boots (PX4's MAV_STATE_BOOT).
+    if snap is None or snap.booting:
+        state = ML.MAV_STATE_BOOT
+    else:
+        state = ML.MAV_STATE_ACTIVE if armed else ML.MAV_STATE_STANDBY
     return ML.MAVLink_heartbeat_message(ML.MAV_TYPE_OCTOROTOR, ML.MAV_AUTOPILOT_PX4, base, mode.custom_mode, state,
                                         MAVLINK_VERSION)
 

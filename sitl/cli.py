@@ -20,6 +20,7 @@ from .mismatch import MismatchError, load_mismatch, realize
 from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
 from .runner import ALLOCATORS, run_scenario, write_outputs
 from .failures import parse_failure_spec
+from .progress import ProgressLine
 from .scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
 
 #: --low-latency-idle's help (run and serve).
@@ -258,7 +259,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
                          signing_key=args.signing_key,
                          signed_only=args.signed_only, log_dir=args.log_dir or None, log_profile=args.log_profile,
                          **realism, **failures)
-    print("starting the SITL (a first run compiles the numba kernels: about half a minute)...", flush=True)
+    print("starting the SITL: on MAVLink at once, ready to arm when its kernels are loaded (a first run "
+          "compiles them, about a minute; docs/startup.md)", flush=True)
     from mavlink_bridge.signing import SigningKeyError
     try:
         server = SitlServer(vehicle, config)
@@ -277,27 +279,25 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     stop = __import__("threading").Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    server.start()
+    server.start(background=True)
     print(f"SITL {vehicle.name} ({args.allocator}) serving MAVLink: ground station udp:{args.host}:{args.gcs_port} "
           f"(from :{args.gcs_local_port}), API udp:{args.host}:{args.api_port} (from :{args.api_local_port}), "
           f"sysid {args.sysid}; signing {_signing_mode(args)}; tlog {tlog}; flight logs {args.log_dir or 'off'}. "
           "Ctrl-C stops.", flush=True)
     t0 = __import__("time").monotonic()
+    console = ProgressLine(enabled=not args.quiet)
     while not stop.wait(1.0):
         if args.duration is not None and server.tick * vehicle.dt >= args.duration:
             break
-        if not args.quiet:
-            snap = server.telemetry()
-            if snap is not None:
-                p = snap.position
-                sys.stderr.write(f"\rt={snap.time_s:7.1f} s  {snap.mode:<13} {'ARMED' if snap.armed else 'disarmed':<8} "
-                                 f"p=({p[0]:+.2f}, {p[1]:+.2f}, {p[2]:+.2f}) m  overruns {server.clock.overruns}  ")
-                sys.stderr.flush()
+        for news in server.boot.drain_news():
+            console.message(news)
+        console.update(server.console_status())
+    console.finish()
     server.stop()
     if args.save_params:
         server.params.save_qgc(args.save_params, args.sysid, args.compid)
     wall = __import__("time").monotonic() - t0
-    print(f"\nstopped after {server.tick} ticks ({wall:.1f} s wall), tick overruns {server.clock.overruns}, "
+    print(f"stopped after {server.tick} ticks ({wall:.1f} s wall), tick overruns {server.clock.overruns}, "
           f"bridge {dict(server.bridge.counters)}; tlog {tlog}")
     return 0
 

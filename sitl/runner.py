@@ -31,6 +31,7 @@ from .failures import FailureEvent, FailureInjector
 from .metrics import compute_metrics, estimation_metrics, failure_metrics
 from .mismatch import Mismatch
 from .plant import Plant, PlantState, SensorNoise
+from .progress import ProgressLine
 from .scenarios import Scenario, get_scenario
 from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
 from .wind import WindField, WindSpec, load_drag, load_wind_spec
@@ -49,26 +50,22 @@ class RunResult:
 
 
 class Progress:
-    """A one-line progress bar on stderr, redrawn at most every 0.2 s."""
+    """A progress bar on stderr (``sitl.progress.ProgressLine``: redrawn in place on a terminal,
+    a plain line every few seconds into a file)."""
 
     def __init__(self, total: int, label: str, enabled: bool = True) -> None:
-        self.total, self.label, self.enabled = total, label, enabled
+        self.total, self.label = total, label
+        self.line = ProgressLine(enabled=enabled)
         self._t0 = time.perf_counter()
-        self._last = 0.0
 
     def update(self, done: int, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if not force and now - self._last < 0.2:
-            return
-        self._last = now
         frac = done / max(1, self.total)
         bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {now - self._t0:6.1f} s")
+        text = f"{self.label} [{bar:<30}] {100 * frac:5.1f}%  {time.perf_counter() - self._t0:6.1f} s"
         if force:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            self.line.finish(text)
+        else:
+            self.line.update(text)
 
 
 def _check_estimator(estimator: str) -> None:

@@ -25,14 +25,14 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.effectiveness import normalized_force_scale
-from flightstack.runtime import (FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle,
-                                 warm_up)
+from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle
 from flightstack.vehicle import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import Param, ParamError, ParamTable
 from mavlink_bridge.process import BridgeProcess
 from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
+from .boot import Boot, KernelJob, load_allocator_kernels
 from .failures import FailureInjector
 from .flight_log import (MAV_TYPE_OCTOROTOR, PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
                          profile_from_sdlog, sdlog_from_profile)
@@ -110,18 +110,23 @@ class SitlServer:
         n = vehicle.rotor_count
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
-        self.stack = FlightStack(vehicle, self.commander)
+        # The motors rest at zero thrust (as the plant's), and building the stack compiles nothing:
+        # the bridge is on the link before the kernels load (sitl/boot.py).
+        self.stack = FlightStack(vehicle, self.commander, initial_motor_thrust=np.zeros(n))
+        self.commander.set_booting("booting")
         suite, wind = self._realism(vehicle, cfg)
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
         self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
+        self._switch_lock = threading.Lock()        # the bridge's CA_ALLOCATOR vs the boot's planner
+        self.boot: Boot | None = None               # set by start()
         self.commander.motor_count = n
         self.stack.health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
                                                 emergency=self.commander.emergency_land)
         self.failures = FailureInjector(self.plant, self.stack.health, vehicle.dt, list(cfg.fail_motor))
         if cfg.allocator != "mbno":
-            self.stack.reference_source = self._make_planner() if allocator_spec(cfg.allocator).plans else None
+            # A planning allocator's planner is built by the boot (its kernels take longest).
             self.stack.allocator.algorithm = self._make_algorithm(cfg.allocator)
             self.allocator = cfg.allocator
         if cfg.log_profile not in PROFILE_NAMES:
@@ -186,12 +191,36 @@ class SitlServer:
 
     def set_allocator(self, name: str) -> None:
         """Switch allocators in flight. The planner and the algorithm (with its margin) are built
-        here (not in the loop) and installed by the loop at a tick boundary."""
+        here (not in the loop) and installed by the loop at a tick boundary. While the boot has not
+        loaded ``name``'s kernels the switch is refused (ParamError saying so); before ``start``
+        it chooses the allocator the boot loads first."""
         if name == self.allocator:
             return
-        self._pending_source = (self._make_planner() if allocator_spec(name).plans else None,
-                                self._make_algorithm(name))
-        self.allocator = name
+        boot = self.boot
+        if boot is not None and not boot.is_ready(name):
+            raise ParamError(f"CA_ALLOCATOR: {name} not ready, booting ({boot.elapsed():.0f} s)")
+        planner = self._make_planner() if allocator_spec(name).plans and boot is not None else None
+        with self._switch_lock:
+            self._pending_source = (planner, self._make_algorithm(name))
+            self.allocator = name
+
+    def _load_allocator(self, name: str) -> None:
+        """The boot's loader: ``name``'s kernels into this process; a planner for the allocator
+        flown now (the chosen one, still waiting for it) is installed at the next tick."""
+        planner = load_allocator_kernels(self.vehicle, name, self._make_planner)
+        if planner is None:
+            return
+        with self._switch_lock:
+            install = name == self.allocator and not isinstance(self._source_after_switch(), CiLQRPlanner)
+            if install:
+                self._pending_source = (planner, self._make_algorithm(name))
+        if not install:
+            planner.close()
+
+    def _source_after_switch(self):
+        """The reference source the loop flies after the pending switch (if any)."""
+        return self.stack.reference_source if self._pending_source is ... else self._pending_source[0]
+
 
     def _before_tick(self, tick: int) -> None:
         """At the tick boundary: an allocator switched from the bridge, and motor failures."""
@@ -203,10 +232,13 @@ class SitlServer:
     def _install_pending_source(self, tick: int = 0) -> None:
         if self._pending_source is ...:
             return
-        old = self.stack.reference_source
-        self.stack.reference_source, self.stack.allocator.algorithm = self._pending_source
-        self._pending_source = ...
-        if isinstance(old, CiLQRPlanner):
+        with self._switch_lock:
+            if self._pending_source is ...:
+                return
+            old = self.stack.reference_source
+            self.stack.reference_source, self.stack.allocator.algorithm = self._pending_source
+            self._pending_source = ...
+        if isinstance(old, CiLQRPlanner) and old is not self.stack.reference_source:
             threading.Thread(target=old.close, daemon=True).start()
 
     # -- parameters ----------------------------------------------------------------------------
@@ -227,7 +259,8 @@ class SitlServer:
         self._repack_planner()
         if "thrust_margin" in changes and self.allocator == "cilqr":
             # The plan-tracking QP takes the new bound at the next tick boundary, with the planner.
-            self._pending_source = (self.stack.reference_source, self._make_algorithm("cilqr"))
+            with self._switch_lock:
+                self._pending_source = (self._source_after_switch(), self._make_algorithm("cilqr"))
 
     def _set_max_iterations(self, value: float) -> None:
         self.planner_settings.max_iterations = int(value)
@@ -357,6 +390,17 @@ class SitlServer:
     def telemetry(self) -> TelemetrySnapshot | None:
         return self._snapshot
 
+    def console_status(self) -> str:
+        """The console's status line: the boot's progress until the vehicle can arm, then the flight's."""
+        boot, snap = self.boot, self._snapshot
+        if boot is not None and not boot.armable:
+            return f"booting: {boot.status()}"
+        if snap is None:
+            return "starting the loop"
+        p = snap.position
+        return (f"t={snap.time_s:7.1f} s  {snap.mode:<13} {'ARMED' if snap.armed else 'disarmed':<8} "
+                f"p=({p[0]:+.2f}, {p[1]:+.2f}, {p[2]:+.2f}) m  overruns {self.clock.overruns}")
+
     def _publish(self, out, compute_s: float) -> None:
         s, c = self.plant.state, self.commander
         report = self.stack.estimator.report()
@@ -366,7 +410,8 @@ class SitlServer:
             self.tick, self.tick * self.vehicle.dt, pose.position.copy(), pose.velocity.copy(), pose.attitude.copy(),
             pose.angular_velocity.copy(), s.motor_thrust.copy(), out.command.thrust.copy(), c.armed, c.mode.value,
             c.landed, c.mission_current, len(c.mission), self.allocator, compute_s,
-            mission_state=int(c.mission_state), estimator=report, failed_motors=self.stack.health.failed_mask)
+            mission_state=int(c.mission_state), estimator=report, failed_motors=self.stack.health.failed_mask,
+            booting=c.booting is not None)
 
     def _on_tick(self, tick: int, out, compute: float) -> None:
         self.tick_compute_max = max(self.tick_compute_max, compute)
@@ -383,18 +428,29 @@ class SitlServer:
         loop = SimulationLoop(self.stack, self.plant, self.clock, self._on_tick, self._before_tick)
         loop.run(stop=self._stop)
 
-    def start(self) -> None:
-        warm_up(self.vehicle)
-        if not isinstance(self.stack.reference_source, CiLQRPlanner):
-            # Load (or, on a first run, compile) the planner's kernels now: switching to CiLQR in
-            # flight (CA_ALLOCATOR) must not compile while the loop runs, as compiling holds the GIL.
-            self._make_planner().close()
-        freeze_heap()
+    def start(self, background: bool = False) -> None:
+        """Serve: the bridge at once (HEARTBEAT MAV_STATE_BOOT, arming denied while booting), then
+        the boot (sitl/boot.py) loads the kernels and starts the loop.
+
+        background False: every allocator's kernels load here (compiled on a first run) before the
+        loop starts, and this returns when the vehicle is ready (tools and tests that measure the
+        loop). True: this returns at once; the loop starts when its kernels and the chosen
+        allocator's are loaded, the others load while it runs (compiled in a child process), and
+        ``self.boot`` says how far it is."""
         if self.config.low_latency_idle:
             self._scopes.enter_context(low_latency_idle())
         if self.flight_log is not None:
             self.flight_log.start()
         self.bridge.start()
+        self.boot = Boot(self.vehicle, self.allocator, self._load_allocator, self._start_loop,
+                         self.commander.set_booting, self.commander.report,
+                         KernelJob(self.vehicle, self.planner_settings, not self.config.lockstep, []), background)
+        self.boot.start()
+
+    def _start_loop(self) -> None:
+        if self._stopped:
+            return
+        freeze_heap()
         self._loop_thread = threading.Thread(target=self._loop, name="flightstack-500hz", daemon=True)
         self._loop_thread.start()
 
@@ -404,6 +460,8 @@ class SitlServer:
             return
         self._stopped = True
         self._stop.set()
+        if self.boot is not None:
+            self.boot.stop()
         if self._loop_thread is not None:
             self._loop_thread.join(timeout=5.0)
         if self.flight_log is not None:

@@ -241,13 +241,13 @@ def test_progress_bar_counts_and_eta():
     from sitl.sweep.campaign import SweepProgress
 
     stream = io.StringIO()
-    bar = SweepProgress(total=10, done=4, stream=stream)      # 4 already in the store
+    bar = SweepProgress(total=10, done=4, stream=stream, every=0.0)      # 4 already in the store; a line per run
     bar.draw()
     assert "4/10 runs" in stream.getvalue() and "ETA ?" in stream.getvalue()
     time.sleep(0.2)
     bar.update("ok")
     bar.update("failed")
-    line = stream.getvalue().split("\r")[-1]
+    line = stream.getvalue().splitlines()[-1]
     assert "6/10 runs" in line and "1 failed" in line
     eta = float(line.split("ETA ")[1].split(" s")[0])
     assert 0.4 <= eta < 2.0                                  # 2 runs in ~0.2 s: 4 more need ~0.4 s

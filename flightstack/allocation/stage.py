@@ -42,11 +42,10 @@ class AllocatorStage:
         self.actuator_max = np.array(vehicle.thrust_max, float)
         self._algorithm = algorithm if algorithm is not None else MBNOAllocator(vehicle, thrust_margin)
         self._apply_bounds(self._algorithm)
-        k = self._algorithm.nullspace.shape[1]
-        hover = self._algorithm.allocate(vehicle.hover_wrench_body())
-        self._last = ActuatorCommand(-1, hover.thrust if initial_thrust is None else np.asarray(initial_thrust, float),
-                                     np.zeros(k), hover.nominal, AllocationStatus.OK, AllocationSource.MBNO,
-                                     np.zeros(6))
+        self._initial_thrust = None if initial_thrust is None else np.asarray(initial_thrust, float)
+        # The hover allocation before the first tick, made when first needed: building a stage
+        # compiles nothing (a served vehicle is on the link before its kernels are compiled).
+        self._last: ActuatorCommand | None = None
         self.status_counts: Counter[AllocationStatus] = Counter()
         self.report = report or (lambda message: None)
 
@@ -77,13 +76,19 @@ class AllocatorStage:
         self._apply_bounds(self._algorithm)
         # The command held after a rejected input must obey the new bounds too (a failed motor's
         # command is 0 from the tick its bounds are [0, 0]).
-        last = self._last
+        last = self.last_command
         self._last = ActuatorCommand(last.tick, np.clip(last.thrust, u_min, u_max), last.nullspace_coordinates,
                                      last.nominal, last.status, last.source, last.unallocated_wrench)
 
     @property
     def last_command(self) -> ActuatorCommand:
         """The command of the latest tick (the hover allocation before the first)."""
+        if self._last is None:
+            k = self._algorithm.nullspace.shape[1]
+            hover = self._algorithm.allocate(self.vehicle.hover_wrench_body())
+            thrust = hover.thrust if self._initial_thrust is None else self._initial_thrust
+            self._last = ActuatorCommand(-1, thrust, np.zeros(k), hover.nominal, AllocationStatus.OK,
+                                         AllocationSource.MBNO, np.zeros(6))
         return self._last
 
     def update(self, tick: int, wrench: WrenchRequest, nullspace_reference: np.ndarray | None = None,
@@ -101,7 +106,7 @@ class AllocatorStage:
         except NonFiniteInputError as exc:
             self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
             self.report(f"allocator: input rejected at tick {tick}, holding previous command: {exc}")
-            last = self._last
+            last = self.last_command
             # The held command makes the wrench it made before; what this tick wanted is unknown, so
             # nothing is reported unallocated (the integrator of a non-finite tick is held anyway).
             command = ActuatorCommand(tick, last.thrust, last.nullspace_coordinates, last.nominal,

@@ -95,11 +95,24 @@ class Commander:
     def _current_reference(self) -> Reference:
         return self.navigator.current_reference()
 
+    # -- boot (any thread) -----------------------------------------------------------------------
+    @property
+    def booting(self) -> str | None:
+        """Why the vehicle cannot arm yet (its kernels are loading), None once it can."""
+        return self.status.booting
+
+    def set_booting(self, reason: str | None) -> None:
+        """While ``reason`` is set, arming is denied with it (the server's boot says how far it is)."""
+        with self._lock:
+            self.status.booting = reason
+
     # -- arming (any thread) ---------------------------------------------------------------------
     def arm(self, estimate_ok: bool = True) -> CommandResult:
         with self._lock:
             if self.armed:
                 return CommandResult(True, "already armed")
+            if self.status.booting is not None:
+                return CommandResult(False, f"Arming denied: {self.status.booting}")
             if not self.landed:
                 return CommandResult(False, "Arming denied: not landed")
             if not estimate_ok or self._estimate is None:

@@ -71,6 +71,9 @@ class VehicleStatus:
     armed: bool = False
     events: list[tuple[str, int]] = field(default_factory=list)
     messages: list[str] = field(default_factory=list)
+    #: Why the vehicle cannot arm yet while it boots (its kernels load), None once it can: PX4's
+    #: MAV_STATE_BOOT, before its modules run.
+    booting: str | None = None
 
     @property
     def now(self) -> float:

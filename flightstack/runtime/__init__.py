@@ -3,11 +3,13 @@
 (``perf``)."""
 
 from .clock import LockstepClock, RealTimeClock
-from .loop import TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up
+from .loop import (TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up,
+                   warm_up_allocators, warm_up_pieces)
 from .perf import PerfCounters
 from .threads import (IdleLatencyResult, SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope,
                       low_latency_idle, pin_thread, request_realtime_priority)
 
 __all__ = ["FlightStack", "LockstepClock", "NullspaceReferenceSource", "PerfCounters", "RealTimeClock",
            "IdleLatencyResult", "SchedulingResult", "TICK_STAGES", "become_loop_thread", "freeze_heap",
-           "loop_thread_scope", "low_latency_idle", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up"]
+           "loop_thread_scope", "low_latency_idle", "TickOutput", "pin_thread", "request_realtime_priority", "warm_up",
+           "warm_up_allocators", "warm_up_pieces"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
@@ -158,16 +158,37 @@ class FlightStack:
         return TickOutput(estimate, reference, wrench, command)
 
 
-def warm_up(vehicle: VehicleParams) -> None:
-    """Run a throwaway flight stack for a few ticks, the rigid body once and the offboard shaper
-    (a step and its preview), so that every compiled function of the loop and the plant is loaded
-    before a real-time loop starts: numba's first call of a cached function costs milliseconds,
-    and one whose cache is stale compiles for most of a second (measured: an 825 ms tick at the
-    first offboard setpoint when the shaper was not warmed up)."""
-    from ..messages import Reference
-    from ..setpoint import TrajectorySetpoint
+def warm_up(vehicle: VehicleParams, allocators: Iterable[str] | None = None) -> None:
+    """Run a throwaway flight stack for a few ticks, the rigid body once, the motor-failure detector
+    and the offboard shaper (a step and its preview), so that every compiled function of the loop
+    and the plant is loaded before a real-time loop starts: numba's first call of a cached function
+    costs milliseconds, and one whose cache is stale compiles for most of a second (measured: an
+    825 ms tick at the first offboard setpoint when the shaper was not warmed up).
+
+    allocators: the registry names whose allocation kernels to load too (None: every allocator's).
+    The planner's kernels are not among them (``CiLQRPlanner`` loads those when it is built)."""
+    for _, piece in warm_up_pieces(vehicle, allocators):
+        piece()
+
+
+def warm_up_pieces(vehicle: VehicleParams, allocators: Iterable[str] | None = None
+                   ) -> list[tuple[str, Callable[[], None]]]:
+    """``warm_up``'s parts, by name, each loading kernels the others do not need: so two processes
+    can compile them from the two ends of the list into numba's disk cache (sitl/boot.py)."""
+    from ..allocation import ALLOCATORS
+
+    names = list(ALLOCATORS if allocators is None else allocators)
+    return [("flight stack", lambda: _warm_up_stack(vehicle)), ("shaper", lambda: _warm_up_shaper(vehicle)),
+            ("failure detector", lambda: _warm_up_failure_detector(vehicle)),
+            ("rigid body", lambda: rigid_body_step(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3),
+                                                   vehicle.hover_wrench_body(), vehicle.mass, vehicle.inertia,
+                                                   vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)),
+            # the allocators' compiled kernels (an in-flight CA_ALLOCATOR switch must not load them in the loop)
+            *((f"allocator {name}", lambda name=name: warm_up_allocators(vehicle, [name])) for name in names)]
+
+
+def _warm_up_shaper(vehicle: VehicleParams) -> None:
     from ..shaper import SetpointShaper
-    from ..trajectory import PoseTrajectory
 
     shaper = SetpointShaper(vehicle.dt)
     z = np.zeros(3)
@@ -178,18 +199,37 @@ def warm_up(vehicle: VehicleParams) -> None:
     shaper.set_angular(None, np.array([0.0, 0.0, 0.1]))        # body rates: the re-anchoring path
     shaper.step()
 
+
+def _warm_up_stack(vehicle: VehicleParams) -> None:
+    from ..setpoint import TrajectorySetpoint
+    from ..trajectory import PoseTrajectory
+
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
                                                     vehicle.dt))
-    from ..failures import DetectionMode, FailureSettings
-    stack.health = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))  # its compiled step
+    stack.health = MotorFailureMonitor(vehicle)
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
-    # every allocator's compiled kernels (an in-flight CA_ALLOCATOR switch must not load them in the loop)
+
+
+def _warm_up_failure_detector(vehicle: VehicleParams) -> None:
+    """The residual detector's compiled step (FD_MOTOR_EN residual), on two consecutive estimates."""
+    from ..failures import DetectionMode, FailureSettings
+
+    monitor = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))
+    hover = 0.5 * (np.asarray(vehicle.thrust_min, float) + np.asarray(vehicle.thrust_max, float))
+    for k in range(2):
+        estimate = StateEstimate(k, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), hover.copy())
+        monitor.detector.update(estimate, monitor.failed)
+
+
+def warm_up_allocators(vehicle: VehicleParams, allocators: Iterable[str] | None = None) -> None:
+    """Load (on a first run: compile) the allocation kernels of the registry's ``allocators``
+    (None: all): two allocations each, at hover and below it, with a motor state."""
     from ..allocation import ALLOCATORS
-    for spec in ALLOCATORS.values():
-        algorithm = spec.build(vehicle, 0.0)
+
+    motor_thrust = 0.5 * (np.asarray(vehicle.thrust_min, float) + np.asarray(vehicle.thrust_max, float))
+    for name in ALLOCATORS if allocators is None else allocators:
+        algorithm = ALLOCATORS[name].build(vehicle, 0.0)
         for wrench in (vehicle.hover_wrench_body(), 0.5 * vehicle.hover_wrench_body()):
-            algorithm.allocate(wrench, np.zeros(algorithm.nullspace.shape[1]), stack.allocator.last_command.thrust)
-    rigid_body_step(p, np.zeros(3), np.eye(3), np.zeros(3), vehicle.hover_wrench_body(), vehicle.mass,
-                    vehicle.inertia, vehicle.inertia_inv, vehicle.gravity, vehicle.dt, 1)
+            algorithm.allocate(wrench, np.zeros(algorithm.nullspace.shape[1]), motor_thrust)

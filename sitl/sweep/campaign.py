@@ -4,11 +4,11 @@ the summary and the plots."""
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..progress import PLAIN_EVERY_S, ProgressLine
 from .config import SweepConfig
 from .engines import ENGINES, Engine
 from .results import CONFIG_COLUMNS, RunStore, run_rows, write_table
@@ -19,11 +19,11 @@ from .worker import RunStatus
 class SweepProgress:
     """``sweep [#####     ] 12/50 runs  1 failed  elapsed 30 s  ETA 95 s`` on stderr."""
 
-    def __init__(self, total: int, done: int, enabled: bool = True, stream=None) -> None:
+    def __init__(self, total: int, done: int, enabled: bool = True, stream=None,
+                 every: float = PLAIN_EVERY_S) -> None:
         self.total, self.done, self.started_done = total, done, done
         self.failed = 0
-        self.enabled = enabled
-        self.stream = stream or sys.stderr
+        self.line = ProgressLine(stream, enabled=enabled, every=every)
         self._t0 = time.perf_counter()
 
     def update(self, status: str) -> None:
@@ -32,16 +32,17 @@ class SweepProgress:
         self.draw()
 
     def draw(self, final: bool = False) -> None:
-        if not self.enabled:
-            return
         elapsed = time.perf_counter() - self._t0
         ran = self.done - self.started_done
         remaining = elapsed / ran * (self.total - self.done) if ran else None
         eta = "?" if remaining is None else f"{remaining:.0f} s" if remaining >= 10 else f"{remaining:.1f} s"
         frac = self.done / max(1, self.total)
-        self.stream.write(f"\rsweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} runs  {self.failed} failed  "
-                          f"elapsed {elapsed:.0f} s  ETA {eta}   " + ("\n" if final else ""))
-        self.stream.flush()
+        text = (f"sweep [{'#' * int(30 * frac):<30}] {self.done}/{self.total} runs  {self.failed} failed  "
+                f"elapsed {elapsed:.0f} s  ETA {eta}")
+        if final:
+            self.line.finish(text)
+        else:
+            self.line.update(text, force=self.done == self.total)
 
 
 @dataclass
