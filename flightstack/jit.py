@@ -11,10 +11,58 @@ calls release the GIL: the CiLQR solve (milliseconds) and the shaper's reference
 horizon (0.19 ms for 320 rows); everything else keeps it, the planner's short calls included (its
 20-step prediction, 0.02 ms, and the paper trajectory's rows, 0.03 ms, which the loop also calls for
 one row).
+
+``CompileWatch`` tells a console what is compiling (a first run compiles every kernel; later runs
+load them from numba's disk cache, which raises no compile event).
 """
+
+from __future__ import annotations
+
+from typing import Callable
+
+from numba.core import event
 
 #: Every kernel but the planner's long ones: keeps the GIL (microseconds; see the module docstring).
 KERNEL = dict(cache=True, nogil=False)
 #: The planner thread's long kernels (the CiLQR solve, the shaper's horizon rows): release the GIL,
 #: so that the loop runs meanwhile.
 PLANNER_KERNEL = dict(cache=True, nogil=True)
+
+
+class CompileWatch:
+    """Counts numba's compilations in this process (any thread) and names the latest one.
+
+    A context manager (registered with numba's event API while inside). ``on_compile(name)`` is
+    told of each compilation as it starts. A kernel loaded from the cache raises no event.
+    """
+
+    def __init__(self, on_compile: Callable[[str], None] | None = None) -> None:
+        self.count = 0
+        self.current: str | None = None
+        self.on_compile = on_compile
+        self._listener = _CompileListener(self)
+
+    def __enter__(self) -> CompileWatch:
+        event.register("numba:compile", self._listener)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        event.unregister("numba:compile", self._listener)
+
+    def started(self, name: str) -> None:
+        self.count += 1
+        self.current = name
+        if self.on_compile is not None:
+            self.on_compile(name)
+
+
+class _CompileListener(event.Listener):
+    def __init__(self, watch: CompileWatch) -> None:
+        self.watch = watch
+
+    def on_start(self, ev: event.Event) -> None:
+        dispatcher = ev.data.get("dispatcher")
+        self.watch.started(getattr(getattr(dispatcher, "py_func", None), "__name__", "?"))
+
+    def on_end(self, ev: event.Event) -> None:
+        pass

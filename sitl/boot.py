@@ -34,9 +34,8 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from numba.core import event
-
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
+from flightstack.jit import CompileWatch
 from flightstack.runtime import warm_up_allocators, warm_up_pieces
 from flightstack.vehicle import VehicleParams
 
@@ -44,45 +43,6 @@ from flightstack.vehicle import VehicleParams
 NEWS_EVERY_S = 10.0
 #: The child's nice increment when it compiles what the chosen allocator does not need.
 BACKGROUND_NICE = 10
-
-
-class CompileWatch:
-    """Counts numba's compilations in this process (any thread) and names the latest one.
-
-    A context manager (registered with numba's event API while inside). ``on_compile(name)`` is
-    told of each compilation as it starts. A kernel loaded from the cache raises no event.
-    """
-
-    def __init__(self, on_compile: Callable[[str], None] | None = None) -> None:
-        self.count = 0
-        self.current: str | None = None
-        self.on_compile = on_compile
-        self._listener = _CompileListener(self)
-
-    def __enter__(self) -> CompileWatch:
-        event.register("numba:compile", self._listener)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        event.unregister("numba:compile", self._listener)
-
-    def started(self, name: str) -> None:
-        self.count += 1
-        self.current = name
-        if self.on_compile is not None:
-            self.on_compile(name)
-
-
-class _CompileListener(event.Listener):
-    def __init__(self, watch: CompileWatch) -> None:
-        self.watch = watch
-
-    def on_start(self, ev: event.Event) -> None:
-        dispatcher = ev.data.get("dispatcher")
-        self.watch.started(getattr(getattr(dispatcher, "py_func", None), "__name__", "?"))
-
-    def on_end(self, ev: event.Event) -> None:
-        pass
 
 
 @dataclass
@@ -268,13 +228,15 @@ class Boot:
         self.stage = f"loop+{self.chosen} kernels"
         for _, piece in pieces:
             piece()
-        if not chosen_plans:
-            self._mark_ready(self.chosen)
         if not self.background:
-            for name in ([self.chosen] if chosen_plans else []) + others:
+            for name in others:
                 self._load_here(name)
+            if chosen_plans:
+                self._load(self.chosen)
         self._start_loop()
         self.times["loop"] = self.elapsed()
+        if not chosen_plans or not self.background:
+            self._mark_ready(self.chosen)
         if self.background:
             self._follow_child()
         self.stage = "ready"
@@ -296,7 +258,7 @@ class Boot:
                 self.times["armable"] = self.elapsed()
                 self._set_booting(None)
             self._say(f"Ready to arm ({name}) after {self.elapsed():.0f} s")
-        elif self.armable:
+        elif self.armable and self.background:
             self._say(f"{name} ready (CA_ALLOCATOR) after {self.elapsed():.0f} s")
 
     # -- the child -------------------------------------------------------------------------------

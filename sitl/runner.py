@@ -16,6 +16,7 @@ from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
 from flightstack.failures import FailureSettings, MotorFailureMonitor
+from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
@@ -57,6 +58,13 @@ class Progress:
         self.total, self.label = total, label
         self.line = ProgressLine(enabled=enabled)
         self._t0 = time.perf_counter()
+        self.compiled = 0
+
+    def compiling(self, name: str) -> None:
+        """A kernel compiles (a first run, or a changed source: numba's cache holds it afterwards)."""
+        self.compiled += 1
+        self.line.update(f"{self.label}: compiling kernels (cached for later runs): {self.compiled} so far, "
+                         f"now {name}, {time.perf_counter() - self._t0:.0f} s")
 
     def update(self, done: int, force: bool = False) -> None:
         frac = done / max(1, self.total)
@@ -155,24 +163,26 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
-                         truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                         sensors=sensors, wind=wind, failure=failure)
-    injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
+    bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
+    with CompileWatch(bar.compiling):          # a first run compiles the planner's kernels here
+        stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
+                             truth=None if mismatch is None else mismatch.truth, estimator=estimator,
+                             sensors=sensors, wind=wind, failure=failure)
+    injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     scheduling = None
     realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
     if realtime:
         scheduling = realtime_scope.enter_context(loop_thread_scope())
         if low_latency_idle:
             realtime_scope.enter_context(runtime_low_latency_idle())
-        warm_up(vehicle)
+        with CompileWatch(bar.compiling):
+            warm_up(vehicle, [allocator])      # no allocator switch in a run: only its kernels
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
-    bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
     ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
                                                               scenario.name, allocator)
@@ -191,7 +201,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     perf = time.perf_counter
     wall0 = perf()
     try:
-        SimulationLoop(stack, plant, clock, on_tick, injector.before_tick).run(ticks)
+        with CompileWatch(bar.compiling):      # ... and the loop's at its first ticks (lockstep)
+            SimulationLoop(stack, plant, clock, on_tick, injector.before_tick).run(ticks)
     finally:
         realtime_scope.close()
         if planner is not None:

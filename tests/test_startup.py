@@ -51,10 +51,14 @@ def test_commander_denies_arming_with_the_boot_reason_first():
     assert commander.arm(True).accepted
 
 
-def _param_set(gcs, name: str, value: int):
+def _param_set(gcs, name: str, value: int) -> tuple[int, list[str]]:
+    """PARAM_SET of an INT32: the value the vehicle answers with, and the STATUSTEXTs said before it."""
     gcs.mav.param_set_send(1, 1, name.encode(), encode_value(ML.MAV_PARAM_TYPE_INT32, value), ML.MAV_PARAM_TYPE_INT32)
-    reply = wait(gcs, "PARAM_VALUE", lambda m: m.param_id == name)
-    return int(decode_value(reply.param_type, reply.param_value))
+    texts = []
+    while (reply := wait(gcs, ["PARAM_VALUE", "STATUSTEXT"])).get_type() != "PARAM_VALUE" or reply.param_id != name:
+        if reply.get_type() == "STATUSTEXT":
+            texts.append(reply.text)
+    return int(decode_value(reply.param_type, reply.param_value)), texts
 
 
 def _statustext(gcs, prefix: str, timeout: float = 5.0) -> str:
@@ -87,8 +91,10 @@ def test_arming_denied_with_a_reason_while_booting_and_accepted_after(tmp_path, 
         ack = command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         assert ack.result == ML.MAV_RESULT_DENIED
         assert _statustext(gcs, "Arming denied: booting").startswith("Arming denied: booting")
-        assert _param_set(gcs, "CA_ALLOCATOR", 1) == 0                       # refused: still MBNO
-        assert "cilqr not ready" in _statustext(gcs, "CA_ALLOCATOR")
+        value, texts = _param_set(gcs, "CA_ALLOCATOR", 1)
+        assert value == 0                                                    # refused: still MBNO
+        assert any(text.startswith("CA_ALLOCATOR: cilqr not ready") for text in texts), texts
+        assert server.allocator == "mbno"
         assert server.tick == 0 and not server.commander.armed               # no loop yet, nothing armed
         release.set()
         wait(gcs, "HEARTBEAT", lambda m: m.system_status == ML.MAV_STATE_STANDBY, timeout=120.0)
@@ -105,7 +111,7 @@ def test_arming_denied_with_a_reason_while_booting_and_accepted_after(tmp_path, 
 
 def _count_compiles(code: str, cache_dir: str) -> list[str]:
     """Run ``code`` in a fresh interpreter with an empty numba cache; the names of what it compiled."""
-    script = ("import sitl.boot as b\nnames = []\nwith b.CompileWatch(names.append):\n"
+    script = ("from flightstack.jit import CompileWatch\nnames = []\nwith CompileWatch(names.append):\n"
               + "".join(f"    {row}\n" for row in code.splitlines()) + "print('COMPILED', ','.join(names))\n")
     out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300,
                          env=dict(os.environ, NUMBA_CACHE_DIR=cache_dir))
@@ -115,13 +121,13 @@ def _count_compiles(code: str, cache_dir: str) -> list[str]:
 
 
 def test_import_and_server_construction_compile_no_flight_kernel(tmp_path):
-    """Importing the server (and the planner with it) and building it compile nothing but input
-    checks: the bridge can be on the link before any flight kernel is compiled."""
+    """Importing the server (and the planner with it) and building it compile nothing: the bridge
+    can be on the link before any kernel is compiled."""
     code = ("import sitl.serve\nfrom flightstack.vehicle import load_vehicle\n"
             "s = sitl.serve.SitlServer(load_vehicle(), sitl.serve.ServeConfig(gcs_local_port=0, api_local_port=0, "
             "tlog=None))\ns.bridge.stop()")
     compiled = _count_compiles(code, str(tmp_path))
-    assert set(compiled) <= {"all_finite"}, compiled
+    assert compiled == [], compiled
 
 
 @pytest.mark.slow
@@ -155,3 +161,33 @@ def test_cold_serve_sends_a_boot_heartbeat_within_the_target_and_denies_arming()
             proc.terminate()
             proc.wait(timeout=30)
             gcs.close()
+
+
+@pytest.mark.slow
+def test_cilqr_switch_accepted_once_the_background_boot_has_loaded_it(tmp_path):
+    """A vehicle booting in the background (the console's ``sitl serve``) says when CiLQR is ready
+    and then takes CA_ALLOCATOR = cilqr: the planner flies the vehicle's next ticks."""
+    from flightstack.planner import CiLQRPlanner
+    from flightstack.vehicle import load_vehicle
+    from sitl.serve import ServeConfig, SitlServer
+
+    gcs_port, gcs_local, api, api_local = free_udp_ports(4)
+    server = SitlServer(load_vehicle(), ServeConfig(gcs_port=gcs_port, gcs_local_port=gcs_local, api_port=api,
+                                                    api_local_port=api_local, tlog=str(tmp_path / "boot.tlog")))
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, dialect="common")
+    try:
+        server.start(background=True)
+        assert server.boot.wait(1800.0), server.boot.status()
+        assert server.boot.errors == [] and server.boot.pending() == []
+        assert "ready cilqr" in server.boot.times and server.boot.times["armable"] <= server.boot.times["ready cilqr"]
+        wait(gcs, "HEARTBEAT", lambda m: m.get_srcSystem() == 1 and m.system_status == ML.MAV_STATE_STANDBY)
+        value, _ = _param_set(gcs, "CA_ALLOCATOR", 1)
+        assert value == 1 and server.allocator == "cilqr"
+        tick = server.tick
+        deadline = time.monotonic() + 10.0
+        while server.tick < tick + 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert isinstance(server.stack.reference_source, CiLQRPlanner)
+    finally:
+        server.stop()
+        gcs.close()

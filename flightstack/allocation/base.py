@@ -89,13 +89,15 @@ class ControlAllocation(abc.ABC):
 
     def set_effectiveness_and_bounds(self, effectiveness: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> None:
         """Install the allocation matrix A (6, n) and per-motor bounds (n,) [N]; u_min == u_max pins a motor."""
+        # numpy's checks, not the compiled all_finite: configuring an allocator compiles nothing
+        # (a served vehicle builds one before its kernels are loaded; sitl/boot.py).
         A = np.ascontiguousarray(effectiveness, dtype=float)
-        if A.ndim != 2 or A.shape[0] != 6 or not all_finite(A):
+        if A.ndim != 2 or A.shape[0] != 6 or not np.isfinite(A).all():
             raise ValueError(f"effectiveness must be a finite (6, n) matrix, got shape {A.shape}")
         n = A.shape[1]
         u_min = np.array(u_min, dtype=float)
         u_max = np.array(u_max, dtype=float)
-        if u_min.shape != (n,) or u_max.shape != (n,) or not (all_finite(u_min) and all_finite(u_max)):
+        if u_min.shape != (n,) or u_max.shape != (n,) or not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
             raise ValueError(f"actuator bounds must be {n} finite numbers each")
         if np.any(u_min > u_max):
             raise ValueError(f"actuator bounds need u_min <= u_max, got {u_min} and {u_max}")
