@@ -221,7 +221,6 @@ class SitlServer:
         """The reference source the loop flies after the pending switch (if any)."""
         return self.stack.reference_source if self._pending_source is ... else self._pending_source[0]
 
-
     def _before_tick(self, tick: int) -> None:
         """At the tick boundary: an allocator switched from the bridge, and motor failures."""
         self._install_pending_source(tick)

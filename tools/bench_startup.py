@@ -13,6 +13,7 @@ ground station on UDP measures, from the launch:
 * ``cilqr_ready_s``: the first PARAM_SET CA_ALLOCATOR = cilqr accepted (one every 2 s; with
   ``--allocator cilqr``, armable is CiLQR ready);
 * ``peak_rss_mb``: the server's VmHWM at the end;
+* ``tick_overruns``: late ticks until the server was stopped, as it reports them (out of ``ticks``);
 * ``cpu_s``: the CPU time [s] the server and its children had used at each of those moments (on a
   loaded machine the wall times stretch, the CPU times much less).
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -67,11 +69,13 @@ def measure(root: Path, allocator: str, cache_dir: str, timeout: float, label: s
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir, PYTHONPATH=str(root))
     tlog = Path(cache_dir) / "startup.tlog"
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
+    out = open(Path(cache_dir) / "serve.out", "w")
     t0 = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "sitl", "serve", "--allocator", allocator, "--quiet",
                              "--gcs-port", str(gcs), "--gcs-local-port", str(gcs_local), "--api-port", str(api),
                              "--api-local-port", str(api_local), "--tlog", str(tlog), "--log-dir", ""],
-                            cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            cwd=root, env=env, stdout=out,
+                            stderr=subprocess.DEVNULL)
     result: dict = {"first_heartbeat_s": None, "first_system_status": None, "armable_s": None,
                     "cilqr_ready_s": None, "arm_denied": [], "switch_refused": [], "statustext": [], "cpu_s": {}}
     want_switch = allocator != "cilqr"
@@ -137,6 +141,10 @@ def measure(root: Path, allocator: str, cache_dir: str, timeout: float, label: s
             proc.kill()
         result["exit_code"] = proc.returncode
         conn.close()
+        out.close()
+    # The server's last line: "stopped after N ticks (...), tick overruns M, ..." (ticks late while it booted).
+    found = re.search(r"stopped after (\d+) ticks .*tick overruns (\d+)", (Path(cache_dir) / "serve.out").read_text())
+    result["ticks"], result["tick_overruns"] = (int(found[1]), int(found[2])) if found else (None, None)
     # The reasons once each, with the first time they were given (the log keeps every one).
     for key in ("arm_denied", "switch_refused"):
         seen: dict[str, float] = {}
@@ -162,10 +170,11 @@ def main() -> int:
     report = {"root": str(args.root.resolve()), "allocator": args.allocator, "cold": cold, "warm": warm,
               "load_average": os.getloadavg()}
     print(f"sitl serve --allocator {args.allocator} ({report['root']}), load average {report['load_average']}")
-    print(f"  {'':<6} {'heartbeat [s]':>14} {'status':>16} {'armable [s]':>12} {'cilqr ready [s]':>16} {'RSS [MB]':>9}")
+    print(f"  {'':<6} {'heartbeat [s]':>14} {'status':>16} {'armable [s]':>12} {'cilqr ready [s]':>16} {'RSS [MB]':>9}"
+          f" {'overruns/ticks':>15}")
     for name, r in (("cold", cold), ("warm", warm)):
         print(f"  {name:<6} {r['first_heartbeat_s']!s:>14} {r['first_system_status']!s:>16} {r['armable_s']!s:>12} "
-              f"{r['cilqr_ready_s']!s:>16} {r['peak_rss_mb']!s:>9}")
+              f"{r['cilqr_ready_s']!s:>16} {r['peak_rss_mb']!s:>9} {r['tick_overruns']!s:>7}/{r['ticks']!s}")
         cpu = {key: None if value is None else round(value, 1) for key, value in r["cpu_s"].items()}
         print(f"         CPU time used by then [s]: {cpu}")
         for stamp, text in r["arm_denied"][:3]:
