@@ -82,8 +82,10 @@ def _child_main() -> int:
     with CompileWatch(lambda name: say(f"compile {name}")):
         pieces = dict(warm_up_pieces(job.vehicle, [job.chosen]))
         for piece in job.help:
-            if piece in pieces:          # (a name this process does not know: the flight process's own)
+            try:
                 pieces[piece]()
+            except Exception:  # noqa: BLE001: (an unknown name too) the flight process compiles it anyway
+                pass
         if job.nice:
             os.nice(job.nice)
         for name in job.allocators:
@@ -111,7 +113,8 @@ class Boot:
 
     def __init__(self, vehicle: VehicleParams, chosen: str, load: Callable[[str], None],
                  start_loop: Callable[[], None], set_booting: Callable[[str | None], None],
-                 announce: Callable[[str], None], job: KernelJob, background: bool = True, clock: Callable[[], float] = time.monotonic) -> None:
+                 announce: Callable[[str], None], job: KernelJob, background: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.vehicle = vehicle
         self.chosen = chosen
         self.background = background
