@@ -132,6 +132,7 @@ class Boot:
         self._news: list[str] = []                 # what the console prints as lines of their own
         self._done = threading.Event()
         self._child: subprocess.Popen | None = None
+        self._child_failed = False
         self._child_ready: queue.Queue[tuple[str, str | None] | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._ticker: threading.Thread | None = None
@@ -221,16 +222,23 @@ class Boot:
         # The planners' kernels take longest: the child's last (or its first, if the chosen one plans).
         others.sort(key=lambda name: allocator_spec(name).plans)
         pieces = warm_up_pieces(self.vehicle, [self.chosen])
-        if self.background:
-            # The child first compiles the flight stage's pieces from the far end (this process
-            # loads what it finds cached), unless the chosen allocator's planner is the long pole.
-            help_pieces = () if chosen_plans else tuple(name for name, _ in reversed(pieces))
-            queue_for_child = ([self.chosen] if chosen_plans else []) + others
-            self._start_child(dataclasses.replace(self._job, allocators=queue_for_child, chosen=self.chosen,
-                                                  help=help_pieces, nice=0 if chosen_plans else BACKGROUND_NICE))
+        queue_for_child = ([self.chosen] if chosen_plans else []) + others
+        child_job = dataclasses.replace(self._job, allocators=queue_for_child, chosen=self.chosen,
+                                        nice=0 if chosen_plans else BACKGROUND_NICE)
+        if self.background and chosen_plans:
+            self._start_child(child_job)              # the planner is the long pole: at once
+        elif self.background:
+            # A flight stage that compiles (a cold cache) gets the child's help: it compiles the
+            # pieces from the far end (this process loads what it finds cached). A warm one does
+            # not wait for a second interpreter to start: the child comes after it.
+            help_pieces = tuple(name for name, _ in reversed(pieces))
+            self.watch.on_compile = lambda name: self._start_child(dataclasses.replace(child_job, help=help_pieces))
         self.stage = f"loop+{self.chosen} kernels"
         for _, piece in pieces:
             piece()
+        self.watch.on_compile = None
+        if self.background:
+            self._start_child(child_job)              # (once: a started child is not started again)
         if not self.background:
             for name in others:
                 self._load_here(name)
@@ -266,7 +274,7 @@ class Boot:
 
     # -- the child -------------------------------------------------------------------------------
     def _start_child(self, job: KernelJob) -> None:
-        if not job.allocators:
+        if not job.allocators or self._child is not None or self._child_failed:
             return
         try:
             self._child = subprocess.Popen([sys.executable, "-m", "sitl.boot"], stdin=subprocess.PIPE,
@@ -276,6 +284,7 @@ class Boot:
         except (OSError, pickle.PicklingError) as exc:
             self.errors.append(f"background compile not started: {exc}")
             self._child = None
+            self._child_failed = True
             return
         threading.Thread(target=self._read_child, args=(self._child,), name="boot-child", daemon=True).start()
 

@@ -64,9 +64,15 @@ def int_param(value: int) -> float:
     return struct.unpack("<f", struct.pack("<i", value))[0]
 
 
-def measure(root: Path, allocator: str, cache_dir: str, timeout: float, label: str, line: ProgressLine) -> dict:
+def measure(root: Path, allocator: str, cache_dir: str, timeout: float, label: str, line: ProgressLine,
+            numba_cache: bool = True) -> dict:
+    """One start; cache_dir holds the numba cache (``numba_cache``; else the checkout's own
+    ``__pycache__`` caches are used) and the server's tlog and output."""
     gcs, gcs_local, api, api_local = free_udp_ports(4)
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir, PYTHONPATH=str(root))
+    env = dict(os.environ, PYTHONPATH=str(root))
+    env.pop("NUMBA_CACHE_DIR", None)
+    if numba_cache:
+        env["NUMBA_CACHE_DIR"] = cache_dir
     tlog = Path(cache_dir) / "startup.tlog"
     conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255, dialect="common")
     out = open(Path(cache_dir) / "serve.out", "w")
@@ -162,17 +168,22 @@ def main() -> int:
     ap.add_argument("--root", type=Path, default=ROOT, help="the checkout whose sitl serve runs (default: this one)")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per start before giving up")
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--warm-only", action="store_true",
+                    help="one start with the checkout's own caches (its __pycache__ directories, already filled)")
     args = ap.parse_args()
     line = ProgressLine()
+    runs = {}
     with tempfile.TemporaryDirectory(prefix="bench-startup-") as cache:
-        cold = measure(args.root, args.allocator, cache, args.timeout, "cold", line)
-        warm = measure(args.root, args.allocator, cache, args.timeout, "warm", line)
-    report = {"root": str(args.root.resolve()), "allocator": args.allocator, "cold": cold, "warm": warm,
-              "load_average": os.getloadavg()}
+        if args.warm_only:
+            runs["warm"] = measure(args.root, args.allocator, cache, args.timeout, "warm", line, numba_cache=False)
+        else:
+            runs["cold"] = measure(args.root, args.allocator, cache, args.timeout, "cold", line)
+            runs["warm"] = measure(args.root, args.allocator, cache, args.timeout, "warm", line)
+    report = {"root": str(args.root.resolve()), "allocator": args.allocator, **runs, "load_average": os.getloadavg()}
     print(f"sitl serve --allocator {args.allocator} ({report['root']}), load average {report['load_average']}")
     print(f"  {'':<6} {'heartbeat [s]':>14} {'status':>16} {'armable [s]':>12} {'cilqr ready [s]':>16} {'RSS [MB]':>9}"
           f" {'overruns/ticks':>15}")
-    for name, r in (("cold", cold), ("warm", warm)):
+    for name, r in runs.items():
         print(f"  {name:<6} {r['first_heartbeat_s']!s:>14} {r['first_system_status']!s:>16} {r['armable_s']!s:>12} "
               f"{r['cilqr_ready_s']!s:>16} {r['peak_rss_mb']!s:>9} {r['tick_overruns']!s:>7}/{r['ticks']!s}")
         cpu = {key: None if value is None else round(value, 1) for key, value in r["cpu_s"].items()}
