@@ -222,31 +222,30 @@ class Boot:
         # The planners' kernels take longest: the child's last (or its first, if the chosen one plans).
         others.sort(key=lambda name: allocator_spec(name).plans)
         pieces = warm_up_pieces(self.vehicle, [self.chosen])
-        queue_for_child = ([self.chosen] if chosen_plans else []) + others
-        child_job = dataclasses.replace(self._job, allocators=queue_for_child, chosen=self.chosen,
-                                        nice=0 if chosen_plans else BACKGROUND_NICE)
-        if self.background and chosen_plans:
-            self._start_child(child_job)              # the planner is the long pole: at once
-        elif self.background:
-            # A flight stage that compiles (a cold cache) gets the child's help: it compiles the
-            # pieces from the far end (this process loads what it finds cached). A warm one does
-            # not wait for a second interpreter to start: the child comes after it.
-            help_pieces = tuple(name for name, _ in reversed(pieces))
-            self.watch.on_compile = lambda name: self._start_child(dataclasses.replace(child_job, help=help_pieces))
+        if self.background:
+            # A flight stage that compiles (a cold cache) gets the child at its first compile: the
+            # child compiles the chosen planner first, or else the flight stage's pieces from the
+            # far end (this process loads what it finds cached). A warm one does not wait for a
+            # second interpreter to start: the child comes after it, for the others.
+            help_pieces = () if chosen_plans else tuple(name for name, _ in reversed(pieces))
+            cold_job = self._child_job(([self.chosen] if chosen_plans else []) + others, help_pieces,
+                                       0 if chosen_plans else BACKGROUND_NICE)
+            self.watch.on_compile = lambda name: self._start_child(cold_job)
         self.stage = f"loop+{self.chosen} kernels"
         for _, piece in pieces:
             piece()
         self.watch.on_compile = None
+        chosen_here = chosen_plans and (not self.background or self._child is None)
+        if chosen_here:
+            self._load(self.chosen)                  # a warm cache: the planner loads in a second
         if self.background:
-            self._start_child(child_job)              # (once: a started child is not started again)
-        if not self.background:
+            self._start_child(self._child_job(others, (), BACKGROUND_NICE))   # (if not started yet)
+        else:
             for name in others:
                 self._load_here(name)
-            if chosen_plans:
-                self._load(self.chosen)
         self._start_loop()
         self.times["loop"] = self.elapsed()
-        if not chosen_plans or not self.background:
+        if not chosen_plans or chosen_here:
             self._mark_ready(self.chosen)
         if self.background:
             self._follow_child()
@@ -273,6 +272,9 @@ class Boot:
             self._say(f"{name} ready (CA_ALLOCATOR) after {self.elapsed():.0f} s")
 
     # -- the child -------------------------------------------------------------------------------
+    def _child_job(self, allocators: list[str], help_pieces: tuple[str, ...], nice: int) -> KernelJob:
+        return dataclasses.replace(self._job, allocators=allocators, chosen=self.chosen, help=help_pieces, nice=nice)
+
     def _start_child(self, job: KernelJob) -> None:
         if not job.allocators or self._child is not None or self._child_failed:
             return
