@@ -177,3 +177,4 @@ class TelemetrySnapshot:
     ref_position: np.ndarray | None = None    # (3,) m
     ref_attitude: np.ndarray | None = None    # (3, 3)
     allocation_source: int = -1               # AllocationSource; -1: not known
+    booting: bool = False         # kernels still loading: arming denied (HEARTBEAT MAV_STATE_BOOT)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
 from flightstack.failures import FailureSettings, MotorFailureMonitor
+from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
 from flightstack.navigation.params import CommanderParams
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -34,6 +34,7 @@ from .metrics import compute_metrics, estimation_metrics, failure_metrics
 from .mismatch import Mismatch
 from .parameters import log_values, parameter_values
 from .plant import Plant, PlantState, SensorNoise
+from .progress import ProgressLine
 from .scenarios import Scenario, get_scenario
 from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
 from .wind import WindField, WindSpec, load_drag, load_wind_spec
@@ -52,26 +53,29 @@ class RunResult:
 
 
 class Progress:
-    """A one-line progress bar on stderr, redrawn at most every 0.2 s."""
+    """A progress bar on stderr (``sitl.progress.ProgressLine``: redrawn in place on a terminal,
+    a plain line every few seconds into a file)."""
 
     def __init__(self, total: int, label: str, enabled: bool = True) -> None:
-        self.total, self.label, self.enabled = total, label, enabled
+        self.total, self.label = total, label
+        self.line = ProgressLine(enabled=enabled)
         self._t0 = time.perf_counter()
-        self._last = 0.0
+        self.compiled = 0
+
+    def compiling(self, name: str) -> None:
+        """A kernel compiles (a first run, or a changed source: numba's cache holds it afterwards)."""
+        self.compiled += 1
+        self.line.update(f"{self.label}: compiling kernels (cached for later runs): {self.compiled} so far, "
+                         f"now {name}, {time.perf_counter() - self._t0:.0f} s")
 
     def update(self, done: int, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if not force and now - self._last < 0.2:
-            return
-        self._last = now
         frac = done / max(1, self.total)
         bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {now - self._t0:6.1f} s")
+        text = f"{self.label} [{bar:<30}] {100 * frac:5.1f}%  {time.perf_counter() - self._t0:6.1f} s"
         if force:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            self.line.finish(text)
+        else:
+            self.line.update(text)
 
 
 def _check_estimator(estimator: str) -> None:
@@ -172,24 +176,26 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     """
     vehicle = vehicle or load_vehicle()
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
-    stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
-                         truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                         sensors=sensors, wind=wind, failure=failure, recovery=recovery)
-    injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
+    bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
+    with CompileWatch(bar.compiling):          # a first run compiles the planner's kernels here
+        stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
+                             truth=None if mismatch is None else mismatch.truth, estimator=estimator,
+                             sensors=sensors, wind=wind, failure=failure, recovery=recovery)
+    injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     scheduling = None
     realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
     if realtime:
         scheduling = realtime_scope.enter_context(loop_thread_scope())
         if low_latency_idle:
             realtime_scope.enter_context(runtime_low_latency_idle())
-        warm_up(vehicle)
+        with CompileWatch(bar.compiling):
+            warm_up(vehicle, [allocator])      # no allocator switch in a run: only its kernels
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
     log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
-    bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
     ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
                                                               scenario.name, allocator)
@@ -208,7 +214,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     perf = time.perf_counter
     wall0 = perf()
     try:
-        SimulationLoop(stack, plant, clock, on_tick, injector.before_tick).run(ticks)
+        with CompileWatch(bar.compiling):      # ... and the loop's at its first ticks (lockstep)
+            SimulationLoop(stack, plant, clock, on_tick, injector.before_tick).run(ticks)
     finally:
         realtime_scope.close()
         if planner is not None:
