@@ -12,6 +12,7 @@ from typing import Callable
 
 from flightstack import rhno
 from flightstack.failures import DetectionMode, FailureSettings
+from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
@@ -150,7 +151,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                           low_latency_idle=args.low_latency_idle,
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
-                          log_profile=PROFILE_NAMES[args.log_profile], **realism, **failures)
+                          log_profile=PROFILE_NAMES[args.log_profile], thrust_gain=_thrust_gain_options(args),
+                          **realism, **failures)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -159,6 +161,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if result.flight_log is not None and result.flight_log.error:
             print(f"warning: {out / 'log.ulg'} is incomplete: {result.flight_log.error}", file=sys.stderr)
     return 0
+
+
+# --- motor thrust gains (issue 21) ------------------------------------------------------------
+#: --thrust-gain's values -> THR_EST_EN's modes
+THRUST_GAIN_MODES = {m.name.lower().replace("_", "-"): m for m in ThrustGainMode}
+
+
+def _add_thrust_gain_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("motor thrust gains (docs/thrust_estimation.md)")
+    group.add_argument("--thrust-gain", default="allocate", choices=tuple(THRUST_GAIN_MODES),
+                       help="allocate: learn each motor's thrust gain in flight and allocate with it (the default); "
+                            "log-only: learn and log it; off (THR_EST_EN)")
+    group.add_argument("--thrust-gain-half-life", type=float, default=ThrustGainSettings.half_life, metavar="S",
+                       help="half-life of the estimator's forgetting [s] (THR_EST_HALF)")
+
+
+def _thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
+    try:
+        return ThrustGainSettings(mode=THRUST_GAIN_MODES[args.thrust_gain], half_life=args.thrust_gain_half_life)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
 
 
 # --- motor failures (issue 14): --fail-motor, detection, scenario files ------------------------
@@ -463,6 +486,7 @@ def make_parser() -> argparse.ArgumentParser:
     _add_log_options(run, serve=False)
     _add_realism_options(run)
     _add_failure_options(run)
+    _add_thrust_gain_options(run)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")

@@ -25,6 +25,14 @@ unallocated        (T, 6)       N, Nm  w - A u_cmd, the wrench requested but not
 tick_compute_s     (T,)         s      wall time of the flight-stack tick (not the plant)
 =================  ===========  =====  ===================================================
 
+With the motor-gain estimator on (``thrust_gain=True``, docs/thrust_estimation.md):
+
+=================  ===========  =====  ===================================================
+thrust_gain        (T, n)       -      delta_hat, each motor's relative thrust gain (zero mean)
+thrust_gain_std    (T, n)       -      its standard deviation
+thrust_gain_alloc  (T, n)       -      the gain the allocators used at the tick, minus 1
+=================  ===========  =====  ===================================================
+
 With the EKF (``estimation=True``) position ... angular_velocity are the plant's truth at the
 tick, and these keys hold the estimate (what the flight stack used) and the IMU's biases:
 
@@ -49,7 +57,8 @@ from flightstack.runtime import TickOutput
 class TickLog:
     """Preallocated arrays for ``ticks`` rows; ``record`` fills row i."""
 
-    def __init__(self, ticks: int, rotors: int, nullspace_dim: int, dt: float, estimation: bool = False) -> None:
+    def __init__(self, ticks: int, rotors: int, nullspace_dim: int, dt: float, estimation: bool = False,
+                 thrust_gain: bool = False) -> None:
         self.dt = dt
         self.rows = 0
         T = ticks
@@ -69,6 +78,9 @@ class TickLog:
                                ("est_gyro_bias", (3,)), ("est_accel_bias", (3,)), ("true_gyro_bias", (3,)),
                                ("true_accel_bias", (3,))):
                 self.data[key] = np.zeros((T, *shape))
+        if thrust_gain:
+            for key in ("thrust_gain", "thrust_gain_std", "thrust_gain_alloc"):
+                self.data[key] = np.zeros((T, rotors))
 
     def record(self, out: TickOutput, motor_thrust: np.ndarray, compute_s: float, plan_window: int = -1,
                truth=None) -> None:
@@ -98,6 +110,11 @@ class TickLog:
         d["plan_window"][i] = plan_window
         d["unallocated"][i] = cmd.unallocated_wrench
         d["tick_compute_s"][i] = compute_s
+        gains = out.thrust_gain
+        if gains is not None and "thrust_gain" in d:
+            d["thrust_gain"][i] = gains.delta
+            d["thrust_gain_std"][i] = gains.std
+            d["thrust_gain_alloc"][i] = gains.allocated_gain - 1.0
         self.rows += 1
 
     def record_biases(self, ekf_state: np.ndarray, suite) -> None:

@@ -152,3 +152,29 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
     m["unallocated_torque_after_failure_max_Nm"] = float(torque.max()) if torque.size else None
     m["ticks_unallocated_after_failure"] = int(np.sum((force > 1e-6) | (torque > 1e-6)))
     return m
+
+
+#: Differential error of the thrust-gain estimate [-] whose first time reached is reported (issue 21).
+THRUST_GAIN_CONVERGED = 0.02
+
+
+def thrust_gain_metrics(log: dict[str, np.ndarray], mismatch=None) -> dict:
+    """The motor-gain estimate against the truth (``mismatch.realized.thrust_gain``), both with their
+    mean removed (the estimator does not estimate the common mode: docs/thrust_estimation.md): the
+    largest error at the end, and the first time after which it stays below THRUST_GAIN_CONVERGED."""
+    estimate = log.get("thrust_gain")
+    if estimate is None or estimate.size == 0:
+        return {}
+    n = estimate.shape[1]
+    truth = np.zeros(n)
+    if mismatch is not None and "thrust_gain" in mismatch.realized:
+        truth = np.asarray(mismatch.realized["thrust_gain"], float)
+    error = np.max(np.abs(estimate - (truth - truth.mean())), axis=1)
+    above = np.flatnonzero(error >= THRUST_GAIN_CONVERGED)
+    if above.size == 0:
+        reached = float(log["t"][0])
+    elif above[-1] + 1 < error.size:
+        reached = float(log["t"][above[-1] + 1])
+    else:
+        reached = None
+    return {"thrust_gain_error_final": float(error[-1]), "thrust_gain_time_to_2pct_s": reached}

@@ -15,6 +15,7 @@ import numpy as np
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
+from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainSettings
 from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.messages import AllocationSource
 from flightstack.planner import CiLQRPlanner, PlannerSettings
@@ -28,7 +29,7 @@ from .flight_log import MAV_TYPE_OCTOROTOR, SCENARIO_MODE, FlightLogConfig, Flig
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .failures import FailureEvent, FailureInjector
-from .metrics import compute_metrics, estimation_metrics, failure_metrics
+from .metrics import compute_metrics, estimation_metrics, failure_metrics, thrust_gain_metrics
 from .mismatch import Mismatch
 from .plant import Plant, PlantState, SensorNoise
 from .scenarios import Scenario, get_scenario
@@ -99,7 +100,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
           noise: SensorNoise | None = None, seed: int = 0, planner: PlannerSettings | None = None,
           realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
           sensors: SensorSpec | None = None, wind: WindSpec | None = None,
-          failure: FailureSettings | None = None) -> tuple[FlightStack, Plant]:
+          failure: FailureSettings | None = None,
+          thrust_gain: ThrustGainSettings | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
@@ -108,6 +110,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
     wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
     failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
+    thrust_gain: the motor-gain estimator's settings (flightstack.estimation.thrust_gain; default the
+    parameters': learned in flight and allocated with).
     """
     spec = allocator_spec(allocator)
     _check_estimator(estimator)
@@ -119,6 +123,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     # the plan-tracking QP keeps the planner's thrust margin
     stack = FlightStack(vehicle, setpoints, reference_source=source,
                         algorithm=spec.build(vehicle, planner.model.thrust_margin))
+    stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain)
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(
@@ -146,12 +151,13 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  ulog_path: str | Path | None = None, log_profile: LogProfile = LogProfile.DEFAULT,
                  estimator: str = "truth", sensors: SensorSpec | None = None,
                  wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
-                 failure: FailureSettings | None = None, low_latency_idle: bool = False) -> RunResult:
+                 failure: FailureSettings | None = None, low_latency_idle: bool = False,
+                 thrust_gain: ThrustGainSettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
-    estimator, sensors, wind, failure: as for :func:`build`.
+    estimator, sensors, wind, failure, thrust_gain: as for :func:`build`.
     fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
     low_latency_idle: in real time, keep idle CPUs polling while the loop runs
     (``flightstack.runtime.low_latency_idle``).
@@ -160,7 +166,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
                          truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                         sensors=sensors, wind=wind, failure=failure)
+                         sensors=sensors, wind=wind, failure=failure, thrust_gain=thrust_gain)
     injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     duration = scenario.duration if duration is None else duration
     ticks = int(round(duration * vehicle.rate_hz))
@@ -174,7 +180,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
-    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
+    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None,
+                  thrust_gain=bool(stack.thrust_gain.settings.mode))
     bar = Progress(ticks, f"{scenario.name}/{allocator}", progress)
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
     ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
@@ -225,6 +232,9 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     })
     if mismatch is not None:
         metrics["mismatch"] = mismatch.record()
+    if stack.thrust_gain.settings.mode:
+        metrics.update(stack.thrust_gain.metrics())
+        metrics.update(thrust_gain_metrics(arrays, mismatch))
     if injector.applied or stack.health.failures:
         metrics.update(failure_metrics(arrays, injector, stack.health))
     if isinstance(stack.reference_source, CiLQRPlanner):

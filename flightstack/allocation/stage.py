@@ -3,6 +3,11 @@ module). It picks the nullspace reference (zero for MBNO, or the planner's X_pla
 runs the allocation algorithm (any ``ControlAllocation``), publishes the unallocated wrench (PX4's
 control_allocator_status) and guarantees a finite, in-bounds command on every tick: a rejected input
 holds the previous command and is counted and reported.
+
+With estimated motor gains (``set_thrust_gain``, docs/thrust_estimation.md) every algorithm works in
+effective thrust v = D_hat u: it allocates v for A within the scaled bounds, and the stage divides
+by D_hat. The command's nullspace coordinates X and unallocated wrench are then in effective thrust
+(u_cmd = D_hat^-1 (u0 + N X)), and its ``nominal`` is D_hat^-1 u0.
 """
 
 from __future__ import annotations
@@ -40,6 +45,9 @@ class AllocatorStage:
         self.vehicle = vehicle
         self.actuator_min = np.array(vehicle.thrust_min, float)
         self.actuator_max = np.array(vehicle.thrust_max, float)
+        # Each motor's thrust per newton commanded, 1 + delta_hat (set_thrust_gain); ones: the nominal motors.
+        self.thrust_gain = np.ones(vehicle.rotor_count)
+        self._scaled = False
         self._algorithm = algorithm if algorithm is not None else MBNOAllocator(vehicle, thrust_margin)
         self._apply_bounds(self._algorithm)
         k = self._algorithm.nullspace.shape[1]
@@ -59,9 +67,35 @@ class AllocatorStage:
         self._apply_bounds(algorithm)
         self._algorithm = algorithm
 
+    def effective_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds in effective thrust, D_hat u_min and D_hat u_max (n,) [N]: what the algorithm
+        (and the planner) allocate within."""
+        if not self._scaled:
+            return self.actuator_min, self.actuator_max
+        return self.actuator_min * self.thrust_gain, self.actuator_max * self.thrust_gain
+
     def _apply_bounds(self, algorithm: ControlAllocation) -> None:
-        if not (np.array_equal(algorithm.u_min, self.actuator_min) and np.array_equal(algorithm.u_max, self.actuator_max)):
-            algorithm.set_effectiveness_and_bounds(algorithm.effectiveness, self.actuator_min, self.actuator_max)
+        u_min, u_max = self.effective_bounds()
+        if not (np.array_equal(algorithm.u_min, u_min) and np.array_equal(algorithm.u_max, u_max)):
+            algorithm.set_effectiveness_and_bounds(algorithm.effectiveness, u_min, u_max)
+
+    @property
+    def scaled(self) -> bool:
+        """The algorithm allocates for estimated motor gains other than ones."""
+        return self._scaled
+
+    def set_thrust_gain(self, gain: np.ndarray) -> None:
+        """Allocate for the motors' estimated gains D_hat = diag(gain) (n,), 1 + delta_hat, from the next
+        tick on: the algorithm allocates effective thrust v (true wrench A v) within D_hat [u_min, u_max],
+        and the command is u = D_hat^-1 v, so the true wrench A D u is the request when D_hat = D.
+        Non-finite gains, or gains outside (0.5, 1.5), raise ValueError and change nothing."""
+        gain = np.array(gain, dtype=float)
+        n = self.vehicle.rotor_count
+        if gain.shape != (n,) or not all_finite(gain) or np.any(gain <= 0.5) or np.any(gain >= 1.5):
+            raise ValueError(f"thrust gains must be {n} finite numbers in (0.5, 1.5), got {gain!r}")
+        self.thrust_gain = gain
+        self._scaled = not np.all(gain == 1.0)
+        self._apply_bounds(self._algorithm)
 
     def set_actuator_bounds(self, u_min: np.ndarray, u_max: np.ndarray) -> None:
         """Per-motor thrust bounds (n,) [N] for every later tick, of this and any later algorithm
@@ -96,6 +130,8 @@ class AllocatorStage:
         if not self._algorithm.uses_motor_state or (motor_thrust is not None and not all_finite(motor_thrust)):
             motor_thrust = None      # a bad motor estimate must not cost the tick its allocation
         source = AllocationSource.MBNO if nullspace_reference is None else AllocationSource.PLAN
+        if self._scaled and motor_thrust is not None:
+            motor_thrust = motor_thrust * self.thrust_gain      # the motors' state in effective thrust
         try:
             result = self._algorithm.allocate(wrench.wrench_body, nullspace_reference, motor_thrust)
         except NonFiniteInputError as exc:
@@ -109,7 +145,12 @@ class AllocatorStage:
             self._last = command
             return command
         self.status_counts[result.status] += 1
-        command = ActuatorCommand(tick, result.thrust, result.nullspace_coordinates, result.nominal,
+        thrust, nominal = result.thrust, result.nominal
+        if self._scaled:
+            # back from effective thrust to commands; the clip only catches rounding (v is within D_hat bounds)
+            thrust = np.minimum(np.maximum(thrust / self.thrust_gain, self.actuator_min), self.actuator_max)
+            nominal = nominal / self.thrust_gain
+        command = ActuatorCommand(tick, thrust, result.nullspace_coordinates, nominal,
                                   result.status, source, result.unallocated_wrench)
         self._last = command
         return command

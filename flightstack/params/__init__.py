@@ -45,9 +45,9 @@ class ParamDecl:
 
 
 def _collect() -> dict[str, tuple[str, ParamDecl]]:
-    from . import commander, control, failure, land_detector, planner, shaper, system
+    from . import commander, control, failure, land_detector, planner, shaper, system, thrust_gain
     table: dict[str, tuple[str, ParamDecl]] = {}
-    for module in (control, planner, commander, land_detector, shaper, system, failure):
+    for module in (control, planner, commander, land_detector, shaper, system, failure, thrust_gain):
         group = module.__name__.rsplit(".", 1)[-1]
         for decl in module.PARAMS:
             if decl.name in table:
@@ -66,7 +66,8 @@ def declaration(name: str) -> ParamDecl:
 
 
 def group_of(name: str) -> str:
-    """The module that declares ``name`` (control, planner, commander, land_detector, shaper, system, failure)."""
+    """The module that declares ``name`` (control, planner, commander, land_detector, shaper, system, failure,
+    thrust_gain)."""
     return _TABLE[name][0]
 
 

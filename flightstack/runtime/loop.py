@@ -17,6 +17,7 @@ from ..allocation.base import ControlAllocation
 from ..allocation.stage import AllocatorStage
 from ..controller import Controller
 from ..equations import rigid_body_step
+from ..estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
 from ..estimator import Estimator
 from ..failures import BoundsChange, MotorFailureMonitor
 from ..messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
@@ -48,10 +49,11 @@ class TickOutput:
     reference: Reference
     wrench: WrenchRequest
     command: ActuatorCommand
+    thrust_gain: ThrustGainEstimate | None = None    # the motor-gain estimate (None: estimator off)
 
 
 #: Perf counters of one tick, in stage order ("tick" is the whole flight-stack tick).
-TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "tick")
+TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "tick", "thrust_gain")
 
 
 class FlightStack:
@@ -76,6 +78,8 @@ class FlightStack:
         self.perf = PerfCounters(TICK_STAGES)
         #: motor failures (flightstack.failures): None means none are ever considered
         self.health: MotorFailureMonitor | None = None
+        #: each motor's thrust gain, learned in flight; the allocator (and planner) use it (THR_EST_EN)
+        self.thrust_gain = ThrustGainEstimator(vehicle)
 
     @property
     def reference_source(self) -> NullspaceReferenceSource | None:
@@ -88,10 +92,32 @@ class FlightStack:
         self._share_bounds(source)
 
     def _share_bounds(self, source: NullspaceReferenceSource | None) -> None:
-        """The allocator stage's per-motor bounds, to a source whose model has them (the planner)."""
+        """The allocator stage's per-motor bounds, to a source whose model has them (the planner);
+        in effective thrust, as the allocator's algorithm has them (the estimated motor gains)."""
         set_bounds = getattr(source, "set_actuator_bounds", None)
         if set_bounds is not None:
-            set_bounds(self.allocator.actuator_min, self.allocator.actuator_max)
+            set_bounds(*self.allocator.effective_bounds())
+
+    def _learn_thrust_gain(self, k: int, estimate: StateEstimate, reference: Reference) -> ThrustGainEstimate | None:
+        """The motor-gain estimator's tick; at its cadence the allocator and the planner take the
+        rate-limited gains (before the handoff, so that the plan and its window's QP share them)."""
+        learner = self.thrust_gain
+        if not learner.settings.mode:
+            return None
+        airborne = not reference.idle and not getattr(self.setpoint_source, "landed", False)
+        learner.update(estimate, airborne, self.allocator.last_command.status in SATURATING_STATUSES)
+        gain = learner.allocation_gain(k)
+        if gain is not None:
+            self.allocator.set_thrust_gain(gain)
+            self._share_bounds(self._reference_source)
+        return learner.output(k)
+
+    def _planner_estimate(self, estimate: StateEstimate) -> StateEstimate:
+        """The estimate with the motor state in effective thrust (D_hat u_act), the planner's model's."""
+        if not self.allocator.scaled:
+            return estimate
+        return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude,
+                             estimate.angular_velocity, estimate.motor_thrust * self.allocator.thrust_gain)
 
     def _apply_motor_bounds(self, change: BoundsChange, estimate: StateEstimate) -> StateEstimate:
         """Failed motors get [0, 0] in every allocator (the stage's algorithm, the planner), and
@@ -115,16 +141,21 @@ class FlightStack:
         t1 = clock()
         reference = self.setpoint_source.update(k, estimate)
         t2 = clock()
+        gains = self._learn_thrust_gain(k, estimate, reference)
+        t2b = clock()
         record(0, t1 - t0)
         record(1, t2 - t1)
+        record(6, t2b - t2)
         if reference.idle:
             out = self._idle_tick(k, estimate, reference)
+            out.thrust_gain = gains
             record(5, clock() - t0)
             return out
         integral = self.controller.position_integral
         wrench = self.controller.update(estimate, reference)
         t3 = clock()
-        x_ref = None if self.reference_source is None else self.reference_source.reference(k, estimate, integral)
+        x_ref = None if self.reference_source is None else self.reference_source.reference(
+            k, self._planner_estimate(estimate), integral)
         if reference.overrides_wrench:
             # The planner predicts the closed loop of the controller's laws, not a wrench given from
             # outside: MBNO allocates it (the planner still sees the tick, through after_tick).
@@ -138,11 +169,11 @@ class FlightStack:
         if self.reference_source is not None:
             self.reference_source.after_tick(k, command)
         t5 = clock()
-        record(2, t3 - t2)
+        record(2, t3 - t2b)
         record(3, t4 - t3)
         record(4, t5 - t4)
         record(5, t5 - t0)
-        return TickOutput(estimate, reference, wrench, command)
+        return TickOutput(estimate, reference, wrench, command, gains)
 
     def _idle_tick(self, k: int, estimate: StateEstimate, reference: Reference) -> TickOutput:
         """Motors off: zero thrust, controller reset (a resting vehicle must not wind up its integrator)."""

@@ -1,0 +1,440 @@
+"""In-flight motor-effectiveness estimator: each motor's relative thrust gain delta_i, with the true
+thrust (1 + delta_i) u_act,i (docs/thrust_estimation.md).
+
+Measurement (every ``sample_ticks`` ticks, from increments, so constant unmodelled wrenches drop out):
+
+    y = dw_meas - A du = A diag(du) delta                                         (6 rows)
+
+with w_meas the body wrench the estimated motion implies (``equations.implied_body_wrench``: the
+estimate's velocity, attitude and angular velocity, with the nominal mass and inertia) and u the
+motor observer's thrust over the same tick; both pass through the same low-pass (two first-order
+stages at ``filter_hz``), and d is the change of the filtered signal over ``sample_ticks`` ticks.
+
+Common mode. A common gain c (delta = c 1) makes y = c A du: in the force rows the same as a mass
+error, in the torque rows the same as an (isotropic) inertia error, so from motion alone it cannot
+be told from them. The estimator therefore does not estimate delta's mean: delta's differential
+part is parameterized in an orthonormal basis B of the vectors with zero mean (delta = B theta,
+7 numbers for 8 motors), and two nuisance scales are estimated beside it, one for the force rows
+(common gain and mass error together) and one for the torque rows (common gain and inertia error):
+
+    y_force  = A_f diag(du) B theta + s_f A_f du,      y_torque = A_t diag(du) B theta + s_t A_t du.
+
+The allocator uses only the differential part: a common scale does not move the nullspace
+(A c D = c A D), and the controller's integrator answers it as it answers a mass error.
+
+Recursive least squares over the 7 + 2 parameters, one scalar update per row, with exponential
+forgetting lambda = 0.5^(T_sample / half-life) applied on updated samples only (no excitation, no
+forgetting, so the covariance does not wind up in a long hover), the covariance capped at the prior
+(each diagonal element at most its prior variance, by a symmetric rescaling that keeps it positive
+definite), and the estimate kept in |delta_i| <= bound. Samples are not used (and counted by reason)
+when the vehicle is not airborne, the allocator saturated or a motor is near its upper bound,
+the total thrust is below ``min_thrust_fraction`` of the weight, the thrust increment is too small
+to say anything (``min_excitation``), or an input is non-finite or absurd (an implied wrench far from
+the modelled one: an impact, a bad estimate). After a gate closes, the filters settle again for
+``settle_ticks`` before the next sample.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ..equations import implied_body_wrench
+from ..jit import KERNEL
+from ..messages import AllocationStatus, StateEstimate
+from ..params import default
+from ..vehicle import VehicleParams
+
+
+class ThrustGainMode(enum.IntEnum):
+    """THR_EST_EN's values."""
+
+    OFF = 0            # not estimated; allocation with the nominal gains
+    ALLOCATE = 1       # estimated, and every allocator (and the planner) uses the estimate
+    LOG_ONLY = 2       # estimated and logged; allocation with the nominal gains
+
+
+class SampleOutcome(enum.IntEnum):
+    """What the estimator did with a tick (counted in ``ThrustGainEstimator.counts``)."""
+
+    UPDATED = 0          # an increment was used
+    COLLECTING = 1       # inside a sample interval (not a rejection)
+    SETTLING = 2         # filters settling after a gate closed
+    NOT_AIRBORNE = 3     # idle, landed or on the ground
+    SATURATED = 4        # allocator saturated, or a motor near its upper bound
+    LOW_THRUST = 5       # total thrust below min_thrust_fraction of the weight
+    LOW_EXCITATION = 6   # thrust increment below min_excitation
+    NON_FINITE = 7       # a NaN or infinite input: rejected
+    ABSURD = 8           # implied wrench or increment residual beyond its limit: rejected
+
+
+#: allocator statuses after which the motors may not have made what the observer says (PX4: saturation)
+SATURATING_STATUSES = frozenset({AllocationStatus.WRENCH_INFEASIBLE, AllocationStatus.SOLVER_FAILED,
+                                 AllocationStatus.SATURATED, AllocationStatus.INPUT_REJECTED})
+
+# istate slots of the kernel
+_FRESH, _ANCHORED, _COUNT, _HOLDOFF = 0, 1, 2, 3
+
+
+@dataclass
+class ThrustGainSettings:
+    """The estimator's settings; the first four are parameters (flightstack/params/thrust_gain.py)."""
+
+    mode: ThrustGainMode = ThrustGainMode(int(default("THR_EST_EN")))
+    half_life: float = default("THR_EST_HALF")         # s
+    bound: float = default("THR_EST_MAX")              # |delta_hat_i| <= bound
+    rate: float = default("THR_EST_RATE")              # 1/s, largest change of the allocated gains
+    # The gains move at the planner's window (20 ticks, 40 ms), so that one window's plan and its
+    # plan-tracking QP allocate with the same gains.
+    apply_ticks: int = 20
+    prior_std: float = 0.1              # of each differential gain before any data (and the cap)
+    scale_prior_std: float = 0.3        # of the two common scales (mass and inertia errors fold in)
+    # Noise of one increment row [N, N m]: sets how fast the estimate trusts data; the reported
+    # standard deviation is the one under this noise.
+    noise_std: float = 0.01
+    filter_hz: float = 20.0             # both low-pass stages' cutoff
+    sample_ticks: int = 10              # ticks between samples (the increment's span, 20 ms)
+    settle_ticks: int = 25              # ticks of filter settling after a gate closed (3 time constants)
+    min_excitation: float = 0.002       # N, norm of the filtered thrust increment
+    min_thrust_fraction: float = 0.5    # of the weight m g
+    saturation_margin: float = 0.5      # N below a motor's upper bound counts as saturated
+    absurd_wrench: float = 30.0         # N (N m), |w_implied - A u|: beyond it the sample is rejected
+    absurd_increment: float = 5.0       # N (N m), |y - H theta| of one increment
+
+    def __post_init__(self) -> None:
+        self.mode = ThrustGainMode(int(self.mode))
+        checks = {"half_life": self.half_life > 0, "bound": 0 < self.bound < 1, "rate": self.rate > 0,
+                  "apply_ticks": self.apply_ticks >= 1, "prior_std": self.prior_std > 0,
+                  "scale_prior_std": self.scale_prior_std > 0, "noise_std": self.noise_std > 0,
+                  "filter_hz": self.filter_hz > 0, "sample_ticks": self.sample_ticks >= 1,
+                  "settle_ticks": self.settle_ticks >= 0, "min_excitation": self.min_excitation >= 0,
+                  "min_thrust_fraction": self.min_thrust_fraction >= 0,
+                  "saturation_margin": self.saturation_margin >= 0, "absurd_wrench": self.absurd_wrench > 0,
+                  "absurd_increment": self.absurd_increment > 0}
+        bad = [name for name, ok in checks.items() if not (ok and np.isfinite(float(getattr(self, name))))]
+        if bad:
+            raise ValueError(f"thrust-gain settings out of range: {', '.join(bad)}")
+
+
+def zero_mean_basis(n: int) -> np.ndarray:
+    """An orthonormal basis B (n, n - 1) of the vectors with zero mean (B^T 1 = 0, B^T B = I)."""
+    q, _ = np.linalg.qr(np.eye(n) - np.full((n, n), 1.0 / n))
+    return np.ascontiguousarray(q[:, : n - 1])
+
+
+@njit(**KERNEL)
+def regressor_into(H, A, du, B):
+    """The increment's regressor H (6, n + 1): y = H [theta; s_f; s_t] (see the module docstring)."""
+    n = du.shape[0]
+    k = B.shape[1]
+    for i in range(6):
+        common = 0.0
+        for j in range(n):
+            common += A[i, j] * du[j]
+        for c in range(k):
+            acc = 0.0
+            for j in range(n):
+                acc += A[i, j] * du[j] * B[j, c]
+            H[i, c] = acc
+        H[i, k] = common if i < 3 else 0.0
+        H[i, k + 1] = common if i >= 3 else 0.0
+
+
+@njit(**KERNEL)
+def rls_update(theta, P, H, y, forget, noise_var, prior_var):
+    """One forgetting step, then one scalar RLS update per row of (H, y); then the covariance cap."""
+    p = theta.shape[0]
+    inv = 1.0 / forget
+    for a in range(p):
+        for b in range(p):
+            P[a, b] *= inv
+    Ph = np.empty(p)
+    for r in range(H.shape[0]):
+        s = noise_var
+        e = y[r]
+        for a in range(p):
+            acc = 0.0
+            for b in range(p):
+                acc += P[a, b] * H[r, b]
+            Ph[a] = acc
+            s += H[r, a] * acc
+            e -= H[r, a] * theta[a]
+        for a in range(p):
+            theta[a] += Ph[a] * e / s
+        for a in range(p):
+            for b in range(p):
+                P[a, b] -= Ph[a] * Ph[b] / s
+    for a in range(p):
+        if P[a, a] > prior_var[a]:
+            scale = np.sqrt(prior_var[a] / P[a, a])
+            for b in range(p):
+                P[a, b] *= scale
+                P[b, a] *= scale
+
+
+@njit(**KERNEL)
+def publish_into(delta, std, theta, P, B, bound):
+    """delta = B theta clipped to the bound (theta follows a clip), and its standard deviation."""
+    n, k = B.shape
+    clipped = False
+    for j in range(n):
+        acc = 0.0
+        for c in range(k):
+            acc += B[j, c] * theta[c]
+        if acc > bound:
+            acc, clipped = bound, True
+        elif acc < -bound:
+            acc, clipped = -bound, True
+        delta[j] = acc
+    if clipped:
+        for c in range(k):
+            acc = 0.0
+            for j in range(n):
+                acc += B[j, c] * delta[j]
+            theta[c] = acc
+    for j in range(n):
+        var = 0.0
+        for a in range(k):
+            for b in range(k):
+                var += B[j, a] * P[a, b] * B[j, b]
+        std[j] = np.sqrt(max(var, 0.0))
+
+
+@njit(**KERNEL)
+def thrust_gain_step(theta, P, prior_var, B, A, filt, anchor, istate, counts, delta, std,
+                     v_prev, v, R_prev, w_prev, w, u, u_max, airborne, saturated,
+                     mass, inertia, gravity, dt, alpha, sample_ticks, settle_ticks, forget, noise_var, bound,
+                     min_excitation, min_total_thrust, saturation_margin, absurd_wrench, absurd_increment):
+    """One tick of the estimator (all state in the arrays); returns the SampleOutcome's value."""
+    n = u.shape[0]
+    finite = True
+    for x in (v_prev, v, w_prev, w, u):
+        for i in range(x.shape[0]):
+            if not np.isfinite(x[i]):
+                finite = False
+    for i in range(3):
+        for j in range(3):
+            if not np.isfinite(R_prev[i, j]):
+                finite = False
+    if not finite:
+        istate[_FRESH], istate[_ANCHORED] = 1, 0
+        counts[7] += 1
+        return 7
+    z = implied_body_wrench(v_prev, v, R_prev, w_prev, w, mass, inertia, gravity, dt)
+    misfit = 0.0
+    for i in range(6):
+        r = z[i]
+        for j in range(n):
+            r -= A[i, j] * u[j]
+        misfit += r * r
+    if misfit > absurd_wrench * absurd_wrench:
+        istate[_FRESH], istate[_ANCHORED] = 1, 0
+        istate[_HOLDOFF] = settle_ticks
+        counts[8] += 1
+        return 8
+    m = 6 + n
+    if istate[_FRESH] == 1:
+        for i in range(6):
+            filt[0, i] = z[i]
+            filt[1, i] = z[i]
+        for j in range(n):
+            filt[0, 6 + j] = u[j]
+            filt[1, 6 + j] = u[j]
+        istate[_FRESH] = 0
+    else:
+        for i in range(m):
+            x = z[i] if i < 6 else u[i - 6]
+            filt[0, i] += alpha * (x - filt[0, i])
+            filt[1, i] += alpha * (filt[0, i] - filt[1, i])
+    gate = -1
+    if not airborne:
+        gate = 3
+    elif saturated:
+        gate = 4
+    else:
+        total = 0.0
+        for j in range(n):
+            total += u[j]
+            if u[j] > u_max[j] - saturation_margin:
+                gate = 4
+        if gate < 0 and total < min_total_thrust:
+            gate = 5
+    if gate >= 0:
+        istate[_ANCHORED] = 0
+        istate[_HOLDOFF] = settle_ticks
+        counts[gate] += 1
+        return gate
+    if istate[_HOLDOFF] > 0:
+        istate[_HOLDOFF] -= 1
+        counts[2] += 1
+        return 2
+    if istate[_ANCHORED] == 0:
+        for i in range(m):
+            anchor[i] = filt[1, i]
+        istate[_ANCHORED], istate[_COUNT] = 1, 0
+        counts[1] += 1
+        return 1
+    istate[_COUNT] += 1
+    if istate[_COUNT] < sample_ticks:
+        counts[1] += 1
+        return 1
+    istate[_COUNT] = 0
+    du = np.empty(n)
+    excitation = 0.0
+    for j in range(n):
+        du[j] = filt[1, 6 + j] - anchor[6 + j]
+        excitation += du[j] * du[j]
+    y = np.empty(6)
+    for i in range(6):
+        acc = filt[1, i] - anchor[i]
+        for j in range(n):
+            acc -= A[i, j] * du[j]
+        y[i] = acc
+    for i in range(m):
+        anchor[i] = filt[1, i]
+    if excitation < min_excitation * min_excitation:
+        counts[6] += 1
+        return 6
+    H = np.empty((6, theta.shape[0]))
+    regressor_into(H, A, du, B)
+    residual = 0.0
+    for i in range(6):
+        e = y[i]
+        for a in range(theta.shape[0]):
+            e -= H[i, a] * theta[a]
+        residual += e * e
+    if residual > absurd_increment * absurd_increment:
+        counts[8] += 1
+        return 8
+    rls_update(theta, P, H, y, forget, noise_var, prior_var)
+    publish_into(delta, std, theta, P, B, bound)
+    counts[0] += 1
+    return 0
+
+
+def _vec(x) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=float)
+
+
+@dataclass(slots=True)
+class ThrustGainEstimate:
+    """The estimator's output at a tick (a ULog topic; copies, never changed afterwards)."""
+
+    tick: int
+    delta: np.ndarray            # (n,) relative gains, zero mean (the differential part)
+    std: np.ndarray              # (n,) their standard deviations
+    allocated_gain: np.ndarray   # (n,) 1 + delta the allocators use now (rate-limited; ones when not used)
+    outcome: SampleOutcome
+
+
+class ThrustGainEstimator:
+    """period: every tick. ``update(estimate, airborne, saturated)`` -> SampleOutcome; ``allocation_gain(tick)``
+    -> the gains (n,) to allocate with when they change at this tick, else None.
+
+    ``estimate.motor_thrust`` is the observer's thrust over the step that led to ``estimate``
+    (the loop's convention), so a tick's sample pairs the motion of the last step with the thrust
+    that made it. ``saturated``: the allocator's status of the previous tick was a saturating one.
+    """
+
+    period_ticks = 1
+
+    def __init__(self, vehicle: VehicleParams, settings: ThrustGainSettings | None = None) -> None:
+        self.vehicle = vehicle
+        self.settings = s = settings or ThrustGainSettings()
+        n = vehicle.rotor_count
+        self.basis = zero_mean_basis(n)
+        self.prior_var = np.concatenate([np.full(n - 1, s.prior_std ** 2), np.full(2, s.scale_prior_std ** 2)])
+        tau = 1.0 / (2.0 * np.pi * s.filter_hz)
+        self._alpha = vehicle.dt / (tau + vehicle.dt)
+        self._forget = 0.5 ** (s.sample_ticks * vehicle.dt / s.half_life)
+        self.counts = np.zeros(len(SampleOutcome), dtype=np.int64)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything learned (the prior again) and the filters."""
+        n = self.vehicle.rotor_count
+        self.theta = np.zeros(n + 1)
+        self.P = np.diag(self.prior_var)
+        self.delta = np.zeros(n)
+        self.std = np.full(n, self.settings.prior_std * np.sqrt((n - 1) / n))   # B B^T's diagonal is 1 - 1/n
+        self.gain = np.ones(n)                   # what the allocators use (rate-limited towards 1 + delta)
+        self._filt = np.zeros((2, 6 + n))
+        self._anchor = np.zeros(6 + n)
+        self._istate = np.array([1, 0, 0, 0], dtype=np.int64)
+        self._previous: StateEstimate | None = None
+        self.last_outcome = SampleOutcome.COLLECTING
+
+    @property
+    def scales(self) -> tuple[float, float]:
+        """The two common scales (force rows, torque rows): the common gain with the mass and
+        inertia errors folded in (diagnostics, not used by the allocators)."""
+        return float(self.theta[-2]), float(self.theta[-1])
+
+    @property
+    def allocates(self) -> bool:
+        return self.settings.mode == ThrustGainMode.ALLOCATE
+
+    def update(self, estimate: StateEstimate, airborne: bool, saturated: bool) -> SampleOutcome:
+        previous, self._previous = self._previous, estimate
+        if self.settings.mode == ThrustGainMode.OFF:
+            return SampleOutcome.COLLECTING
+        if previous is None or estimate.tick != previous.tick + 1:
+            self._istate[_ANCHORED] = 0          # a gap in the ticks: start the increment again
+            self.last_outcome = SampleOutcome.COLLECTING
+            return self.last_outcome
+        v, s = self.vehicle, self.settings
+        shapes = (self._shapes_ok(previous), self._shapes_ok(estimate))
+        if not all(shapes):
+            # a malformed estimate must not stop the loop (nor be read past its end): rejected like a NaN
+            self.counts[SampleOutcome.NON_FINITE] += 1
+            self._istate[_FRESH], self._istate[_ANCHORED] = 1, 0
+            self.last_outcome = SampleOutcome.NON_FINITE
+            return self.last_outcome
+        outcome = thrust_gain_step(
+            self.theta, self.P, self.prior_var, self.basis, v.allocation_matrix, self._filt, self._anchor,
+            self._istate, self.counts, self.delta, self.std,
+            _vec(previous.velocity), _vec(estimate.velocity),
+            np.ascontiguousarray(previous.attitude, dtype=float), _vec(previous.angular_velocity),
+            _vec(estimate.angular_velocity), _vec(estimate.motor_thrust),
+            v.thrust_max, bool(airborne), bool(saturated), v.mass, v.inertia, v.gravity, v.dt, self._alpha,
+            s.sample_ticks, s.settle_ticks, self._forget, s.noise_std ** 2, s.bound, s.min_excitation,
+            s.min_thrust_fraction * v.mass * v.gravity, s.saturation_margin, s.absurd_wrench, s.absurd_increment)
+        self.last_outcome = SampleOutcome(outcome)
+        return self.last_outcome
+
+    def _shapes_ok(self, e: StateEstimate) -> bool:
+        n = self.vehicle.rotor_count
+        return (np.shape(e.velocity) == (3,) and np.shape(e.attitude) == (3, 3) and np.shape(e.angular_velocity) == (3,)
+                and np.shape(e.motor_thrust) == (n,))
+
+    def allocation_gain(self, tick: int) -> np.ndarray | None:
+        """At every ``apply_ticks``-th tick, move the allocated gains towards 1 + delta_hat by at most
+        rate * apply_ticks * dt each; returns them when they changed (None otherwise)."""
+        s = self.settings
+        if not self.allocates or tick % s.apply_ticks:
+            return None
+        step = s.rate * s.apply_ticks * self.vehicle.dt
+        target = 1.0 + self.delta
+        gain = self.gain + np.clip(target - self.gain, -step, step)
+        if np.array_equal(gain, self.gain):
+            return None
+        self.gain = gain
+        return gain.copy()
+
+    def output(self, tick: int) -> ThrustGainEstimate:
+        return ThrustGainEstimate(tick, self.delta.copy(), self.std.copy(), self.gain.copy(), self.last_outcome)
+
+    def counts_by_outcome(self) -> dict[str, int]:
+        return {o.name.lower(): int(self.counts[o]) for o in SampleOutcome}
+
+    def metrics(self) -> dict:
+        """The metrics.json keys (the estimate at the end of the run, mismatch.realized's convention)."""
+        return {"thrust_gain_estimate": [float(x) for x in self.delta],
+                "thrust_gain_estimate_std": [float(x) for x in self.std],
+                "thrust_gain_allocated": [float(x) - 1.0 for x in self.gain],
+                "thrust_gain_common_scales": list(self.scales),
+                "thrust_gain_mode": self.settings.mode.name.lower(),
+                "thrust_gain_samples": self.counts_by_outcome()}
