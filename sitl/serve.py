@@ -21,6 +21,7 @@ from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.failures import DetectionMode, FailureSettings, MotorFailureMonitor
+from flightstack.estimation.thrust_gain import ThrustGainMode
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
@@ -301,6 +302,18 @@ class SitlServer:
             "FD_UNALLOC_F": (fs.unallocated_force, failure_setting("unallocated_force")),
             "FD_UNALLOC_M": (fs.unallocated_torque, failure_setting("unallocated_torque")),
             "FD_UNALLOC_T": (fs.unallocated_time, failure_setting("unallocated_time")),
+        })
+        # --- motor thrust gains (flightstack.estimation.thrust_gain) ---
+        ts = self.stack.thrust_gain.settings
+
+        def thrust_gain_setting(attr, kind=float):
+            return lambda v: setattr(ts, attr, kind(v))
+
+        bindings.update({
+            "THR_EST_EN": (int(ts.mode), thrust_gain_setting("mode", lambda v: ThrustGainMode(int(v)))),
+            "THR_EST_HALF": (ts.half_life, thrust_gain_setting("half_life")),
+            "THR_EST_MAX": (ts.bound, thrust_gain_setting("bound")),
+            "THR_EST_RATE": (ts.rate, thrust_gain_setting("rate")),
         })
         return bindings
 

@@ -349,7 +349,6 @@ class ThrustGainEstimator:
         self.prior_var = np.concatenate([np.full(n - 1, s.prior_std ** 2), np.full(2, s.scale_prior_std ** 2)])
         tau = 1.0 / (2.0 * np.pi * s.filter_hz)
         self._alpha = vehicle.dt / (tau + vehicle.dt)
-        self._forget = 0.5 ** (s.sample_ticks * vehicle.dt / s.half_life)
         self.counts = np.zeros(len(SampleOutcome), dtype=np.int64)
         self.reset()
 
@@ -400,7 +399,7 @@ class ThrustGainEstimator:
             np.ascontiguousarray(previous.attitude, dtype=float), _vec(previous.angular_velocity),
             _vec(estimate.angular_velocity), _vec(estimate.motor_thrust),
             v.thrust_max, bool(airborne), bool(saturated), v.mass, v.inertia, v.gravity, v.dt, self._alpha,
-            s.sample_ticks, s.settle_ticks, self._forget, s.noise_std ** 2, s.bound, s.min_excitation,
+            s.sample_ticks, s.settle_ticks, 0.5 ** (s.sample_ticks * v.dt / s.half_life), s.noise_std ** 2, s.bound, s.min_excitation,
             s.min_thrust_fraction * v.mass * v.gravity, s.saturation_margin, s.absurd_wrench, s.absurd_increment)
         self.last_outcome = SampleOutcome(outcome)
         return self.last_outcome
@@ -411,13 +410,14 @@ class ThrustGainEstimator:
                 and np.shape(e.motor_thrust) == (n,))
 
     def allocation_gain(self, tick: int) -> np.ndarray | None:
-        """At every ``apply_ticks``-th tick, move the allocated gains towards 1 + delta_hat by at most
+        """At every ``apply_ticks``-th tick, move the allocated gains towards 1 + delta_hat (towards
+        ones when the mode is not ALLOCATE: switching it off never steps a motor either) by at most
         rate * apply_ticks * dt each; returns them when they changed (None otherwise)."""
         s = self.settings
-        if not self.allocates or tick % s.apply_ticks:
+        if tick % s.apply_ticks:
             return None
         step = s.rate * s.apply_ticks * self.vehicle.dt
-        target = 1.0 + self.delta
+        target = 1.0 + self.delta if self.allocates else 1.0
         gain = self.gain + np.clip(target - self.gain, -step, step)
         if np.array_equal(gain, self.gain):
             return None

@@ -102,15 +102,16 @@ class FlightStack:
         """The motor-gain estimator's tick; at its cadence the allocator and the planner take the
         rate-limited gains (before the handoff, so that the plan and its window's QP share them)."""
         learner = self.thrust_gain
-        if not learner.settings.mode:
-            return None
-        airborne = not reference.idle and not getattr(self.setpoint_source, "landed", False)
-        learner.update(estimate, airborne, self.allocator.last_command.status in SATURATING_STATUSES)
-        gain = learner.allocation_gain(k)
-        if gain is not None:
-            self.allocator.set_thrust_gain(gain)
-            self._share_bounds(self._reference_source)
-        return learner.output(k)
+        learning = bool(learner.settings.mode)
+        if learning:
+            airborne = not reference.idle and not getattr(self.setpoint_source, "landed", False)
+            learner.update(estimate, airborne, self.allocator.last_command.status in SATURATING_STATUSES)
+        if learning or self.allocator.scaled:        # switched off: the gains still return to ones rate-limited
+            gain = learner.allocation_gain(k)
+            if gain is not None:
+                self.allocator.set_thrust_gain(gain)
+                self._share_bounds(self._reference_source)
+        return learner.output(k) if learning else None
 
     def _planner_estimate(self, estimate: StateEstimate) -> StateEstimate:
         """The estimate with the motor state in effective thrust (D_hat u_act), the planner's model's."""
