@@ -41,6 +41,7 @@ from typing import BinaryIO
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
+from flightstack.estimation.thrust_gain import SampleOutcome, ThrustGainEstimate
 from flightstack.logging.ulog import LogLevel, ULogWriter
 from flightstack.navigation.status import NavMode
 from flightstack.runtime import TickOutput
@@ -176,7 +177,8 @@ class RowLayout:
         sizes = [(name, 1) for name in cls.SCALARS] + [
             ("position", 3), ("velocity", 3), ("attitude", 9), ("angular_velocity", 3), ("motor_thrust", rotors),
             ("ref_position", 3), ("ref_velocity", 3), ("ref_acceleration", 3), ("ref_attitude", 9),
-            ("ref_angular_velocity", 3), ("wrench_request", 6), ("u_cmd", rotors), ("nullspace_x", nullspace)]
+            ("ref_angular_velocity", 3), ("wrench_request", 6), ("u_cmd", rotors), ("nullspace_x", nullspace),
+            ("thrust_gain", rotors), ("thrust_gain_std", rotors), ("thrust_gain_alloc", rotors)]
         slices, start = {}, 0
         for name, size in sizes:
             slices[name] = slice(start, start + size)
@@ -352,6 +354,10 @@ def _motor_observer(r: Rows, c: TopicContext) -> dict:
     return {"thrust": r["motor_thrust"]}
 
 
+def _thrust_gain(r: Rows, c: TopicContext) -> dict:
+    return {"delta": r["thrust_gain"], "delta_std": r["thrust_gain_std"], "allocated_gain": r["thrust_gain_alloc"]}
+
+
 def _fields(*pairs: str) -> tuple[tuple[str, str], ...]:
     """'type name' strings -> (type, name) pairs."""
     return tuple(tuple(p.split()) for p in pairs)  # type: ignore[misc]
@@ -397,6 +403,8 @@ def topics_for(vehicle: VehicleParams) -> tuple[Topic, ...]:
         Topic("estimator_states", _fields(f"float[{PX4_ESTIMATOR_STATES}] states", "uint8_t n_states"),
               _estimator_states, _rates(500)),
         Topic("estimator_motor_thrust", _fields(f"float[{n}] thrust"), _motor_observer, _rates(500)),
+        Topic("estimator_thrust_gain", _fields(f"float[{n}] delta", f"float[{n}] delta_std", f"float[{n}] allocated_gain"),
+              _thrust_gain, _rates(100)),
     )
 
 
@@ -478,6 +486,9 @@ class FlightLogger:
         # ring (loop writes, writer reads): rows [tail, head) are new
         self._ring = np.zeros((RING_ROWS, self.layout.width))
         self._mask = RING_ROWS - 1
+        n = v.rotor_count
+        self._no_thrust_gain = ThrustGainEstimate(-1, np.full(n, np.nan), np.full(n, np.nan), np.ones(n),
+                                                  SampleOutcome.COLLECTING)
         self._head = 0
         self._tail = 0
         self._row_every = row_period(self.topics, self.profile, v.dt)
@@ -518,11 +529,15 @@ class FlightLogger:
         elif not armed or tick % self._row_every or self.state == LoggerState.FAILED:
             return
         est, ref, cmd = out.estimate, out.reference, out.command
+        gains = out.thrust_gain
+        if gains is None:                        # estimator off: NaN estimate, nominal gains
+            gains = self._no_thrust_gain
         np.concatenate((
             (tick, armed, NAV_STATE[mode], landed, compute_s, cmd.status, cmd.source, plan_window),
             est.position, est.velocity, est.attitude, est.angular_velocity, est.motor_thrust,
             ref.position, ref.velocity, ref.acceleration, ref.attitude, ref.angular_velocity,
-            out.wrench.wrench_body, cmd.thrust, cmd.nullspace_coordinates),
+            out.wrench.wrench_body, cmd.thrust, cmd.nullspace_coordinates, gains.delta, gains.std,
+            gains.allocated_gain),
             axis=None, out=self._ring[self._head & self._mask])
         self._head += 1
 

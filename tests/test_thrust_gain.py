@@ -225,3 +225,27 @@ def test_bad_gains_are_refused_and_change_nothing(vehicle):
         with pytest.raises(ValueError, match="thrust gains"):
             stage.set_thrust_gain(bad)
     assert not stage.scaled and np.all(stage.thrust_gain == 1.0)
+
+
+def test_closed_loop_hover_learns_a_five_percent_motor():
+    """Hover (sitl's scenario, lockstep) on a truth whose motor 1 makes 5 % more thrust: after 3 s
+    the differential estimate is within 1 % of the truth's on every motor (motors 4 and 8 rest at
+    zero thrust in MBNO's hover: nothing is learned about them and they stay at the prior's 0, 0.6 %
+    off), and allocating with it brings the attitude error down against the log-only run."""
+    from sitl.mismatch import load_mismatch, realize
+    from sitl.runner import run_scenario
+
+    vehicle = load_vehicle()
+    mismatch = realize(load_mismatch("thrust_gain = [0.05, 0, 0, 0, 0, 0, 0, 0]"), vehicle, 0)
+    truth = np.array(mismatch.realized["thrust_gain"])
+    runs = {mode: run_scenario("hover", "mbno", vehicle=vehicle, duration=3.0, mismatch=mismatch,
+                               thrust_gain=ThrustGainSettings(mode=mode))
+            for mode in (ThrustGainMode.ALLOCATE, ThrustGainMode.LOG_ONLY)}
+    learned = runs[ThrustGainMode.ALLOCATE]
+    error = np.abs(np.array(learned.metrics["thrust_gain_estimate"]) - (truth - truth.mean()))
+    assert np.max(error) < 0.01, error
+    spinning = learned.log["u_act"].min(axis=0) > 1.0
+    assert np.max(error[spinning]) < 0.006
+    assert learned.metrics["thrust_gain_time_to_2pct_s"] is not None
+    assert (learned.metrics["ori_err_geodesic_mean_rad"]
+            < 0.8 * runs[ThrustGainMode.LOG_ONLY].metrics["ori_err_geodesic_mean_rad"])

@@ -93,8 +93,10 @@ class ThrustGainSettings:
     prior_std: float = 0.1              # of each differential gain before any data (and the cap)
     scale_prior_std: float = 0.3        # of the two common scales (mass and inertia errors fold in)
     # Noise of one increment row [N, N m]: sets how fast the estimate trusts data; the reported
-    # standard deviation is the one under this noise.
-    noise_std: float = 0.01
+    # standard deviation is the one under this noise. Measured on the paper run, MBNO, seed 2 (first
+    # 6 s): 0.01 left the attitude error at ~5 mrad after 2 s (the few samples of the start were
+    # not trusted enough), 0.001 at 0.3-0.5 mrad (docs/thrust_estimation.md).
+    noise_std: float = 0.001
     filter_hz: float = 20.0             # both low-pass stages' cutoff
     sample_ticks: int = 10              # ticks between samples (the increment's span, 20 ms)
     settle_ticks: int = 25              # ticks of filter settling after a gate closed (3 time constants)
@@ -350,6 +352,7 @@ class ThrustGainEstimator:
         tau = 1.0 / (2.0 * np.pi * s.filter_hz)
         self._alpha = vehicle.dt / (tau + vehicle.dt)
         self.counts = np.zeros(len(SampleOutcome), dtype=np.int64)
+        self._thrust_shape = (vehicle.rotor_count,)
         self.reset()
 
     def reset(self) -> None:
@@ -405,9 +408,12 @@ class ThrustGainEstimator:
         return self.last_outcome
 
     def _shapes_ok(self, e: StateEstimate) -> bool:
-        n = self.vehicle.rotor_count
-        return (np.shape(e.velocity) == (3,) and np.shape(e.attitude) == (3, 3) and np.shape(e.angular_velocity) == (3,)
-                and np.shape(e.motor_thrust) == (n,))
+        # attribute reads, not np.shape (its dispatch cost more than the compiled step)
+        try:
+            return (e.velocity.shape == (3,) and e.attitude.shape == (3, 3) and e.angular_velocity.shape == (3,)
+                    and e.motor_thrust.shape == self._thrust_shape)
+        except AttributeError:
+            return False
 
     def allocation_gain(self, tick: int) -> np.ndarray | None:
         """At every ``apply_ticks``-th tick, move the allocated gains towards 1 + delta_hat (towards

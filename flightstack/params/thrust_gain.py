@@ -10,6 +10,6 @@ PARAMS = (
               "thrust-gain estimator: half-life of the forgetting (older data weighs half)"),
     ParamDecl("THR_EST_MAX", ParamType.REAL32, 0.3, 0.01, 0.5, "",
               "thrust-gain estimator: bound on each motor's relative gain |delta_hat|"),
-    ParamDecl("THR_EST_RATE", ParamType.REAL32, 0.02, 0.0001, 1.0, "1/s",
+    ParamDecl("THR_EST_RATE", ParamType.REAL32, 0.1, 0.0001, 1.0, "1/s",
               "allocation: largest change per second of the gains it allocates with"),
 )
