@@ -110,6 +110,15 @@ def estimation_metrics(log: dict[str, np.ndarray]) -> dict:
 RECOVERY_POSITION_ERROR_M = 0.05
 
 
+def settled_index(error: np.ndarray, threshold: float) -> int | None:
+    """The first index from which ``error`` (T,) stays below ``threshold`` (0 if it always does),
+    or None if its last value is not below it."""
+    above = np.flatnonzero(error >= threshold)
+    if above.size == 0:
+        return 0
+    return int(above[-1]) + 1 if above[-1] + 1 < error.size else None
+
+
 def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
     """The failure's time and motor, when the flight stack knew of it (and how), the position error
     after it (mean, max over the rest of the run), the time to recover (first time after which the
@@ -135,14 +144,11 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor) -> dict:
     err = np.linalg.norm(log["ref_position"][after] - log["position"][after], axis=1)
     m["pos_err_after_failure_mean_m"] = float(err.mean()) if err.size else None
     m["pos_err_after_failure_max_m"] = float(err.max()) if err.size else None
-    above = np.flatnonzero(err >= RECOVERY_POSITION_ERROR_M)
-    t_after = log["t"][after]
-    if err.size == 0 or above.size == 0:
-        m["time_to_recover_s"] = 0.0 if err.size else None
-    elif above[-1] + 1 < err.size:
-        m["time_to_recover_s"] = float(t_after[above[-1] + 1] - t_fail)
-    else:
+    settled = settled_index(err, RECOVERY_POSITION_ERROR_M)
+    if err.size == 0 or settled is None:
         m["time_to_recover_s"] = None                 # never back within the threshold
+    else:
+        m["time_to_recover_s"] = 0.0 if settled == 0 else float(log["t"][after][settled] - t_fail)
     m["recovery_threshold_m"] = RECOVERY_POSITION_ERROR_M
     un = log["unallocated"][after]
     force, torque = np.linalg.norm(un[:, :3], axis=1), np.linalg.norm(un[:, 3:], axis=1)
@@ -170,11 +176,6 @@ def thrust_gain_metrics(log: dict[str, np.ndarray], mismatch=None) -> dict:
     if mismatch is not None and "thrust_gain" in mismatch.realized:
         truth = np.asarray(mismatch.realized["thrust_gain"], float)
     error = np.max(np.abs(estimate - (truth - truth.mean())), axis=1)
-    above = np.flatnonzero(error >= THRUST_GAIN_CONVERGED)
-    if above.size == 0:
-        reached = float(log["t"][0])
-    elif above[-1] + 1 < error.size:
-        reached = float(log["t"][above[-1] + 1])
-    else:
-        reached = None
+    settled = settled_index(error, THRUST_GAIN_CONVERGED)
+    reached = None if settled is None else float(log["t"][settled])
     return {"thrust_gain_error_final": float(error[-1]), "thrust_gain_time_to_2pct_s": reached}

@@ -249,3 +249,18 @@ def test_closed_loop_hover_learns_a_five_percent_motor():
     assert learned.metrics["thrust_gain_time_to_2pct_s"] is not None
     assert (learned.metrics["ori_err_geodesic_mean_rad"]
             < 0.8 * runs[ThrustGainMode.LOG_ONLY].metrics["ori_err_geodesic_mean_rad"])
+
+
+def test_thrust_gain_metrics_compare_with_the_truth_minus_its_mean():
+    from types import SimpleNamespace
+
+    from sitl.metrics import settled_index, thrust_gain_metrics
+    truth = np.array([0.06, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02, 0.02])      # mean 0.025
+    t = np.arange(5) * 0.5
+    estimate = np.zeros((5, 8))
+    estimate[2:] = truth - truth.mean()
+    estimate[3, 0] += 0.03                                                  # one more excursion at t = 1.5
+    m = thrust_gain_metrics({"t": t, "thrust_gain": estimate}, SimpleNamespace(realized={"thrust_gain": truth}))
+    assert m["thrust_gain_error_final"] == pytest.approx(0.0, abs=1e-15)
+    assert m["thrust_gain_time_to_2pct_s"] == 2.0
+    assert settled_index(np.array([0.0, 0.0]), 1.0) == 0 and settled_index(np.array([0.0, 2.0]), 1.0) is None
