@@ -264,3 +264,18 @@ def test_thrust_gain_metrics_compare_with_the_truth_minus_its_mean():
     assert m["thrust_gain_error_final"] == pytest.approx(0.0, abs=1e-15)
     assert m["thrust_gain_time_to_2pct_s"] == 2.0
     assert settled_index(np.array([0.0, 0.0]), 1.0) == 0 and settled_index(np.array([0.0, 2.0]), 1.0) is None
+
+
+def test_reset_forgets_the_estimate_but_keeps_the_allocated_gains(vehicle):
+    est = ThrustGainEstimator(vehicle)
+    _fly(est, SyntheticFlight(vehicle, np.eye(8)[0] * 0.05), 1000)
+    for k in range(1, 30):
+        est.allocation_gain(k * est.settings.apply_ticks)
+    allocated = est.gain.copy()
+    assert np.max(np.abs(allocated - 1.0)) > 0.03
+    est.reset()
+    assert np.all(est.delta == 0.0) and np.all(est.theta == 0.0)
+    np.testing.assert_array_equal(est.gain, allocated)              # no step
+    gain = est.allocation_gain(30 * est.settings.apply_ticks)       # back towards ones, one rate step
+    step = est.settings.rate * est.settings.apply_ticks * vehicle.dt
+    np.testing.assert_allclose(np.abs(gain - allocated), np.minimum(np.abs(allocated - 1.0), step), atol=1e-15)

@@ -353,16 +353,17 @@ class ThrustGainEstimator:
         self._alpha = vehicle.dt / (tau + vehicle.dt)
         self.counts = np.zeros(len(SampleOutcome), dtype=np.int64)
         self._thrust_shape = (vehicle.rotor_count,)
+        self.gain = np.ones(vehicle.rotor_count)     # what the allocators use (rate-limited towards 1 + delta)
         self.reset()
 
     def reset(self) -> None:
-        """Forget everything learned (the prior again) and the filters."""
+        """Forget everything learned (the prior again) and the filters. The allocated gains are
+        kept: they move back towards the new estimate at THR_EST_RATE, never in a step."""
         n = self.vehicle.rotor_count
         self.theta = np.zeros(n + 1)
         self.P = np.diag(self.prior_var)
         self.delta = np.zeros(n)
         self.std = np.full(n, self.settings.prior_std * np.sqrt((n - 1) / n))   # B B^T's diagonal is 1 - 1/n
-        self.gain = np.ones(n)                   # what the allocators use (rate-limited towards 1 + delta)
         self._filt = np.zeros((2, 6 + n))
         self._anchor = np.zeros(6 + n)
         self._istate = np.array([1, 0, 0, 0], dtype=np.int64)
