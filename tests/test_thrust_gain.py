@@ -279,3 +279,12 @@ def test_reset_forgets_the_estimate_but_keeps_the_allocated_gains(vehicle):
     gain = est.allocation_gain(30 * est.settings.apply_ticks)       # back towards ones, one rate step
     step = est.settings.rate * est.settings.apply_ticks * vehicle.dt
     np.testing.assert_allclose(np.abs(gain - allocated), np.minimum(np.abs(allocated - 1.0), step), atol=1e-15)
+
+
+def test_allocated_gains_ignore_changes_within_the_deadband(vehicle):
+    est = ThrustGainEstimator(vehicle)
+    est.delta[:] = 0.0005 * np.sin(np.arange(8))             # within 1e-3 of ones: no reconfiguration
+    assert est.allocation_gain(est.settings.apply_ticks) is None
+    est.delta[0] = 0.002
+    gain = est.allocation_gain(2 * est.settings.apply_ticks)
+    np.testing.assert_array_equal(gain, 1.0 + est.delta)       # beyond it: all the way (one step here)

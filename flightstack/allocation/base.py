@@ -99,10 +99,14 @@ class ControlAllocation(abc.ABC):
             raise ValueError(f"actuator bounds must be {n} finite numbers each")
         if np.any(u_min > u_max):
             raise ValueError(f"actuator bounds need u_min <= u_max, got {u_min} and {u_max}")
+        previous = getattr(self, "effectiveness", None)     # None: the first configuration
+        if previous is None or not np.array_equal(A, previous):
+            # new bounds alone (a failed motor, the estimated motor gains) keep A's pseudo-inverse and
+            # nullspace: the SVD and the pivoted QR were most of a reconfiguration's time
+            self.pinv = allocation_pinv(A)
+            self.nullspace = nullspace_basis(A)
         self.effectiveness = A
         self.u_min, self.u_max = u_min, u_max
-        self.pinv = allocation_pinv(A)
-        self.nullspace = nullspace_basis(A)
         self.fit = BoundedWrenchFit(A, u_min, u_max)
         self._configure()
 

@@ -90,6 +90,9 @@ class ThrustGainSettings:
     # The gains move at the planner's window (20 ticks, 40 ms), so that one window's plan and its
     # plan-tracking QP allocate with the same gains.
     apply_ticks: int = 20
+    # The allocated gains follow the estimate only when it is this far off (a reconfiguration costs
+    # the allocators up to a millisecond; 1e-3 of thrust gain leaks ~0.02 N at the paper's X).
+    deadband: float = 1e-3
     prior_std: float = 0.1              # of each differential gain before any data (and the cap)
     scale_prior_std: float = 0.3        # of the two common scales (mass and inertia errors fold in)
     # Noise of one increment row [N, N m]: sets how fast the estimate trusts data; the reported
@@ -109,7 +112,7 @@ class ThrustGainSettings:
     def __post_init__(self) -> None:
         self.mode = ThrustGainMode(int(self.mode))
         checks = {"half_life": self.half_life > 0, "bound": 0 < self.bound < 1, "rate": self.rate > 0,
-                  "apply_ticks": self.apply_ticks >= 1, "prior_std": self.prior_std > 0,
+                  "apply_ticks": self.apply_ticks >= 1, "deadband": self.deadband >= 0, "prior_std": self.prior_std > 0,
                   "scale_prior_std": self.scale_prior_std > 0, "noise_std": self.noise_std > 0,
                   "filter_hz": self.filter_hz > 0, "sample_ticks": self.sample_ticks >= 1,
                   "settle_ticks": self.settle_ticks >= 0, "min_excitation": self.min_excitation >= 0,
@@ -354,6 +357,7 @@ class ThrustGainEstimator:
         self.counts = np.zeros(len(SampleOutcome), dtype=np.int64)
         self._thrust_shape = (vehicle.rotor_count,)
         self.gain = np.ones(vehicle.rotor_count)     # what the allocators use (rate-limited towards 1 + delta)
+        self._following = False                      # the gains are on their way to the estimate
         self.reset()
 
     def reset(self) -> None:
@@ -425,7 +429,11 @@ class ThrustGainEstimator:
             return None
         step = s.rate * s.apply_ticks * self.vehicle.dt
         target = 1.0 + self.delta if self.allocates else 1.0
-        gain = self.gain + np.clip(target - self.gain, -step, step)
+        difference = target - self.gain
+        if not self._following and np.max(np.abs(difference)) <= s.deadband and not np.all(target == 1.0):
+            return None       # a converged estimate's last digits do not reconfigure the allocators
+        gain = self.gain + np.clip(difference, -step, step)
+        self._following = not np.array_equal(gain, target)       # once moving, all the way to the target
         if np.array_equal(gain, self.gain):
             return None
         self.gain = gain
