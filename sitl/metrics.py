@@ -110,6 +110,15 @@ def estimation_metrics(log: dict[str, np.ndarray]) -> dict:
 RECOVERY_POSITION_ERROR_M = 0.05
 
 
+def settled_index(error: np.ndarray, threshold: float) -> int | None:
+    """The first index from which ``error`` (T,) stays below ``threshold`` (0 if it always does),
+    or None if its last value is not below it."""
+    above = np.flatnonzero(error >= threshold)
+    if above.size == 0:
+        return 0
+    return int(above[-1]) + 1 if above[-1] + 1 < error.size else None
+
+
 def failure_metrics(log: dict[str, np.ndarray], injector, monitor, contacts=()) -> dict:
     """The failure's time and motor, when the flight stack knew of it (and how), the position error
     after it (mean, max over the rest of the run), the time to recover (first time after which the
@@ -138,14 +147,11 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor, contacts=()) 
     err = np.linalg.norm(log["ref_position"][after] - log["position"][after], axis=1)
     m["pos_err_after_failure_mean_m"] = float(err.mean()) if err.size else None
     m["pos_err_after_failure_max_m"] = float(err.max()) if err.size else None
-    above = np.flatnonzero(err >= RECOVERY_POSITION_ERROR_M)
-    t_after = log["t"][after]
-    if err.size == 0 or above.size == 0:
-        m["time_to_recover_s"] = 0.0 if err.size else None
-    elif above[-1] + 1 < err.size:
-        m["time_to_recover_s"] = float(t_after[above[-1] + 1] - t_fail)
-    else:
+    settled = settled_index(err, RECOVERY_POSITION_ERROR_M)
+    if err.size == 0 or settled is None:
         m["time_to_recover_s"] = None                 # never back within the threshold
+    else:
+        m["time_to_recover_s"] = 0.0 if settled == 0 else float(log["t"][after][settled] - t_fail)
     m["recovery_threshold_m"] = RECOVERY_POSITION_ERROR_M
     m["min_altitude_after_failure_m"] = float(log["position"][after, 2].min()) if err.size else None
     touchdown = next((c for c in contacts if c.step >= first.tick), None)
@@ -159,3 +165,24 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor, contacts=()) 
     m["unallocated_torque_after_failure_max_Nm"] = float(torque.max()) if torque.size else None
     m["ticks_unallocated_after_failure"] = int(np.sum((force > 1e-6) | (torque > 1e-6)))
     return m
+
+
+#: Differential error of the thrust-gain estimate [-] whose first time reached is reported (issue 21).
+THRUST_GAIN_CONVERGED = 0.02
+
+
+def thrust_gain_metrics(log: dict[str, np.ndarray], mismatch=None) -> dict:
+    """The motor-gain estimate against the truth (``mismatch.realized.thrust_gain``), both with their
+    mean removed (the estimator does not estimate the common mode: docs/thrust_estimation.md): the
+    largest error at the end, and the first time after which it stays below THRUST_GAIN_CONVERGED."""
+    estimate = log.get("thrust_gain")
+    if estimate is None or estimate.size == 0:
+        return {}
+    n = estimate.shape[1]
+    truth = np.zeros(n)
+    if mismatch is not None and "thrust_gain" in mismatch.realized:
+        truth = np.asarray(mismatch.realized["thrust_gain"], float)
+    error = np.max(np.abs(estimate - (truth - truth.mean())), axis=1)
+    settled = settled_index(error, THRUST_GAIN_CONVERGED)
+    reached = None if settled is None else float(log["t"][settled])
+    return {"thrust_gain_error_final": float(error[-1]), "thrust_gain_time_to_2pct_s": reached}

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Callable
 
 from flightstack.allocation import ALLOCATOR_NAMES
+from flightstack.estimation.thrust_gain import ThrustGainMode
 from flightstack.failures import DetectionMode
 from flightstack.navigation.params import CommanderParams
 from flightstack.params import DECLARATIONS, ParamType
@@ -33,7 +34,8 @@ SHAPER_FIELDS = {
 }
 #: Parameters that set a field of one of the settings dataclasses the parts hold: name -> (the group,
 #: the field, the field's value from the parameter's). The groups: "failure" (flightstack.failures'
-#: FailureSettings), "recovery" (flightstack.recovery's RecoverySettings).
+#: FailureSettings), "recovery" (flightstack.recovery's RecoverySettings), "thrust_gain"
+#: (flightstack.estimation.thrust_gain's ThrustGainSettings).
 SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
     "FD_MOTOR_EN": ("failure", "mode", lambda v: DetectionMode(int(v))),
     "FD_KNOWN_DELAY": ("failure", "known_delay_ticks", int),
@@ -46,6 +48,10 @@ SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
     "FD_REC_MARG_F": ("recovery", "force_margin", float),
     "FD_REC_MARG_M": ("recovery", "torque_margin", float),
     "FD_REC_SETTLE": ("recovery", "settle_time", float),
+    "THR_EST_EN": ("thrust_gain", "mode", lambda v: ThrustGainMode(int(v))),
+    "THR_EST_HALF": ("thrust_gain", "half_life", float),
+    "THR_EST_MAX": ("thrust_gain", "bound", float),
+    "THR_EST_RATE": ("thrust_gain", "rate", float),
 }
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
+from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainSettings
 from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
@@ -30,7 +31,7 @@ from .flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, L
 from .log import TickLog, save_log
 from .loop import SimulationLoop
 from .failures import FailureEvent, FailureInjector
-from .metrics import compute_metrics, estimation_metrics, failure_metrics
+from .metrics import compute_metrics, estimation_metrics, failure_metrics, thrust_gain_metrics
 from .mismatch import Mismatch
 from .parameters import log_values, parameter_values
 from .plant import Plant, PlantState, SensorNoise
@@ -107,7 +108,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
           realtime: bool = False, truth: VehicleParams | None = None, estimator: str = "truth",
           sensors: SensorSpec | None = None, wind: WindSpec | None = None,
           failure: FailureSettings | None = None,
-          recovery: RecoverySettings | None = None) -> tuple[FlightStack, Plant]:
+          recovery: RecoverySettings | None = None,
+          thrust_gain: ThrustGainSettings | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
@@ -117,6 +119,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
     failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
     recovery: the feasible-attitude recovery's settings (flightstack.recovery; default the parameters').
+    thrust_gain: the motor-gain estimator's settings (flightstack.estimation.thrust_gain; default the
+    parameters': learned in flight and allocated with).
     """
     spec = allocator_spec(allocator)
     _check_estimator(estimator)
@@ -130,6 +134,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     # the plan-tracking QP keeps the planner's thrust margin
     stack = FlightStack(vehicle, setpoints, reference_source=source,
                         algorithm=spec.build(vehicle, planner.model.thrust_margin))
+    stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain)
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(
@@ -164,12 +169,13 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  estimator: str = "truth", sensors: SensorSpec | None = None,
                  wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
                  failure: FailureSettings | None = None, low_latency_idle: bool = False,
-                 recovery: RecoverySettings | None = None) -> RunResult:
+                 recovery: RecoverySettings | None = None,
+                 thrust_gain: ThrustGainSettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
-    estimator, sensors, wind, failure, recovery: as for :func:`build`.
+    estimator, sensors, wind, failure, recovery, thrust_gain: as for :func:`build`.
     fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
     low_latency_idle: in real time, keep idle CPUs polling while the loop runs
     (``flightstack.runtime.low_latency_idle``).
@@ -182,7 +188,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     with CompileWatch(bar.compiling):          # a first run compiles the planner's kernels here
         stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
                              truth=None if mismatch is None else mismatch.truth, estimator=estimator,
-                             sensors=sensors, wind=wind, failure=failure, recovery=recovery)
+                             sensors=sensors, wind=wind, failure=failure, recovery=recovery,
+                             thrust_gain=thrust_gain)
     injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     scheduling = None
     realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
@@ -195,7 +202,8 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         freeze_heap()
     clock = RealTimeClock(vehicle.dt, speed) if realtime else LockstepClock(vehicle.dt)
     ekf = stack.estimator.ekf if isinstance(stack.estimator, EkfEstimator) else None
-    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None)
+    log = TickLog(ticks, vehicle.rotor_count, vehicle.nullspace.shape[1], vehicle.dt, estimation=ekf is not None,
+                  thrust_gain=bool(stack.thrust_gain.settings.mode))
     planner = stack.reference_source if isinstance(stack.reference_source, CiLQRPlanner) else None
     ulog = None if ulog_path is None else _scenario_flight_log(stack, planner, Path(ulog_path), log_profile,
                                                               scenario.name, allocator)
@@ -246,6 +254,9 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
     })
     if mismatch is not None:
         metrics["mismatch"] = mismatch.record()
+    if stack.thrust_gain.settings.mode:
+        metrics.update(stack.thrust_gain.metrics())
+        metrics.update(thrust_gain_metrics(arrays, mismatch))
     if injector.applied or stack.health.failures:
         metrics.update(failure_metrics(arrays, injector, stack.health, plant.contacts))
     if isinstance(stack.reference_source, CiLQRPlanner):
@@ -274,7 +285,8 @@ def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path:
     # Every declared parameter with the value this run used (a scenario run has no commander: its
     # parameters are the defaults the served vehicle would start with), and SDLOG_MODE as PX4 logs it.
     settings = planner.settings if planner is not None else PlannerSettings()
-    groups = {"failure": stack.health.settings, "recovery": stack.recovery.settings}
+    groups = {"failure": stack.health.settings, "recovery": stack.recovery.settings,
+              "thrust_gain": stack.thrust_gain.settings}
     params = log_values(parameter_values(allocator, stack.controller.gains, settings, CommanderParams(), groups, profile))
     params.append(("SDLOG_MODE", int(LogMode.ALWAYS)))
     ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),

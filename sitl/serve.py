@@ -334,7 +334,8 @@ class SitlServer:
 
     def _settings_groups(self) -> dict[str, Callable[[], object]]:
         """The settings objects of sitl.parameters.SETTINGS_FIELDS' groups, read when a parameter is set."""
-        return {"failure": lambda: self.stack.health.settings, "recovery": lambda: self.recovery.settings}
+        return {"failure": lambda: self.stack.health.settings, "recovery": lambda: self.recovery.settings,
+                "thrust_gain": lambda: self.stack.thrust_gain.settings}
 
     def _build_params(self) -> ParamTable:
         """The served table, in the declarations' order. A parameter bound without a setter is read
