@@ -62,7 +62,7 @@ def _stage(p99_ms: float, count: int = 30000) -> dict:
 def _report(stall_stage: str | None = None, stall_ms: float = 0.5, planner: bool = True) -> dict:
     """A served CiLQR run whose stages cost what the paced-alone flight's do (plus a stall)."""
     paced = {"estimator": 0.02, "setpoint": 0.04, "controller": 0.03, "handoff": 0.05, "allocator": 0.08,
-             "tick": 0.25}
+             "thrust_gain": 0.03, "tick": 0.25}
     run = dict(paced)
     if stall_stage is not None:
         run[stall_stage] += stall_ms

@@ -377,13 +377,13 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
     rows = []
     slack = float(share["stage_slack_ms"])
     for stage, ratio in share["stage_p99_ratio"].items():
-        run_stage, ref_stage = report["stages"][stage], paced["stages"][stage]
+        run_stage, ref_stage = report["stages"].get(stage, {}), paced["stages"].get(stage, {})
         if run_stage.get("count") and ref_stage.get("count"):
             rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio), slack))
     floor = report["platform_floor"]
     unit = floor["unit_p99_ms"]
     for stage, units in share.get("stage_p99_units", {}).items():
-        run_stage = report["stages"][stage]
+        run_stage = report["stages"].get(stage, {})
         if run_stage.get("count"):
             limit = float(units) * unit
             rows.append(Check(STACK, f"{stage} p99 in platform units", run_stage["p99_ms"], limit,
@@ -433,7 +433,7 @@ def platform_checks(report: dict, budget: dict) -> list[Check]:
         row("tick p50 / lockstep p50", tick["p50_ms"] / base["p50_ms"], limit,
             paced["p50_ms"] / base["p50_ms"], "paced alone")
     for stage, limit in budget.get("stages", {}).items():
-        if report["stages"][stage].get("count"):
+        if report["stages"].get(stage, {}).get("count"):
             row(f"{stage} p99 [ms]", report["stages"][stage]["p99_ms"], limit,
                 paced["stages"][stage].get("p99_ms"), "paced alone")
     t = budget["tick"]

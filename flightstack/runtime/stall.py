@@ -15,13 +15,15 @@ from typing import Any, Callable
 from .loop import TICK_STAGES, FlightStack
 
 #: The part of the flight stack and the method of it that each timed stage of ``FlightStack.tick``
-#: calls (the "handoff" stage is the planner's ``reference``: with no planner it runs nothing).
+#: calls (the "handoff" stage is the planner's ``reference``: with no planner it runs nothing; the
+#: "thrust_gain" stage is the motor-gain estimator's update, which runs while THR_EST_EN is not 0).
 STAGE_CALLS: dict[str, tuple[str, str]] = {
     "estimator": ("estimator", "update"),
     "setpoint": ("setpoint_source", "update"),
     "controller": ("controller", "update"),
     "handoff": ("reference_source", "reference"),
     "allocator": ("allocator", "update"),
+    "thrust_gain": ("thrust_gain", "update"),
 }
 assert set(STAGE_CALLS) == set(TICK_STAGES) - {"tick"}, "every timed stage has its call"
 
