@@ -297,6 +297,12 @@ class FeasibleAttitudeRecovery:
             return inner
         return AttitudeOverridePreview(inner, self.shaper.preview(), self._heading.copy())
 
+    @property
+    def landed(self) -> bool:
+        """The inner source's land detector (the commander's; a trajectory never lands): the
+        motor-gain estimator learns only in the air, and it asks the setpoint source."""
+        return bool(getattr(self.inner, "landed", False))
+
     def emergency_land(self, tick: int, reason: str = "") -> None:
         """The monitor's emergency: the inner source lands (at the recovery attitude, if one is flown)."""
         if not self.descending:

@@ -20,7 +20,7 @@ from flightstack.vehicle import VehicleConfigError, load_vehicle
 from .mismatch import FIELDS as MISMATCH_FIELDS
 from .mismatch import MismatchError, load_mismatch, realize
 from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
-from .runner import ALLOCATORS, run_scenario, write_outputs
+from .runner import ALLOCATORS, run_scenario, thrust_gain_settings, write_outputs
 from .failures import parse_failure_spec
 from .progress import ProgressLine
 from .scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
@@ -210,16 +210,14 @@ def _add_thrust_gain_options(parser: argparse.ArgumentParser) -> None:
 
 
 def _thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
-    mode = args.thrust_gain
-    if mode is None:
-        # With the EKF the estimate was measured to stay biased (its lagging acceleration in the
-        # implied wrench) and allocating with it cost MBNO 17 mrad: learn and log only, and say so.
-        mode = "log-only" if getattr(args, "estimator", None) == "ekf" else "allocate"
-        if mode == "log-only":
-            print("note: --estimator ekf: motor thrust gains learned and logged, not allocated with "
-                  "(--thrust-gain allocate to use them; docs/thrust_estimation.md)", file=sys.stderr)
+    """--thrust-gain, or the run's default (sitl.runner.thrust_gain_settings: log-only with the EKF)."""
+    default = thrust_gain_settings(getattr(args, "estimator", None) or "truth", None)
+    if args.thrust_gain is None and default.mode == ThrustGainMode.LOG_ONLY:
+        print("note: --estimator ekf: motor thrust gains learned and logged, not allocated with "
+              "(--thrust-gain allocate to use them; docs/thrust_estimation.md)", file=sys.stderr)
+    mode = default.mode if args.thrust_gain is None else THRUST_GAIN_MODES[args.thrust_gain]
     try:
-        return ThrustGainSettings(mode=THRUST_GAIN_MODES[mode], half_life=args.thrust_gain_half_life)
+        return ThrustGainSettings(mode=mode, half_life=args.thrust_gain_half_life)
     except ValueError as exc:
         raise CliError(str(exc)) from None
 

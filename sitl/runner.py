@@ -14,7 +14,7 @@ import numpy as np
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
-from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainSettings
+from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainMode, ThrustGainSettings
 from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
@@ -79,6 +79,16 @@ class Progress:
             self.line.update(text)
 
 
+def thrust_gain_settings(estimator: str, settings: ThrustGainSettings | None) -> ThrustGainSettings:
+    """The motor-gain estimator's settings for a run: those given, else the parameters' (learn and
+    allocate with the gains), except with the EKF, where the estimate was measured to stay biased by
+    the filter's lag and allocating with it cost MBNO 17 mrad (docs/thrust_estimation.md): there it
+    is learned and logged only, until that is fixed."""
+    if settings is not None:
+        return settings
+    return ThrustGainSettings(mode=ThrustGainMode.LOG_ONLY) if estimator == "ekf" else ThrustGainSettings()
+
+
 def _check_estimator(estimator: str) -> None:
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {estimator!r}; choose from {', '.join(ESTIMATORS)}")
@@ -134,7 +144,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     # the plan-tracking QP keeps the planner's thrust margin
     stack = FlightStack(vehicle, setpoints, reference_source=source,
                         algorithm=spec.build(vehicle, planner.model.thrust_margin))
-    stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain)
+    stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain_settings(estimator, thrust_gain))
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
     hover = stack.allocator.algorithm.allocate(

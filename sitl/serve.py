@@ -22,6 +22,7 @@ from flightstack.commander import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS
 from flightstack.failures import FailureSettings, MotorFailureMonitor
+from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
@@ -42,7 +43,7 @@ from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, 
 from .loop import SimulationLoop
 from .parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
 from .plant import Plant, PlantState
-from .runner import realism
+from .runner import realism, thrust_gain_settings
 from .sensors import SensorSpec
 from .wind import WindSpec
 
@@ -126,6 +127,7 @@ class SitlServer:
         self.stack.recovery = self.recovery
         self.commander.set_booting("booting")
         suite, wind = self._realism(vehicle, cfg)
+        self.stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None))
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
         self.allocator = "mbno"

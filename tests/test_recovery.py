@@ -160,3 +160,19 @@ def test_hover_recovers_at_a_feasible_attitude(failed):
     up_end = log["attitude"][-1][2]
     assert np.degrees(np.arccos(np.clip(up_end @ recovery.target.up_body, -1, 1))) < 15.0
     assert m["pos_err_after_failure_max_m"] <= _quasi_static_excursion(v, failed)
+
+
+def test_the_recovery_says_landed_as_its_inner_source_does():
+    """The motor-gain estimator learns only in the air and asks the setpoint source: wrapped by the
+    recovery, the commander's land detector must still answer (it did not: the estimator learned on
+    the ground from the contact forces, and the served vehicle flew off its setpoints)."""
+    from flightstack.commander import Commander, CommanderParams
+    from flightstack.recovery import FeasibleAttitudeRecovery
+    from flightstack.vehicle import load_vehicle
+
+    vehicle = load_vehicle()
+    commander = Commander(vehicle.dt, CommanderParams())
+    recovery = FeasibleAttitudeRecovery(commander, vehicle)
+    assert commander.landed and recovery.landed
+    commander.landed = False
+    assert not recovery.landed
