@@ -36,6 +36,19 @@ def two_runs(tmp_path_factory):
     return _run(base / "a"), _run(base / "b")
 
 
+#: Below this a logged value is the rounding residual of a zero (control_allocator_status's unallocated
+#: wrench of a made request is ~1e-15 N): two identical runs were seen to differ there, in float64's last
+#: bit (numpy's and piqp's vector kernels round with the arrays' alignment; docs/logging.md). Everything
+#: else must be equal to the bit.
+ROUNDING_RESIDUAL = 1e-12
+
+
+def _at_the_bit(values: np.ndarray) -> np.ndarray:
+    if values.dtype.kind != "f":
+        return values
+    return np.where(np.abs(values) < ROUNDING_RESIDUAL, 0.0, values)
+
+
 def _topics(path: Path) -> dict:
     log = pyulog.ULog(str(path))
     return {(d.name, d.multi_id): d.data for d in log.data_list}, log
@@ -56,7 +69,7 @@ def test_two_lockstep_runs_write_the_same_records(two_runs):
             assert len(values) == len(other[field]), (key, field)
             if (key[0], field) in WALL_CLOCK_FIELDS:
                 continue
-            np.testing.assert_array_equal(values, other[field], err_msg=f"{key[0]}.{field}")
+            np.testing.assert_array_equal(_at_the_bit(values), _at_the_bit(other[field]), err_msg=f"{key[0]}.{field}")
             compared += 1
     assert compared > 100
     assert [(m.timestamp, m.log_level, m.message) for m in log_a.logged_messages] == \
