@@ -116,8 +116,17 @@ class RecoveryAttitudes:
                  step_deg: float = RECOVERY_GRID_STEP_DEG) -> None:
         self.vehicle = vehicle
         self.settings = settings or RecoverySettings()
-        self.grid = AttitudeGrid.make(step_deg)
+        self._step_deg = step_deg
+        self._grid: AttitudeGrid | None = None
         self._surveys: dict[tuple[int, ...], AttitudeSurvey] = {}
+
+    @property
+    def grid(self) -> AttitudeGrid:
+        """The attitude grid, made at the first use: making it calls compiled equations, and building
+        the served vehicle must compile nothing (its bridge is on the link first, sitl/boot.py)."""
+        if self._grid is None:
+            self._grid = AttitudeGrid.make(self._step_deg)
+        return self._grid
 
     def survey(self, failed: tuple[int, ...]) -> AttitudeSurvey:
         key = tuple(sorted(failed))
