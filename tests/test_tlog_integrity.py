@@ -91,7 +91,8 @@ def test_tlog_after_sigkill_in_flight_is_readable_to_its_last_complete_record(tm
          "--tlog", str(tlog)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, dialect="common")
     try:
-        wait(gcs, "HEARTBEAT", timeout=120.0)
+        # armable once booted (sitl/boot.py: MAV_STATE_BOOT until the flight kernels are loaded)
+        wait(gcs, "HEARTBEAT", lambda m: m.system_status == ML.MAV_STATE_STANDBY, timeout=120.0)
         command(gcs, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         command(gcs, ML.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"))
         wait(gcs, "LOCAL_POSITION_NED", lambda m: m.z < -0.5, timeout=30.0)      # in flight

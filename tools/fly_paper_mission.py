@@ -78,6 +78,12 @@ def main() -> int:
             break
         conn.mav.send(items[msg.seq])
     print(f"uploaded {len(items)} items: takeoff to 3 m, full-pose leg to (1, 1, 2) m with one turn about y, land")
+    if hb.system_status == ML.MAV_STATE_BOOT:
+        # A first run compiles the flight kernels while the vehicle is already on the link; it refuses
+        # arming until then (docs/startup.md).
+        print("vehicle booting (its kernels load; a first run compiles them): waiting until it is ready to arm")
+        wait(conn, "HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.system_status == ML.MAV_STATE_STANDBY,
+             timeout=args.timeout)
     command(conn, ML.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     command(conn, ML.MAV_CMD_MISSION_START, 0, len(items) - 1)
     print("armed, mission started")
