@@ -483,10 +483,11 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
         burner = multiprocessing.Process(target=_burn, args=(time.time() + duration + 30,), daemon=True)
         burner.start()
     server = SitlServer(vehicle, cfg)
-    if stall is not None:
-        inject_stall(server.stack, *stall)
     server.start()
     try:
+        if stall is not None:
+            # after the boot: the planner (the handoff stage's part) is built there (sitl/boot.py)
+            inject_stall(server.stack, *stall)
         with GcMonitor() as gc_monitor:
             fly(server, duration, OffboardClient(server) if client else None)
     finally:
