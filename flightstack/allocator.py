@@ -1,4 +1,4 @@
 """The allocator stage, moved to ``flightstack.allocation.stage`` (PX4's control_allocator layout);
 this name stays importable."""
 
-from .allocation.stage import AllocatorStage  # noqa: F401
+from flightstack.allocation.stage import AllocatorStage  # noqa: F401

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .equations import attitude_torque, body_wrench_request, position_force
-from .messages import Reference, StateEstimate, WrenchRequest
-from .vehicle import ControllerGains, VehicleParams
+from flightstack.equations import attitude_torque, body_wrench_request, position_force
+from flightstack.messages import Reference, StateEstimate, WrenchRequest
+from flightstack.vehicle import ControllerGains, VehicleParams
 
 #: an unallocated world force component beyond this [N] marks the axis saturated in its direction
 #: (an exact allocation leaves ~1e-13 N; a clipped one newtons)

@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
-from .smallmat import mv, mv_into
+from flightstack.jit import KERNEL
+from flightstack.smallmat import mv, mv_into
 
 _JIT = dict(KERNEL, fastmath=False)
 

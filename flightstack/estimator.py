@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .equations import motor_step
-from .messages import EstimatorReport, SensorData, StateEstimate
-from .vehicle import VehicleParams
+from flightstack.equations import motor_step
+from flightstack.messages import EstimatorReport, SensorData, StateEstimate
+from flightstack.vehicle import VehicleParams
 
 
 class Estimator:

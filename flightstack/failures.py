@@ -30,12 +30,12 @@ from typing import Callable, Protocol
 import numpy as np
 from numba import njit
 
-from .allocation.base import all_finite
-from .equations import implied_body_wrench
-from .jit import KERNEL
-from .messages import ActuatorCommand, StateEstimate
-from .params import default
-from .vehicle import VehicleParams
+from flightstack.allocation.base import all_finite
+from flightstack.equations import implied_body_wrench
+from flightstack.jit import KERNEL
+from flightstack.messages import ActuatorCommand, StateEstimate
+from flightstack.params import default
+from flightstack.vehicle import VehicleParams
 
 
 class FailureSource(enum.IntEnum):

@@ -14,9 +14,9 @@ from numba import njit
 
 from numpy.lib.stride_tricks import as_strided
 
-from .equations import euler_rate, heun_rates_into, identity_plus_hat, identity_plus_hat_xyz_into, \
+from flightstack.equations import euler_rate, heun_rates_into, identity_plus_hat, identity_plus_hat_xyz_into, \
     motor_gain_smooth, mtm3, so3_exp_xyz_into
-from .jit import KERNEL
+from flightstack.jit import KERNEL
 
 _JIT = KERNEL
 

@@ -29,13 +29,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import cilqr, rhno
-from .messages import ActuatorCommand, StateEstimate
-from .params import default
-from .runtime.perf import SampleRing
-from .runtime.threads import pin_thread
-from .setpoint import ReferencePreview, SetpointSource
-from .vehicle import VehicleParams
+from flightstack import cilqr, rhno
+from flightstack.messages import ActuatorCommand, StateEstimate
+from flightstack.params import default
+from flightstack.runtime.perf import SampleRing
+from flightstack.runtime.threads import pin_thread
+from flightstack.setpoint import ReferencePreview, SetpointSource
+from flightstack.vehicle import VehicleParams
 
 LATENCY_MODES = ("handoff", "zero")
 WARM_STARTS = ("paper", "shifted")

@@ -34,13 +34,13 @@ from typing import Callable
 
 import numpy as np
 
-from .allocation.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
-from .equations import so3_exp, so3_log
-from .messages import Reference, StateEstimate
-from .params import default
-from .setpoint import ReferencePreview, SetpointSource
-from .shaper import SetpointShaper, ShaperLimits, ShaperPreview
-from .vehicle import VehicleParams
+from flightstack.allocation.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
+from flightstack.equations import so3_exp, so3_log
+from flightstack.messages import Reference, StateEstimate
+from flightstack.params import default
+from flightstack.setpoint import ReferencePreview, SetpointSource
+from flightstack.shaper import SetpointShaper, ShaperLimits, ShaperPreview
+from flightstack.vehicle import VehicleParams
 
 #: grid step of the surveys [deg] (the capability module's default: 614 attitudes)
 RECOVERY_GRID_STEP_DEG = 10.0

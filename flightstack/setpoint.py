@@ -14,8 +14,8 @@ from typing import Protocol
 
 import numpy as np
 
-from .messages import Reference, StateEstimate
-from .trajectory import PROFILE_PEAK_TO_MEAN, PoseTrajectory
+from flightstack.messages import Reference, StateEstimate
+from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, PoseTrajectory
 
 
 class ReferencePreview(Protocol):
@@ -86,7 +86,7 @@ class TrajectorySetpoint:
         """Leave the trajectory (a wrench the motors left cannot make, flightstack.failures): from
         the reference of ``tick``, at rest, straight down to z = 0 at the landing speed
         (MPC_LAND_SPEED), keeping the attitude, then hold there."""
-        from .params import default
+        from flightstack.params import default
 
         start = self.trajectory.sample(tick * self.dt)
         p0 = np.asarray(start.position, float)

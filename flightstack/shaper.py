@@ -44,11 +44,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .equations import so3_exp, so3_log
-from .jit import KERNEL, PLANNER_KERNEL
-from .params import default
-from .jacobians import so3_right_jacobian
-from .messages import Reference
+from flightstack.equations import so3_exp, so3_log
+from flightstack.jit import KERNEL, PLANNER_KERNEL
+from flightstack.params import default
+from flightstack.jacobians import so3_right_jacobian
+from flightstack.messages import Reference
 
 # Limits vector layout (``ShaperLimits.vector``).
 L_VXY, L_VUP, L_VDN, L_AXY, L_AUP, L_ADN, L_JERK, L_WMAX, L_DWMAX, L_DDWMAX = range(10)

@@ -8,7 +8,7 @@ keep ``@``.
 import numpy as np
 from numba import njit
 
-from .jit import KERNEL
+from flightstack.jit import KERNEL
 
 
 @njit(**KERNEL)

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .equations import so3_exp
-from .jit import KERNEL
-from .messages import Reference
+from flightstack.equations import so3_exp
+from flightstack.jit import KERNEL
+from flightstack.messages import Reference
 
 
 @njit(**KERNEL)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import effectiveness
-from .battery import BatteryParams
+from flightstack import effectiveness
+from flightstack.battery import BatteryParams
 
 VEHICLE_DIR = Path(__file__).resolve().parent / "vehicles"
 DEFAULT_VEHICLE = VEHICLE_DIR / "omniocta.toml"

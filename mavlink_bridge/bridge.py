@@ -41,19 +41,19 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
 from flightstack.vehicle import VehicleParams
 
-from .link import Link, LinkConfig, TokenBucket  # noqa: F401  (LinkConfig: the public import path)
-from .commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
-from .log_protocol import LogProtocol, LogSource
-from .ftp import Ftp
-from .mission_protocol import MissionProtocol
-from .offboard import Offboard
-from .param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
-from .params import ParamTable
-from .receiver import BAD_DATA_COUNTERS, RX_BUDGET, RX_DRAIN_MAX, RX_MAX_DATAGRAM, Receiver, parse_datagram  # noqa: F401
-from .streams import DATA_STREAMS, DEFAULT_RATES, MAX_STREAM_RATE, MESSAGE_IDS, MESSAGE_NAMES, Streams  # noqa: F401
-from .signing import SetupSigning, Signing
-from .timesync import Timesync
-from .tlog import TlogWriter
+from mavlink_bridge.link import Link, LinkConfig, TokenBucket  # noqa: F401  (LinkConfig: the public import path)
+from mavlink_bridge.commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)
+from mavlink_bridge.log_protocol import LogProtocol, LogSource
+from mavlink_bridge.ftp import Ftp
+from mavlink_bridge.mission_protocol import MissionProtocol
+from mavlink_bridge.offboard import Offboard
+from mavlink_bridge.param_protocol import PARAM_LIST_BATCH, ParamProtocol  # noqa: F401  (re-exported)
+from mavlink_bridge.params import ParamTable
+from mavlink_bridge.receiver import BAD_DATA_COUNTERS, RX_BUDGET, RX_DRAIN_MAX, RX_MAX_DATAGRAM, Receiver, parse_datagram  # noqa: F401
+from mavlink_bridge.streams import DATA_STREAMS, DEFAULT_RATES, MAX_STREAM_RATE, MESSAGE_IDS, MESSAGE_NAMES, Streams  # noqa: F401
+from mavlink_bridge.signing import SetupSigning, Signing
+from mavlink_bridge.timesync import Timesync
+from mavlink_bridge.tlog import TlogWriter
 
 #: Share of the time the bridge may work while a link is flooded (used its whole budget): it then
 #: sleeps (1 / RX_FLOOD_DUTY - 1) times as long as the iteration worked, at least RX_FLOOD_PAUSE.

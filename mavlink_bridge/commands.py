@@ -16,12 +16,12 @@ from pymavlink.dialects.v20 import common as ML
 
 from flightstack.commander import FAILURE_INJECTION_DISABLED, MissionState, NavMode, rotation_between
 
-from . import frames
-from .modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
+from mavlink_bridge import frames
+from mavlink_bridge.modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
 
 if TYPE_CHECKING:
-    from .link import BridgeServices
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices
+    from mavlink_bridge.receiver import MessageHandler
 
 #: MAV_CMD_COMPONENT_ARM_DISARM's param2 that forces a disarm in flight (PX4's and ArduPilot's value).
 FORCE_MAGIC = 21196

@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .link import BridgeServices
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices
+    from mavlink_bridge.receiver import MessageHandler
 
 #: The FTP header inside FILE_TRANSFER_PROTOCOL.payload: seq_number, session, opcode, size,
 #: req_opcode, burst_complete, padding, offset (MAVLink's FTP specification).

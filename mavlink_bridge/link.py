@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from flightstack.commander import Commander
     from flightstack.messages import TelemetrySnapshot
 
-    from .signing import Signing
+    from mavlink_bridge.signing import Signing
 
 
 @dataclass

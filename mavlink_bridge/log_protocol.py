@@ -22,11 +22,11 @@ from typing import TYPE_CHECKING, BinaryIO, Protocol
 
 from pymavlink.dialects.v20 import common as ML
 
-from .link import TokenBucket
+from mavlink_bridge.link import TokenBucket
 
 if TYPE_CHECKING:
-    from .link import BridgeServices, Link
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices, Link
+    from mavlink_bridge.receiver import MessageHandler
 
 #: LOG_DATA payload [bytes] (the message's data field).
 LOG_DATA_SIZE = 90

@@ -13,12 +13,12 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as ML
 
-from .mission import MissionError, to_mission
-from .streams import mission_current
+from mavlink_bridge.mission import MissionError, to_mission
+from mavlink_bridge.streams import mission_current
 
 if TYPE_CHECKING:
-    from .link import BridgeServices, Link
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices, Link
+    from mavlink_bridge.receiver import MessageHandler
 
 #: Items a mission may have (a larger MISSION_COUNT is answered MAV_MISSION_NO_SPACE).
 MAX_MISSION_ITEMS = 500

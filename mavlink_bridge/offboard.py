@@ -29,11 +29,11 @@ from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 
-from . import frames
+from mavlink_bridge import frames
 
 if TYPE_CHECKING:
-    from .link import BridgeServices
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices
+    from mavlink_bridge.receiver import MessageHandler
 
 #: How long an attitude setpoint overrides the yaw of position setpoints, and a position setpoint
 #: the scalar thrust of attitude setpoints [s].

@@ -11,11 +11,11 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as ML
 
-from .params import ParamError, ParamTable, decode_value, encode_value
+from mavlink_bridge.params import ParamError, ParamTable, decode_value, encode_value
 
 if TYPE_CHECKING:
-    from .link import BridgeServices, Link
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices, Link
+    from mavlink_bridge.receiver import MessageHandler
 
 #: PARAM_VALUEs of a list in progress sent per link per iteration: a list is paced over a few
 #: iterations rather than sent at once, and waits for answer tokens rather than losing values.

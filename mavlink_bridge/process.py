@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 from flightstack.messages import TelemetrySnapshot
 
-from .params import Param, ParamTable
+from mavlink_bridge.params import Param, ParamTable
 
 #: How often the feed thread sends a new snapshot and the commander's news [s]: twice the
 #: snapshot rate (100 Hz), so a stream at 50 Hz never sends a snapshot older than 10 ms.
@@ -206,7 +206,7 @@ def _bridge_process_main(calls: Connection, feed: Connection) -> None:
     """Entry point of the bridge process: the first message on ``feed`` says what to build."""
     from flightstack.runtime.threads import pin_thread
 
-    from .bridge import MavlinkBridge
+    from mavlink_bridge.bridge import MavlinkBridge
 
     commander_methods, params_methods, param_list, logs_spec, bridge_args = feed.recv()
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # the flight-stack process decides when to stop

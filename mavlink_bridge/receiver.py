@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING, Callable
 
 from pymavlink.dialects.v20 import common as ML
 
-from .signing import AUTH_COUNTERS, Authentication, Signing
+from mavlink_bridge.signing import AUTH_COUNTERS, Authentication, Signing
 
 if TYPE_CHECKING:
-    from .link import BridgeServices, Link
+    from mavlink_bridge.link import BridgeServices, Link
 
 #: Datagrams parsed per link per bridge iteration. Parsing and dispatch cost 10-50 us of Python each,
 #: holding the GIL the 500 Hz loop needs: 64 bound an iteration's work to a few ms however hard a

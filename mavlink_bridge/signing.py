@@ -35,8 +35,8 @@ from typing import TYPE_CHECKING, Callable
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .link import BridgeServices, Link
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices, Link
+    from mavlink_bridge.receiver import MessageHandler
 
 SECRET_KEY_LENGTH = 32
 #: PX4's key file: the key, then optionally the last timestamp (uint64, little endian).

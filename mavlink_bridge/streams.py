@@ -23,13 +23,13 @@ from flightstack.battery import MAH_PER_AMPERE_SECOND, BatteryModel, BatteryPara
 from flightstack.commander import MissionState, NavMode
 from flightstack.messages import EstimatorReport, TelemetrySnapshot
 
-from . import frames
-from .commands import Ack, CommandHandler
-from .modes import NAV_TO_FLIGHT, FlightMode
+from mavlink_bridge import frames
+from mavlink_bridge.commands import Ack, CommandHandler
+from mavlink_bridge.modes import NAV_TO_FLIGHT, FlightMode
 
 if TYPE_CHECKING:
-    from .link import BridgeServices
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices
+    from mavlink_bridge.receiver import MessageHandler
 
 #: Default telemetry rates [Hz] per message (SET_MESSAGE_INTERVAL and REQUEST_DATA_STREAM change them).
 DEFAULT_RATES = {

@@ -9,8 +9,8 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as ML
 
 if TYPE_CHECKING:
-    from .link import BridgeServices
-    from .receiver import MessageHandler
+    from mavlink_bridge.link import BridgeServices
+    from mavlink_bridge.receiver import MessageHandler
 
 
 class Timesync:

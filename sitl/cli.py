@@ -17,13 +17,13 @@ from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.recovery import RecoverySettings
 from flightstack.vehicle import VehicleConfigError, load_vehicle
 
-from .mismatch import FIELDS as MISMATCH_FIELDS
-from .mismatch import MismatchError, load_mismatch, realize
-from .flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
-from .runner import ALLOCATORS, run_scenario, thrust_gain_settings, write_outputs
-from .failures import parse_failure_spec
-from .progress import ProgressLine
-from .scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
+from sitl.mismatch import FIELDS as MISMATCH_FIELDS
+from sitl.mismatch import MismatchError, load_mismatch, realize
+from sitl.flight_log import DEFAULT_LOG_DIR, PROFILE_NAMES, LogDirError, check_log_dir
+from sitl.runner import ALLOCATORS, run_scenario, thrust_gain_settings, write_outputs
+from sitl.failures import parse_failure_spec
+from sitl.progress import ProgressLine
+from sitl.scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_scenario_file
 
 #: --low-latency-idle's help (run and serve).
 LOW_LATENCY_IDLE_HELP = ("keep idle CPUs polling instead of halting while the loop runs (Linux PM QoS, "
@@ -89,9 +89,9 @@ def _add_realism_options(parser: argparse.ArgumentParser) -> None:
 
 def _realism_options(args: argparse.Namespace) -> dict:
     """The estimator, sensor spec and wind spec of the command line, checked (CliError if not)."""
-    from .runner import ESTIMATORS
-    from .sensors import SensorConfigError, load_sensor_spec
-    from .wind import load_wind_spec
+    from sitl.runner import ESTIMATORS
+    from sitl.sensors import SensorConfigError, load_sensor_spec
+    from sitl.wind import load_wind_spec
 
     if args.estimator is None:
         args.estimator = "truth"
@@ -172,7 +172,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _check_viz(out: Path | None) -> None:
     """--viz before the run: a directory to write into, and Rerun installed."""
-    from .viz import VizUnavailable, import_rerun
+    from sitl.viz import VizUnavailable, import_rerun
     if out is None:
         raise CliError("--viz writes DIR/recording.rrd: give --out DIR")
     try:
@@ -183,7 +183,7 @@ def _check_viz(out: Path | None) -> None:
 
 def _write_run_recording(result, vehicle, path: Path, name: str) -> None:
     """--viz: the run's 3D view as a Rerun recording (sitl/viz.py), made from its log after the run."""
-    from .viz import VehicleGeometry, VizUnavailable, track_from_run, write_recording
+    from sitl.viz import VehicleGeometry, VizUnavailable, track_from_run, write_recording
     planner = result.flight_stack.reference_source
     try:
         track = track_from_run(result.log, getattr(planner, "predictions", None), vehicle.dt, name=name)
@@ -297,7 +297,7 @@ def _valid_failure_specs(specs: list) -> bool:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import signal
 
-    from .serve import ALLOCATOR_NAMES, ServeConfig, SitlServer
+    from sitl.serve import ALLOCATOR_NAMES, ServeConfig, SitlServer
 
     if args.allocator not in ALLOCATOR_NAMES:
         raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
@@ -373,7 +373,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 def _start_live_view(server, args: argparse.Namespace):
     """--viz: the live 3D view (sitl/viz.py) in a thread of its own, reading the bridge's snapshots."""
-    from .viz import LiveView, VizUnavailable
+    from sitl.viz import LiveView, VizUnavailable
     try:
         view = LiveView(server.vehicle, server.telemetry, lambda: getattr(server._planner(), "prediction", None),
                         host=args.bind, grpc_port=args.viz_grpc_port, web_port=args.viz_web_port, save_to=args.viz_rrd)
@@ -590,10 +590,10 @@ def make_parser() -> argparse.ArgumentParser:
     _add_security_options(sub, serve)
 
     # --- sweep: campaigns over scenarios, conditions, seeds and allocators (sitl/sweep) ---
-    from .sweep.cli import add_sweep_parser
+    from sitl.sweep.cli import add_sweep_parser
     add_sweep_parser(sub)
     _add_capability_parser(sub)
-    from .replay import add_replay_parser
+    from sitl.replay import add_replay_parser
     add_replay_parser(sub)
     return parser
 

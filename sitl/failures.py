@@ -14,7 +14,7 @@ import numpy as np
 
 from flightstack.failures import MotorFailureMonitor
 
-from .plant import Plant
+from sitl.plant import Plant
 
 
 @dataclass

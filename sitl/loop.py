@@ -8,7 +8,7 @@ from typing import Callable
 
 from flightstack.runtime import FlightStack, TickOutput
 
-from .plant import Plant
+from sitl.plant import Plant
 
 #: on_tick(tick, output, compute_s): what the harness does with a tick (log it, publish telemetry).
 TickHandler = Callable[[int, TickOutput, float], None]

@@ -16,7 +16,7 @@ from flightstack.params import DECLARATIONS, ParamType
 from flightstack.planner import PlannerSettings
 from flightstack.vehicle import ControllerGains
 
-from .flight_log import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
+from sitl.flight_log import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
 
 #: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
 COMMANDER_FIELDS = {

@@ -14,8 +14,8 @@ from flightstack.equations import motor_step, rigid_body_step, so3_exp
 from flightstack.messages import SensorData
 from flightstack.vehicle import VehicleParams
 
-from .sensors import SensorSuite
-from .wind import WindField
+from sitl.sensors import SensorSuite
+from sitl.wind import WindField
 
 
 @dataclass

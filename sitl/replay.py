@@ -28,7 +28,7 @@ import numpy as np
 from flightstack.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 from mavlink_bridge.frames import ENU_TO_NED, FLU_TO_FRD, quaternion_to_rotation
 
-from .viz import FlightTrack, Series, VehicleGeometry, VizUnavailable, write_recording
+from sitl.viz import FlightTrack, Series, VehicleGeometry, VizUnavailable, write_recording
 
 
 class ReplayError(ValueError):
@@ -118,7 +118,7 @@ def add_replay_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from .cli import CliError
+    from sitl.cli import CliError
     if not Path(args.ulog).is_file():
         raise CliError(f"no such file: {args.ulog}")
     try:

@@ -27,18 +27,18 @@ from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.setpoint import TrajectorySetpoint
 from flightstack.vehicle import VehicleParams, load_vehicle
 
-from .flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
-from .log import TickLog, save_log
-from .loop import SimulationLoop
-from .failures import FailureEvent, FailureInjector
-from .metrics import compute_metrics, estimation_metrics, failure_metrics, thrust_gain_metrics
-from .mismatch import Mismatch
-from .parameters import log_values, parameter_values
-from .plant import Plant, PlantState, SensorNoise
-from .progress import ProgressLine
-from .scenarios import Scenario, get_scenario
-from .sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
-from .wind import WindField, WindSpec, load_drag, load_wind_spec
+from sitl.flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
+from sitl.log import TickLog, save_log
+from sitl.loop import SimulationLoop
+from sitl.failures import FailureEvent, FailureInjector
+from sitl.metrics import compute_metrics, estimation_metrics, failure_metrics, thrust_gain_metrics
+from sitl.mismatch import Mismatch
+from sitl.parameters import log_values, parameter_values
+from sitl.plant import Plant, PlantState, SensorNoise
+from sitl.progress import ProgressLine
+from sitl.scenarios import Scenario, get_scenario
+from sitl.sensors import SensorSpec, SensorSuite, ekf_params, load_sensor_spec
+from sitl.wind import WindField, WindSpec, load_drag, load_wind_spec
 
 ALLOCATORS = ALLOCATOR_NAMES      # the registry's names (flightstack/allocation/registry.py)
 ESTIMATORS = ("truth", "ekf")

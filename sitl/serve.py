@@ -36,16 +36,16 @@ from mavlink_bridge.params import Param, ParamError, ParamTable
 from mavlink_bridge.process import BridgeProcess
 from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
-from .boot import Boot, KernelJob, load_allocator_kernels
-from .failures import FailureInjector
-from .flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
+from sitl.boot import Boot, KernelJob, load_allocator_kernels
+from sitl.failures import FailureInjector
+from sitl.flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
                          profile_from_sdlog)
-from .loop import SimulationLoop
-from .parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
-from .plant import Plant, PlantState
-from .runner import realism, thrust_gain_settings
-from .sensors import SensorSpec
-from .wind import WindSpec
+from sitl.loop import SimulationLoop
+from sitl.parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
+from sitl.plant import Plant, PlantState
+from sitl.runner import realism, thrust_gain_settings
+from sitl.sensors import SensorSpec
+from sitl.wind import WindSpec
 
 #: Where the MAVLink bridge runs: a thread of this process, or a process of its own (its Python
 #: then never holds the loop's GIL; see mavlink_bridge/process.py).

@@ -27,7 +27,7 @@ from scipy.linalg import expm
 
 from flightstack.vehicle import VehicleParams
 
-from .sensors import SensorConfigError, config_value, load_preset_toml
+from sitl.sensors import SensorConfigError, config_value, load_preset_toml
 
 WIND_PRESETS = ("none", "light", "moderate", "gust")
 FT = 0.3048                      # m per ft

@@ -2,15 +2,15 @@
 effectiveness (``effectiveness``), one module per algorithm behind one interface (``base``), and the
 registry of the selectable allocators (``registry``)."""
 
-from .asym1 import OneStepActuationAllocator
-from .base import Allocation, ControlAllocation, NonFiniteInputError
-from .mbno import MBNOAllocator, NullspaceSolver
-from .nullspace_qp import NullspaceQP, QPResult
-from .pinv import PseudoInverseAllocator
-from .rateqp import RateQPAllocator
-from .registry import ALLOCATOR_NAMES, ALLOCATORS, AllocatorSpec, allocator_spec
-from .seqdesat import SequentialDesaturationAllocator
-from .wrench_fit import BoundedWrenchFit
+from flightstack.allocation.asym1 import OneStepActuationAllocator
+from flightstack.allocation.base import Allocation, ControlAllocation, NonFiniteInputError
+from flightstack.allocation.mbno import MBNOAllocator, NullspaceSolver
+from flightstack.allocation.nullspace_qp import NullspaceQP, QPResult
+from flightstack.allocation.pinv import PseudoInverseAllocator
+from flightstack.allocation.rateqp import RateQPAllocator
+from flightstack.allocation.registry import ALLOCATOR_NAMES, ALLOCATORS, AllocatorSpec, allocator_spec
+from flightstack.allocation.seqdesat import SequentialDesaturationAllocator
+from flightstack.allocation.wrench_fit import BoundedWrenchFit
 
 __all__ = ["Allocation", "ControlAllocation", "NonFiniteInputError", "MBNOAllocator", "NullspaceSolver",
            "NullspaceQP", "QPResult", "PseudoInverseAllocator", "SequentialDesaturationAllocator",

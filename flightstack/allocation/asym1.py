@@ -21,13 +21,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
-from ..jit import KERNEL
-from ..messages import AllocationStatus
-from .exact_qp import SOLVED, nullspace_allocation
-from .mbno import MBNOAllocator
+from flightstack.jit import KERNEL
+from flightstack.messages import AllocationStatus
+from flightstack.allocation.exact_qp import SOLVED, nullspace_allocation
+from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 
 def predicted_change_cost(u_cmd: np.ndarray, u_act: np.ndarray, alpha_rise: float, alpha_fall: float) -> float:

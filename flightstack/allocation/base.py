@@ -18,14 +18,14 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 from numba import njit
 
-from ..equations import nominal_allocation
-from ..jit import KERNEL
-from ..messages import AllocationStatus
-from .effectiveness import allocation_pinv, nullspace_basis
-from .wrench_fit import BoundedWrenchFit
+from flightstack.equations import nominal_allocation
+from flightstack.jit import KERNEL
+from flightstack.messages import AllocationStatus
+from flightstack.allocation.effectiveness import allocation_pinv, nullspace_basis
+from flightstack.allocation.wrench_fit import BoundedWrenchFit
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 #: |w - A u| below this [N, N m] counts as the wrench made (rounding of an exact allocation is ~1e-13).
 ALLOCATED_TOLERANCE = 1e-9

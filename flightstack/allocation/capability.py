@@ -29,8 +29,8 @@ import scipy.optimize
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from .. import equations
-from ..vehicle import DEFAULT_VEHICLE, VehicleParams, load_vehicle
+from flightstack import equations
+from flightstack.vehicle import DEFAULT_VEHICLE, VehicleParams, load_vehicle
 
 #: Singular values below this fraction of the largest count as zero (the loader's rank test).
 RANK_TOL = 1e-9

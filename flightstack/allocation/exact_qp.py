@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..jit import KERNEL
+from flightstack.jit import KERNEL
 
 _JIT = dict(KERNEL, fastmath=False)
 

@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..messages import AllocationStatus
-from .base import Allocation, ControlAllocation, NonFiniteInputError  # noqa: F401  (re-exported)
-from .exact_qp import SOLVED, least_distance_allocation, nullspace_allocation
-from .nullspace_qp import NullspaceQP
+from flightstack.messages import AllocationStatus
+from flightstack.allocation.base import Allocation, ControlAllocation, NonFiniteInputError  # noqa: F401  (re-exported)
+from flightstack.allocation.exact_qp import SOLVED, least_distance_allocation, nullspace_allocation
+from flightstack.allocation.nullspace_qp import NullspaceQP
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 
 class NullspaceSolver:

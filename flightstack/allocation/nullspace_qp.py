@@ -19,7 +19,7 @@ import numpy as np
 import piqp
 from numba import njit
 
-from ..jit import KERNEL
+from flightstack.jit import KERNEL
 
 
 @dataclass(slots=True)

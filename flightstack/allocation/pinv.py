@@ -8,8 +8,8 @@ leaves part of the wrench unallocated (status SATURATED), with no attempt to red
 
 from __future__ import annotations
 
-from .base import ControlAllocation
-from .px4_mix import PX4Mix
+from flightstack.allocation.base import ControlAllocation
+from flightstack.allocation.px4_mix import PX4Mix
 
 
 class PseudoInverseAllocator(ControlAllocation):

@@ -17,11 +17,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..messages import AllocationStatus
-from .mbno import MBNOAllocator
+from flightstack.messages import AllocationStatus
+from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 
 class RateQPAllocator(MBNOAllocator):

@@ -6,15 +6,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable
 
-from .asym1 import OneStepActuationAllocator
-from .base import ControlAllocation
-from .mbno import MBNOAllocator
-from .pinv import PseudoInverseAllocator
-from .rateqp import RateQPAllocator
-from .seqdesat import SequentialDesaturationAllocator
+from flightstack.allocation.asym1 import OneStepActuationAllocator
+from flightstack.allocation.base import ControlAllocation
+from flightstack.allocation.mbno import MBNOAllocator
+from flightstack.allocation.pinv import PseudoInverseAllocator
+from flightstack.allocation.rateqp import RateQPAllocator
+from flightstack.allocation.seqdesat import SequentialDesaturationAllocator
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 
 @dataclass(frozen=True)

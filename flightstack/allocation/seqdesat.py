@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .base import ControlAllocation
-from ..jit import KERNEL
-from .px4_mix import PITCH, ROLL, THRUST_X, THRUST_Y, THRUST_Z, YAW, PX4Mix
+from flightstack.allocation.base import ControlAllocation
+from flightstack.jit import KERNEL
+from flightstack.allocation.px4_mix import PITCH, ROLL, THRUST_X, THRUST_Y, THRUST_Z, YAW, PX4Mix
 
 #: PX4: "Do not use try to desaturate using an actuator with weak effectiveness"
 WEAK_EFFECTIVENESS = 0.2

@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ..messages import ActuatorCommand, AllocationSource, AllocationStatus, WrenchRequest
-from .base import Allocation, ControlAllocation, NonFiniteInputError, all_finite, finish_allocation
-from .best_effort import LiftFirstAllocation
-from .mbno import MBNOAllocator
+from flightstack.messages import ActuatorCommand, AllocationSource, AllocationStatus, WrenchRequest
+from flightstack.allocation.base import Allocation, ControlAllocation, NonFiniteInputError, all_finite, finish_allocation
+from flightstack.allocation.best_effort import LiftFirstAllocation
+from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from ..vehicle import VehicleParams
+    from flightstack.vehicle import VehicleParams
 
 
 #: statuses whose command is the best-effort one whatever its lift (the algorithm found no exact allocation)

@@ -18,9 +18,9 @@ Layout, after Crocoddyl's SolverAbstract:
   path the compiled one is tested against).
 """
 
-from .problem import (DERIVATIVES_SIG, DIFFERENCE_SIG, STAGE_SIG, TERMINAL_SIG, Problem,
+from flightstack.cilqr.problem import (DERIVATIVES_SIG, DIFFERENCE_SIG, STAGE_SIG, TERMINAL_SIG, Problem,
                       compile_problem_function, make_problem, source_version)
-from .solver import IterationInfo, Result, Settings, Solver, Status, clock
+from flightstack.cilqr.solver import IterationInfo, Result, Settings, Solver, Status, clock
 
 __all__ = ["DERIVATIVES_SIG", "DIFFERENCE_SIG", "STAGE_SIG", "TERMINAL_SIG", "Problem", "IterationInfo",
            "Result", "Settings", "Solver", "Status", "clock", "compile_problem_function", "make_problem",

@@ -21,7 +21,7 @@ from enum import IntEnum
 import numpy as np
 from numba import njit, prange, types
 
-from ..jit import PLANNER_KERNEL
+from flightstack.jit import PLANNER_KERNEL
 
 _JIT = PLANNER_KERNEL
 

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from numba import njit, types
 
-from ..jit import PLANNER_KERNEL
+from flightstack.jit import PLANNER_KERNEL
 
 _f8v = types.float64[::1]
 _f8m = types.float64[:, ::1]
@@ -83,7 +83,7 @@ def make_problem(name: str, stage, derivatives, terminal, difference, nx: int, n
     problem's code does (numba's cache does not notice changes in called functions), e.g. a hash of
     the problem's source files (``source_version``).
     """
-    from . import kernels
+    from flightstack.cilqr import kernels
 
     # The sizes are part of the name: they are compile-time constants of the bound kernels, and
     # numba's disk cache tells kernels apart by name and argument types only.

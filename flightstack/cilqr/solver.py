@@ -10,9 +10,9 @@ from typing import Callable
 import numba
 import numpy as np
 
-from . import kernels
-from .kernels import Cfg, Out, Status, clock
-from .problem import Problem
+from flightstack.cilqr import kernels
+from flightstack.cilqr.kernels import Cfg, Out, Status, clock
+from flightstack.cilqr.problem import Problem
 
 __all__ = ["IterationInfo", "Result", "Settings", "Solver", "Status", "clock"]
 

@@ -5,7 +5,7 @@
 ``generated``: SymForce output (committed); ``derivation``: the generator (needs the dev extra).
 """
 
-from .ekf import EkfParams, ErrorStateEKF, Fusion, RejectReason
-from .stage import EkfEstimator
+from flightstack.estimation.ekf import EkfParams, ErrorStateEKF, Fusion, RejectReason
+from flightstack.estimation.stage import EkfEstimator
 
 __all__ = ["EkfEstimator", "EkfParams", "ErrorStateEKF", "Fusion", "RejectReason"]

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..messages import AidKind, AidSample, EstimatorReport, ImuSample
-from . import kernels as kn
+from flightstack.messages import AidKind, AidSample, EstimatorReport, ImuSample
+from flightstack.estimation import kernels as kn
 
 
 class RejectReason(enum.IntEnum):

@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .generated.attitude_observation import attitude_observation
-from .generated.imu_step_jacobians import imu_step_jacobians
-from .generated.magnetometer_observation import magnetometer_observation
-from .generated.position_observation import position_observation
-from ..jit import KERNEL
+from flightstack.estimation.generated.attitude_observation import attitude_observation
+from flightstack.estimation.generated.imu_step_jacobians import imu_step_jacobians
+from flightstack.estimation.generated.magnetometer_observation import magnetometer_observation
+from flightstack.estimation.generated.position_observation import position_observation
+from flightstack.jit import KERNEL
 
 _JIT = dict(KERNEL, fastmath=False)
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..estimator import Estimator
-from ..messages import EstimatorReport, SensorData, StateEstimate
-from ..vehicle import VehicleParams
-from . import kernels as kn
-from .ekf import EkfParams, ErrorStateEKF
+from flightstack.estimator import Estimator
+from flightstack.messages import EstimatorReport, SensorData, StateEstimate
+from flightstack.vehicle import VehicleParams
+from flightstack.estimation import kernels as kn
+from flightstack.estimation.ekf import EkfParams, ErrorStateEKF
 
 
 class EkfEstimator(Estimator):

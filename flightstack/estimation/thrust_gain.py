@@ -42,11 +42,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..equations import implied_body_wrench
-from ..jit import KERNEL
-from ..messages import AllocationStatus, StateEstimate
-from ..params import default
-from ..vehicle import VehicleParams
+from flightstack.equations import implied_body_wrench
+from flightstack.jit import KERNEL
+from flightstack.messages import AllocationStatus, StateEstimate
+from flightstack.params import default
+from flightstack.vehicle import VehicleParams
 
 
 class ThrustGainMode(enum.IntEnum):

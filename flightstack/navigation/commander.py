@@ -14,14 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from ..messages import Reference, StateEstimate
-from ..params import default
-from ..setpoint import ReferencePreview
-from .land_detector import LandDetector, LandingChange
-from .navigator import MissionItem, Navigator
-from .offboard import OffboardSetpoint
-from .params import CommanderParams
-from .status import CommandResult, DataLinkLossAction, NavMode, VehicleStatus
+from flightstack.messages import Reference, StateEstimate
+from flightstack.params import default
+from flightstack.setpoint import ReferencePreview
+from flightstack.navigation.land_detector import LandDetector, LandingChange
+from flightstack.navigation.navigator import MissionItem, Navigator
+from flightstack.navigation.offboard import OffboardSetpoint
+from flightstack.navigation.params import CommanderParams
+from flightstack.navigation.status import CommandResult, DataLinkLossAction, NavMode, VehicleStatus
 
 # On the ground the motors idle until the reference climbs more than this above the estimate [m]:
 # no thrust pushing into the ground.

@@ -12,7 +12,7 @@ import enum
 from dataclasses import dataclass
 from typing import Callable
 
-from ..params import default
+from flightstack.params import default
 
 
 @dataclass

@@ -17,15 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from ..equations import so3_exp, so3_log
-from ..messages import Reference, StateEstimate
-from ..setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
-from ..shaper import SetpointShaper
-from ..trajectory import PROFILE_PEAK_TO_MEAN, PoseSegment, PoseTrajectory
-from .land_detector import LandDetector
-from .offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
-from .params import MAX_CRUISE_SPEED, CommanderParams
-from .status import CommandResult, MissionState, NavMode, VehicleStatus
+from flightstack.equations import so3_exp, so3_log
+from flightstack.messages import Reference, StateEstimate
+from flightstack.setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
+from flightstack.shaper import SetpointShaper
+from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, PoseSegment, PoseTrajectory
+from flightstack.navigation.land_detector import LandDetector
+from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
+from flightstack.navigation.params import MAX_CRUISE_SPEED, CommanderParams
+from flightstack.navigation.status import CommandResult, MissionState, NavMode, VehicleStatus
 
 MIN_LEG_DURATION = 1.0             # s   shortest leg, so that tiny moves are not violent
 LAND_TARGET_DEPTH = 0.3            # m   a landing aims below the ground so that contact, not the profile, ends it

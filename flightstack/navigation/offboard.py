@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..shaper import AxisMode
+from flightstack.shaper import AxisMode
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..params import default
-from ..shaper import ShaperLimits
-from .land_detector import LandDetectorParams
+from flightstack.params import default
+from flightstack.shaper import ShaperLimits
+from flightstack.navigation.land_detector import LandDetectorParams
 
 
 #: m/s, the highest mission speed (DO_CHANGE_SPEED is limited to it; MPC_XY_CRUISE's upper bound).

@@ -45,7 +45,7 @@ class ParamDecl:
 
 
 def _collect() -> dict[str, tuple[str, ParamDecl]]:
-    from . import commander, control, failure, land_detector, planner, shaper, system, thrust_gain
+    from flightstack.params import commander, control, failure, land_detector, planner, shaper, system, thrust_gain
     table: dict[str, tuple[str, ParamDecl]] = {}
     for module in (control, planner, commander, land_detector, shaper, system, failure, thrust_gain):
         group = module.__name__.rsplit(".", 1)[-1]

@@ -1,6 +1,6 @@
 """Parameters of the commander and the navigator: failsafes, auto-disarm, legs, the flight envelope."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("COM_OF_LOSS_T", ParamType.REAL32, 1.0, 0.1, 60.0, "s", "offboard loss timeout"),

@@ -1,6 +1,6 @@
 """Parameters of control allocation and the controller (gains: vehicle data)."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 _GAINS = "the vehicle file's [controller] table"
 

@@ -2,7 +2,7 @@
 the emergency of a failure the allocator cannot fly with, and the feasible-attitude recovery
 (flightstack/recovery.py; docs/failures.md)."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("SYS_FAILURE_EN", ParamType.INT32, 0, 0, 1, "",

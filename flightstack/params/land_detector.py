@@ -1,7 +1,7 @@
 """Parameters of the land detector (thresholds above home; this project's names: PX4's LNDMC_*
 split the speed by axis)."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("LNDMC_GND_HGT", ParamType.REAL32, 0.03, 0.005, 0.5, "m",

@@ -1,6 +1,6 @@
 """Parameters of the CiLQR planner (RHNO) and its prediction model."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("RHNO_MAX_ITER", ParamType.INT32, 3, 1, 50, "", "CiLQR iterations per solve"),

@@ -1,6 +1,6 @@
 """Parameters of the offboard setpoint shaper (PX4's MPC_* names where PX4 has one)."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("MPC_XY_VEL_MAX", ParamType.REAL32, 1.0, 0.01, 10.0, "m/s", "offboard shaping: horizontal speed per axis"),

@@ -1,6 +1,6 @@
 """System parameters."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("MAV_SYS_ID", ParamType.INT32, None, 1, 255, "", "system id (read only)",

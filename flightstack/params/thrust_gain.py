@@ -1,7 +1,7 @@
 """Parameters of the in-flight motor-effectiveness (thrust gain) estimator and of allocating with
 its estimate (docs/thrust_estimation.md)."""
 
-from . import ParamDecl, ParamType
+from flightstack.params import ParamDecl, ParamType
 
 PARAMS = (
     ParamDecl("THR_EST_EN", ParamType.INT32, 1, 0, 2, "",

@@ -2,11 +2,11 @@
 (``clock``), where its threads run (``threads``: pinning, SCHED_FIFO, low-latency idle) and the perf counters
 (``perf``)."""
 
-from .clock import LockstepClock, RealTimeClock
-from .loop import (TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up,
+from flightstack.runtime.clock import LockstepClock, RealTimeClock
+from flightstack.runtime.loop import (TICK_STAGES, FlightStack, NullspaceReferenceSource, TickOutput, warm_up,
                    warm_up_allocators, warm_up_pieces)
-from .perf import PerfCounters
-from .threads import (IdleLatencyResult, SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope,
+from flightstack.runtime.perf import PerfCounters
+from flightstack.runtime.threads import (IdleLatencyResult, SchedulingResult, become_loop_thread, freeze_heap, loop_thread_scope,
                       low_latency_idle, pin_thread, request_realtime_priority)
 
 __all__ = ["FlightStack", "LockstepClock", "NullspaceReferenceSource", "PerfCounters", "RealTimeClock",

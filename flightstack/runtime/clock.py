@@ -6,7 +6,7 @@ import sys
 import time
 from typing import Callable
 
-from .perf import PerfCounters
+from flightstack.runtime.perf import PerfCounters
 
 
 class LockstepClock:

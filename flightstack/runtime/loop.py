@@ -13,18 +13,18 @@ from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
-from ..allocation.base import ControlAllocation
-from ..allocation.stage import AllocatorStage
-from ..controller import Controller
-from ..equations import rigid_body_step
-from ..estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
-from ..estimator import Estimator
-from ..failures import BoundsChange, MotorFailureMonitor
-from ..messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
+from flightstack.allocation.base import ControlAllocation
+from flightstack.allocation.stage import AllocatorStage
+from flightstack.controller import Controller
+from flightstack.equations import rigid_body_step
+from flightstack.estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
+from flightstack.estimator import Estimator
+from flightstack.failures import BoundsChange, MotorFailureMonitor
+from flightstack.messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
-from ..setpoint import SetpointSource
-from ..vehicle import VehicleParams
-from .perf import PerfCounters
+from flightstack.setpoint import SetpointSource
+from flightstack.vehicle import VehicleParams
+from flightstack.runtime.perf import PerfCounters
 
 
 class NullspaceReferenceSource(Protocol):
@@ -214,7 +214,7 @@ def warm_up_pieces(vehicle: VehicleParams, allocators: Iterable[str] | None = No
                    ) -> list[tuple[str, Callable[[], None]]]:
     """``warm_up``'s parts, by name, each loading kernels the others do not need: so two processes
     can compile them from the two ends of the list into numba's disk cache (sitl/boot.py)."""
-    from ..allocation import ALLOCATORS
+    from flightstack.allocation import ALLOCATORS
 
     names = list(ALLOCATORS if allocators is None else allocators)
     return [("flight stack", lambda: _warm_up_stack(vehicle)), ("shaper", lambda: _warm_up_shaper(vehicle)),
@@ -227,7 +227,7 @@ def warm_up_pieces(vehicle: VehicleParams, allocators: Iterable[str] | None = No
 
 
 def _warm_up_shaper(vehicle: VehicleParams) -> None:
-    from ..shaper import SetpointShaper
+    from flightstack.shaper import SetpointShaper
 
     shaper = SetpointShaper(vehicle.dt)
     z = np.zeros(3)
@@ -240,8 +240,8 @@ def _warm_up_shaper(vehicle: VehicleParams) -> None:
 
 
 def _warm_up_stack(vehicle: VehicleParams) -> None:
-    from ..setpoint import TrajectorySetpoint
-    from ..trajectory import PoseTrajectory
+    from flightstack.setpoint import TrajectorySetpoint
+    from flightstack.trajectory import PoseTrajectory
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
@@ -253,7 +253,7 @@ def _warm_up_stack(vehicle: VehicleParams) -> None:
 
 def _warm_up_failure_detector(vehicle: VehicleParams) -> None:
     """The residual detector's compiled step (FD_MOTOR_EN residual), on two consecutive estimates."""
-    from ..failures import DetectionMode, FailureSettings
+    from flightstack.failures import DetectionMode, FailureSettings
 
     monitor = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))
     hover = 0.5 * (np.asarray(vehicle.thrust_min, float) + np.asarray(vehicle.thrust_max, float))
@@ -265,7 +265,7 @@ def _warm_up_failure_detector(vehicle: VehicleParams) -> None:
 def warm_up_allocators(vehicle: VehicleParams, allocators: Iterable[str] | None = None) -> None:
     """Load (on a first run: compile) the allocation kernels of the registry's ``allocators``
     (None: all): two allocations each, at hover and below it, with a motor state."""
-    from ..allocation import ALLOCATORS
+    from flightstack.allocation import ALLOCATORS
 
     motor_thrust = 0.5 * (np.asarray(vehicle.thrust_min, float) + np.asarray(vehicle.thrust_max, float))
     for name in ALLOCATORS if allocators is None else allocators:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from typing import Any, Callable
 
-from .loop import TICK_STAGES, FlightStack
+from flightstack.runtime.loop import TICK_STAGES, FlightStack
 
 #: The part of the flight stack and the method of it that each timed stage of ``FlightStack.tick``
 #: calls (the "handoff" stage is the planner's ``reference``: with no planner it runs nothing; the

@@ -8,12 +8,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..progress import PLAIN_EVERY_S, ProgressLine
-from .config import SweepConfig
-from .engines import ENGINES, Engine
-from .results import CONFIG_COLUMNS, RunStore, run_rows, write_table
-from .summary import as_rows, box_plots, group_stats, markdown, paired_stats
-from .worker import RunStatus
+from sitl.progress import PLAIN_EVERY_S, ProgressLine
+from sitl.sweep.config import SweepConfig
+from sitl.sweep.engines import ENGINES, Engine
+from sitl.sweep.results import CONFIG_COLUMNS, RunStore, run_rows, write_table
+from sitl.sweep.summary import as_rows, box_plots, group_stats, markdown, paired_stats
+from sitl.sweep.worker import RunStatus
 
 
 class SweepProgress:

@@ -6,9 +6,9 @@ import argparse
 import os
 import sys
 
-from .campaign import run_sweep
-from .config import SweepConfigError, load_sweep
-from .engines import Engine, EngineError
+from sitl.sweep.campaign import run_sweep
+from sitl.sweep.config import SweepConfigError, load_sweep
+from sitl.sweep.engines import Engine, EngineError
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130

@@ -22,11 +22,11 @@ import numpy as np
 
 from flightstack.vehicle import VEHICLE_DIR, VehicleConfigError, load_vehicle
 
-from ..log import TickLog
-from ..metrics import compute_metrics
-from ..mismatch import MismatchError, parse_mismatch
-from ..runner import ALLOCATORS
-from ..scenarios import SCENARIOS
+from sitl.log import TickLog
+from sitl.metrics import compute_metrics
+from sitl.mismatch import MismatchError, parse_mismatch
+from sitl.runner import ALLOCATORS
+from sitl.scenarios import SCENARIOS
 
 DEFAULT_METRICS = (
     "pos_err_mean_m", "pos_err_rms_m", "ori_err_geodesic_mean_rad", "ori_err_geodesic_rms_rad",

@@ -11,8 +11,8 @@ from enum import IntEnum
 from pathlib import Path
 from typing import Callable, Iterable
 
-from .config import RunSpec
-from .worker import RunStatus, base_record, execute
+from sitl.sweep.config import RunSpec
+from sitl.sweep.worker import RunStatus, base_record, execute
 
 OnRecord = Callable[[dict], None]
 # One BLAS/OpenMP thread per run: the workers are the parallelism (and the machine has few cores).

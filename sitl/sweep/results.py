@@ -7,8 +7,8 @@ import csv
 import json
 from pathlib import Path
 
-from .config import SweepConfig
-from .worker import RunStatus
+from sitl.sweep.config import SweepConfig
+from sitl.sweep.worker import RunStatus
 
 STORE = "runs.jsonl"
 CONFIG_COLUMNS = ("index", "key", "scenario", "condition", "allocator", "seed", "duration", "vehicle", "status",

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import scipy.stats
 
-from .config import SweepConfig
-from .worker import RunStatus
+from sitl.sweep.config import SweepConfig
+from sitl.sweep.worker import RunStatus
 
 CONFIDENCE = 0.95
 _OK = RunStatus.OK.name.lower()

@@ -16,9 +16,9 @@ from functools import lru_cache
 from flightstack.planner import PlannerSettings
 from flightstack.vehicle import VehicleParams, load_vehicle
 
-from ..mismatch import parse_mismatch, realize
-from ..runner import run_scenario
-from .config import RunSpec, resolve_scenario
+from sitl.mismatch import parse_mismatch, realize
+from sitl.runner import run_scenario
+from sitl.sweep.config import RunSpec, resolve_scenario
 
 
 class RunStatus(IntEnum):
