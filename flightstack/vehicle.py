@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack import effectiveness
+from flightstack.allocation import effectiveness
 from flightstack.battery import BatteryParams
 
 VEHICLE_DIR = Path(__file__).resolve().parent / "vehicles"

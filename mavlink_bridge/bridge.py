@@ -36,7 +36,7 @@ from typing import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import Commander
+from flightstack.navigation import Commander
 from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
 from flightstack.vehicle import VehicleParams

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import FAILURE_INJECTION_DISABLED, MissionState, NavMode, rotation_between
+from flightstack.navigation import FAILURE_INJECTION_DISABLED, MissionState, NavMode, rotation_between
 
 from mavlink_bridge import frames
 from mavlink_bridge.modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode

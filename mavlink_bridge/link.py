@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as ML
 if TYPE_CHECKING:
     import numpy as np
 
-    from flightstack.commander import Commander
+    from flightstack.navigation import Commander
     from flightstack.messages import TelemetrySnapshot
 
     from mavlink_bridge.signing import Signing

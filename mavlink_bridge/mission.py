@@ -23,7 +23,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import MissionItem, MissionKind
+from flightstack.navigation import MissionItem, MissionKind
 
 from mavlink_bridge import frames
 

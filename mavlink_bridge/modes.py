@@ -6,7 +6,7 @@ import enum
 
 from pymavlink import mavutil
 
-from flightstack.commander import NavMode
+from flightstack.navigation import NavMode
 
 #: custom_mode's bytes: PX4 puts the main mode in the third byte and the sub mode in the fourth.
 MAIN_MODE_SHIFT, SUB_MODE_SHIFT = 16, 24

@@ -20,7 +20,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
 from flightstack.battery import MAH_PER_AMPERE_SECOND, BatteryModel, BatteryParams, BatteryState
-from flightstack.commander import MissionState, NavMode
+from flightstack.navigation import MissionState, NavMode
 from flightstack.messages import EstimatorReport, TelemetrySnapshot
 
 from mavlink_bridge import frames

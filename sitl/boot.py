@@ -69,7 +69,7 @@ def load_allocator_kernels(vehicle: VehicleParams, name: str, build_planner: Cal
 
 def _child_main() -> int:
     job: KernelJob = pickle.load(sys.stdin.buffer)
-    from flightstack.commander import Commander
+    from flightstack.navigation import Commander
     from flightstack.planner import CiLQRPlanner
 
     def say(line: str) -> None:

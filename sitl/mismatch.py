@@ -33,7 +33,7 @@ from enum import IntEnum
 from pathlib import Path
 import numpy as np
 
-from flightstack import effectiveness
+from flightstack.allocation import effectiveness
 from flightstack.equations import so3_exp
 from flightstack.vehicle import VehicleParams
 

@@ -18,7 +18,7 @@ from typing import Callable
 import numpy as np
 
 from flightstack.logging import LogLevel
-from flightstack.commander import Commander, CommanderParams
+from flightstack.navigation import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS
 from flightstack.failures import FailureSettings, MotorFailureMonitor
@@ -27,7 +27,7 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
-from flightstack.effectiveness import normalized_force_scale
+from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.runtime.perf import PerfCounters
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle
 from flightstack.vehicle import VehicleParams

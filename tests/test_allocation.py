@@ -7,7 +7,7 @@ import pytest
 import scipy.optimize
 
 from flightstack.allocation import MBNOAllocator, NonFiniteInputError
-from flightstack.allocator import AllocatorStage
+from flightstack.allocation.stage import AllocatorStage
 from flightstack.messages import AllocationSource, AllocationStatus, WrenchRequest
 
 

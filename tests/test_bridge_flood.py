@@ -11,7 +11,7 @@ import pytest
 from mavlink_helpers import free_udp_ports, start_sitl, wait  # sets MAVLINK20 first
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import Commander, CommanderParams
+from flightstack.navigation import Commander, CommanderParams
 from mavlink_bridge import bridge as B
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32, Param, ParamTable
 

@@ -12,7 +12,7 @@ import pytest
 from mavlink_helpers import command, sim_wait, start_sitl  # sets MAVLINK20 first
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import Commander, CommanderParams
+from flightstack.navigation import Commander, CommanderParams
 from flightstack.vehicle import load_vehicle
 from mavlink_bridge.bridge import LinkConfig
 from mavlink_bridge.params import ParamTable

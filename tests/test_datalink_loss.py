@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from flightstack.commander import Commander, CommanderParams, NavMode
+from flightstack.navigation import Commander, CommanderParams, NavMode
 from flightstack.navigation.status import DataLinkLossAction
 from test_navigation import DT, Follower, airborne
 

@@ -5,7 +5,7 @@ simulated ticks, and during the hold the vehicle stays within 5 cm of where it w
 import numpy as np
 import pytest
 
-from flightstack.commander import Commander, CommanderParams, NavMode
+from flightstack.navigation import Commander, CommanderParams, NavMode
 from flightstack.runtime import FlightStack, LockstepClock
 from flightstack.vehicle import load_vehicle
 from sitl.loop import SimulationLoop

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from flightstack.commander import (Commander, CommanderParams, LandDetector, LandDetectorParams, MissionItem,
+from flightstack.navigation import (Commander, CommanderParams, LandDetector, LandDetectorParams, MissionItem,
                                    MissionState, Navigator, NavMode, VehicleStatus)
 from flightstack.messages import Reference, StateEstimate
 from flightstack.navigation.land_detector import LandingChange

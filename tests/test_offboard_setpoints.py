@@ -17,7 +17,7 @@ from mavlink_helpers import command, start_sitl, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.commander import Commander, NavMode
+from flightstack.navigation import Commander, NavMode
 from flightstack.messages import AllocationStatus
 from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 from mavlink_bridge.offboard import WRENCH_GROUP

@@ -59,7 +59,7 @@ def test_the_served_table_is_the_declarations():
 def test_the_runtime_defaults_are_the_declared_ones():
     """The dataclasses that hold the values start at the declared defaults (PX4's names and values
     kept: a few spot checks against the numbers the project had before the declarations)."""
-    from flightstack.commander import CommanderParams
+    from flightstack.navigation import CommanderParams
     from flightstack.params import default
     from flightstack.planner import PlannerSettings
     from flightstack.rhno import ModelOptions

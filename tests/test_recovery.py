@@ -166,7 +166,7 @@ def test_the_recovery_says_landed_as_its_inner_source_does():
     """The motor-gain estimator learns only in the air and asks the setpoint source: wrapped by the
     recovery, the commander's land detector must still answer (it did not: the estimator learned on
     the ground from the contact forces, and the served vehicle flew off its setpoints)."""
-    from flightstack.commander import Commander, CommanderParams
+    from flightstack.navigation import Commander, CommanderParams
     from flightstack.recovery import FeasibleAttitudeRecovery
     from flightstack.vehicle import load_vehicle
 

@@ -4,7 +4,7 @@ setpoint, and the planner predicts with exactly the references the loop will tra
 import numpy as np
 import pytest
 
-from flightstack.commander import Commander, NavMode
+from flightstack.navigation import Commander, NavMode
 from flightstack.equations import so3_exp, so3_log
 from flightstack.messages import AllocationSource, Reference
 from flightstack.planner import CiLQRPlanner, PlannerSettings

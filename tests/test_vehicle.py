@@ -6,7 +6,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from flightstack import effectiveness
+from flightstack.allocation import effectiveness
 from flightstack.vehicle import DEFAULT_VEHICLE, VehicleConfigError, parse_vehicle
 
 

@@ -256,7 +256,7 @@ def _decoy_bridge(code_root: str, ports: list[int], ready, stop) -> None:
     vehicle estimates what a bridge in a process of its own would cost the loop: the same parsing
     and answering, on the same cores, but not under the loop's GIL."""
     sys.path.insert(0, code_root)
-    from flightstack.commander import Commander, CommanderParams
+    from flightstack.navigation import Commander, CommanderParams
     from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
     from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32, Param, ParamTable
     params = ParamTable()
