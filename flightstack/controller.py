@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightstack.equations import attitude_torque, body_wrench_request, position_force
+from flightstack.model.equations import attitude_torque, body_wrench_request, position_force
 from flightstack.messages import Reference, StateEstimate, WrenchRequest
 from flightstack.vehicle import ControllerGains, VehicleParams
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightstack.equations import motor_step
+from flightstack.model.equations import motor_step
 from flightstack.messages import EstimatorReport, SensorData, StateEstimate
 from flightstack.vehicle import VehicleParams
 

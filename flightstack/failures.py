@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit
 
 from flightstack.allocation.base import all_finite
-from flightstack.equations import implied_body_wrench
+from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import ActuatorCommand, StateEstimate
 from flightstack.params import default

@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from flightstack.allocation.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
-from flightstack.equations import so3_exp, so3_log
+from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
 from flightstack.setpoint import ReferencePreview, SetpointSource

@@ -27,15 +27,15 @@ from numba import njit
 from numpy.lib.stride_tricks import as_strided
 
 from flightstack import cilqr
-from flightstack.equations import (attitude_torque_into, body_wrench_request_into, motor_step_into, motor_step_smooth_into,
-                        nominal_allocation_into, position_force_into, rigid_body_step_into, so3_log)
-from flightstack.jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torque_jacobian_into, motor_step_jacobian_into,
-                        position_force_jacobian_into, rigid_body_step_jacobian_into)
+from flightstack.model.equations import (attitude_torque_into, body_wrench_request_into, motor_step_into, motor_step_smooth_into,
+                                         nominal_allocation_into, position_force_into, rigid_body_step_into, so3_log)
+from flightstack.model.jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torque_jacobian_into, motor_step_jacobian_into,
+                                         position_force_jacobian_into, rigid_body_step_jacobian_into)
 from flightstack.jit import KERNEL
 from flightstack.messages import Reference
 from flightstack.params import default
 from flightstack.setpoint import reference_row
-from flightstack.smallmat import mm, mtm, mtv, mv, mv_into
+from flightstack.model.smallmat import mm, mtm, mtv, mv, mv_into
 from flightstack.vehicle import VehicleParams
 
 STAGE_SIZE = 24
@@ -390,7 +390,7 @@ def _difference(xa, xb):
 
 
 _compile = cilqr.compile_problem_function
-from flightstack import equations as _equations, jacobians as _jacobians, smallmat as _smallmat  # noqa: E402
+from flightstack.model import equations as _equations, jacobians as _jacobians, smallmat as _smallmat  # noqa: E402
 import sys as _sys  # noqa: E402
 _VERSION = cilqr.source_version(_sys.modules[__name__], _equations, _jacobians, _smallmat)
 #: The problem functions with their fixed signatures, compiled at their first use (``rhno.stage``,

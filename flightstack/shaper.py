@@ -44,10 +44,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from flightstack.equations import so3_exp, so3_log
+from flightstack.model.equations import so3_exp, so3_log
 from flightstack.jit import KERNEL, PLANNER_KERNEL
 from flightstack.params import default
-from flightstack.jacobians import so3_right_jacobian
+from flightstack.model.jacobians import so3_right_jacobian
 from flightstack.messages import Reference
 
 # Limits vector layout (``ShaperLimits.vector``).

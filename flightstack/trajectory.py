@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from flightstack.equations import so3_exp
+from flightstack.model.equations import so3_exp
 from flightstack.jit import KERNEL
 from flightstack.messages import Reference
 

@@ -1,7 +1,7 @@
 """Model mismatch: a seeded "truth" vehicle for the plant, built from the nominal one by a perturbation spec.
 
 The flight stack keeps the nominal :class:`VehicleParams`; the plant flies the truth vehicle in the same
-equations (``flightstack/equations.py``), with the truth's mass, inertia, motor time constants and
+equations (``flightstack/model/equations.py``), with the truth's mass, inertia, motor time constants and
 allocation matrix. A spec maps field names to a distribution (see :data:`FIELDS` for the fields)::
 
     mass = { uniform = [-0.1, 0.1] }      # relative: m' = m (1 + d)
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.allocation import effectiveness
-from flightstack.equations import so3_exp
+from flightstack.model.equations import so3_exp
 from flightstack.vehicle import VehicleParams
 
 

@@ -1,6 +1,6 @@
 """The simulated vehicle: rigid body on SO(3), asymmetric first-order motors and sensors.
 
-Uses the same equations as the flight stack (``flightstack/equations.py``): the motor model and the
+Uses the same equations as the flight stack (``flightstack/model/equations.py``): the motor model and the
 rigid body are written once. The plant may take several rigid-body sub-steps per control period.
 """
 
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.equations import motor_step, rigid_body_step, so3_exp
+from flightstack.model.equations import motor_step, rigid_body_step, so3_exp
 from flightstack.messages import SensorData
 from flightstack.vehicle import VehicleParams
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.equations import so3_exp, so3_log
+from flightstack.model.equations import so3_exp, so3_log
 from flightstack.estimation import EkfParams
 from flightstack.messages import AidKind, AidSample, ImuSample, SensorData
 

@@ -245,7 +245,7 @@ def test_rateqp_equals_scipy_on_the_full_problem(vehicle, rng):
 
 
 def test_asym1_minimizes_the_predicted_motor_change(vehicle, rng):
-    from flightstack.equations import motor_step
+    from flightstack.model.equations import motor_step
     alloc = OneStepActuationAllocator(vehicle)
     a_r, a_f = vehicle.motor_alphas()
     A, lo, hi = vehicle.allocation_matrix, vehicle.thrust_min, vehicle.thrust_max
@@ -438,7 +438,7 @@ def test_integrator_integrates_when_nothing_saturates(vehicle):
 @pytest.mark.parametrize("name", ALLOCATOR_NAMES)
 def test_closed_loop_hover_holds_position(vehicle, name):
     """Released 14 cm and 3 degrees of yaw off the hover point, in lockstep: back within 1 cm in 3 s."""
-    from flightstack.equations import so3_exp
+    from flightstack.model.equations import so3_exp
     from sitl.runner import run_scenario
     from sitl.scenarios import Scenario, get_scenario
     hover = get_scenario("hover")

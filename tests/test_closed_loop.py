@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from flightstack.equations import attitude_torque, so3_exp
+from flightstack.model.equations import attitude_torque, so3_exp
 from flightstack.trajectory import PoseTrajectory
 from sitl.metrics import geodesic_angle
 from sitl.runner import run_scenario

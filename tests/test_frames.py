@@ -5,7 +5,7 @@ import math
 import numpy as np
 from pymavlink import mavutil
 
-from flightstack.equations import so3_exp
+from flightstack.model.equations import so3_exp
 from mavlink_bridge import frames
 from mavlink_bridge.modes import FlightMode
 

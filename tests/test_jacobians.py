@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from flightstack import rhno
-from flightstack.equations import so3_exp
+from flightstack.model.equations import so3_exp
 from flightstack.rhno import ModelOptions
 from flightstack.trajectory import paper_trajectory
 

@@ -54,7 +54,7 @@ def _stream(gcs, seconds, position_ned, q=None):
 def test_offboard_flight_to_a_full_pose(sitl):
     server, gcs = sitl
     target = (1.0, -0.5, -2.0)                             # NED: 1 m north, 0.5 m west, 2 m up
-    from flightstack.equations import so3_exp
+    from flightstack.model.equations import so3_exp
     R_target = so3_exp(np.array([0.4, 0.3, 0.2]))           # a tilted attitude in NED/FRD: roll, pitch, yaw mixed
     q = frames.rotation_to_quaternion(R_target)
     # PX4's rule: offboard is refused without a setpoint stream.

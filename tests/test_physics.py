@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from flightstack.equations import hat, motor_step, rigid_body_step, so3_exp, so3_log, vee
+from flightstack.model.equations import hat, motor_step, rigid_body_step, so3_exp, so3_log, vee
 
 DT = 0.002
 

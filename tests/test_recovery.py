@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
-from flightstack.equations import so3_log
+from flightstack.model.equations import so3_log
 from flightstack.recovery import RecoveryAttitudes, RecoverySettings, nearest_with_up
 from flightstack.vehicle import load_vehicle
 from sitl.failures import FailureEvent

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from flightstack.navigation import Commander, NavMode
-from flightstack.equations import so3_exp, so3_log
+from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import AllocationSource, Reference
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import FlightStack

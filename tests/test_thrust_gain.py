@@ -6,7 +6,7 @@ import pytest
 
 from flightstack.allocation import ALLOCATORS
 from flightstack.allocation.stage import AllocatorStage
-from flightstack.equations import rigid_body_step
+from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import (SampleOutcome, ThrustGainEstimator, ThrustGainMode,
                                                 ThrustGainSettings, regressor_into, rls_update, zero_mean_basis)
 from flightstack.messages import AllocationStatus, StateEstimate, WrenchRequest

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flightstack.equations import so3_log
+from flightstack.model.equations import so3_log
 from flightstack.trajectory import paper_trajectory, rest_to_rest_profile
 
 

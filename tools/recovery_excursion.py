@@ -32,7 +32,7 @@ import piqp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flightstack.equations import so3_log  # noqa: E402
+from flightstack.model.equations import so3_log  # noqa: E402
 from flightstack.messages import Reference  # noqa: E402
 from flightstack.recovery import RecoveryAttitudes, nearest_with_up  # noqa: E402
 from flightstack.shaper import SetpointShaper  # noqa: E402

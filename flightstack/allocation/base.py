@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 from numba import njit
 
-from flightstack.equations import nominal_allocation
+from flightstack.model.equations import nominal_allocation
 from flightstack.jit import KERNEL
 from flightstack.messages import AllocationStatus
 from flightstack.allocation.effectiveness import allocation_pinv, nullspace_basis

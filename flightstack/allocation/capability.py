@@ -29,7 +29,7 @@ import scipy.optimize
 import scipy.sparse
 from scipy.spatial.transform import Rotation
 
-from flightstack import equations
+from flightstack.model import equations
 from flightstack.vehicle import DEFAULT_VEHICLE, VehicleParams, load_vehicle
 
 #: Singular values below this fraction of the largest count as zero (the loader's rank test).

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from flightstack.equations import implied_body_wrench
+from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import AllocationStatus, StateEstimate
 from flightstack.params import default

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from flightstack.equations import so3_exp, so3_log
+from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
 from flightstack.shaper import SetpointShaper

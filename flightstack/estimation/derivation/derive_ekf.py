@@ -5,7 +5,7 @@ Run from the repository root (SymForce is a dev extra, not needed at runtime):
     python -m flightstack.estimation.derivation.derive_ekf
 
 The generated modules land in flightstack/estimation/generated/ (committed) as numba-compiled
-Python. Conventions (flightstack/equations.py): world z up, gravity along -z; q = (w, x, y, z)
+Python. Conventions (flightstack/model/equations.py): world z up, gravity along -z; q = (w, x, y, z)
 maps body to world; the attitude error is a body-frame right perturbation, R = R_hat Exp(dtheta).
 Error state dx = [dp, dv, dtheta, dbg, dba] (15); IMU noise n = [n_gyro, n_accel] (6).
 """

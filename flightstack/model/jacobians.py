@@ -14,7 +14,7 @@ from numba import njit
 
 from numpy.lib.stride_tricks import as_strided
 
-from flightstack.equations import euler_rate, heun_rates_into, identity_plus_hat, identity_plus_hat_xyz_into, \
+from flightstack.model.equations import euler_rate, heun_rates_into, identity_plus_hat, identity_plus_hat_xyz_into, \
     motor_gain_smooth, mtm3, so3_exp_xyz_into
 from flightstack.jit import KERNEL
 

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from flightstack.jit import KERNEL
-from flightstack.smallmat import mv, mv_into
+from flightstack.model.smallmat import mv, mv_into
 
 _JIT = dict(KERNEL, fastmath=False)
 
