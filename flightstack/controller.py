@@ -15,7 +15,7 @@ import numpy as np
 
 from flightstack.model.equations import attitude_torque, body_wrench_request, position_force
 from flightstack.messages import Reference, StateEstimate, WrenchRequest
-from flightstack.vehicle import ControllerGains, VehicleParams
+from flightstack.vehicle.params import ControllerGains, VehicleParams
 
 #: an unallocated world force component beyond this [N] marks the axis saturated in its direction
 #: (an exact allocation leaves ~1e-13 N; a clipped one newtons)

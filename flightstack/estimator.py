@@ -11,7 +11,7 @@ import numpy as np
 
 from flightstack.model.equations import motor_step
 from flightstack.messages import EstimatorReport, SensorData, StateEstimate
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 
 class Estimator:

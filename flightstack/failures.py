@@ -35,7 +35,7 @@ from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import ActuatorCommand, StateEstimate
 from flightstack.params import default
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 
 class FailureSource(enum.IntEnum):

@@ -35,7 +35,7 @@ from flightstack.params import default
 from flightstack.runtime.perf import SampleRing
 from flightstack.runtime.threads import pin_thread
 from flightstack.setpoint import ReferencePreview, SetpointSource
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 LATENCY_MODES = ("handoff", "zero")
 WARM_STARTS = ("paper", "shifted")

@@ -40,7 +40,7 @@ from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
 from flightstack.setpoint import ReferencePreview, SetpointSource
 from flightstack.shaper import SetpointShaper, ShaperLimits, ShaperPreview
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 #: grid step of the surveys [deg] (the capability module's default: 614 attitudes)
 RECOVERY_GRID_STEP_DEG = 10.0

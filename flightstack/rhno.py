@@ -36,7 +36,7 @@ from flightstack.messages import Reference
 from flightstack.params import default
 from flightstack.setpoint import reference_row
 from flightstack.model.smallmat import mm, mtm, mtv, mv, mv_into
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 STAGE_SIZE = 24
 HEADER = 11

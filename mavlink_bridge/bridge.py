@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import common as ML
 from flightstack.navigation import Commander
 from flightstack.messages import TelemetrySnapshot
 from flightstack.runtime.perf import PerfCounters
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 from mavlink_bridge.link import Link, LinkConfig, TokenBucket  # noqa: F401  (LinkConfig: the public import path)
 from mavlink_bridge.commands import FORCE_MAGIC, Commands  # noqa: F401  (FORCE_MAGIC: the old import path)

@@ -4,7 +4,7 @@ now (REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES), as PX4's mavlink streams 
 
 What the snapshot does not hold is derived here, once per new snapshot, in the bridge's thread (never
 in the 500 Hz loop): the specific force (HIGHRES_IMU) from the change of the velocity between two
-snapshots, and the battery (BATTERY_STATUS, SYS_STATUS) from the motors' thrust (flightstack.battery).
+snapshots, and the battery (BATTERY_STATUS, SYS_STATUS) from the motors' thrust (flightstack.vehicle.battery).
 
 Streams are broadcast to every link outside the answer budget: they are the vehicle's news, and a
 ground station without heartbeats declares the link lost.
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.battery import MAH_PER_AMPERE_SECOND, BatteryModel, BatteryParams, BatteryState
+from flightstack.vehicle.battery import MAH_PER_AMPERE_SECOND, BatteryModel, BatteryParams, BatteryState
 from flightstack.navigation import MissionState, NavMode
 from flightstack.messages import EstimatorReport, TelemetrySnapshot
 

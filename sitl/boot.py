@@ -37,7 +37,7 @@ from typing import Callable
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.jit import CompileWatch
 from flightstack.runtime import warm_up_allocators, warm_up_pieces
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 #: Seconds between the boot's progress STATUSTEXTs (and the arming refusal's updated reason).
 NEWS_EVERY_S = 10.0

@@ -15,7 +15,7 @@ from flightstack.failures import DetectionMode, FailureSettings
 from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
 from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.recovery import RecoverySettings
-from flightstack.vehicle import VehicleConfigError, load_vehicle
+from flightstack.vehicle.params import VehicleConfigError, load_vehicle
 
 from sitl.mismatch import FIELDS as MISMATCH_FIELDS
 from sitl.mismatch import MismatchError, load_mismatch, realize

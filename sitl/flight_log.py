@@ -45,7 +45,7 @@ from flightstack.estimation.thrust_gain import SampleOutcome, ThrustGainEstimate
 from flightstack.logging.ulog import LogLevel, ULogWriter
 from flightstack.navigation.status import NavMode
 from flightstack.runtime import TickOutput
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 from mavlink_bridge.frames import (
     HOME_ALT_M,
     HOME_LAT_DEG,

@@ -35,7 +35,7 @@ import numpy as np
 
 from flightstack.allocation import effectiveness
 from flightstack.model.equations import so3_exp
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 
 class MismatchError(ValueError):

@@ -14,7 +14,7 @@ from flightstack.failures import DetectionMode
 from flightstack.navigation.params import CommanderParams
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.planner import PlannerSettings
-from flightstack.vehicle import ControllerGains
+from flightstack.vehicle.params import ControllerGains
 
 from sitl.flight_log import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
 

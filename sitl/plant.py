@@ -12,7 +12,7 @@ import numpy as np
 
 from flightstack.model.equations import motor_step, rigid_body_step, so3_exp
 from flightstack.messages import SensorData
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 from sitl.sensors import SensorSuite
 from sitl.wind import WindField

@@ -30,7 +30,7 @@ from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator
 from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.runtime.perf import PerfCounters
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 from mavlink_bridge.bridge import LinkConfig, MavlinkBridge
 from mavlink_bridge.params import Param, ParamError, ParamTable
 from mavlink_bridge.process import BridgeProcess

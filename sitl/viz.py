@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 if TYPE_CHECKING:                                          # rerun is optional (the viz extra)
     import rerun as rr

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import expm
 
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 from sitl.sensors import SensorConfigError, config_value, load_preset_toml
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 
 
 @pytest.fixture(scope="session")

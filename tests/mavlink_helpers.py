@@ -7,7 +7,7 @@ import time
 from mavlink_bridge.client import command, free_udp_ports, wait  # noqa: F401 (sets MAVLINK20 first)
 from pymavlink import mavutil  # noqa: E402
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.serve import ServeConfig, SitlServer
 
 

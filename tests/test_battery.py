@@ -12,8 +12,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from flightstack.battery import BatteryModel
-from flightstack.vehicle import DEFAULT_VEHICLE, VehicleConfigError, load_vehicle, parse_vehicle
+from flightstack.vehicle.battery import BatteryModel
+from flightstack.vehicle.params import DEFAULT_VEHICLE, VehicleConfigError, load_vehicle, parse_vehicle
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from flightstack.allocation import ALLOCATORS
 from flightstack.allocation.best_effort import REGULARIZATION, TORQUE_WEIGHT, LiftFirstAllocation
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.messages import AllocationStatus, WrenchRequest
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 
 FAILURES = [(m,) for m in range(8)] + [(1, 2), (0, 6), (2, 5)]
 

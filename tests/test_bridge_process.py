@@ -13,7 +13,7 @@ from mavlink_helpers import command, sim_wait, start_sitl  # sets MAVLINK20 firs
 from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation import Commander, CommanderParams
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from mavlink_bridge.bridge import LinkConfig
 from mavlink_bridge.params import ParamTable
 from mavlink_bridge.process import BridgeProcess

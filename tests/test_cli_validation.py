@@ -109,7 +109,7 @@ VEHICLE_EDITS = [
 @pytest.mark.parametrize("edit, words", VEHICLE_EDITS, ids=[w for _, w in VEHICLE_EDITS])
 @pytest.mark.parametrize("command", ["run", "serve"])
 def test_bad_vehicle_file_one_line_exit_2(tmp_path, capsys, monkeypatch, command, edit, words):
-    from flightstack.vehicle import VEHICLE_DIR
+    from flightstack.vehicle.params import VEHICLE_DIR
     text = (VEHICLE_DIR / "omniocta.toml").read_text()
     assert edit[0] in text
     path = tmp_path / "vehicle.toml"

@@ -103,7 +103,7 @@ def test_paper_reference_is_the_paper_maneuver():
 @pytest.mark.parametrize("phi", [[0.0, 0.0, 0.0], [0.0, math.pi / 2, 0.0], [math.pi, 0.0, 0.0]])
 def test_second_vehicle_hovers_at_any_attitude(phi):
     """Nothing is wired to the OmniOcta: the synthetic CubeOcta (geometry form of the vehicle file)."""
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
     cube = load_vehicle("cube_octo")
     assert cube.name == "CubeOcta" and cube.rotor_count == 8
     result = run_scenario(_hold([0.0, 0.0, 2.0], so3_exp(np.array(phi)), 4.0), vehicle=cube)
@@ -116,7 +116,7 @@ def test_second_vehicle_hovers_at_any_attitude(phi):
 
 def test_second_vehicle_flies_the_paper_maneuver_with_cilqr():
     from flightstack.planner import PlannerSettings
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
     cube = load_vehicle("cube_octo")
     result = run_scenario("paper", "cilqr", vehicle=cube, duration=4.0, planner=PlannerSettings(max_iterations=2))
     m = result.metrics

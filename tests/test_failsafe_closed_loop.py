@@ -7,7 +7,7 @@ import pytest
 
 from flightstack.navigation import Commander, CommanderParams, NavMode
 from flightstack.runtime import FlightStack, LockstepClock
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.loop import SimulationLoop
 from sitl.plant import Plant, PlantState
 

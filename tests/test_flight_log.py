@@ -36,7 +36,7 @@ from test_ulog import (
 )
 
 from flightstack.logging import ULogWriter
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from mavlink_bridge import frames
 from sitl.cli import main
 from sitl.flight_log import LoggerState, LogProfile

@@ -17,7 +17,7 @@ import pytest
 from mavlink_bridge.client import command, free_udp_ports, wait
 from pymavlink import mavutil  # noqa: E402 (after client: MAVLink 2)
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.serve import ServeConfig, SitlServer
 
 pytest.importorskip("MAVProxy")

@@ -11,7 +11,7 @@ from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
 
 from flightstack.allocation.wrench_fit import BoundedWrenchFit
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from mavlink_bridge import frames
 
 TORQUE_WEIGHT = 10.0

@@ -21,7 +21,7 @@ from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPla
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from mavlink_bridge import frames
 from sitl.serve import ServeConfig, SitlServer
 

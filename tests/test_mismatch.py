@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.mismatch import FIELDS, MismatchError, load_mismatch, parse_mismatch, realize
 from sitl.runner import build, run_scenario
 from sitl.scenarios import get_scenario

@@ -20,7 +20,7 @@ import json, sys
 import numpy as np
 from numba.core.runtime import rtsys
 from flightstack import cilqr, rhno
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 
 vehicle = load_vehicle()
 data = np.load(sys.argv[1])

@@ -9,7 +9,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 
 def _server():
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
     from sitl.serve import ServeConfig, SitlServer
     server = SitlServer(load_vehicle(), ServeConfig(gcs_port=0, gcs_local_port=0, api_port=0, api_local_port=0))
     server.bridge.stop()

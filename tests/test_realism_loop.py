@@ -11,7 +11,7 @@ import pytest
 
 from flightstack.messages import AidKind, ImuSample
 from flightstack.runtime import LockstepClock
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.cli import main
 from sitl.loop import SimulationLoop
 from sitl.runner import build, run_scenario

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from flightstack.model.equations import so3_log
 from flightstack.recovery import RecoveryAttitudes, RecoverySettings, nearest_with_up
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.failures import FailureEvent
 from sitl.plant import Plant, PlantState
 from sitl.runner import run_scenario
@@ -168,7 +168,7 @@ def test_the_recovery_says_landed_as_its_inner_source_does():
     the ground from the contact forces, and the served vehicle flew off its setpoints)."""
     from flightstack.navigation import Commander, CommanderParams
     from flightstack.recovery import FeasibleAttitudeRecovery
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
 
     vehicle = load_vehicle()
     commander = Commander(vehicle.dt, CommanderParams())

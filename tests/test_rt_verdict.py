@@ -162,7 +162,7 @@ def test_an_injected_stall_is_timed_in_its_own_stage_only(stage):
     from sitl.runner import build
     from sitl.scenarios import get_scenario
     from flightstack.runtime import LockstepClock
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
 
     vehicle = load_vehicle()
     stack, plant = build(vehicle, get_scenario("paper"), "cilqr")
@@ -183,7 +183,7 @@ def test_an_injected_stall_is_timed_in_its_own_stage_only(stage):
 def test_the_handoff_stall_needs_a_planner():
     from sitl.runner import build
     from sitl.scenarios import get_scenario
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
 
     vehicle = load_vehicle()
     stack, _ = build(vehicle, get_scenario("paper"), "mbno")

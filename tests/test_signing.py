@@ -17,7 +17,7 @@ from mavlink_helpers import free_udp_ports, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.cli import main
 from sitl.serve import ServeConfig, SitlServer
 

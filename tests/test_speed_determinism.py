@@ -12,7 +12,7 @@ import pytest
 from mavlink_helpers import free_udp_ports, sim_wait, wait  # sets MAVLINK20 first
 from pymavlink import mavutil
 
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.serve import ServeConfig, SitlServer
 
 ARM_TICK, TAKEOFF_TICK = 250, 500

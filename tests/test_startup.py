@@ -71,7 +71,7 @@ def test_arming_denied_with_a_reason_while_booting_and_accepted_after(tmp_path, 
     stays, the reason is said); once the kernels are in it says STANDBY and arms."""
     import sitl.boot
     from sitl.serve import ServeConfig, SitlServer
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
 
     release = threading.Event()
     real_pieces = sitl.boot.warm_up_pieces
@@ -123,7 +123,7 @@ def _count_compiles(code: str, cache_dir: str) -> list[str]:
 def test_import_and_server_construction_compile_no_flight_kernel(tmp_path):
     """Importing the server (and the planner with it) and building it compile nothing: the bridge
     can be on the link before any kernel is compiled."""
-    code = ("import sitl.serve\nfrom flightstack.vehicle import load_vehicle\n"
+    code = ("import sitl.serve\nfrom flightstack.vehicle.params import load_vehicle\n"
             "s = sitl.serve.SitlServer(load_vehicle(), sitl.serve.ServeConfig(gcs_local_port=0, api_local_port=0, "
             "tlog=None))\ns.bridge.stop()")
     compiled = _count_compiles(code, str(tmp_path))
@@ -168,7 +168,7 @@ def test_cilqr_switch_accepted_once_the_background_boot_has_loaded_it(tmp_path):
     """A vehicle booting in the background (the console's ``sitl serve``) says when CiLQR is ready
     and then takes CA_ALLOCATOR = cilqr: the planner flies the vehicle's next ticks."""
     from flightstack.planner import CiLQRPlanner
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
     from sitl.serve import ServeConfig, SitlServer
 
     gcs_port, gcs_local, api, api_local = free_udp_ports(4)

@@ -10,7 +10,7 @@ from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import (SampleOutcome, ThrustGainEstimator, ThrustGainMode,
                                                 ThrustGainSettings, regressor_into, rls_update, zero_mean_basis)
 from flightstack.messages import AllocationStatus, StateEstimate, WrenchRequest
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 
 
 @pytest.fixture(scope="module")

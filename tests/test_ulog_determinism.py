@@ -90,7 +90,7 @@ def test_two_lockstep_runs_have_the_same_metrics(two_runs):
 
 def test_the_log_holds_every_declared_parameter_with_the_value_the_run_used(tmp_path):
     from flightstack.params import DECLARATIONS, ParamType
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
 
     subprocess.run([sys.executable, "-m", "sitl", "run", "--scenario", "hover", "--allocator", "cilqr",
                     "--duration", "1", "--quiet", "--thrust-margin", "0.7", "--max-iterations", "2",

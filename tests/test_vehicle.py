@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from flightstack.allocation import effectiveness
-from flightstack.vehicle import DEFAULT_VEHICLE, VehicleConfigError, parse_vehicle
+from flightstack.vehicle.params import DEFAULT_VEHICLE, VehicleConfigError, parse_vehicle
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ pytest.importorskip("datafusion", reason="reading recordings back needs rerun-sd
 
 from rerun.chunk import RrdReader  # noqa: E402
 
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl import viz  # noqa: E402
 from sitl.cli import main  # noqa: E402
 

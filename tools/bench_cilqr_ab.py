@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from flightstack.planner import PlannerSettings  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 
 STORED = ROOT / "tests" / "data" / "rhno_ocp_paper_t34s.npz"
 SPLIT = ("linearize", "direction", "step", "multipliers")
@@ -61,7 +61,7 @@ os.dup2(2, 1)
 
 import flightstack
 from flightstack import cilqr, rhno
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 
 if not Path(flightstack.__file__).resolve().is_relative_to(Path.cwd().resolve()):
     sys.exit(f"imported {flightstack.__file__}, not the flightstack of {Path.cwd()}")

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flightstack import cilqr, rhno  # noqa: E402
 from flightstack.planner import PlannerSettings  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl.runner import run_scenario  # noqa: E402
 
 

@@ -43,7 +43,7 @@ def main() -> int:
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     run_scenario("paper", "mbno", duration=0.2)                       # warm-up (numba cache)
-    from flightstack.vehicle import load_vehicle
+    from flightstack.vehicle.params import load_vehicle
     vehicle = load_vehicle()
     mismatch = realize(load_mismatch("thrust_gain = {uniform = [-0.05, 0.05]}"), vehicle, 2)
     result = run_scenario("paper", "mbno", vehicle=vehicle, duration=args.seconds, mismatch=mismatch)

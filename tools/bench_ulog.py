@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from flightstack.runtime import LockstepClock, RealTimeClock
-from flightstack.vehicle import load_vehicle
+from flightstack.vehicle.params import load_vehicle
 from sitl.flight_log import (
     SCENARIO_MODE,
     WRITE_PERIOD_S,

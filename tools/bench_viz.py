@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flightstack.messages import TelemetrySnapshot  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl import viz  # noqa: E402
 
 

@@ -339,7 +339,7 @@ class InProcessVehicle:
 
     def __init__(self, allocator: str, code_root: Path | None, bridge: str = "thread", signing_key: str | None = None,
                  signed_only: bool = False) -> None:
-        from flightstack.vehicle import load_vehicle
+        from flightstack.vehicle.params import load_vehicle
         from mavlink_bridge.client import free_udp_ports
         from sitl.serve import ServeConfig, SitlServer
         gcs, gcs_local, api, api_local = free_udp_ports(4)

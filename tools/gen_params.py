@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from flightstack.params import DECLARATIONS, ParamType, group_of  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
 
 #: The generated list (docs/clients.md) sits between these lines.

@@ -36,7 +36,7 @@ from flightstack.model.equations import so3_log  # noqa: E402
 from flightstack.messages import Reference  # noqa: E402
 from flightstack.recovery import RecoveryAttitudes, nearest_with_up  # noqa: E402
 from flightstack.shaper import SetpointShaper  # noqa: E402
-from flightstack.vehicle import VehicleParams, load_vehicle  # noqa: E402
+from flightstack.vehicle.params import VehicleParams, load_vehicle  # noqa: E402
 
 
 def least_horizontal_force(v: VehicleParams, failed: tuple[int, ...], up: np.ndarray, zero_torque: bool) -> float:

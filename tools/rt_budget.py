@@ -60,7 +60,7 @@ from flightstack.navigation.status import NavMode  # noqa: E402
 from flightstack.planner import CiLQRPlanner  # noqa: E402
 from flightstack.runtime import TICK_STAGES, low_latency_idle  # noqa: E402
 from flightstack.runtime.stall import STAGE_CALLS, inject_stall, parse_stall  # noqa: E402
-from flightstack.vehicle import load_vehicle  # noqa: E402
+from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from mavlink_bridge.client import free_udp_ports  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
 

@@ -27,7 +27,7 @@ from flightstack.allocation.exact_qp import SOLVED, nullspace_allocation
 from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 
 def predicted_change_cost(u_cmd: np.ndarray, u_act: np.ndarray, alpha_rise: float, alpha_fall: float) -> float:

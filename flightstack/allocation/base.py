@@ -25,7 +25,7 @@ from flightstack.allocation.effectiveness import allocation_pinv, nullspace_basi
 from flightstack.allocation.wrench_fit import BoundedWrenchFit
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 #: |w - A u| below this [N, N m] counts as the wrench made (rounding of an exact allocation is ~1e-13).
 ALLOCATED_TOLERANCE = 1e-9

@@ -30,7 +30,7 @@ import scipy.sparse
 from scipy.spatial.transform import Rotation
 
 from flightstack.model import equations
-from flightstack.vehicle import DEFAULT_VEHICLE, VehicleParams, load_vehicle
+from flightstack.vehicle.params import DEFAULT_VEHICLE, VehicleParams, load_vehicle
 
 #: Singular values below this fraction of the largest count as zero (the loader's rank test).
 RANK_TOL = 1e-9

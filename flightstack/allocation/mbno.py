@@ -20,7 +20,7 @@ from flightstack.allocation.exact_qp import SOLVED, least_distance_allocation, n
 from flightstack.allocation.nullspace_qp import NullspaceQP
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 
 class NullspaceSolver:

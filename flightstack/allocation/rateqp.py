@@ -21,7 +21,7 @@ from flightstack.messages import AllocationStatus
 from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 
 class RateQPAllocator(MBNOAllocator):

@@ -14,7 +14,7 @@ from flightstack.allocation.rateqp import RateQPAllocator
 from flightstack.allocation.seqdesat import SequentialDesaturationAllocator
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from flightstack.allocation.best_effort import LiftFirstAllocation
 from flightstack.allocation.mbno import MBNOAllocator
 
 if TYPE_CHECKING:
-    from flightstack.vehicle import VehicleParams
+    from flightstack.vehicle.params import VehicleParams
 
 
 #: statuses whose command is the best-effort one whatever its lift (the algorithm found no exact allocation)

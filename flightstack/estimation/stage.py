@@ -6,7 +6,7 @@ import numpy as np
 
 from flightstack.estimator import Estimator
 from flightstack.messages import EstimatorReport, SensorData, StateEstimate
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 from flightstack.estimation import kernels as kn
 from flightstack.estimation.ekf import EkfParams, ErrorStateEKF
 

@@ -46,7 +46,7 @@ from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import AllocationStatus, StateEstimate
 from flightstack.params import default
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 
 
 class ThrustGainMode(enum.IntEnum):

@@ -23,7 +23,7 @@ from flightstack.failures import BoundsChange, MotorFailureMonitor
 from flightstack.messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
 from flightstack.setpoint import SetpointSource
-from flightstack.vehicle import VehicleParams
+from flightstack.vehicle.params import VehicleParams
 from flightstack.runtime.perf import PerfCounters
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightstack.vehicle import VEHICLE_DIR, VehicleConfigError, load_vehicle
+from flightstack.vehicle.params import VEHICLE_DIR, VehicleConfigError, load_vehicle
 
 from sitl.log import TickLog
 from sitl.metrics import compute_metrics

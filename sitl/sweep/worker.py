@@ -14,7 +14,7 @@ from enum import IntEnum
 from functools import lru_cache
 
 from flightstack.planner import PlannerSettings
-from flightstack.vehicle import VehicleParams, load_vehicle
+from flightstack.vehicle.params import VehicleParams, load_vehicle
 
 from sitl.mismatch import parse_mismatch, realize
 from sitl.runner import run_scenario

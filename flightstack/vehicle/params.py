@@ -1,7 +1,7 @@
 """Vehicle data: load and validate a vehicle TOML file into :class:`VehicleParams`.
 
 Every value in a vehicle file carries a unit and a provenance note (see
-``flightstack/vehicles/omniocta.toml``). The loader checks shapes, the rank of the allocation matrix,
+``flightstack/vehicle/data/omniocta.toml``). The loader checks shapes, the rank of the allocation matrix,
 the nullspace dimension, that a strictly positive internal force exists, and sane bounds and time
 constants; a bad file fails with :class:`VehicleConfigError` naming the field.
 """
@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.allocation import effectiveness
-from flightstack.battery import BatteryParams
+from flightstack.vehicle.battery import BatteryParams
 
-VEHICLE_DIR = Path(__file__).resolve().parent / "vehicles"
+VEHICLE_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_VEHICLE = VEHICLE_DIR / "omniocta.toml"
 
 
@@ -259,7 +259,7 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:
-    """Load a vehicle TOML file. A bare name (e.g. "omniocta") is looked up in flightstack/vehicles."""
+    """Load a vehicle TOML file. A bare name (e.g. "omniocta") is looked up in flightstack/vehicle/data."""
     path = Path(path)
     if not path.exists() and (VEHICLE_DIR / f"{path.name}.toml").exists():
         path = VEHICLE_DIR / f"{path.name}.toml"

@@ -3,7 +3,7 @@ current the motors draw for their thrust (ideal momentum-theory power over a pro
 
 Cheap and pure: :meth:`BatteryModel.update` takes the motor thrusts and the time since the last call.
 The MAVLink bridge runs it once per telemetry snapshot in its own thread, never in the 500 Hz loop.
-The vehicle file's ``[battery]`` table holds the data (``flightstack/vehicles/*.toml``).
+The vehicle file's ``[battery]`` table holds the data (``flightstack/vehicle/data/*.toml``).
 """
 
 from __future__ import annotations
