@@ -1,10 +1,10 @@
-"""The EKF as the flight stack's estimator stage (the interface of ``flightstack.estimator``)."""
+"""The EKF as the flight stack's estimator stage (the interface of ``flightstack.estimation.truth``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from flightstack.estimator import Estimator
+from flightstack.estimation.truth import Estimator
 from flightstack.messages import EstimatorReport, SensorData, StateEstimate
 from flightstack.vehicle.params import VehicleParams
 from flightstack.estimation import kernels as kn

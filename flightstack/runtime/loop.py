@@ -18,7 +18,7 @@ from flightstack.allocation.stage import AllocatorStage
 from flightstack.controller import Controller
 from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
-from flightstack.estimator import Estimator
+from flightstack.estimation.truth import Estimator
 from flightstack.failures import BoundsChange, MotorFailureMonitor
 from flightstack.messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
