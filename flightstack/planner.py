@@ -34,7 +34,7 @@ from flightstack.messages import ActuatorCommand, StateEstimate
 from flightstack.params import default
 from flightstack.runtime.perf import SampleRing
 from flightstack.runtime.threads import pin_thread
-from flightstack.setpoint import ReferencePreview, SetpointSource
+from flightstack.setpoint.sources import ReferencePreview, SetpointSource
 from flightstack.vehicle.params import VehicleParams
 
 LATENCY_MODES = ("handoff", "zero")

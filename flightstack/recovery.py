@@ -38,8 +38,8 @@ from flightstack.allocation.capability import ActuatorSet, AttitudeGrid, Attitud
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
-from flightstack.setpoint import ReferencePreview, SetpointSource
-from flightstack.shaper import SetpointShaper, ShaperLimits, ShaperPreview
+from flightstack.setpoint.sources import ReferencePreview, SetpointSource
+from flightstack.setpoint.shaper import SetpointShaper, ShaperLimits, ShaperPreview
 from flightstack.vehicle.params import VehicleParams
 
 #: grid step of the surveys [deg] (the capability module's default: 614 attitudes)

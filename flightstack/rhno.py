@@ -34,7 +34,7 @@ from flightstack.model.jacobians import (RIGID_BODY_JACOBIAN_WORK, attitude_torq
 from flightstack.jit import KERNEL
 from flightstack.messages import Reference
 from flightstack.params import default
-from flightstack.setpoint import reference_row
+from flightstack.setpoint.sources import reference_row
 from flightstack.model.smallmat import mm, mtm, mtv, mv, mv_into
 from flightstack.vehicle.params import VehicleParams
 

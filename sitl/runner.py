@@ -24,7 +24,7 @@ from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, free
                                  warm_up)
 from flightstack.runtime import low_latency_idle as runtime_low_latency_idle
 from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
-from flightstack.setpoint import TrajectorySetpoint
+from flightstack.setpoint.sources import TrajectorySetpoint
 from flightstack.vehicle.params import VehicleParams, load_vehicle
 
 from sitl.flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.trajectory import PoseTrajectory, paper_trajectory
+from flightstack.setpoint.trajectory import PoseTrajectory, paper_trajectory
 
 
 @dataclass(frozen=True)

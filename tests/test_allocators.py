@@ -13,8 +13,8 @@ from flightstack.allocation import (ALLOCATOR_NAMES, ALLOCATORS, MBNOAllocator, 
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.messages import AllocationStatus, SensorData, WrenchRequest
 from flightstack.runtime import FlightStack
-from flightstack.setpoint import TrajectorySetpoint
-from flightstack.trajectory import PoseTrajectory
+from flightstack.setpoint.sources import TrajectorySetpoint
+from flightstack.setpoint.trajectory import PoseTrajectory
 
 EXACT = ("mbno", "cilqr", "rateqp", "asym1")       # make every feasible wrench exactly
 PX4 = ("pinv", "seqdesat")                          # exact only inside their linear region

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from flightstack.model.equations import attitude_torque, so3_exp
-from flightstack.trajectory import PoseTrajectory
+from flightstack.setpoint.trajectory import PoseTrajectory
 from sitl.metrics import geodesic_angle
 from sitl.runner import run_scenario
 from sitl.scenarios import Scenario, get_scenario

@@ -6,7 +6,7 @@ import pytest
 from flightstack import rhno
 from flightstack.model.equations import so3_exp
 from flightstack.rhno import ModelOptions
-from flightstack.trajectory import paper_trajectory
+from flightstack.setpoint.trajectory import paper_trajectory
 
 
 def _retract(x, dx, n):
@@ -88,7 +88,7 @@ def test_model_derivatives_match_finite_differences(vehicle, rng, options, t):
 def test_model_reproduces_the_flight_stack_step(vehicle):
     """One prediction step with the exact motor model equals one tick of stage + plant equations."""
     from flightstack.runtime import FlightStack
-    from flightstack.setpoint import TrajectorySetpoint
+    from flightstack.setpoint.sources import TrajectorySetpoint
     from sitl.plant import Plant, PlantState
 
     traj = paper_trajectory()

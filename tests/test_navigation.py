@@ -237,7 +237,7 @@ def test_commander_uses_the_land_detector_parameters():
 
 # -- navigator: the mission items PX4 flies (DO_CHANGE_SPEED, loiters, delay, DO_JUMP, ROI, ...) --
 # Independent answers: the rest-to-rest profile s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7
-# written out here (numpy's polynomial, scipy's root finder), not taken from flightstack.trajectory.
+# written out here (numpy's polynomial, scipy's root finder), not taken from flightstack.setpoint.trajectory.
 PROFILE = np.polynomial.Polynomial([0, 0, 0, 0, 35, -84, 70, -20])
 PEAK_TO_MEAN = float(max(PROFILE.deriv()(np.linspace(0, 1, 100001))))     # 2.1875
 

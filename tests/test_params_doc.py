@@ -63,7 +63,7 @@ def test_the_runtime_defaults_are_the_declared_ones():
     from flightstack.params import default
     from flightstack.planner import PlannerSettings
     from flightstack.rhno import ModelOptions
-    from flightstack.shaper import ShaperLimits
+    from flightstack.setpoint.shaper import ShaperLimits
     cp, sh = CommanderParams(), ShaperLimits()
     assert (cp.takeoff_altitude, cp.offboard_loss_timeout, cp.max_distance) == (2.5, 1.0, 100.0)
     assert (cp.datalink_loss_timeout, cp.datalink_loss_action) == (default("COM_DL_LOSS_T"), 0)

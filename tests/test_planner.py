@@ -102,8 +102,8 @@ def test_late_plans_fall_back_in_real_time(vehicle, monkeypatch):
 
 
 def test_zero_latency_is_refused_in_real_time(vehicle):
-    from flightstack.setpoint import TrajectorySetpoint
-    from flightstack.trajectory import paper_trajectory
+    from flightstack.setpoint.sources import TrajectorySetpoint
+    from flightstack.setpoint.trajectory import paper_trajectory
     with pytest.raises(ValueError, match="lockstep"):
         CiLQRPlanner(vehicle, TrajectorySetpoint(paper_trajectory(), 0.002),
                      PlannerSettings(latency="zero"), realtime=True)

@@ -9,7 +9,7 @@ from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import AllocationSource, Reference
 from flightstack.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import FlightStack
-from flightstack.shaper import SetpointShaper, ShaperLimits
+from flightstack.setpoint.shaper import SetpointShaper, ShaperLimits
 from sitl.plant import Plant, PlantState
 
 DT = 0.002

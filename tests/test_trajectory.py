@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from flightstack.model.equations import so3_log
-from flightstack.trajectory import paper_trajectory, rest_to_rest_profile
+from flightstack.setpoint.trajectory import paper_trajectory, rest_to_rest_profile
 
 
 def test_profile_boundary_conditions():
@@ -43,7 +43,7 @@ def test_vectorized_rows_equal_scalar_samples():
 
 def test_profile_peak_to_mean_is_the_profiles_own_peak_speed():
     """The constant the navigator sizes its legs with is the rest-to-rest profile's peak speed times T."""
-    from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, rest_to_rest_profile
+    from flightstack.setpoint.trajectory import PROFILE_PEAK_TO_MEAN, rest_to_rest_profile
 
     duration = 3.0
     peak = max(rest_to_rest_profile(tau, duration)[1] for tau in np.linspace(0.0, 1.0, 10001)) * duration

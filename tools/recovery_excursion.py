@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from flightstack.model.equations import so3_log  # noqa: E402
 from flightstack.messages import Reference  # noqa: E402
 from flightstack.recovery import RecoveryAttitudes, nearest_with_up  # noqa: E402
-from flightstack.shaper import SetpointShaper  # noqa: E402
+from flightstack.setpoint.shaper import SetpointShaper  # noqa: E402
 from flightstack.vehicle.params import VehicleParams, load_vehicle  # noqa: E402
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
-from flightstack.setpoint import ReferencePreview
+from flightstack.setpoint.sources import ReferencePreview
 from flightstack.navigation.land_detector import LandDetector, LandingChange
 from flightstack.navigation.navigator import MissionItem, Navigator
 from flightstack.navigation.offboard import OffboardSetpoint

@@ -2,7 +2,7 @@
 
 Maneuvers (takeoff, land, return, reposition, mission legs) are 7th-order rest-to-rest full-pose
 segments from the current reference, so the reference never jumps; offboard setpoints are steps,
-tracked through the jerk-limited :class:`~flightstack.shaper.SetpointShaper`. The navigator has no
+tracked through the jerk-limited :class:`~flightstack.setpoint.shaper.SetpointShaper`. The navigator has no
 lock: the commander calls it under its own. Command methods return a :class:`CommandResult`
 saying why when they refuse.
 """
@@ -19,9 +19,9 @@ import numpy as np
 
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
-from flightstack.setpoint import HeldPreview, ReferencePreview, TrajectoryPreview
-from flightstack.shaper import SetpointShaper
-from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, PoseSegment, PoseTrajectory
+from flightstack.setpoint.sources import HeldPreview, ReferencePreview, TrajectoryPreview
+from flightstack.setpoint.shaper import SetpointShaper
+from flightstack.setpoint.trajectory import PROFILE_PEAK_TO_MEAN, PoseSegment, PoseTrajectory
 from flightstack.navigation.land_detector import LandDetector
 from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 from flightstack.navigation.params import MAX_CRUISE_SPEED, CommanderParams

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightstack.shaper import AxisMode
+from flightstack.setpoint.shaper import AxisMode
 
 
 @dataclass(frozen=True)

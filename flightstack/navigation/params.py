@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from flightstack.params import default
-from flightstack.shaper import ShaperLimits
+from flightstack.setpoint.shaper import ShaperLimits
 from flightstack.navigation.land_detector import LandDetectorParams
 
 

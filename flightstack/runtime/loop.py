@@ -22,7 +22,7 @@ from flightstack.estimation.truth import Estimator
 from flightstack.failures import BoundsChange, MotorFailureMonitor
 from flightstack.messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
-from flightstack.setpoint import SetpointSource
+from flightstack.setpoint.sources import SetpointSource
 from flightstack.vehicle.params import VehicleParams
 from flightstack.runtime.perf import PerfCounters
 
@@ -227,7 +227,7 @@ def warm_up_pieces(vehicle: VehicleParams, allocators: Iterable[str] | None = No
 
 
 def _warm_up_shaper(vehicle: VehicleParams) -> None:
-    from flightstack.shaper import SetpointShaper
+    from flightstack.setpoint.shaper import SetpointShaper
 
     shaper = SetpointShaper(vehicle.dt)
     z = np.zeros(3)
@@ -240,8 +240,8 @@ def _warm_up_shaper(vehicle: VehicleParams) -> None:
 
 
 def _warm_up_stack(vehicle: VehicleParams) -> None:
-    from flightstack.setpoint import TrajectorySetpoint
-    from flightstack.trajectory import PoseTrajectory
+    from flightstack.setpoint.sources import TrajectorySetpoint
+    from flightstack.setpoint.trajectory import PoseTrajectory
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),

@@ -15,7 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from flightstack.messages import Reference, StateEstimate
-from flightstack.trajectory import PROFILE_PEAK_TO_MEAN, PoseTrajectory
+from flightstack.setpoint.trajectory import PROFILE_PEAK_TO_MEAN, PoseTrajectory
 
 
 class ReferencePreview(Protocol):
