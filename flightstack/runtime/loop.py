@@ -15,7 +15,7 @@ import numpy as np
 
 from flightstack.allocation.base import ControlAllocation
 from flightstack.allocation.stage import AllocatorStage
-from flightstack.controller import Controller
+from flightstack.control.controller import Controller
 from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
 from flightstack.estimation.truth import Estimator

@@ -3,7 +3,7 @@
 A reference may carry a body force and/or torque of its own (offboard thrust and wrench setpoints):
 they replace the laws' outputs, and the wrench goes on to the allocator as any other.
 
-The equations are in ``equations.py``; this stage holds the integrator and the gains. Anti-windup
+The equations are in ``flightstack.model.equations``; this stage holds the integrator and the gains. Anti-windup
 as PX4's rate controller does with control_allocator_status: the allocator publishes the wrench
 it could not make, and on an axis whose world force is saturated the integrator does not grow in
 the direction that asks for more of it (it may still unwind).
