@@ -52,7 +52,7 @@ class KernelJob:
     at ``nice``, each allocator's kernels in order (a planning one with its planner)."""
 
     vehicle: VehicleParams
-    planner_settings: object          # flightstack.planner.PlannerSettings
+    planner_settings: object          # flightstack.planning.planner.PlannerSettings
     realtime: bool                    # the planner as the server builds it
     allocators: list[str]
     nice: int = 0
@@ -70,7 +70,7 @@ def load_allocator_kernels(vehicle: VehicleParams, name: str, build_planner: Cal
 def _child_main() -> int:
     job: KernelJob = pickle.load(sys.stdin.buffer)
     from flightstack.navigation import Commander
-    from flightstack.planner import CiLQRPlanner
+    from flightstack.planning.planner import CiLQRPlanner
 
     def say(line: str) -> None:
         sys.stdout.write(line + "\n")

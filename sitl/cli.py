@@ -10,10 +10,10 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from flightstack import rhno
+from flightstack.planning import rhno
 from flightstack.failures import DetectionMode, FailureSettings
 from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
-from flightstack.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
+from flightstack.planning.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.recovery import RecoverySettings
 from flightstack.vehicle.params import VehicleConfigError, load_vehicle
 

@@ -13,7 +13,7 @@ from flightstack.estimation.thrust_gain import ThrustGainMode
 from flightstack.failures import DetectionMode
 from flightstack.navigation.params import CommanderParams
 from flightstack.params import DECLARATIONS, ParamType
-from flightstack.planner import PlannerSettings
+from flightstack.planning.planner import PlannerSettings
 from flightstack.vehicle.params import ControllerGains
 
 from sitl.flight_log import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile

@@ -19,7 +19,7 @@ from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
 from flightstack.navigation.params import CommanderParams
-from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
 from flightstack.runtime import low_latency_idle as runtime_low_latency_idle

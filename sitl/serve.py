@@ -24,7 +24,7 @@ from flightstack.params import DECLARATIONS
 from flightstack.failures import FailureSettings, MotorFailureMonitor
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
-from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale

@@ -52,7 +52,7 @@ from flightstack.vehicle.params import VehicleParams
 if TYPE_CHECKING:                                          # rerun is optional (the viz extra)
     import rerun as rr
 
-    from flightstack.planner import Prediction
+    from flightstack.planning.planner import Prediction
 
 #: The Rerun SDK this module is written against (pyproject.toml's viz extra pins it).
 RERUN_VERSION = "0.41.0"
@@ -203,7 +203,7 @@ class FlightTrack:
     position_error: Series | None = None    # (m,) m
     allocation_source: Series | None = None  # (m,)
     solve_time_ms: Series | None = None     # (m,) ms
-    predictions: list = field(default_factory=list)   # flightstack.planner.Prediction, with dt
+    predictions: list = field(default_factory=list)   # flightstack.planning.planner.Prediction, with dt
     dt: float = 0.002                       # s per tick (a prediction's start_tick -> time)
     name: str = "flight"
 

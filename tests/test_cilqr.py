@@ -221,7 +221,7 @@ def test_deadline_in_the_past_stops_before_the_first_iteration():
 def test_a_solve_does_not_hold_the_gil(vehicle):
     """While a planner-sized solve runs in a thread, the main thread keeps running Python (a
     GIL-holding solve would freeze it: its CPU time would stop)."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
@@ -254,7 +254,7 @@ def test_a_solve_does_not_hold_the_gil(vehicle):
 def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
     """The planner's problem, stored from a paper flight (tests/data/README.md): CiLQR run to
     convergence reaches the cost IPOPT found on the same problem, to 1e-6 relative."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
@@ -270,7 +270,7 @@ def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
 def test_parallel_linearization_changes_nothing_but_time(vehicle):
     """threads = 2 shares the linearization over numba's thread pool inside the compiled solve; the
     steps are independent, so the iterates are bit for bit those of one thread."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))

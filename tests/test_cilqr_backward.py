@@ -109,7 +109,7 @@ def test_bound_backward_pass_rejects_an_indefinite_control_hessian_as_the_dense_
 def planner_lq(vehicle):
     """The planner's stored problem, linearized (with multipliers) at its initial guess: fx, fu, ...,
     lxT, lxxT, as the solve hands them to the backward pass."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(DATA)
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
@@ -134,7 +134,7 @@ def test_bound_backward_pass_equals_dense_and_numpy_on_the_planner_problem(plann
 def test_solve_with_either_backward_pass_reaches_the_same_optimum(vehicle):
     """The stored problem solved to convergence with the bound and with the dense backward pass:
     the same converged cost to 1e-10 relative, and the IPOPT optimum (tests/data/README.md) to 1e-6."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(DATA)
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
@@ -155,7 +155,7 @@ def test_solve_with_either_backward_pass_reaches_the_same_optimum(vehicle):
 def test_overlapped_linearization_and_backward_pass_change_nothing_but_time(vehicle, horizon):
     """threads = 2 overlaps linearization and backward pass in chunks of the horizon (the last one
     partial for 37, a single one for 10); every iterate is bit for bit that of one thread."""
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(DATA)
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
@@ -199,7 +199,7 @@ def test_linearize_and_direction_equals_linearize_then_backward_pass(vehicle, se
     followed by BACKWARD_PASS, bit for bit."""
     import numba
 
-    from flightstack import rhno
+    from flightstack.planning import rhno
 
     data = np.load(DATA)
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))

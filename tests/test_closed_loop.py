@@ -115,7 +115,7 @@ def test_second_vehicle_hovers_at_any_attitude(phi):
 
 
 def test_second_vehicle_flies_the_paper_maneuver_with_cilqr():
-    from flightstack.planner import PlannerSettings
+    from flightstack.planning.planner import PlannerSettings
     from flightstack.vehicle.params import load_vehicle
     cube = load_vehicle("cube_octo")
     result = run_scenario("paper", "cilqr", vehicle=cube, duration=4.0, planner=PlannerSettings(max_iterations=2))

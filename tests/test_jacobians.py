@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from flightstack import rhno
+from flightstack.planning import rhno
 from flightstack.model.equations import so3_exp
-from flightstack.rhno import ModelOptions
+from flightstack.planning.rhno import ModelOptions
 from flightstack.setpoint.trajectory import paper_trajectory
 
 

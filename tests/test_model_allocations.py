@@ -19,7 +19,8 @@ _PROBE = r"""
 import json, sys
 import numpy as np
 from numba.core.runtime import rtsys
-from flightstack import cilqr, rhno
+from flightstack import cilqr
+from flightstack.planning import rhno
 from flightstack.vehicle.params import load_vehicle
 
 vehicle = load_vehicle()

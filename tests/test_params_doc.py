@@ -61,8 +61,8 @@ def test_the_runtime_defaults_are_the_declared_ones():
     kept: a few spot checks against the numbers the project had before the declarations)."""
     from flightstack.navigation import CommanderParams
     from flightstack.params import default
-    from flightstack.planner import PlannerSettings
-    from flightstack.rhno import ModelOptions
+    from flightstack.planning.planner import PlannerSettings
+    from flightstack.planning.rhno import ModelOptions
     from flightstack.setpoint.shaper import ShaperLimits
     cp, sh = CommanderParams(), ShaperLimits()
     assert (cp.takeoff_altitude, cp.offboard_loss_timeout, cp.max_distance) == (2.5, 1.0, 100.0)

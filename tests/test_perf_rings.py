@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from flightstack.planner import PlannerStats
+from flightstack.planning.planner import PlannerStats
 from flightstack.runtime.perf import PerfCounters, SampleRing
 
 

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from sitl import runner
 from sitl.runner import run_scenario
 

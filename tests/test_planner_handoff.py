@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from flightstack.messages import AllocationSource, AllocationStatus
-from flightstack.planner import PlannerSettings
-from flightstack.rhno import ModelOptions
+from flightstack.planning.planner import PlannerSettings
+from flightstack.planning.rhno import ModelOptions
 from sitl.runner import build, run_scenario
 from sitl.scenarios import get_scenario
 

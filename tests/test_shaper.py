@@ -7,7 +7,7 @@ import pytest
 from flightstack.navigation import Commander, NavMode
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import AllocationSource, Reference
-from flightstack.planner import CiLQRPlanner, PlannerSettings
+from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import FlightStack
 from flightstack.setpoint.shaper import SetpointShaper, ShaperLimits
 from sitl.plant import Plant, PlantState

@@ -167,7 +167,7 @@ def test_cold_serve_sends_a_boot_heartbeat_within_the_target_and_denies_arming()
 def test_cilqr_switch_accepted_once_the_background_boot_has_loaded_it(tmp_path):
     """A vehicle booting in the background (the console's ``sitl serve``) says when CiLQR is ready
     and then takes CA_ALLOCATOR = cilqr: the planner flies the vehicle's next ticks."""
-    from flightstack.planner import CiLQRPlanner
+    from flightstack.planning.planner import CiLQRPlanner
     from flightstack.vehicle.params import load_vehicle
     from sitl.serve import ServeConfig, SitlServer
 

@@ -33,7 +33,7 @@ def test_reference_derivatives_match_finite_differences():
 
 
 def test_vectorized_rows_equal_scalar_samples():
-    from flightstack import rhno
+    from flightstack.planning import rhno
     traj = paper_trajectory()
     t = np.linspace(-1.0, 61.0, 997)
     rows = traj.sample_rows(t)

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec  # noqa: E402
-from flightstack.planner import PlannerSettings  # noqa: E402
+from flightstack.planning.planner import PlannerSettings  # noqa: E402
 from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl.runner import run_scenario  # noqa: E402
 

@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from flightstack.planner import PlannerSettings  # noqa: E402
+from flightstack.planning.planner import PlannerSettings  # noqa: E402
 from flightstack.vehicle.params import load_vehicle  # noqa: E402
 
 STORED = ROOT / "tests" / "data" / "rhno_ocp_paper_t34s.npz"
@@ -60,7 +60,8 @@ replies = os.fdopen(os.dup(1), "w")     # the protocol's channel; stray prints o
 os.dup2(2, 1)
 
 import flightstack
-from flightstack import cilqr, rhno
+from flightstack import cilqr
+from flightstack.planning import rhno
 from flightstack.vehicle.params import load_vehicle
 
 if not Path(flightstack.__file__).resolve().is_relative_to(Path.cwd().resolve()):

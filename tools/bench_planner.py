@@ -30,8 +30,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from flightstack import cilqr, rhno  # noqa: E402
-from flightstack.planner import PlannerSettings  # noqa: E402
+from flightstack import cilqr
+from flightstack.planning import rhno  # noqa: E402
+from flightstack.planning.planner import PlannerSettings  # noqa: E402
 from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl.runner import run_scenario  # noqa: E402
 

@@ -31,7 +31,7 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from flightstack.planner import LATENCY_MODES, PlannerSettings  # noqa: E402
+from flightstack.planning.planner import LATENCY_MODES, PlannerSettings  # noqa: E402
 from sitl.metrics import euler_yxz  # noqa: E402
 from sitl.runner import run_scenario, write_outputs  # noqa: E402
 from sitl.scenarios import get_scenario  # noqa: E402

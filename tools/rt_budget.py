@@ -57,7 +57,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from flightstack.navigation.status import NavMode  # noqa: E402
-from flightstack.planner import CiLQRPlanner  # noqa: E402
+from flightstack.planning.planner import CiLQRPlanner  # noqa: E402
 from flightstack.runtime import TICK_STAGES, low_latency_idle  # noqa: E402
 from flightstack.runtime.stall import STAGE_CALLS, inject_stall, parse_stall  # noqa: E402
 from flightstack.vehicle.params import load_vehicle  # noqa: E402

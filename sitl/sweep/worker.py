@@ -13,7 +13,7 @@ from dataclasses import asdict
 from enum import IntEnum
 from functools import lru_cache
 
-from flightstack.planner import PlannerSettings
+from flightstack.planning.planner import PlannerSettings
 from flightstack.vehicle.params import VehicleParams, load_vehicle
 
 from sitl.mismatch import parse_mismatch, realize

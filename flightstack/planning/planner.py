@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightstack import cilqr, rhno
+from flightstack import cilqr
+from flightstack.planning import rhno
 from flightstack.messages import ActuatorCommand, StateEstimate
 from flightstack.params import default
 from flightstack.runtime.perf import SampleRing
