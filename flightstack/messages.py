@@ -171,7 +171,7 @@ class TelemetrySnapshot:
     tick_compute_s: float         # s, the last tick's flight-stack time
     mission_state: int = 0        # navigation.status.MissionState (MAVLink's MISSION_STATE)
     estimator: EstimatorReport | None = None
-    failed_motors: int = 0        # bit i: motor i (0-based) known failed (flightstack.failures)
+    failed_motors: int = 0        # bit i: motor i (0-based) known failed (flightstack.health.failures)
     # The reference the controller tracked on this tick, and where its nullspace reference came from
     # (the 3D view, sitl/viz.py; PX4's vehicle_local_position_setpoint and control_allocator_status).
     ref_position: np.ndarray | None = None    # (3,) m

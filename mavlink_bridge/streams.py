@@ -362,7 +362,7 @@ class Streams:
         if self.battery is not None and self.battery.state.remaining <= 0.0:
             health &= ~ML.MAV_SYS_STATUS_SENSOR_BATTERY
         if snap.failed_motors:
-            health &= ~ML.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS        # a motor failed (flightstack.failures)
+            health &= ~ML.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS        # a motor failed (flightstack.health.failures)
         return present, enabled, health
 
     def _sys_status(self, snap: TelemetrySnapshot):

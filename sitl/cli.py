@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Callable
 
 from flightstack.planning import rhno
-from flightstack.failures import DetectionMode, FailureSettings
+from flightstack.health.failures import DetectionMode, FailureSettings
 from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
 from flightstack.planning.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
-from flightstack.recovery import RecoverySettings
+from flightstack.health.recovery import RecoverySettings
 from flightstack.vehicle.params import VehicleConfigError, load_vehicle
 
 from sitl.mismatch import FIELDS as MISMATCH_FIELDS

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightstack.failures import MotorFailureMonitor
+from flightstack.health.failures import MotorFailureMonitor
 
 from sitl.plant import Plant
 

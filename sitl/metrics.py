@@ -123,7 +123,7 @@ def failure_metrics(log: dict[str, np.ndarray], injector, monitor, contacts=()) 
     """The failure's time and motor, when the flight stack knew of it (and how), the position error
     after it (mean, max over the rest of the run), the time to recover (first time after which the
     error stays below RECOVERY_POSITION_ERROR_M, None if never) and the unallocated wrench after it.
-    ``injector``: sitl.failures.FailureInjector; ``monitor``: flightstack.failures.MotorFailureMonitor;
+    ``injector``: sitl.failures.FailureInjector; ``monitor``: flightstack.health.failures.MotorFailureMonitor;
     ``contacts``: the plant's touchdowns (sitl.plant.GroundContact), for ``touchdown_speed_mps``
     (the downward speed at the first one at or after the failure; None if none) and
     ``touchdown_t_s``; ``min_altitude_after_failure_m`` is the lowest true z after it."""

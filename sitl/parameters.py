@@ -10,7 +10,7 @@ from typing import Callable
 
 from flightstack.allocation import ALLOCATOR_NAMES
 from flightstack.estimation.thrust_gain import ThrustGainMode
-from flightstack.failures import DetectionMode
+from flightstack.health.failures import DetectionMode
 from flightstack.navigation.params import CommanderParams
 from flightstack.params import DECLARATIONS, ParamType
 from flightstack.planning.planner import PlannerSettings
@@ -33,8 +33,8 @@ SHAPER_FIELDS = {
     "SHP_ATT_RATE_MAX": "rate_max", "SHP_ATT_ACC_MAX": "rate_acc_max", "SHP_ATT_JERK_MAX": "rate_jerk_max",
 }
 #: Parameters that set a field of one of the settings dataclasses the parts hold: name -> (the group,
-#: the field, the field's value from the parameter's). The groups: "failure" (flightstack.failures'
-#: FailureSettings), "recovery" (flightstack.recovery's RecoverySettings), "thrust_gain"
+#: the field, the field's value from the parameter's). The groups: "failure" (flightstack.health.failures'
+#: FailureSettings), "recovery" (flightstack.health.recovery's RecoverySettings), "thrust_gain"
 #: (flightstack.estimation.thrust_gain's ThrustGainSettings).
 SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
     "FD_MOTOR_EN": ("failure", "mode", lambda v: DetectionMode(int(v))),

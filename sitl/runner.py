@@ -15,7 +15,7 @@ from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.estimation import EkfEstimator
 from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainMode, ThrustGainSettings
-from flightstack.failures import FailureSettings, MotorFailureMonitor
+from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
 from flightstack.navigation.params import CommanderParams
@@ -23,7 +23,7 @@ from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
 from flightstack.runtime import low_latency_idle as runtime_low_latency_idle
-from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
+from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.setpoint.sources import TrajectorySetpoint
 from flightstack.vehicle.params import VehicleParams, load_vehicle
 
@@ -127,8 +127,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     estimator "ekf" puts the sensors (``sensors``, default the mocap preset) on the plant and the
     EKF in the flight stack, started at the scenario's initial pose with zero bias estimates.
     wind (default: the scenario's, else none) blows on the plant, with the vehicle's drag.
-    failure: the motor-failure monitor's settings (flightstack.failures; default the parameters').
-    recovery: the feasible-attitude recovery's settings (flightstack.recovery; default the parameters').
+    failure: the motor-failure monitor's settings (flightstack.health.failures; default the parameters').
+    recovery: the feasible-attitude recovery's settings (flightstack.health.recovery; default the parameters').
     thrust_gain: the motor-gain estimator's settings (flightstack.estimation.thrust_gain; default the
     parameters': learned in flight and allocated with).
     """

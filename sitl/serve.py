@@ -21,11 +21,11 @@ from flightstack.logging import LogLevel
 from flightstack.navigation import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS
-from flightstack.failures import FailureSettings, MotorFailureMonitor
+from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
-from flightstack.recovery import FeasibleAttitudeRecovery, RecoverySettings
+from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.runtime.perf import PerfCounters
@@ -97,7 +97,7 @@ class ServeConfig:
     sensors: SensorSpec | None = None   # with "ekf" (default: the mocap preset)
     wind: WindSpec | None = None        # wind and drag on the plant (None: still air)
     seed: int = 0                       # seed of the sensors and the turbulence
-    # --- motor failures (flightstack.failures, sitl.failures) ---
+    # --- motor failures (flightstack.health.failures, sitl.failures) ---
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
     recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')

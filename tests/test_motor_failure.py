@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as ML
 from scipy import optimize, signal
 
 from flightstack.allocation import MBNOAllocator
-from flightstack.failures import DetectionMode, FailureSettings, FailureSource
+from flightstack.health.failures import DetectionMode, FailureSettings, FailureSource
 from flightstack.messages import AllocationSource, AllocationStatus, WrenchRequest
 from sitl import cli
 from sitl.failures import FailureEvent
@@ -307,7 +307,7 @@ def test_inject_failure_over_mavlink(tmp_path, bridge):
 def test_the_monitor_knows_after_its_delay_and_restores(vehicle):
     """Known mode: bounds [0, 0] exactly at tick + FD_KNOWN_DELAY, back to the vehicle's after a
     restore; residual mode ignores the injection's word (the detector has to find it)."""
-    from flightstack.failures import MotorFailureMonitor
+    from flightstack.health.failures import MotorFailureMonitor
     from flightstack.messages import StateEstimate
     est = [StateEstimate(k, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(vehicle.rotor_count))
            for k in range(12)]

@@ -1,4 +1,4 @@
-"""Feasible-attitude recovery (flightstack/recovery.py) and ground contact in ``sitl run``, against
+"""Feasible-attitude recovery (flightstack/health/recovery.py) and ground contact in ``sitl run``, against
 independent answers: hover and its margins at the chosen attitude from scipy LPs (one per corner
 of each margin box, not the capability module's block LP), the geometry of the target attitude,
 free fall onto the ground, and closed-loop runs."""
@@ -9,7 +9,7 @@ from scipy.optimize import linprog
 from scipy.spatial.transform import Rotation
 
 from flightstack.model.equations import so3_log
-from flightstack.recovery import RecoveryAttitudes, RecoverySettings, nearest_with_up
+from flightstack.health.recovery import RecoveryAttitudes, RecoverySettings, nearest_with_up
 from flightstack.vehicle.params import load_vehicle
 from sitl.failures import FailureEvent
 from sitl.plant import Plant, PlantState
@@ -167,7 +167,7 @@ def test_the_recovery_says_landed_as_its_inner_source_does():
     recovery, the commander's land detector must still answer (it did not: the estimator learned on
     the ground from the contact forces, and the served vehicle flew off its setpoints)."""
     from flightstack.navigation import Commander, CommanderParams
-    from flightstack.recovery import FeasibleAttitudeRecovery
+    from flightstack.health.recovery import FeasibleAttitudeRecovery
     from flightstack.vehicle.params import load_vehicle
 
     vehicle = load_vehicle()

@@ -4,7 +4,7 @@
     python tools/recovery_excursion.py [--motors 1 2 ...] [--pair 2,3 ...]
 
 After a failure that makes level hover infeasible the vehicle must turn to its recovery attitude
-(``flightstack.recovery``), and on the way it cannot make the weight's lift with no horizontal
+(``flightstack.health.recovery``), and on the way it cannot make the weight's lift with no horizontal
 force. This tool computes, for the attitude chosen from level and the shaper's turn to it
 (SHP_ATT_RATE_MAX, SHP_ATT_ACC_MAX, SHP_ATT_JERK_MAX; the reference the loop is given):
 
@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from flightstack.model.equations import so3_log  # noqa: E402
 from flightstack.messages import Reference  # noqa: E402
-from flightstack.recovery import RecoveryAttitudes, nearest_with_up  # noqa: E402
+from flightstack.health.recovery import RecoveryAttitudes, nearest_with_up  # noqa: E402
 from flightstack.setpoint.shaper import SetpointShaper  # noqa: E402
 from flightstack.vehicle.params import VehicleParams, load_vehicle  # noqa: E402
 

@@ -263,7 +263,7 @@ class Commander:
             self.status.messages.append(text)
 
     def emergency_land(self, tick: int, reason: str) -> None:
-        """The wrench is not achievable (flightstack.failures, which reported ``reason``): land where
+        """The wrench is not achievable (flightstack.health.failures, which reported ``reason``): land where
         the vehicle is."""
         with self._lock:
             if self.armed and not self.landed:

@@ -1,6 +1,6 @@
 """Motor-failure parameters: failure injection (PX4's SYS_FAILURE_EN), the failure detector, and
 the emergency of a failure the allocator cannot fly with, and the feasible-attitude recovery
-(flightstack/recovery.py; docs/failures.md)."""
+(flightstack/health/recovery.py; docs/failures.md)."""
 
 from flightstack.params import ParamDecl, ParamType
 

@@ -19,7 +19,7 @@ from flightstack.control.controller import Controller
 from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
 from flightstack.estimation.truth import Estimator
-from flightstack.failures import BoundsChange, MotorFailureMonitor
+from flightstack.health.failures import BoundsChange, MotorFailureMonitor
 from flightstack.messages import (ActuatorCommand, AllocationSource, AllocationStatus, Reference, SensorData,
                         StateEstimate, WrenchRequest)
 from flightstack.setpoint.sources import SetpointSource
@@ -76,9 +76,9 @@ class FlightStack:
         self._reference_source = None
         self.reference_source = reference_source
         self.perf = PerfCounters(TICK_STAGES)
-        #: motor failures (flightstack.failures): None means none are ever considered
+        #: motor failures (flightstack.health.failures): None means none are ever considered
         self.health: MotorFailureMonitor | None = None
-        #: told when the known failed motors change (flightstack.recovery.FeasibleAttitudeRecovery,
+        #: told when the known failed motors change (flightstack.health.recovery.FeasibleAttitudeRecovery,
         #: the setpoint source that flies a hover-feasible attitude after a failure); None: nothing is
         self.recovery = None
         #: each motor's thrust gain, learned in flight; the allocator (and planner) use it (THR_EST_EN)
@@ -253,7 +253,7 @@ def _warm_up_stack(vehicle: VehicleParams) -> None:
 
 def _warm_up_failure_detector(vehicle: VehicleParams) -> None:
     """The residual detector's compiled step (FD_MOTOR_EN residual), on two consecutive estimates."""
-    from flightstack.failures import DetectionMode, FailureSettings
+    from flightstack.health.failures import DetectionMode, FailureSettings
 
     monitor = MotorFailureMonitor(vehicle, FailureSettings(mode=DetectionMode.RESIDUAL))
     hover = 0.5 * (np.asarray(vehicle.thrust_min, float) + np.asarray(vehicle.thrust_max, float))

@@ -83,7 +83,7 @@ class TrajectorySetpoint:
         return self._preview
 
     def emergency_land(self, tick: int, reason: str = "") -> None:
-        """Leave the trajectory (a wrench the motors left cannot make, flightstack.failures): from
+        """Leave the trajectory (a wrench the motors left cannot make, flightstack.health.failures): from
         the reference of ``tick``, at rest, straight down to z = 0 at the landing speed
         (MPC_LAND_SPEED), keeping the attitude, then hold there."""
         from flightstack.params import default

@@ -232,7 +232,7 @@ class MotorFailureMonitor:
         self.emergency_reason = ""
         self.max_unallocated = np.zeros(2)              # (force N, torque N m) since the first failure
         #: True while the emergency must wait (the recovery turning to a hover-feasible attitude:
-        #: flightstack.recovery); None: never
+        #: flightstack.health.recovery); None: never
         self.holds_emergency: Callable[[], bool] | None = None
 
     # -- told from outside (the loop thread, at a tick boundary) ---------------------------------
