@@ -600,7 +600,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 # --- capability: hover and wrench reach with failed motors (docs/capability.md) ---
 def _add_capability_parser(sub: argparse._SubParsersAction) -> None:
-    from flightstack.allocation.capability import DEFAULT_ATTITUDE_STEP_DEG
+    from flightstack.analysis.capability import DEFAULT_ATTITUDE_STEP_DEG
     cap = sub.add_parser("capability", help="which wrenches and hover attitudes remain attainable with failed "
                                              "motors (every single and pair failure by default)")
     cap.add_argument("--vehicle", default="omniocta", help="vehicle TOML file or built-in name")
@@ -619,8 +619,8 @@ def _add_capability_parser(sub: argparse._SubParsersAction) -> None:
 def _cmd_capability(args: argparse.Namespace) -> int:
     import json
 
-    from flightstack.allocation.capability import (CapabilityError, format_reach_table, format_survey_table,
-                                                   vehicle_capability)
+    from flightstack.analysis.capability import (CapabilityError, format_reach_table, format_survey_table,
+                                                 vehicle_capability)
     if args.json is not None and not _writable_parent(args.json):
         raise CliError(f"--json must be a file in a writable directory, got {args.json!r}")
     try:

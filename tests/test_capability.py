@@ -1,4 +1,4 @@
-"""Capability analysis with failed motors (flightstack/allocation/capability.py, docs/capability.md).
+"""Capability analysis with failed motors (flightstack/analysis/capability.py, docs/capability.md).
 
 Every answer of the LPs is checked against something computed another way: numpy/scipy SVD for
 rank and nullspace, brute-force vertex enumeration of the thrust LP, the closed form of a square
@@ -20,7 +20,7 @@ import pytest
 import scipy.linalg
 from scipy.spatial import ConvexHull
 
-from flightstack.allocation import capability as cap
+from flightstack.analysis import capability as cap
 from mavlink_bridge.frames import euler_zyx
 from sitl.cli import main
 

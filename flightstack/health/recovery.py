@@ -1,7 +1,7 @@
 """Feasible-attitude recovery: after a motor failure, fly at an attitude where hover exists.
 
 An omnidirectional vehicle can fly at any attitude, and the capability analysis
-(``flightstack/allocation/capability.py``) says at which ones the motors that are left can still
+(``flightstack/analysis/capability.py``) says at which ones the motors that are left can still
 hold the weight with zero torque. Most single failures of the OmniOcta make level hover impossible
 but leave 17-55 % of attitudes (docs/capability.md), so on a failure the flight stack turns there
 instead of falling (docs/failures.md, "Feasible-attitude recovery"):
@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from flightstack.allocation.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
+from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
