@@ -13,7 +13,9 @@ import numpy as np
 
 from flightstack.logging import LogLevel
 from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
+from flightstack.allocation.stage import AllocatorStage
 from flightstack.estimation import EkfEstimator
+from flightstack.estimation.truth import Estimator
 from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainMode, ThrustGainSettings
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
@@ -134,37 +136,30 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     """
     spec = allocator_spec(allocator)
     _check_estimator(estimator)
+    planner = planner or PlannerSettings()
+    # the plan-tracking QP keeps the planner's thrust margin
+    allocator_stage = AllocatorStage(vehicle, algorithm=spec.build(vehicle, planner.model.thrust_margin))
+    # The failure monitor and the recovery report through the allocator's report (the flight log's, once it is set).
+    report = lambda m: allocator_stage.report(m)  # noqa: E731
     trajectory = TrajectorySetpoint(scenario.trajectory, vehicle.dt)
     # After a motor failure the attitude comes from the recovery, the position from the trajectory.
-    setpoints = FeasibleAttitudeRecovery(trajectory, vehicle, settings=recovery)
-    source = None
-    planner = planner or PlannerSettings()
-    if spec.plans:
-        source = CiLQRPlanner(vehicle, setpoints, planner, realtime=realtime)
-    # the plan-tracking QP keeps the planner's thrust margin
-    stack = FlightStack(vehicle, setpoints, reference_source=source,
-                        algorithm=spec.build(vehicle, planner.model.thrust_margin))
-    stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain_settings(estimator, thrust_gain))
+    setpoints = FeasibleAttitudeRecovery(trajectory, vehicle, report=report, settings=recovery)
+    source = CiLQRPlanner(vehicle, setpoints, planner, realtime=realtime) if spec.plans else None
     # Start in trim: the motors already make the hover wrench, as after a long hover.
     R0 = scenario.initial_attitude
-    hover = stack.allocator.algorithm.allocate(
+    hover = allocator_stage.algorithm.allocate(
         np.concatenate([R0.T @ np.array([0.0, 0.0, vehicle.mass * vehicle.gravity]), np.zeros(3)]))
-    stack.estimator.motor_thrust = hover.thrust.copy()
     state = PlantState(scenario.initial_position.copy(), np.zeros(3), R0.copy(), np.zeros(3),
                        hover.thrust.copy())
     if wind is None and scenario.wind is not None:
         wind = load_wind_spec(scenario.wind)
     ekf, suite, field = realism(vehicle, estimator, sensors, wind, seed, scenario.initial_position, R0,
                                 hover.thrust.copy(), truth or vehicle)
-    if ekf is not None:
-        stack.estimator = ekf
-    # --- motor failures: the monitor reports through the allocator's report (the flight log) ---
-    report = lambda m: stack.allocator.report(m)  # noqa: E731  (the flight log's, once it is set)
-    stack.health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=report,
-                                       emergency=setpoints.emergency_land)
-    stack.health.holds_emergency = setpoints.holds_emergency
-    stack.recovery = setpoints
-    setpoints.report = report
+    health = MotorFailureMonitor(vehicle, failure or FailureSettings(), report=report,
+                                 emergency=setpoints.emergency_land, holds_emergency=setpoints.holds_emergency)
+    stack = FlightStack(vehicle, setpoints, estimator=ekf if ekf is not None else Estimator(vehicle, hover.thrust.copy()),
+                        allocator=allocator_stage, reference_source=source, health=health, recovery=setpoints,
+                        thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(estimator, thrust_gain)))
     # The ground at z = 0, as in serve: a vehicle that comes down stops there (sitl.plant.GroundContact).
     return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite,
                         wind=field, ground=True)

@@ -28,6 +28,8 @@ from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettings
 from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale
+from flightstack.allocation.stage import AllocatorStage
+from flightstack.estimation.truth import Estimator
 from flightstack.runtime.perf import PerfCounters
 from flightstack.runtime import FlightStack, RealTimeClock, become_loop_thread, freeze_heap, low_latency_idle
 from flightstack.vehicle.params import VehicleParams
@@ -121,28 +123,29 @@ class SitlServer:
         # After a motor failure the attitude comes from the recovery, the rest from the commander.
         self.recovery = FeasibleAttitudeRecovery(self.commander, vehicle, report=self.commander.report,
                                                  settings=cfg.recovery or RecoverySettings())
-        # The motors rest at zero thrust (as the plant's), and building the stack compiles nothing:
-        # the bridge is on the link before the kernels load (sitl/boot.py).
-        self.stack = FlightStack(vehicle, self.recovery, initial_motor_thrust=np.zeros(n))
-        self.stack.recovery = self.recovery
         self.commander.set_booting("booting")
-        suite, wind = self._realism(vehicle, cfg)
-        self.stack.thrust_gain = ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None))
+        self.commander.motor_count = n
+        # The motors rest at zero thrust (as the plant's), and building the stack compiles nothing:
+        # the bridge is on the link before the kernels load (sitl/boot.py). A planning allocator's
+        # planner is built by the boot (its kernels take longest); its algorithm is chosen here.
+        self.allocator = cfg.allocator
+        rest = np.zeros(n)
+        ekf, suite, wind = realism(vehicle, cfg.estimator, cfg.sensors, cfg.wind, cfg.seed, np.zeros(3), np.eye(3), rest)
+        health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
+                                     emergency=self.recovery.emergency_land,
+                                     holds_emergency=self.recovery.holds_emergency)
+        self.stack = FlightStack(
+            vehicle, self.recovery, estimator=ekf if ekf is not None else Estimator(vehicle, rest),
+            # MBNO alone allocates without the planner's thrust margin (a switch to it in flight keeps it)
+            allocator=AllocatorStage(vehicle, algorithm=None if cfg.allocator == "mbno" else self._make_algorithm(cfg.allocator)),
+            health=health, recovery=self.recovery,
+            thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None)))
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
-        self.allocator = "mbno"
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
         self._switch_lock = threading.Lock()        # the bridge's CA_ALLOCATOR vs the boot's planner
         self.boot: Boot | None = None               # set by start()
-        self.commander.motor_count = n
-        self.stack.health = MotorFailureMonitor(vehicle, cfg.failure or FailureSettings(), report=self.commander.report,
-                                                emergency=self.recovery.emergency_land)
-        self.stack.health.holds_emergency = self.recovery.holds_emergency
-        self.failures = FailureInjector(self.plant, self.stack.health, vehicle.dt, list(cfg.fail_motor))
-        if cfg.allocator != "mbno":
-            # A planning allocator's planner is built by the boot (its kernels take longest).
-            self.stack.allocator.algorithm = self._make_algorithm(cfg.allocator)
-            self.allocator = cfg.allocator
+        self.failures = FailureInjector(self.plant, health, vehicle.dt, list(cfg.fail_motor))
         if cfg.log_profile not in PROFILE_NAMES:
             raise ValueError(f"unknown log profile {cfg.log_profile!r}; choose from {', '.join(PROFILE_NAMES)}")
         self.flight_log: FlightLogger | None = None
@@ -186,14 +189,6 @@ class SitlServer:
             return None
         key, stamp = load_key_file(cfg.signing_key)
         return Signing(key, cfg.signed_only, cfg.signing_key, stamp)
-
-    def _realism(self, vehicle: VehicleParams, cfg: ServeConfig):
-        """Sensors + EKF (the EKF starts at home, level, at rest) and the wind, as configured."""
-        ekf, suite, wind = realism(vehicle, cfg.estimator, cfg.sensors, cfg.wind, cfg.seed, np.zeros(3), np.eye(3),
-                                   self.stack.estimator.motor_thrust)
-        if ekf is not None:
-            self.stack.estimator = ekf
-        return suite, wind
 
     # -- allocator switching -------------------------------------------------------------------
     def _make_planner(self) -> CiLQRPlanner:

@@ -4,6 +4,7 @@ setpoint, and the planner predicts with exactly the references the loop will tra
 import numpy as np
 import pytest
 
+from flightstack.allocation.stage import AllocatorStage
 from flightstack.navigation import Commander, NavMode
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import AllocationSource, Reference
@@ -110,7 +111,8 @@ def test_the_planner_predicts_with_the_shaped_references(vehicle):
     n = vehicle.rotor_count
     commander = Commander(vehicle.dt)
     planner = CiLQRPlanner(vehicle, commander, PlannerSettings(snapshot_windows=(window,)))
-    stack = FlightStack(vehicle, commander, reference_source=planner, thrust_margin=planner.settings.model.thrust_margin)
+    stack = FlightStack(vehicle, commander, reference_source=planner,
+                        allocator=AllocatorStage(vehicle, thrust_margin=planner.settings.model.thrust_margin))
     plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)), ground=True)
     references = {}
     sources = {}

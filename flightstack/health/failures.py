@@ -210,13 +210,16 @@ class MotorFailureMonitor:
         settings: detection mode and thresholds.
         report: callable(str) for messages (STATUSTEXT in a served vehicle).
         emergency: the setpoint source's ``emergency_land`` (None: report only).
+        holds_emergency: True while the emergency must wait (the recovery turning to a
+            hover-feasible attitude: ``flightstack.health.recovery``); None: never.
     """
 
     period_ticks = 1
 
     def __init__(self, vehicle: VehicleParams, settings: FailureSettings | None = None,
                  report: Callable[[str], None] | None = None,
-                 emergency: Callable[[int, str], None] | None = None) -> None:
+                 emergency: Callable[[int, str], None] | None = None,
+                 holds_emergency: Callable[[], bool] | None = None) -> None:
         self.vehicle = vehicle
         self.settings = settings or FailureSettings()
         self.report = report or (lambda message: None)
@@ -231,9 +234,7 @@ class MotorFailureMonitor:
         self.emergency_tick: int | None = None
         self.emergency_reason = ""
         self.max_unallocated = np.zeros(2)              # (force N, torque N m) since the first failure
-        #: True while the emergency must wait (the recovery turning to a hover-feasible attitude:
-        #: flightstack.health.recovery); None: never
-        self.holds_emergency: Callable[[], bool] | None = None
+        self.holds_emergency = holds_emergency
 
     # -- told from outside (the loop thread, at a tick boundary) ---------------------------------
     def notify_failure(self, motor: int, tick: int) -> None:

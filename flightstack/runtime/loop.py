@@ -13,7 +13,6 @@ from typing import Callable, Iterable, Protocol
 
 import numpy as np
 
-from flightstack.allocation.base import ControlAllocation
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.control.controller import Controller
 from flightstack.model.equations import rigid_body_step
@@ -56,33 +55,51 @@ class TickOutput:
 TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "tick", "thrust_gain")
 
 
+class FailureListener(Protocol):
+    """Told when the known failed motors change (the feasible-attitude recovery:
+    ``flightstack.health.recovery.FeasibleAttitudeRecovery``, the setpoint source that flies a
+    hover-feasible attitude after a failure)."""
+
+    def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None: ...
+
+
 class FlightStack:
-    """The builder: wires estimator, setpoint source, controller and allocator in a fixed order.
+    """The loop's stages in a fixed order, each given to the constructor (nothing is swapped in later).
+
+    vehicle: the vehicle the stack flies (its model, bounds and rate).
+    setpoint_source: the reference each tick (a scripted trajectory, the commander, a recovery around either).
+    estimator: the state estimate and the motor observer (default: the sensors as they come, the
+        observer starting at the allocator's first command; ``flightstack.estimation``).
+    controller: the position and attitude laws (default: ``Controller(vehicle)``).
+    allocator: the allocator stage, with its algorithm (default: MBNO; ``flightstack.allocation``).
+    reference_source: the allocator's nullspace reference (None: MBNO's X_ref = 0; the CiLQR
+        planner). It alone may change in flight (a CA_ALLOCATOR switch installs a new one).
+    health: the motor-failure monitor (None: no failure is ever considered).
+    recovery: told when the known failed motors change (None: nothing is).
+    thrust_gain: each motor's thrust gain, learned in flight and allocated with (default: the
+        parameters' settings, THR_EST_*).
 
     ``perf`` holds each stage's time per tick (``TICK_STAGES``).
     """
 
-    def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource,
+    def __init__(self, vehicle: VehicleParams, setpoint_source: SetpointSource, *,
+                 estimator: Estimator | None = None, controller: Controller | None = None,
+                 allocator: AllocatorStage | None = None,
                  reference_source: NullspaceReferenceSource | None = None,
-                 initial_motor_thrust: np.ndarray | None = None, report=None,
-                 thrust_margin: float = 0.0, algorithm: ControlAllocation | None = None) -> None:
+                 health: MotorFailureMonitor | None = None, recovery: FailureListener | None = None,
+                 thrust_gain: ThrustGainEstimator | None = None) -> None:
         self.vehicle = vehicle
-        self.allocator = AllocatorStage(vehicle, report=report, thrust_margin=thrust_margin, algorithm=algorithm)
-        if initial_motor_thrust is None:
-            initial_motor_thrust = self.allocator.last_command.thrust
-        self.estimator = Estimator(vehicle, initial_motor_thrust)
+        self.allocator = allocator if allocator is not None else AllocatorStage(vehicle)
+        # The default observer starts at the allocator's first command (its hover allocation).
+        self.estimator = estimator if estimator is not None else Estimator(vehicle, self.allocator.last_command.thrust)
         self.setpoint_source = setpoint_source
-        self.controller = Controller(vehicle)
+        self.controller = controller if controller is not None else Controller(vehicle)
+        self.health = health
+        self.recovery = recovery
+        self.thrust_gain = thrust_gain if thrust_gain is not None else ThrustGainEstimator(vehicle)
         self._reference_source = None
         self.reference_source = reference_source
         self.perf = PerfCounters(TICK_STAGES)
-        #: motor failures (flightstack.health.failures): None means none are ever considered
-        self.health: MotorFailureMonitor | None = None
-        #: told when the known failed motors change (flightstack.health.recovery.FeasibleAttitudeRecovery,
-        #: the setpoint source that flies a hover-feasible attitude after a failure); None: nothing is
-        self.recovery = None
-        #: each motor's thrust gain, learned in flight; the allocator (and planner) use it (THR_EST_EN)
-        self.thrust_gain = ThrustGainEstimator(vehicle)
 
     @property
     def reference_source(self) -> NullspaceReferenceSource | None:
@@ -245,8 +262,7 @@ def _warm_up_stack(vehicle: VehicleParams) -> None:
 
     p = np.array([0.0, 0.0, 1.0])
     stack = FlightStack(vehicle, TrajectorySetpoint(PoseTrajectory.through([(p, np.zeros(3)), (p, np.zeros(3))], [1.0]),
-                                                    vehicle.dt))
-    stack.health = MotorFailureMonitor(vehicle)
+                                                    vehicle.dt), health=MotorFailureMonitor(vehicle))
     for k in range(3):
         stack.tick(SensorData(k, p.copy(), np.zeros(3), np.eye(3), np.zeros(3)))
 
