@@ -106,7 +106,7 @@ def replay(path: str | Path, out: str | Path | None = None, vehicle: VehiclePara
     return write_recording(track, VehicleGeometry.of(vehicle), out, thrust_label="u_cmd")
 
 
-# -- command line (sitl/cli.py adds the subcommand) ---------------------------------------------------
+# -- command line (sitl/cli adds the subcommand) ---------------------------------------------------
 
 def add_replay_parser(sub: argparse._SubParsersAction) -> None:
     rp = sub.add_parser("replay", help="convert a ULog flight log (ours or PX4's) into a Rerun recording "

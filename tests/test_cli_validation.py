@@ -81,7 +81,7 @@ def run_cli(argv: list[str]) -> int:
 def test_bad_value_one_line_exit_2(command, args, words, capsys, monkeypatch):
     started = []
     monkeypatch.setattr("sitl.serve.SitlServer", lambda *a, **k: started.append(a))
-    monkeypatch.setattr(cli, "run_scenario", lambda *a, **k: started.append(a))
+    monkeypatch.setattr("sitl.cli.run.run_scenario", lambda *a, **k: started.append(a))
     code = run_cli([command, "--quiet", *args])
     err = capsys.readouterr().err.strip()
     assert code == 2, err
@@ -116,7 +116,7 @@ def test_bad_vehicle_file_one_line_exit_2(tmp_path, capsys, monkeypatch, command
     path.write_text(text.replace(edit[0], edit[1], 1))
     started = []
     monkeypatch.setattr("sitl.serve.SitlServer", lambda *a, **k: started.append(a))
-    monkeypatch.setattr(cli, "run_scenario", lambda *a, **k: started.append(a))
+    monkeypatch.setattr("sitl.cli.run.run_scenario", lambda *a, **k: started.append(a))
     assert run_cli([command, "--quiet", "--vehicle", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert words in err and len(err.splitlines()) == 1, err

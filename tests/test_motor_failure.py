@@ -209,7 +209,7 @@ def test_a_scenario_file_sets_the_failure_and_the_command_line_overrides_it(tmp_
     path.write_text('[scenario]\nbase = "hover"\nduration = 2.0\nestimator = "truth"\nwind = "none"\n'
                     'fail_motor = ["3@1.5"]\nfailure_detection = "residual"\n')
     seen = {}
-    monkeypatch.setattr(cli, "run_scenario", lambda scenario, allocator, **kw: seen.update(kw, scenario=scenario)
+    monkeypatch.setattr("sitl.cli.run.run_scenario", lambda scenario, allocator, **kw: seen.update(kw, scenario=scenario)
                         or (_ for _ in ()).throw(SystemExit(0)))
     with pytest.raises(SystemExit):
         cli.main(["run", "--quiet", "--scenario", str(path)])
@@ -231,7 +231,7 @@ def test_a_scenario_file_sets_the_failure_and_the_command_line_overrides_it(tmp_
     ('not toml [', "not TOML"),
 ])
 def test_a_bad_scenario_file_is_one_line_exit_2(tmp_path, capsys, body, words, monkeypatch):
-    monkeypatch.setattr(cli, "run_scenario", lambda *a, **k: pytest.fail("must not run"))
+    monkeypatch.setattr("sitl.cli.run.run_scenario", lambda *a, **k: pytest.fail("must not run"))
     path = tmp_path / "bad.toml"
     path.write_text(body)
     assert cli.main(["run", "--quiet", "--scenario", str(path)]) == 2
