@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation import FAILURE_INJECTION_DISABLED, MissionState, NavMode, rotation_between
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 from mavlink_bridge.modes import FLIGHT_TO_NAV, FlightMode, encode_custom_mode
 
 if TYPE_CHECKING:

@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation import MissionItem, MissionKind
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 
 CMD_FULL_POSE = ML.MAV_CMD_USER_1
 GLOBAL_FRAMES = (ML.MAV_FRAME_GLOBAL, ML.MAV_FRAME_GLOBAL_RELATIVE_ALT, ML.MAV_FRAME_GLOBAL_INT,

@@ -29,7 +29,7 @@ from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation.offboard import AngularSetpoint, AxisMode, LinearSetpoint, OffboardSetpoint
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 
 if TYPE_CHECKING:
     from mavlink_bridge.link import BridgeServices

@@ -23,7 +23,7 @@ from flightstack.vehicle.battery import MAH_PER_AMPERE_SECOND, BatteryModel, Bat
 from flightstack.navigation import MissionState, NavMode
 from flightstack.messages import EstimatorReport, TelemetrySnapshot
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 from mavlink_bridge.commands import Ack, CommandHandler
 from mavlink_bridge.modes import NAV_TO_FLIGHT, FlightMode
 

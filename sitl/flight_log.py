@@ -7,7 +7,7 @@ Two threads, as PX4's logger has (docs/logging.md):
   into one row of a preallocated ring (a single ``np.concatenate(..., out=row)``); on the other
   ticks it returns at once. Nothing else: no allocation of note, no lock, no I/O.
 * the writer thread wakes every :data:`WRITE_PERIOD_S`, takes the new rows, converts them to PX4's
-  frames (world NED, body FRD, with :mod:`mavlink_bridge.frames`), packs each topic's due rows as
+  frames (world NED, body FRD, with :mod:`flightstack.model.frames`), packs each topic's due rows as
   ULog DATA records with numpy, interleaves them by timestamp with the logged messages, and writes
   and flushes the block: a process killed with SIGKILL loses at most the last block, and the file
   ends at a record boundary (a block is written in one ``write`` call).
@@ -46,16 +46,16 @@ from flightstack.logging.ulog import LogLevel, ULogWriter
 from flightstack.navigation.status import NavMode
 from flightstack.runtime import TickOutput
 from flightstack.vehicle.params import VehicleParams
-from mavlink_bridge.frames import (
-    HOME_ALT_M,
-    HOME_LAT_DEG,
-    HOME_LON_DEG,
-    attitude_to_ned,
-    enu_to_ned,
-    euler_zyx,
-    flu_to_frd,
-    rotation_to_quaternion,
-)
+from flightstack.model.frames import (
+                                      HOME_ALT_M,
+                                      HOME_LAT_DEG,
+                                      HOME_LON_DEG,
+                                      attitude_to_ned,
+                                      enu_to_ned,
+                                      euler_zyx,
+                                      flu_to_frd,
+                                      rotation_to_quaternion,
+                                      )
 
 #: Where ``sitl serve`` puts its flight logs (PX4: the SD card's log/ directory).
 DEFAULT_LOG_DIR = "runs/logs"

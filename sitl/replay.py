@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from flightstack.vehicle.params import VehicleConfigError, VehicleParams, load_vehicle
-from mavlink_bridge.frames import ENU_TO_NED, FLU_TO_FRD, quaternion_to_rotation
+from flightstack.model.frames import ENU_TO_NED, FLU_TO_FRD, quaternion_to_rotation
 
 from sitl.viz import FlightTrack, Series, VehicleGeometry, VizUnavailable, write_recording
 

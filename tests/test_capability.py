@@ -21,7 +21,7 @@ import scipy.linalg
 from scipy.spatial import ConvexHull
 
 from flightstack.analysis import capability as cap
-from mavlink_bridge.frames import euler_zyx
+from flightstack.model.frames import euler_zyx
 from sitl.cli import main
 
 #: design.md section 1.5: MBNO's published hover allocation (printed to 3 decimals) [N].

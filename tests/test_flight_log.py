@@ -37,7 +37,7 @@ from test_ulog import (
 
 from flightstack.logging import ULogWriter
 from flightstack.vehicle.params import load_vehicle
-from mavlink_bridge import frames
+from flightstack.model import frames
 from sitl.cli import main
 from sitl.flight_log import LoggerState, LogProfile
 from sitl.runner import run_scenario

@@ -6,7 +6,7 @@ import numpy as np
 from pymavlink import mavutil
 
 from flightstack.model.equations import so3_exp
-from mavlink_bridge import frames
+from flightstack.model import frames
 from mavlink_bridge.modes import FlightMode
 
 

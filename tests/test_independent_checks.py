@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from flightstack.allocation.wrench_fit import BoundedWrenchFit
 from flightstack.vehicle.params import load_vehicle
-from mavlink_bridge import frames
+from flightstack.model import frames
 
 TORQUE_WEIGHT = 10.0
 REGULARIZATION = 1e-6

@@ -10,7 +10,7 @@ from mavlink_helpers import command, latest, sim_wait, start_sitl, upload_missio
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 NAN = float("nan")
 POS_ONLY = 0b110111111000          # ignore velocity, acceleration, yaw, yaw rate
 

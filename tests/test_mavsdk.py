@@ -22,7 +22,7 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
 from flightstack.vehicle.params import load_vehicle
-from mavlink_bridge import frames
+from flightstack.model import frames
 from sitl.serve import ServeConfig, SitlServer
 
 SPEED = 4.0                  # simulated seconds per wall second (MAVSDK's timeouts are wall time)

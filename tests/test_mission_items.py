@@ -16,7 +16,7 @@ from mavlink_helpers import command, sim_wait, start_sitl, upload_mission, wait 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
-from mavlink_bridge import frames
+from flightstack.model import frames
 
 NAN = float("nan")
 ALT = 2.5                     # m above home (MIS_TAKEOFF_ALT)

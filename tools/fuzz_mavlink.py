@@ -450,7 +450,7 @@ VEHICLES = {"inprocess": InProcessVehicle, "subprocess": SubprocessVehicle, "non
 
 def take_off(gcs: GroundStation, timeout: float = 120.0) -> bool:
     """Arm and take off to TAKEOFF_ALTITUDE_M over MAVLink; True once there."""
-    from mavlink_bridge import frames
+    from flightstack.model import frames
     deadline = time.monotonic() + timeout
     while gcs.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0) is None:
         if time.monotonic() > deadline:

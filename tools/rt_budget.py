@@ -84,7 +84,7 @@ def offboard_leg(t: float) -> tuple[float, float]:
 def _stream_offboard_in_process(server: SitlServer, end: float) -> None:
     """The client's program fed to the commander directly at 50 Hz (no MAVLink), OFFBOARD requested once
     airborne: the paced-alone flight of a ``--client`` run flies what the client flies."""
-    from mavlink_bridge import frames
+    from flightstack.model import frames
 
     c = server.commander
     start = time.monotonic()

@@ -33,7 +33,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as ML  # noqa: E402
 
 from flightstack.vehicle.params import load_vehicle  # noqa: E402
-from mavlink_bridge import frames  # noqa: E402
+from flightstack.model import frames  # noqa: E402
 from mavlink_bridge.client import command, free_udp_ports, wait  # noqa: E402
 from sitl.serve import ServeConfig, SitlServer  # noqa: E402
 
