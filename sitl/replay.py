@@ -1,6 +1,6 @@
 """``python -m sitl replay FILE.ulg [--rrd OUT]``: a ULog flight log as a Rerun recording (docs/viz.md).
 
-Reads our ULogs (sitl/flight_log.py writes them) and PX4's, which share the topics it draws:
+Reads our ULogs (flightstack/logging/logger.py writes them) and PX4's, which share the topics it draws:
 
 ==================================  ===========================================================
 vehicle_local_position (x, y, z)    the vehicle's position (NED -> world ENU)

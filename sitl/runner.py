@@ -29,7 +29,7 @@ from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettin
 from flightstack.setpoint.sources import TrajectorySetpoint
 from flightstack.vehicle.params import VehicleParams, load_vehicle
 
-from sitl.flight_log import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
+from flightstack.logging.logger import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
 from sitl.log import TickLog, save_log
 from sitl.loop import SimulationLoop
 from sitl.failures import FailureEvent, FailureInjector

@@ -3,7 +3,7 @@
 Plant (with ground contact) + flight stack (commander as setpoint source, MBNO or CiLQR) in a
 500 Hz loop paced by the wall clock (``speed`` > 1 runs faster than real time, still paced), and the
 MAVLink bridge in its own thread. The vehicle starts disarmed, resting on the ground at home.
-Memory stays flat over hours: the .tlog and the per-flight ULog (sitl/flight_log.py) stream to disk.
+Memory stays flat over hours: the .tlog and the per-flight ULog (flightstack/logging/logger.py) stream to disk.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
 from sitl.boot import Boot, KernelJob, load_allocator_kernels
 from sitl.failures import FailureInjector
-from sitl.flight_log import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
-                         profile_from_sdlog)
+from flightstack.logging.logger import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
+                                        profile_from_sdlog)
 from sitl.loop import SimulationLoop
 from sitl.parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
 from sitl.plant import Plant, PlantState

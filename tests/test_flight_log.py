@@ -39,7 +39,7 @@ from flightstack.logging import ULogWriter
 from flightstack.vehicle.params import load_vehicle
 from flightstack.model import frames
 from sitl.cli import main
-from sitl.flight_log import LoggerState, LogProfile
+from flightstack.logging.logger import LoggerState, LogProfile
 from sitl.runner import run_scenario
 
 pyulog = pytest.importorskip("pyulog", reason="pyulog (the ULog reader used as oracle) is not installed")
@@ -495,3 +495,11 @@ def test_flight_log_with_the_bridge_in_its_own_process(tmp_path):
     assert list(status["arming_state"][[0, -1]]) == [2, 1]            # armed at the start, disarmed at the end
     assert len(_dataset(ulog, "vehicle_local_position")["timestamp"]) >= 9
     assert any("Armed" in m.message for m in ulog.logged_messages)
+
+
+def test_vehicle_type_is_mavlinks_octorotor():
+    """The logger names the vehicle type without importing pymavlink; the number is MAVLink's."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from flightstack.logging.logger import MAV_TYPE_OCTOROTOR
+    assert MAV_TYPE_OCTOROTOR == mavlink.MAV_TYPE_OCTOROTOR

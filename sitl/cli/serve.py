@@ -10,7 +10,7 @@ from flightstack.vehicle.params import VehicleConfigError, load_vehicle
 from sitl.cli.options import (FAILURE_CHECKS, LOW_LATENCY_IDLE_HELP, MAVLINK_ID, PORT, POSITIVE, CliError,
                               OptionCheck, add_failure_options, add_log_options, add_realism_options,
                               failure_options, is_address, realism_options, writable_parent)
-from sitl.flight_log import LogDirError, check_log_dir
+from flightstack.logging.logger import LogDirError, check_log_dir
 from sitl.progress import ProgressLine
 from sitl.runner import ALLOCATORS
 

@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
-from pymavlink.dialects.v20 import common as ML
 
 from flightstack.estimation.thrust_gain import SampleOutcome, ThrustGainEstimate
 from flightstack.logging.ulog import LogLevel, ULogWriter
@@ -116,7 +115,7 @@ class LoggerState(enum.IntEnum):
 ARMING_STATE_DISARMED = 1
 ARMING_STATE_ARMED = 2
 VEHICLE_TYPE_ROTARY_WING = 1
-MAV_TYPE_OCTOROTOR = ML.MAV_TYPE_OCTOROTOR
+MAV_TYPE_OCTOROTOR = 14                 # MAVLink MAV_TYPE_OCTOROTOR (the vehicle_status topic carries it)
 #: NavMode -> PX4 vehicle_status.nav_state (NAVIGATION_STATE_*).
 NAV_STATE = {NavMode.MANUAL: 0, NavMode.POSCTL: 2, NavMode.MISSION: 3, NavMode.LOITER: 4, NavMode.RTL: 5,
              NavMode.OFFBOARD: 14, NavMode.TAKEOFF: 17, NavMode.LAND: 18}
