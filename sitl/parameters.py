@@ -16,7 +16,7 @@ from flightstack.params import DECLARATIONS, ParamType
 from flightstack.planning.planner import PlannerSettings
 from flightstack.vehicle.params import ControllerGains
 
-from flightstack.logging.logger import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
+from flightstack.logging.topics import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
 
 #: Parameters that set a CommanderParams field / a ShaperLimits field (declared in flightstack.params).
 COMMANDER_FIELDS = {

@@ -29,7 +29,8 @@ from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettin
 from flightstack.setpoint.sources import TrajectorySetpoint
 from flightstack.vehicle.params import VehicleParams, load_vehicle
 
-from flightstack.logging.logger import SCENARIO_MODE, FlightLogConfig, FlightLogger, LogMode, LogProfile
+from flightstack.logging.logger import FlightLogConfig, FlightLogger, LogMode
+from flightstack.logging.topics import SCENARIO_MODE, LogProfile
 from sitl.log import TickLog, save_log
 from sitl.loop import SimulationLoop
 from sitl.failures import FailureEvent, FailureInjector

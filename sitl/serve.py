@@ -40,8 +40,8 @@ from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 
 from sitl.boot import Boot, KernelJob, load_allocator_kernels
 from sitl.failures import FailureInjector
-from flightstack.logging.logger import (PROFILE_NAMES, FlightLogConfig, FlightLogger, LogMode, check_log_dir,
-                                        profile_from_sdlog)
+from flightstack.logging.logger import FlightLogConfig, FlightLogger, LogMode, check_log_dir
+from flightstack.logging.topics import PROFILE_NAMES, profile_from_sdlog
 from sitl.loop import SimulationLoop
 from sitl.parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
 from sitl.plant import Plant, PlantState

@@ -39,7 +39,8 @@ from flightstack.logging import ULogWriter
 from flightstack.vehicle.params import load_vehicle
 from flightstack.model import frames
 from sitl.cli import main
-from flightstack.logging.logger import LoggerState, LogProfile
+from flightstack.logging.logger import LoggerState
+from flightstack.logging.topics import LogProfile
 from sitl.runner import run_scenario
 
 pyulog = pytest.importorskip("pyulog", reason="pyulog (the ULog reader used as oracle) is not installed")
@@ -501,5 +502,5 @@ def test_vehicle_type_is_mavlinks_octorotor():
     """The logger names the vehicle type without importing pymavlink; the number is MAVLink's."""
     from pymavlink.dialects.v20 import common as mavlink
 
-    from flightstack.logging.logger import MAV_TYPE_OCTOROTOR
+    from flightstack.logging.topics import MAV_TYPE_OCTOROTOR
     assert MAV_TYPE_OCTOROTOR == mavlink.MAV_TYPE_OCTOROTOR

@@ -28,14 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from flightstack.runtime import LockstepClock, RealTimeClock
 from flightstack.vehicle.params import load_vehicle
-from flightstack.logging.logger import (
-                                        SCENARIO_MODE,
-                                        WRITE_PERIOD_S,
-                                        FlightLogConfig,
-                                        FlightLogger,
-                                        LogMode,
-                                        LogProfile,
-                                        )
+from flightstack.logging.logger import WRITE_PERIOD_S, FlightLogConfig, FlightLogger, LogMode
+from flightstack.logging.topics import SCENARIO_MODE, LogProfile
 from sitl.loop import SimulationLoop
 from sitl.runner import build
 from sitl.scenarios import get_scenario

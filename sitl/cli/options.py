@@ -15,7 +15,8 @@ from flightstack.health.failures import DetectionMode, FailureSettings
 from flightstack.health.recovery import RecoverySettings
 
 from sitl.failures import parse_failure_spec
-from flightstack.logging.logger import DEFAULT_LOG_DIR, PROFILE_NAMES
+from flightstack.logging.logger import DEFAULT_LOG_DIR
+from flightstack.logging.topics import PROFILE_NAMES
 
 #: --low-latency-idle's help (run and serve).
 LOW_LATENCY_IDLE_HELP = ("keep idle CPUs polling instead of halting while the loop runs (Linux PM QoS, "

@@ -14,7 +14,8 @@ from flightstack.vehicle.params import VehicleConfigError, load_vehicle
 from sitl.cli.options import (AT_LEAST_ONE, FAILURE_CHECKS, FAILURE_DETECTION, LOW_LATENCY_IDLE_HELP, NON_NEGATIVE,
                               POSITIVE, CliError, OptionCheck, add_failure_options, add_log_options,
                               add_realism_options, check_out_dir, failure_options, in_range, realism_options)
-from flightstack.logging.logger import PROFILE_NAMES, LogDirError, check_log_dir
+from flightstack.logging.logger import LogDirError, check_log_dir
+from flightstack.logging.topics import PROFILE_NAMES
 from sitl.mismatch import FIELDS as MISMATCH_FIELDS
 from sitl.mismatch import MismatchError, load_mismatch, realize
 from sitl.runner import ALLOCATORS, run_scenario, thrust_gain_settings, write_outputs
