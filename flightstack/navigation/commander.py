@@ -18,7 +18,8 @@ from flightstack.messages import Reference, StateEstimate
 from flightstack.params import default
 from flightstack.setpoint.sources import ReferencePreview
 from flightstack.navigation.land_detector import LandDetector, LandingChange
-from flightstack.navigation.navigator import MissionItem, Navigator
+from flightstack.navigation.mission import Mission, MissionItem
+from flightstack.navigation.navigator import Navigator
 from flightstack.navigation.offboard import OffboardSetpoint
 from flightstack.navigation.params import CommanderParams
 from flightstack.navigation.status import CommandResult, DataLinkLossAction, NavMode, VehicleStatus
@@ -35,7 +36,7 @@ FAILURE_INJECTION_DISABLED = "Failure injection disabled (SYS_FAILURE_EN 0)"
 
 
 def _part_attribute(part: str, name: str, writable: bool = False) -> property:
-    """The attribute ``name`` of the part ``part`` (status, navigator, land_detector), as the
+    """The attribute ``name`` of the part ``part`` (status, navigator, land_detector, the mission), as the
     facade's own: one place holds each piece of state, and the old attribute names keep working."""
     def get(self: Commander) -> Any:
         return getattr(getattr(self, part), name)
@@ -88,9 +89,13 @@ class Commander:
     armed = _part_attribute("status", "armed", writable=True)
     _tick = _part_attribute("status", "tick", writable=True)
     landed = _part_attribute("land_detector", "landed", writable=True)
-    mission = _part_attribute("navigator", "mission")
-    mission_current = _part_attribute("navigator", "mission_current")
-    mission_state = _part_attribute("navigator", "mission_state")
+    mission = _part_attribute("_mission", "items")
+    mission_current = _part_attribute("_mission", "current")
+    mission_state = _part_attribute("_mission", "state")
+
+    @property
+    def _mission(self) -> Mission:
+        return self.navigator.mission
 
     def _current_reference(self) -> Reference:
         return self.navigator.current_reference()
@@ -186,17 +191,17 @@ class Commander:
 
     def set_mission(self, items: list[MissionItem]) -> CommandResult:
         with self._lock:
-            return self.navigator.set_mission(items)
+            return self.navigator.mission.upload(items)
 
     def mission_start(self, first: int | None = None) -> CommandResult:
         """Fly the mission from item ``first`` (None: continue a paused mission, else from 0)."""
         with self._lock:
-            return self.navigator.mission_start(first)
+            return self.navigator.mission.start(first)
 
     def set_mission_current(self, seq: int) -> CommandResult:
         """Make item seq the current one (restarting it if a mission is being flown)."""
         with self._lock:
-            return self.navigator.set_mission_current(seq)
+            return self.navigator.mission.set_current(seq)
 
     def offboard_setpoint(self, position: np.ndarray | None = None, attitude: np.ndarray | None = None) -> CommandResult:
         """A 6-DoF offboard setpoint: position (3,) ENU [m] and/or attitude (3, 3) (None: keep)."""
