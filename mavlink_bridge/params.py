@@ -16,7 +16,7 @@ from typing import Callable
 
 from pymavlink.dialects.v20 import common as ML
 
-from flightstack.params import ParamType
+from flightstack.params import ParamError, ParamType
 
 MAV_PARAM_TYPE_INT32 = ML.MAV_PARAM_TYPE_INT32
 MAV_PARAM_TYPE_REAL32 = ML.MAV_PARAM_TYPE_REAL32
@@ -36,10 +36,6 @@ class Param:
     unit: str
     description: str
     apply: Callable[[float], None] | None = None
-
-
-class ParamError(ValueError):
-    pass
 
 
 def encode_value(param_type: int, value: float) -> float:

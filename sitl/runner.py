@@ -20,7 +20,6 @@ from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainMo
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
 from flightstack.messages import AllocationSource
-from flightstack.navigation.params import CommanderParams
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
 from flightstack.runtime import (FlightStack, LockstepClock, RealTimeClock, freeze_heap, loop_thread_scope,
                                  warm_up)
@@ -36,7 +35,7 @@ from sitl.loop import SimulationLoop
 from sitl.failures import FailureEvent, FailureInjector
 from sitl.metrics import compute_metrics, estimation_metrics, failure_metrics, thrust_gain_metrics
 from sitl.mismatch import Mismatch
-from sitl.parameters import log_values, parameter_values
+from sitl.parameters import log_values, parameter_values, scenario_param_bindings
 from sitl.plant import Plant, PlantState, SensorNoise
 from sitl.progress import ProgressLine
 from sitl.scenarios import Scenario, get_scenario
@@ -291,9 +290,7 @@ def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path:
     # Every declared parameter with the value this run used (a scenario run has no commander: its
     # parameters are the defaults the served vehicle would start with), and SDLOG_MODE as PX4 logs it.
     settings = planner.settings if planner is not None else PlannerSettings()
-    groups = {"failure": stack.health.settings, "recovery": stack.recovery.settings,
-              "thrust_gain": stack.thrust_gain.settings}
-    params = log_values(parameter_values(allocator, stack.controller.gains, settings, CommanderParams(), groups, profile))
+    params = log_values(parameter_values(scenario_param_bindings(stack, allocator, settings, profile)))
     params.append(("SDLOG_MODE", int(LogMode.ALWAYS)))
     ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),
                         params=lambda: params, planner=lambda: planner)

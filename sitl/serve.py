@@ -13,20 +13,18 @@ import dataclasses
 import threading
 from collections import Counter
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from flightstack.logging import LogLevel
 from flightstack.navigation import Commander, CommanderParams
-from flightstack.navigation.status import DataLinkLossAction
-from flightstack.params import DECLARATIONS
+from flightstack.params import ParamBinding, bind_all, declaration
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
-from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
+from flightstack.planning.planner import CiLQRPlanner, PlannerSettings, planner_param_bindings
 from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettings
-from flightstack.allocation import ALLOCATOR_NAMES, ControlAllocation, allocator_spec
+from flightstack.allocation import ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.estimation.truth import Estimator
@@ -41,9 +39,9 @@ from mavlink_bridge.signing import Signing, SigningKeyError, load_key_file
 from sitl.boot import Boot, KernelJob, load_allocator_kernels
 from sitl.failures import FailureInjector
 from flightstack.logging.logger import FlightLogConfig, FlightLogger, LogMode, check_log_dir
-from flightstack.logging.topics import PROFILE_NAMES, profile_from_sdlog
+from flightstack.logging.topics import PROFILE_NAMES, LogProfile
 from sitl.loop import SimulationLoop
-from sitl.parameters import COMMANDER_FIELDS, SETTINGS_FIELDS, SHAPER_FIELDS, log_values, parameter_values
+from sitl.parameters import log_values, system_param_bindings
 from sitl.plant import Plant, PlantState
 from sitl.runner import realism, thrust_gain_settings
 from sitl.sensors import SensorSpec
@@ -250,9 +248,8 @@ class SitlServer:
             threading.Thread(target=old.close, daemon=True).start()
 
     # -- parameters ----------------------------------------------------------------------------
-    def _set_gains(self, **changes) -> None:
-        gains = dataclasses.replace(self.stack.controller.gains, **changes)
-        self.stack.controller.gains = gains
+    def _gains_changed(self, gains) -> None:
+        """The controller's gains changed (CTL_*): the planner's model flies them too."""
         self.vehicle = dataclasses.replace(self.vehicle, gains=gains)
         self._repack_planner()
 
@@ -270,110 +267,36 @@ class SitlServer:
             with self._switch_lock:
                 self._pending_source = (self._source_after_switch(), self._make_algorithm("cilqr"))
 
-    def _set_max_iterations(self, value: float) -> None:
-        self.planner_settings.max_iterations = int(value)
+    def _set_max_iterations(self, value: int) -> None:
+        self.planner_settings.max_iterations = value
         planner = self.stack.reference_source
         if isinstance(planner, CiLQRPlanner):
-            planner.solver.settings.max_iterations = int(value)
+            planner.solver.settings.max_iterations = value
 
-    def _param_setters(self) -> dict[str, Callable[[float], None] | None]:
-        """What setting each declared parameter does (``flightstack.params`` declares name, type,
-        default, range, unit and description, ``sitl.parameters`` where its value lives; this is only
-        the wiring). None: read only."""
-        cp = self.commander.params
+    def _set_log_profile(self, profile: LogProfile) -> None:
+        if self.flight_log is not None:
+            self.flight_log.profile = profile
 
-        def commander_param(attr):
-            return lambda v: setattr(cp, attr, float(v))
-
-        def shaper_param(attr):
-            return lambda v: self.commander.set_shaper_limits(**{attr: float(v)})
-
-        def gain3(attr, idx):
-            def apply(v):
-                arr = getattr(self.stack.controller.gains, attr).copy()
-                arr[list(idx)] = v
-                self._set_gains(**{attr: arr})
-            return apply
-
-        def climb(v):
-            cp.climb_speed = float(v)
-            self.commander.set_shaper_limits(z_vel_max_up=float(v))
-
-        def settings_setter(group, attr, kind):
-            return lambda v: setattr(group(), attr, kind(v))
-
-        def enable_injection(v):
-            self.commander.failure_injection_enabled = bool(int(v))
-
-        setters = {
-            "CA_ALLOCATOR": lambda v: self.set_allocator(ALLOCATOR_NAMES[int(v)]),
-            "CTL_POS_P": gain3("position_p", (0, 1, 2)), "CTL_POS_D": gain3("position_d", (0, 1, 2)),
-            "CTL_POS_I": gain3("position_i", (0, 1, 2)), "CTL_ATT_P_XY": gain3("attitude_p", (0, 1)),
-            "CTL_ATT_P_Z": gain3("attitude_p", (2,)), "CTL_ATT_D_XY": gain3("attitude_d", (0, 1)),
-            "CTL_ATT_D_Z": gain3("attitude_d", (2,)),
-            "RHNO_MAX_ITER": self._set_max_iterations,
-            "RHNO_SMOOTH": lambda v: self._set_model(smoothing=float(v)),
-            "RHNO_WRENCH_W": lambda v: self._set_model(wrench_weight=float(v)),
-            "RHNO_THR_MARGIN": lambda v: self._set_model(thrust_margin=float(v)),
-            "MPC_Z_VEL_MAX_UP": climb, "NAV_DLL_ACT": self._set_datalink_loss_action,
-            "MAV_SYS_ID": None, "MAV_TYPE": None, "SDLOG_PROFILE": self._set_log_profile,
-            "LNDMC_GND_HGT": self._land_threshold("max_ground_height"),
-            "LNDMC_GND_SPD": self._land_threshold("max_ground_speed"),
-            "LNDMC_TKO_HGT": self._land_threshold("takeoff_height"),
-            "SYS_FAILURE_EN": enable_injection,
-        }
-        setters.update({name: commander_param(attr) for name, attr in COMMANDER_FIELDS.items()})
-        setters.update({name: shaper_param(attr) for name, attr in SHAPER_FIELDS.items()})
-        groups = self._settings_groups()
-        setters.update({name: settings_setter(groups[group], attr, kind)
-                        for name, (group, attr, kind) in SETTINGS_FIELDS.items()})
-        return setters
-
-    def _settings_groups(self) -> dict[str, Callable[[], object]]:
-        """The settings objects of sitl.parameters.SETTINGS_FIELDS' groups, read when a parameter is set."""
-        return {"failure": lambda: self.stack.health.settings, "recovery": lambda: self.recovery.settings,
-                "thrust_gain": lambda: self.stack.thrust_gain.settings}
+    def _param_bindings(self) -> list[ParamBinding]:
+        """Every part's parameters (each part binds its own), and the server's: the allocator (a switch
+        in flight), the MAVLink identity and the log profile."""
+        return [*self.commander.param_bindings(), *self.stack.controller.param_bindings(self._gains_changed),
+                *planner_param_bindings(lambda: self.planner_settings, self._set_model, self._set_max_iterations),
+                *self.stack.health.param_bindings(), *self.recovery.param_bindings(),
+                *self.stack.thrust_gain.param_bindings(),
+                *system_param_bindings(lambda: self.allocator, self.set_allocator, self.config.sysid,
+                                       lambda: PROFILE_NAMES[self.config.log_profile], self._set_log_profile)]
 
     def _build_params(self) -> ParamTable:
         """The served table, in the declarations' order. A parameter bound without a setter is read
         only: its range is its value."""
         self.commander.set_shaper_limits(z_vel_max_up=self.commander.params.climb_speed)
-        settings = {group: get() for group, get in self._settings_groups().items()}
-        values = parameter_values(self.allocator, self.vehicle.gains, self.planner_settings, self.commander.params,
-                                  settings, PROFILE_NAMES[self.config.log_profile],
-                                  self.config.sysid, self.commander.failure_injection_enabled)
-        setters = self._param_setters()
-        unbound = [d.name for d in DECLARATIONS if d.name not in setters]
-        undeclared = sorted(setters.keys() - {d.name for d in DECLARATIONS})
-        if unbound or undeclared:
-            raise RuntimeError(f"parameters declared but not bound: {unbound}; bound but not declared: {undeclared}")
         t = ParamTable()
-        for decl in DECLARATIONS:
-            value, apply = values[decl.name], setters[decl.name]
-            lo, hi = (decl.minimum, decl.maximum) if apply is not None else (value, value)
-            t.add(Param(decl.name, int(decl.type), float(value), lo, hi, decl.unit, decl.description, apply))
+        for name, binding in bind_all(self._param_bindings()).items():
+            decl, value = declaration(name), float(binding.get())
+            lo, hi = (decl.minimum, decl.maximum) if binding.set is not None else (value, value)
+            t.add(Param(decl.name, int(decl.type), value, lo, hi, decl.unit, decl.description, binding.set))
         return t
-
-    def _land_threshold(self, attr: str) -> Callable[[float], None]:
-        """Setting a land-detector threshold; the take-off height must stay above the ground height."""
-        def apply(value: float) -> None:
-            thresholds = self.commander.params.land_detector
-            changed = dataclasses.replace(thresholds, **{attr: float(value)})
-            if changed.takeoff_height <= changed.max_ground_height:
-                raise ParamError(f"LNDMC_TKO_HGT ({changed.takeoff_height:g} m) must stay above "
-                                 f"LNDMC_GND_HGT ({changed.max_ground_height:g} m)")
-            setattr(thresholds, attr, float(value))
-        return apply
-
-    def _set_datalink_loss_action(self, value: float) -> None:
-        try:
-            self.commander.params.datalink_loss_action = int(DataLinkLossAction(int(value)))
-        except ValueError:
-            raise ParamError(f"NAV_DLL_ACT: {int(value)} is not an action (0, 1, 2, 3, 5, 6)") from None
-
-    def _set_log_profile(self, value: float) -> None:
-        if self.flight_log is not None:
-            self.flight_log.profile = profile_from_sdlog(int(value))
 
     def _param_values(self) -> list[tuple[str, int | float]]:
         """The parameters as a flight log's start records them (writer thread)."""

@@ -11,15 +11,27 @@ the direction that asks for more of it (it may still unwind).
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Callable
+
 import numpy as np
 
 from flightstack.model.equations import attitude_torque, body_wrench_request, position_force
 from flightstack.messages import Reference, StateEstimate, WrenchRequest
+from flightstack.params import ParamBinding
 from flightstack.vehicle.params import ControllerGains, VehicleParams
 
 #: an unallocated world force component beyond this [N] marks the axis saturated in its direction
 #: (an exact allocation leaves ~1e-13 N; a clipped one newtons)
 SATURATION_THRESHOLD_N = 1e-6
+
+
+#: The gain parameters (declared in flightstack/params/control.py): name -> (ControllerGains field, axes).
+GAIN_PARAMS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "CTL_POS_P": ("position_p", (0, 1, 2)), "CTL_POS_D": ("position_d", (0, 1, 2)),
+    "CTL_POS_I": ("position_i", (0, 1, 2)), "CTL_ATT_P_XY": ("attitude_p", (0, 1)),
+    "CTL_ATT_P_Z": ("attitude_p", (2,)), "CTL_ATT_D_XY": ("attitude_d", (0, 1)), "CTL_ATT_D_Z": ("attitude_d", (2,)),
+}
 
 
 class Controller:
@@ -33,6 +45,20 @@ class Controller:
         self.dt = vehicle.dt
         self.position_integral = np.zeros(3)
         self.unallocated_wrench = np.zeros(6)
+
+    def param_bindings(self, on_change: Callable[[ControllerGains], None] | None = None) -> list[ParamBinding]:
+        """CTL_POS_P/D/I (all three axes), CTL_ATT_P_XY/Z, CTL_ATT_D_XY/Z: the gains, replaced whole
+        at a set (the loop reads them once a tick); ``on_change`` hears the new gains (the planner's
+        model has them too)."""
+        def gain(name: str, attr: str, axes: tuple[int, ...]) -> ParamBinding:
+            def apply(value: float) -> None:
+                values = getattr(self.gains, attr).copy()
+                values[list(axes)] = value
+                self.gains = dataclasses.replace(self.gains, **{attr: values})
+                if on_change is not None:
+                    on_change(self.gains)
+            return ParamBinding(name, lambda: float(getattr(self.gains, attr)[axes[0]]), apply)
+        return [gain(name, attr, axes) for name, (attr, axes) in GAIN_PARAMS.items()]
 
     def reset(self) -> None:
         self.position_integral = np.zeros(3)

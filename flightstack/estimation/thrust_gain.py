@@ -45,7 +45,7 @@ from numba import njit
 from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import AllocationStatus, StateEstimate
-from flightstack.params import default
+from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
 from flightstack.vehicle.params import VehicleParams
 
 
@@ -122,6 +122,15 @@ class ThrustGainSettings:
         bad = [name for name, ok in checks.items() if not (ok and np.isfinite(float(getattr(self, name))))]
         if bad:
             raise ValueError(f"thrust-gain settings out of range: {', '.join(bad)}")
+
+
+#: The parameters that set ThrustGainSettings' fields (declared in flightstack/params/thrust_gain.py).
+THRUST_GAIN_PARAM_FIELDS: dict[str, SettingsField] = {
+    "THR_EST_EN": ("mode", lambda v: ThrustGainMode(int(v))),
+    "THR_EST_HALF": ("half_life", float),
+    "THR_EST_MAX": ("bound", float),
+    "THR_EST_RATE": ("rate", float),
+}
 
 
 def zero_mean_basis(n: int) -> np.ndarray:
@@ -359,6 +368,10 @@ class ThrustGainEstimator:
         self.gain = np.ones(vehicle.rotor_count)     # what the allocators use (rate-limited towards 1 + delta)
         self._following = False                      # the gains are on their way to the estimate
         self.reset()
+
+    def param_bindings(self) -> list[ParamBinding]:
+        """THR_EST_EN, THR_EST_HALF, THR_EST_MAX, THR_EST_RATE: fields of ``settings``."""
+        return settings_bindings(lambda: self.settings, THRUST_GAIN_PARAM_FIELDS)
 
     def reset(self) -> None:
         """Forget everything learned (the prior again) and the filters. The allocated gains are

@@ -34,7 +34,7 @@ from flightstack.allocation.base import all_finite
 from flightstack.model.equations import implied_body_wrench
 from flightstack.jit import KERNEL
 from flightstack.messages import ActuatorCommand, StateEstimate
-from flightstack.params import default
+from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
 from flightstack.vehicle.params import VehicleParams
 
 
@@ -84,6 +84,18 @@ class FailureSettings:
         bad = [name for name, ok in checks.items() if not (ok and np.isfinite(float(getattr(self, name))))]
         if bad:
             raise ValueError(f"failure settings out of range: {', '.join(bad)}")
+
+
+#: The parameters that set FailureSettings' fields (declared in flightstack/params/failure.py).
+FAILURE_PARAM_FIELDS: dict[str, SettingsField] = {
+    "FD_MOTOR_EN": ("mode", lambda v: DetectionMode(int(v))),
+    "FD_KNOWN_DELAY": ("known_delay_ticks", int),
+    "FD_MOT_THR": ("residual_threshold", float),
+    "FD_MOT_TTRI": ("residual_persistence", float),
+    "FD_UNALLOC_F": ("unallocated_force", float),
+    "FD_UNALLOC_M": ("unallocated_torque", float),
+    "FD_UNALLOC_T": ("unallocated_time", float),
+}
 
 
 @dataclass(frozen=True)
@@ -235,6 +247,10 @@ class MotorFailureMonitor:
         self.emergency_reason = ""
         self.max_unallocated = np.zeros(2)              # (force N, torque N m) since the first failure
         self.holds_emergency = holds_emergency
+
+    def param_bindings(self) -> list[ParamBinding]:
+        """FD_MOTOR_EN, FD_KNOWN_DELAY, FD_MOT_*, FD_UNALLOC_*: fields of ``settings`` (read each tick)."""
+        return settings_bindings(lambda: self.settings, FAILURE_PARAM_FIELDS)
 
     # -- told from outside (the loop thread, at a tick boundary) ---------------------------------
     def notify_failure(self, motor: int, tick: int) -> None:

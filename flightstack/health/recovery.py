@@ -37,7 +37,7 @@ import numpy as np
 from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
-from flightstack.params import default
+from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
 from flightstack.setpoint.sources import ReferencePreview, SetpointSource
 from flightstack.setpoint.shaper import SetpointShaper, ShaperLimits, ShaperPreview
 from flightstack.vehicle.params import VehicleParams
@@ -66,6 +66,15 @@ class RecoverySettings:
             value = float(getattr(self, name))
             if not (np.isfinite(value) and value >= 0.0):
                 raise ValueError(f"recovery setting {name} must be a finite number >= 0, got {value!r}")
+
+
+#: The parameters that set RecoverySettings' fields (declared in flightstack/params/failure.py).
+RECOVERY_PARAM_FIELDS: dict[str, SettingsField] = {
+    "FD_REC_EN": ("enabled", lambda v: bool(int(v))),
+    "FD_REC_MARG_F": ("force_margin", float),
+    "FD_REC_MARG_M": ("torque_margin", float),
+    "FD_REC_SETTLE": ("settle_time", float),
+}
 
 
 @dataclass(frozen=True)
@@ -225,6 +234,10 @@ class FeasibleAttitudeRecovery:
         self.history: list[tuple[int, RecoveryAttitude]] = []
         #: every message reported, in order
         self.reports: list[str] = []
+
+    def param_bindings(self) -> list[ParamBinding]:
+        """FD_REC_EN, FD_REC_MARG_F, FD_REC_MARG_M, FD_REC_SETTLE: fields of ``settings``."""
+        return settings_bindings(lambda: self.settings, RECOVERY_PARAM_FIELDS)
 
     # -- told by the flight stack ------------------------------------------------------------------
     def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None:

@@ -9,19 +9,20 @@ saying why when it refuses) while the loop calls :meth:`Commander.update` once p
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from typing import Any
 
 import numpy as np
 
 from flightstack.messages import Reference, StateEstimate
-from flightstack.params import default
+from flightstack.params import ParamBinding, ParamError, default
 from flightstack.setpoint.sources import ReferencePreview
 from flightstack.navigation.land_detector import LandDetector, LandingChange
 from flightstack.navigation.mission import Mission, MissionItem
 from flightstack.navigation.navigator import Navigator
 from flightstack.navigation.offboard import OffboardSetpoint
-from flightstack.navigation.params import CommanderParams
+from flightstack.navigation.params import COMMANDER_PARAM_FIELDS, SHAPER_PARAM_FIELDS, CommanderParams
 from flightstack.navigation.status import CommandResult, DataLinkLossAction, NavMode, VehicleStatus
 
 # On the ground the motors idle until the reference climbs more than this above the estimate [m]:
@@ -241,6 +242,52 @@ class Commander:
         """Change offboard shaping limits (ShaperLimits fields); they apply from the next tick."""
         with self._lock:
             self.navigator.set_shaper_limits(**changes)
+
+    # -- parameters (the bridge thread) -------------------------------------------------------------
+    def param_bindings(self) -> list[ParamBinding]:
+        """The commander's, navigator's, shaper's and land detector's parameters (COM_*, NAV_*, MIS_*,
+        MPC_*, RTL_*, GF_*, SHP_*, LNDMC_*, SYS_FAILURE_EN): values in ``params``, set under the lock."""
+        cp = self.params
+
+        def field(name: str, attr: str) -> ParamBinding:
+            return ParamBinding(name, lambda: float(getattr(cp, attr)), lambda v: setattr(cp, attr, float(v)))
+
+        def shaper(name: str, attr: str) -> ParamBinding:
+            return ParamBinding(name, lambda: float(getattr(cp.shaper, attr)),
+                                lambda v: self.set_shaper_limits(**{attr: float(v)}))
+
+        def land(name: str, attr: str) -> ParamBinding:
+            return ParamBinding(name, lambda: float(getattr(cp.land_detector, attr)),
+                                lambda v: self._set_land_threshold(attr, float(v)))
+
+        return [*(field(name, attr) for name, attr in COMMANDER_PARAM_FIELDS.items()),
+                *(shaper(name, attr) for name, attr in SHAPER_PARAM_FIELDS.items()),
+                ParamBinding("MPC_Z_VEL_MAX_UP", lambda: float(cp.climb_speed), self._set_climb_speed),
+                ParamBinding("NAV_DLL_ACT", lambda: float(cp.datalink_loss_action), self._set_datalink_loss_action),
+                land("LNDMC_GND_HGT", "max_ground_height"), land("LNDMC_GND_SPD", "max_ground_speed"),
+                land("LNDMC_TKO_HGT", "takeoff_height"),
+                ParamBinding("SYS_FAILURE_EN", lambda: float(self.failure_injection_enabled),
+                             lambda v: setattr(self, "failure_injection_enabled", bool(int(v))))]
+
+    def _set_climb_speed(self, value: float) -> None:
+        """MPC_Z_VEL_MAX_UP: the legs' climb speed and the offboard shaper's upward speed limit."""
+        self.params.climb_speed = float(value)
+        self.set_shaper_limits(z_vel_max_up=float(value))
+
+    def _set_land_threshold(self, attr: str, value: float) -> None:
+        """A land-detector threshold; the take-off height must stay above the ground height."""
+        thresholds = self.params.land_detector
+        changed = dataclasses.replace(thresholds, **{attr: value})
+        if changed.takeoff_height <= changed.max_ground_height:
+            raise ParamError(f"LNDMC_TKO_HGT ({changed.takeoff_height:g} m) must stay above "
+                             f"LNDMC_GND_HGT ({changed.max_ground_height:g} m)")
+        setattr(thresholds, attr, value)
+
+    def _set_datalink_loss_action(self, value: float) -> None:
+        try:
+            self.params.datalink_loss_action = int(DataLinkLossAction(int(value)))
+        except ValueError:
+            raise ParamError(f"NAV_DLL_ACT: {int(value)} is not an action (0, 1, 2, 3, 5, 6)") from None
 
     # -- motor failures (any thread; the SITL loop applies the requests at a tick boundary) -------
     def inject_motor_failure(self, instance: int, restore: bool) -> CommandResult:

@@ -43,3 +43,20 @@ class CommanderParams:
 
 
 __all__ = ["CommanderParams", "MAX_CRUISE_SPEED"]
+
+
+#: The parameters that are CommanderParams fields / ShaperLimits fields (declared in flightstack/params/;
+#: bound by ``Commander.param_bindings``).
+COMMANDER_PARAM_FIELDS = {
+    "COM_OF_LOSS_T": "offboard_loss_timeout", "COM_OBL_LAND_T": "offboard_hold_then_land",
+    "COM_DISARM_LAND": "disarm_after_land", "COM_DISARM_PRFLT": "disarm_preflight",
+    "MIS_TAKEOFF_ALT": "takeoff_altitude", "MPC_LAND_SPEED": "land_speed", "MPC_XY_CRUISE": "cruise_speed",
+    "RTL_RETURN_ALT": "rtl_altitude", "GF_MAX_HOR_DIST": "max_distance", "GF_MAX_VER_DIST": "max_altitude",
+    "COM_DL_LOSS_T": "datalink_loss_timeout", "NAV_ACC_RAD": "acceptance_radius",
+    "NAV_MC_ALT_RAD": "altitude_acceptance",
+}
+SHAPER_PARAM_FIELDS = {
+    "MPC_XY_VEL_MAX": "xy_vel_max", "MPC_Z_VEL_MAX_DN": "z_vel_max_dn", "MPC_ACC_HOR_MAX": "acc_hor_max",
+    "MPC_ACC_UP_MAX": "acc_up_max", "MPC_ACC_DOWN_MAX": "acc_down_max", "MPC_JERK_MAX": "jerk_max",
+    "SHP_ATT_RATE_MAX": "rate_max", "SHP_ATT_ACC_MAX": "rate_acc_max", "SHP_ATT_JERK_MAX": "rate_jerk_max",
+}

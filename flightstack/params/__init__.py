@@ -1,8 +1,10 @@
 """Every parameter a served vehicle has, declared once (PX4's module.yaml, in spirit): name, type,
 default, range, unit, description, one module of declarations per part of the stack.
 
-From these declarations come the served parameter table (``sitl.serve``, which binds each name to
-what it sets), the defaults of the dataclasses that hold the values (``CommanderParams``,
+Each part that holds a parameter's value binds it (PX4's DEFINE_PARAMETERS): its ``param_bindings()``
+returns a :class:`ParamBinding` per parameter, reading the value and setting it (the commander, the
+controller, the failure monitor, the recovery, the thrust-gain estimator, the planner's settings).
+From these come the served parameter table (``sitl.serve`` gathers the parts' bindings), the defaults of the dataclasses that hold the values (``CommanderParams``,
 ``ShaperLimits``, ``ModelOptions``, ``PlannerSettings`` read :func:`default`), ``docs/parameters.md``
 and the README's parameter section (``tools/gen_params.py``). A parameter whose default is vehicle
 data (the controller gains) or the server's configuration has ``default = None`` and says where
@@ -14,6 +16,7 @@ This package imports nothing of the flight stack, so that any module can read it
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 
@@ -79,4 +82,49 @@ def default(name: str) -> float:
     return value
 
 
-__all__ = ["ParamType", "ParamDecl", "DECLARATIONS", "declaration", "default", "group_of"]
+class ParamError(ValueError):
+    """A parameter value refused by the part it sets (one line saying why; the value is left unchanged)."""
+
+
+@dataclass(frozen=True)
+class ParamBinding:
+    """What a declared parameter is in the part that holds it: ``get`` reads its value, ``set`` sets
+    it (raising ParamError when the part refuses the value; None: read only). Set from the bridge
+    thread: a part whose loop-side state must change at a tick boundary defers it itself."""
+
+    name: str
+    get: Callable[[], float]
+    set: Callable[[float], None] | None = None
+
+
+#: A settings field a parameter sets: (field name, the field's value from the parameter's).
+SettingsField = tuple[str, Callable[[float], object]]
+
+
+def settings_bindings(settings: Callable[[], object], fields: dict[str, SettingsField]) -> list[ParamBinding]:
+    """Parameters that are fields of a settings dataclass (``settings()`` returns the live object)."""
+    def binding(name: str, attr: str, convert: Callable[[float], object]) -> ParamBinding:
+        return ParamBinding(name, lambda: float(getattr(settings(), attr)),
+                            lambda value: setattr(settings(), attr, convert(value)))
+    return [binding(name, attr, convert) for name, (attr, convert) in fields.items()]
+
+
+def bind_all(bindings: Iterable[ParamBinding]) -> dict[str, ParamBinding]:
+    """The bindings by name, in the declarations' order. RuntimeError naming every parameter declared
+    but bound by no part, bound but not declared, or bound twice (a parameter added on one side only)."""
+    by_name: dict[str, ParamBinding] = {}
+    twice = []
+    for binding in bindings:
+        if binding.name in by_name:
+            twice.append(binding.name)
+        by_name[binding.name] = binding
+    unbound = [d.name for d in DECLARATIONS if d.name not in by_name]
+    undeclared = sorted(by_name.keys() - {d.name for d in DECLARATIONS})
+    if unbound or undeclared or twice:
+        raise RuntimeError(f"parameters declared but not bound: {unbound}; bound but not declared: {undeclared}; "
+                           f"bound twice: {twice}")
+    return {d.name: by_name[d.name] for d in DECLARATIONS}
+
+
+__all__ = ["DECLARATIONS", "ParamBinding", "ParamDecl", "ParamError", "ParamType", "SettingsField", "bind_all",
+           "declaration", "default", "group_of", "settings_bindings"]

@@ -26,13 +26,14 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
 from flightstack import cilqr
 from flightstack.planning import rhno
 from flightstack.messages import ActuatorCommand, StateEstimate
-from flightstack.params import default
+from flightstack.params import ParamBinding, default
 from flightstack.runtime.perf import SampleRing
 from flightstack.runtime.threads import pin_thread
 from flightstack.setpoint.sources import ReferencePreview, SetpointSource
@@ -194,6 +195,24 @@ class _Plan:
     ready_at: float = 0.0        # time.perf_counter() when the solve finished
     gil_time: float = 0.0        # s the planner thread ran Python (held the GIL) for this window
     compiled_cpu: float = 0.0    # s of thread CPU time inside the compiled solve
+
+
+#: The planner's model options the RHNO_* parameters set (declared in flightstack/params/planner.py).
+MODEL_PARAM_FIELDS = {"RHNO_SMOOTH": "smoothing", "RHNO_WRENCH_W": "wrench_weight", "RHNO_THR_MARGIN": "thrust_margin"}
+
+
+def planner_param_bindings(settings: Callable[[], PlannerSettings], set_model: Callable[..., None] | None = None,
+                           set_max_iterations: Callable[[int], None] | None = None) -> list[ParamBinding]:
+    """RHNO_MAX_ITER and the model's RHNO_* from ``settings()``. A planner is rebuilt when the
+    allocator switches, so the settings outlive it: ``set_model(**changes)`` and
+    ``set_max_iterations(n)`` are the owner's (the server's), which pass them on to the live planner
+    (None: read only)."""
+    def model(name: str, attr: str) -> ParamBinding:
+        apply = None if set_model is None else (lambda v: set_model(**{attr: float(v)}))
+        return ParamBinding(name, lambda: float(getattr(settings().model, attr)), apply)
+    iterations = None if set_max_iterations is None else (lambda v: set_max_iterations(int(v)))
+    return [ParamBinding("RHNO_MAX_ITER", lambda: float(settings().max_iterations), iterations),
+            *(model(name, attr) for name, attr in MODEL_PARAM_FIELDS.items())]
 
 
 class CiLQRPlanner:

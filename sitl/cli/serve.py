@@ -86,7 +86,8 @@ def check_serve_options(args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> int:
     import signal
 
-    from sitl.serve import ALLOCATOR_NAMES, ServeConfig, SitlServer
+    from flightstack.allocation import ALLOCATOR_NAMES
+    from sitl.serve import ServeConfig, SitlServer
 
     if args.allocator not in ALLOCATOR_NAMES:
         raise CliError(f"unknown allocator {args.allocator!r}; choose from {', '.join(ALLOCATOR_NAMES)}")
