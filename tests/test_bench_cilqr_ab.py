@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 _spec = importlib.util.spec_from_file_location("bench_cilqr_ab", ROOT / "tools" / "bench_cilqr_ab.py")
 ab = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ab)

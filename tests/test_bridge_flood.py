@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from repo import TOOLS
 from mavlink_helpers import free_udp_ports, start_sitl, wait  # sets MAVLINK20 first
 from pymavlink.dialects.v20 import common as ML
 
@@ -15,7 +16,7 @@ from flightstack.navigation import Commander, CommanderParams
 from mavlink_bridge import bridge as B
 from mavlink_bridge.params import MAV_PARAM_TYPE_REAL32, Param, ParamTable
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+sys.path.insert(0, str(TOOLS))
 import fuzz_mavlink  # noqa: E402
 
 BUDGET = 8                        # small, so that 5 budgets fit the 64 KiB receive buffer with room

@@ -15,6 +15,7 @@ import scipy.optimize
 from numba import njit
 
 from flightstack import cilqr
+from repo import DATA
 
 # Params layout of both test problems: [nx, nu, A (nx*nx), B (nx*nu), Q diag (nx), R diag (nu),
 # Qf diag (nx), u_max, v_max].
@@ -223,7 +224,7 @@ def test_a_solve_does_not_hold_the_gil(vehicle):
     GIL-holding solve would freeze it: its CPU time would stop)."""
     from flightstack.planning import rhno
 
-    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    data = np.load(DATA / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
     solver = cilqr.Solver(rhno.problem(vehicle), data["stage"].shape[0],
                           cilqr.Settings(max_iterations=40, max_outer=10, cost_tolerance=1e-12,
@@ -256,7 +257,7 @@ def test_planner_ocp_reaches_the_ipopt_optimum(vehicle):
     convergence reaches the cost IPOPT found on the same problem, to 1e-6 relative."""
     from flightstack.planning import rhno
 
-    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    data = np.load(DATA / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))      # as stored (data/README.md)
     settings = cilqr.Settings(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constraint_tolerance=1e-6)
     result = cilqr.Solver(rhno.problem(vehicle), 300, settings).solve(
@@ -272,7 +273,7 @@ def test_parallel_linearization_changes_nothing_but_time(vehicle):
     steps are independent, so the iterates are bit for bit those of one thread."""
     from flightstack.planning import rhno
 
-    data = np.load(Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz")
+    data = np.load(DATA / "rhno_ocp_paper_t34s.npz")
     P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
     results = []
     for threads in (1, 2):

@@ -13,8 +13,9 @@ from flightstack import cilqr
 from flightstack.cilqr import kernels
 
 from test_cilqr import _problem      # the box-constrained LQ test problem (sizes 2x1 and 4x2 there)
+from repo import DATA
 
-DATA = Path(__file__).parent / "data" / "rhno_ocp_paper_t34s.npz"
+DATA = DATA / "rhno_ocp_paper_t34s.npz"
 MIN_PIVOT = 1e-14
 
 

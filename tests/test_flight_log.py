@@ -31,9 +31,6 @@ from mavlink_helpers import (  # sets MAVLINK20 first
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 from scipy.spatial.transform import Rotation
-from test_ulog import (
-    _cli,  # pyulog's command-line tools, found as the writer's tests find them
-)
 
 from flightstack.logging import ULogWriter
 from flightstack.vehicle.params import load_vehicle
@@ -42,10 +39,11 @@ from sitl.cli import main
 from flightstack.logging.logger import LoggerState
 from flightstack.logging.topics import LogProfile
 from sitl.runner import run_scenario
+from repo import REPO
+from repo import pyulog_cli as _cli  # pyulog's command-line tools
 
 pyulog = pytest.importorskip("pyulog", reason="pyulog (the ULog reader used as oracle) is not installed")
 
-REPO = Path(__file__).resolve().parent.parent
 NAN = float("nan")
 PX4_TOPICS = {"vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity",
               "vehicle_local_position_setpoint", "vehicle_attitude_setpoint", "actuator_motors",

@@ -19,11 +19,11 @@ from pymavlink import mavutil  # noqa: E402 (after client: MAVLink 2)
 
 from flightstack.vehicle.params import load_vehicle
 from sitl.serve import ServeConfig, SitlServer
+from repo import TESTS
 
 pytest.importorskip("MAVProxy")
 
 ML = mavutil.mavlink
-TESTS = Path(__file__).resolve().parent
 MISSION_FILE = TESTS / "data" / "mission_qgc_wpl110.txt"
 #: DO_SET_MODE's param2, param3 for AUTO.MISSION (PX4's main and sub mode). MAVProxy's `mode MISSION`
 #: fails against any PX4 ("required argument is not a float": its mode table gives pymavlink's

@@ -9,8 +9,9 @@ import re
 from pathlib import Path
 
 import pytest
+from repo import REPO
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = REPO / "README.md"
 
 #: README row label -> the metric keys its cell holds ("a / b" cells hold two).
 ROWS = {

@@ -13,7 +13,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo import REPO
+
+ROOT = REPO
 
 _PROBE = r"""
 import json, sys

@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from repo import REPO
 
-PAPER_DIR = Path(__file__).resolve().parents[1] / "docs" / "paper"
+PAPER_DIR = REPO / "docs" / "paper"
 #: Table row label -> metric key (the rows the runs' metrics fill).
 ROWS = {
     "Mean pos [m]": "pos_err_mean_m", "RMS pos [m]": "pos_err_rms_m",

@@ -3,8 +3,9 @@ list in docs/clients.md are made from the declarations and must say what a groun
 
 import sys
 from pathlib import Path
+from repo import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 sys.path.insert(0, str(ROOT / "tools"))
 
 

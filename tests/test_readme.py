@@ -2,8 +2,9 @@
 
 import re
 from pathlib import Path
+from repo import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 
 
 def test_ci_runs_readme_test_command():

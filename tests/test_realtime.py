@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo import REPO
+
+ROOT = REPO
 sys.path.insert(0, str(ROOT / "tools"))
 
 from flightstack.runtime.stall import STAGE_CALLS  # noqa: E402

@@ -14,6 +14,7 @@ from flightstack.vehicle.params import load_vehicle
 from sitl.failures import FailureEvent
 from sitl.plant import Plant, PlantState
 from sitl.runner import run_scenario
+from repo import TOOLS
 
 CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 
@@ -122,7 +123,7 @@ def _quasi_static_excursion(v, failed):
     """tools/recovery_excursion.py's estimate for a turn on the shaped profile with zero torque."""
     import sys
     from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    sys.path.insert(0, str(TOOLS))
     import recovery_excursion
     return recovery_excursion.excursion(v, failed, RecoveryAttitudes(v))["zero_torque"]["excursion_m"]
 

@@ -8,7 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from repo import TOOLS
+
+sys.path.insert(0, str(TOOLS))
 import reproduce_paper  # noqa: E402
 
 FIGURES = ["fig2_reference", "fig3_u_act_mbno", "fig4_u_act_cilqr", "fig5_errors", "fig6_delta_u"]

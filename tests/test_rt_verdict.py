@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo import REPO
+
+ROOT = REPO
 sys.path.insert(0, str(ROOT / "tools"))
 
 import rt_budget  # noqa: E402

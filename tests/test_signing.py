@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as ML
 from flightstack.vehicle.params import load_vehicle
 from sitl.cli import main
 from sitl.serve import ServeConfig, SitlServer
+from repo import TOOLS
 
 #: The spec's epoch, 2015-01-01 00:00:00 UTC, as a Unix time (written out, not computed by our code).
 EPOCH_2015 = 1420070400
@@ -336,7 +337,7 @@ def test_unsafe_fuzz_burst_against_signed_only_changes_nothing_and_every_protoco
     """10,000 fuzz datagrams with state-changing messages addressed to the vehicle (--unsafe), none
     signed: nothing reaches a handler but HEARTBEAT and radio status, nothing changes, and a signed
     ground station gets every protocol's answer within 1 s after."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    sys.path.insert(0, str(TOOLS))
     import fuzz_mavlink
     server, key = signed_only
     station = fuzz_mavlink.GroundStation(server.config.gcs_port, 255, key)

@@ -20,8 +20,9 @@ from flightstack.messages import TelemetrySnapshot
 from flightstack.navigation.commander import Commander
 from mavlink_bridge.params import decode_value, encode_value
 from mavlink_bridge.streams import heartbeat
+from repo import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 #: The issue's target for a cold start's first HEARTBEAT [s] (docs/startup.md).
 FIRST_HEARTBEAT_TARGET_S = 10.0
 

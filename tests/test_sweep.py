@@ -20,8 +20,9 @@ import scipy.stats
 
 from sitl.sweep import Engine, RunStatus, SweepConfigError, is_wall_clock_metric, load_sweep, parse_sweep, run_sweep
 from sitl.sweep.results import STORE
+from repo import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 TINY = """
 [sweep]
 name = "tiny"

@@ -5,13 +5,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from repo import pyulog_cli as _cli  # pyulog's command-line tools
 
 from flightstack.logging.ulog import (
     HEADER_MAGIC,
@@ -179,14 +179,6 @@ def test_truncated_file_reads_up_to_last_whole_record(
             reference = full.get_dataset(name).data
             for field in reference if count else ():
                 np.testing.assert_array_equal(data[field], reference[field][:count])
-
-
-def _cli(tool: str) -> str:
-    path = Path(sys.executable).with_name(tool)
-    found = str(path) if path.exists() else shutil.which(tool)
-    if found is None:
-        pytest.skip(f"{tool} (pyulog's command-line tool) is not on the path")
-    return found
 
 
 def test_pyulog_command_line_tools(flight_log: tuple[Path, list[int]], tmp_path: Path) -> None:

@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo import REPO
 
 pyulog = pytest.importorskip("pyulog")
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPO
 
 #: Fields that hold wall-clock time (solve times, slack): they differ between identical runs.
 WALL_CLOCK_FIELDS = {("rhno_planner_status", "last_solve_ms"), ("rhno_planner_status", "last_slack_ms")}

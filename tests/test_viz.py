@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from repo import TESTS
+
 rr = pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed")
 pytest.importorskip("datafusion", reason="reading recordings back needs rerun-sdk[catalog] (the test extra)")
 
@@ -23,7 +25,7 @@ from flightstack.vehicle.params import load_vehicle  # noqa: E402
 from sitl import viz  # noqa: E402
 from sitl.cli import main  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(TESTS))
 from headless_browser import HeadlessChromium, chromium_path  # noqa: E402
 
 VEHICLE = load_vehicle()
