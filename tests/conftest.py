@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -24,3 +26,13 @@ def sitl(tmp_path):
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+SYSTEM_TESTS = Path(__file__).resolve().parent / "system"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Everything under tests/system/ is a system test (marked by where it lives, not by hand)."""
+    for item in items:
+        if SYSTEM_TESTS in Path(str(item.fspath)).resolve().parents:
+            item.add_marker(pytest.mark.system)

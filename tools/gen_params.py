@@ -32,7 +32,7 @@ HEADER = """# Parameters
 Every parameter a ground station reads from `python -m sitl serve` (PARAM protocol; QGroundControl's
 `.params` files with `--load-params` / `--save-params`), with its default for the OmniOcta, range,
 unit and meaning. Each is declared once, in `flightstack/params/<module>.py`; this file is generated
-from the declarations by `python tools/gen_params.py`; do not edit by hand (`tests/test_params_doc.py`
+from the declarations by `python tools/gen_params.py`; do not edit by hand (`tests/unit/docs/test_params_doc.py`
 fails when this file, the declarations and the served table disagree). A default marked * is
 vehicle data or the server's configuration (the note says where from); a read-only parameter's
 range is its value.

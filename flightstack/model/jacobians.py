@@ -4,7 +4,7 @@ Attitude perturbations are right (body-frame) perturbations, R = R_bar Exp(dthet
 planner's tangent-space state. The model's derivatives (``rhno``) call these 300 times per
 linearization, so they write into arrays the caller owns (``*_into``) and allocate nothing; the
 small (3, 3) temporaries they need come from a caller's scratch vector ``work``. The whole model's
-derivatives are checked against finite differences in ``tests/test_jacobians.py``.
+derivatives are checked against finite differences in ``tests/unit/flightstack/model/test_jacobians.py``.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from flightstack.params import ParamDecl, ParamType
 _GAINS = "the vehicle file's [controller] table"
 
 PARAMS = (
-    # The order is flightstack.allocation.registry's (tests/test_params_doc.py checks it).
+    # The order is flightstack.allocation.registry's (tests/unit/docs/test_params_doc.py checks it).
     ParamDecl("CA_ALLOCATOR", ParamType.INT32, 0, 0, 5, "",
               "control allocation: 0 mbno, 1 cilqr, 2 pinv, 3 seqdesat, 4 rateqp, 5 asym1 (switchable in flight)"),
     ParamDecl("CTL_POS_P", ParamType.REAL32, None, 0.0, 500.0, "N/m", "position gain K_p", _GAINS),

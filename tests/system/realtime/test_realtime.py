@@ -9,7 +9,6 @@ and enforced only there, with --absolute. Not part of the default suite: it take
 """
 
 import sys
-from pathlib import Path
 
 import pytest
 

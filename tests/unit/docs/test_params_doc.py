@@ -2,7 +2,6 @@
 list in docs/clients.md are made from the declarations and must say what a ground station reads."""
 
 import sys
-from pathlib import Path
 from repo import REPO
 
 ROOT = REPO

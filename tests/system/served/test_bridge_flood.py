@@ -4,7 +4,6 @@ every protocol answering a normal ground station afterwards. Real UDP on loopbac
 import socket
 import sys
 import time
-from pathlib import Path
 
 import pytest
 

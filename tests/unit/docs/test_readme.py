@@ -1,7 +1,6 @@
 """README's quick start and CI must run the same test command."""
 
 import re
-from pathlib import Path
 from repo import REPO
 
 ROOT = REPO

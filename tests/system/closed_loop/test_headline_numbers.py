@@ -6,7 +6,6 @@ digit), so that a change that moves a headline number fails here until the READM
 solve-time row is wall-clock and left out."""
 
 import re
-from pathlib import Path
 
 import pytest
 from repo import REPO

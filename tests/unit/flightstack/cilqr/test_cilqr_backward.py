@@ -4,7 +4,6 @@ recursion (``numpy.linalg.solve`` on the textbook formulas), on random problems 
 stored problem (tests/data/README.md), and the whole solve with either backward pass.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest

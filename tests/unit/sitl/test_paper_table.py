@@ -4,7 +4,6 @@ plain numpy and scipy (independently of sitl.metrics) agree with them."""
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest

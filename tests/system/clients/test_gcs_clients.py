@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from mavlink_bridge.client import command, free_udp_ports, wait
+from mavlink_bridge.client import free_udp_ports
 from pymavlink import mavutil  # noqa: E402 (after client: MAVLink 2)
 
 from flightstack.vehicle.params import load_vehicle

@@ -7,7 +7,6 @@
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 

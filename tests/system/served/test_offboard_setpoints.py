@@ -14,7 +14,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mavlink_helpers import command, start_sitl, wait  # sets MAVLINK20 first
-from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as ML
 
 from flightstack.navigation import Commander, NavMode

@@ -4,7 +4,6 @@ checks on reports built by hand, and the stall injector in a lockstep flight."""
 
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
