@@ -12,6 +12,7 @@ from typing import Callable
 
 from flightstack.planning import rhno
 from flightstack.health.failures import DetectionMode, FailureSettings
+from flightstack.control.gyro_filter import GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
 from flightstack.planning.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.health.recovery import RecoverySettings
@@ -157,7 +158,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
                           log_profile=PROFILE_NAMES[args.log_profile], thrust_gain=_thrust_gain_options(args),
-                          **realism, **failures)
+                          gyro_filter=_gyro_filter_options(args), **realism, **failures)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -218,6 +219,21 @@ def _thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
     mode = default.mode if args.thrust_gain is None else THRUST_GAIN_MODES[args.thrust_gain]
     try:
         return ThrustGainSettings(mode=mode, half_life=args.thrust_gain_half_life)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+# --- the gyro low-pass (issue 24) ---------------------------------------------------------------
+def _add_gyro_filter_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("gyro low-pass (docs/rate_filter.md)")
+    group.add_argument("--gyro-cutoff", type=float, default=GyroFilterSettings.cutoff_hz, metavar="HZ",
+                       help="cutoff of the 2nd-order Butterworth low-pass on the controllers' angular velocity "
+                            "[Hz]; 0 disables it (IMU_GYRO_CUTOFF)")
+
+
+def _gyro_filter_options(args: argparse.Namespace) -> GyroFilterSettings:
+    try:
+        return GyroFilterSettings(cutoff_hz=args.gyro_cutoff)
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
@@ -551,6 +567,7 @@ def make_parser() -> argparse.ArgumentParser:
     _add_realism_options(run)
     _add_failure_options(run)
     _add_thrust_gain_options(run)
+    _add_gyro_filter_options(run)
     run.set_defaults(func=_cmd_run)
 
     serve = sub.add_parser("serve", help="run the vehicle in real time on MAVLink (UDP), for any ground station")

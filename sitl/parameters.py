@@ -35,7 +35,8 @@ SHAPER_FIELDS = {
 #: Parameters that set a field of one of the settings dataclasses the parts hold: name -> (the group,
 #: the field, the field's value from the parameter's). The groups: "failure" (flightstack.health.failures'
 #: FailureSettings), "recovery" (flightstack.health.recovery's RecoverySettings), "thrust_gain"
-#: (flightstack.estimation.thrust_gain's ThrustGainSettings).
+#: (flightstack.estimation.thrust_gain's ThrustGainSettings), "gyro_filter" (flightstack.control.gyro_filter's
+#: GyroFilterSettings).
 SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
     "FD_MOTOR_EN": ("failure", "mode", lambda v: DetectionMode(int(v))),
     "FD_KNOWN_DELAY": ("failure", "known_delay_ticks", int),
@@ -52,6 +53,7 @@ SETTINGS_FIELDS: dict[str, tuple[str, str, Callable[[float], object]]] = {
     "THR_EST_HALF": ("thrust_gain", "half_life", float),
     "THR_EST_MAX": ("thrust_gain", "bound", float),
     "THR_EST_RATE": ("thrust_gain", "rate", float),
+    "IMU_GYRO_CUTOFF": ("gyro_filter", "cutoff_hz", float),
 }
 
 

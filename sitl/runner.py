@@ -16,6 +16,7 @@ from flightstack.allocation import ALLOCATOR_NAMES, allocator_spec
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.estimation import EkfEstimator
 from flightstack.estimation.truth import Estimator
+from flightstack.control.gyro_filter import GyroFilter, GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainEstimator, ThrustGainMode, ThrustGainSettings
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
 from flightstack.jit import CompileWatch
@@ -121,7 +122,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
           sensors: SensorSpec | None = None, wind: WindSpec | None = None,
           failure: FailureSettings | None = None,
           recovery: RecoverySettings | None = None,
-          thrust_gain: ThrustGainSettings | None = None) -> tuple[FlightStack, Plant]:
+          thrust_gain: ThrustGainSettings | None = None,
+          gyro_filter: GyroFilterSettings | None = None) -> tuple[FlightStack, Plant]:
     """Wire a plant at rest at the scenario's start and a flight stack tracking its trajectory.
 
     allocator: a registry name; "cilqr" adds the CiLQR planner as the allocator's nullspace reference source.
@@ -133,6 +135,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     recovery: the feasible-attitude recovery's settings (flightstack.health.recovery; default the parameters').
     thrust_gain: the motor-gain estimator's settings (flightstack.estimation.thrust_gain; default the
     parameters': learned in flight and allocated with).
+    gyro_filter: the low-pass on the controllers' angular velocity (flightstack.control.gyro_filter;
+    default the parameters', IMU_GYRO_CUTOFF).
     """
     spec = allocator_spec(allocator)
     _check_estimator(estimator)
@@ -159,7 +163,8 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
                                  emergency=setpoints.emergency_land, holds_emergency=setpoints.holds_emergency)
     stack = FlightStack(vehicle, setpoints, estimator=ekf if ekf is not None else Estimator(vehicle, hover.thrust.copy()),
                         allocator=allocator_stage, reference_source=source, health=health, recovery=setpoints,
-                        thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(estimator, thrust_gain)))
+                        thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(estimator, thrust_gain)),
+                        gyro_filter=GyroFilter(vehicle, gyro_filter or GyroFilterSettings()))
     # The ground at z = 0, as in serve: a vehicle that comes down stops there (sitl.plant.GroundContact).
     return stack, Plant(truth or vehicle, state, substeps=substeps, noise=noise, seed=seed, sensor_suite=suite,
                         wind=field, ground=True)
@@ -175,12 +180,13 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
                  wind: WindSpec | None = None, fail_motor: list[FailureEvent] | tuple = (),
                  failure: FailureSettings | None = None, low_latency_idle: bool = False,
                  recovery: RecoverySettings | None = None,
-                 thrust_gain: ThrustGainSettings | None = None) -> RunResult:
+                 thrust_gain: ThrustGainSettings | None = None,
+                 gyro_filter: GyroFilterSettings | None = None) -> RunResult:
     """Run a scenario to the end (or for ``duration`` seconds) and compute its metrics.
 
     mismatch: the plant flies ``mismatch.truth``, the stack ``vehicle`` (recorded in the metrics).
     ulog_path: also write a ULog flight log there (PX4 topics, ``log_profile`` rates).
-    estimator, sensors, wind, failure, recovery, thrust_gain: as for :func:`build`.
+    estimator, sensors, wind, failure, recovery, thrust_gain, gyro_filter: as for :func:`build`.
     fail_motor: motor failures (sitl.failures.FailureEvent) injected into the plant at their time.
     low_latency_idle: in real time, keep idle CPUs polling while the loop runs
     (``flightstack.runtime.low_latency_idle``).
@@ -194,7 +200,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         stack, plant = build(vehicle, scenario, allocator, substeps, noise, seed, planner, realtime,
                              truth=None if mismatch is None else mismatch.truth, estimator=estimator,
                              sensors=sensors, wind=wind, failure=failure, recovery=recovery,
-                             thrust_gain=thrust_gain)
+                             thrust_gain=thrust_gain, gyro_filter=gyro_filter)
     injector = FailureInjector(plant, stack.health, vehicle.dt, [dataclasses.replace(e) for e in fail_motor])
     scheduling = None
     realtime_scope = contextlib.ExitStack()        # the thread's scheduling restored after the loop
@@ -256,6 +262,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
         "clock_slip_s": clock.slip,
         "loop_scheduling": None if scheduling is None else scheduling.policy,
         "allocation_status_counts": {s.name: n for s, n in stack.allocator.status_counts.items()},
+        **stack.gyro_filter.metrics(),
     })
     if mismatch is not None:
         metrics["mismatch"] = mismatch.record()
@@ -291,7 +298,7 @@ def _scenario_flight_log(stack: FlightStack, planner: CiLQRPlanner | None, path:
     # parameters are the defaults the served vehicle would start with), and SDLOG_MODE as PX4 logs it.
     settings = planner.settings if planner is not None else PlannerSettings()
     groups = {"failure": stack.health.settings, "recovery": stack.recovery.settings,
-              "thrust_gain": stack.thrust_gain.settings}
+              "thrust_gain": stack.thrust_gain.settings, "gyro_filter": stack.gyro_filter.settings}
     params = log_values(parameter_values(allocator, stack.controller.gains, settings, CommanderParams(), groups, profile))
     params.append(("SDLOG_MODE", int(LogMode.ALWAYS)))
     ulog = FlightLogger(FlightLogConfig(stack.vehicle, LogMode.ALWAYS, profile, path=path),

@@ -22,6 +22,7 @@ from flightstack.navigation import Commander, CommanderParams
 from flightstack.navigation.status import DataLinkLossAction
 from flightstack.params import DECLARATIONS
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
+from flightstack.control.gyro_filter import GyroFilter, GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings
@@ -103,6 +104,7 @@ class ServeConfig:
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
     recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
+    gyro_filter: GyroFilterSettings | None = None  # the controllers' gyro low-pass (default: the parameters')
 
 
 class SitlServer:
@@ -139,7 +141,8 @@ class SitlServer:
             # MBNO alone allocates without the planner's thrust margin (a switch to it in flight keeps it)
             allocator=AllocatorStage(vehicle, algorithm=None if cfg.allocator == "mbno" else self._make_algorithm(cfg.allocator)),
             health=health, recovery=self.recovery,
-            thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None)))
+            thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None)),
+            gyro_filter=GyroFilter(vehicle, cfg.gyro_filter or GyroFilterSettings()))
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
@@ -332,7 +335,8 @@ class SitlServer:
     def _settings_groups(self) -> dict[str, Callable[[], object]]:
         """The settings objects of sitl.parameters.SETTINGS_FIELDS' groups, read when a parameter is set."""
         return {"failure": lambda: self.stack.health.settings, "recovery": lambda: self.recovery.settings,
-                "thrust_gain": lambda: self.stack.thrust_gain.settings}
+                "thrust_gain": lambda: self.stack.thrust_gain.settings,
+                "gyro_filter": lambda: self.stack.gyro_filter.settings}
 
     def _build_params(self) -> ParamTable:
         """The served table, in the declarations' order. A parameter bound without a setter is read

@@ -15,10 +15,10 @@ class EkfEstimator(Estimator):
     """update(sensors) -> StateEstimate from the IMU and aids (never the SensorData's truth fields);
     the motor observer (``observe_command``) is the truth estimator's, unchanged.
 
-    The angular velocity handed on is the latest gyro sample minus the estimated bias, unfiltered:
-    PX4 low-passes it for the rate loop (IMU_GYRO_CUTOFF, 40 Hz), but this controller's rate gain
-    (K_w / J ~ 625 rad/s on the OmniOcta) leaves no room for that lag (tried: the paper run
-    diverges); the rest is the EKF's state at the tick.
+    The angular velocity handed on is the latest gyro sample minus the estimated bias, unfiltered
+    (the failure detector and the motor-gain estimator difference it against the motor observer);
+    the control laws see it through the flight stack's gyro low-pass, IMU_GYRO_CUTOFF
+    (flightstack.control.gyro_filter, docs/rate_filter.md). The rest is the EKF's state at the tick.
     """
 
     def __init__(self, vehicle: VehicleParams, params: EkfParams, position: np.ndarray, attitude: np.ndarray,

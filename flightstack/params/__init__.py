@@ -45,9 +45,10 @@ class ParamDecl:
 
 
 def _collect() -> dict[str, tuple[str, ParamDecl]]:
-    from flightstack.params import commander, control, failure, land_detector, planner, shaper, system, thrust_gain
+    from flightstack.params import (commander, control, failure, gyro_filter, land_detector, planner, shaper, system,
+                                   thrust_gain)
     table: dict[str, tuple[str, ParamDecl]] = {}
-    for module in (control, planner, commander, land_detector, shaper, system, failure, thrust_gain):
+    for module in (control, gyro_filter, planner, commander, land_detector, shaper, system, failure, thrust_gain):
         group = module.__name__.rsplit(".", 1)[-1]
         for decl in module.PARAMS:
             if decl.name in table:
@@ -66,8 +67,8 @@ def declaration(name: str) -> ParamDecl:
 
 
 def group_of(name: str) -> str:
-    """The module that declares ``name`` (control, planner, commander, land_detector, shaper, system, failure,
-    thrust_gain)."""
+    """The module that declares ``name`` (control, gyro_filter, planner, commander, land_detector, shaper, system,
+    failure, thrust_gain)."""
     return _TABLE[name][0]
 
 

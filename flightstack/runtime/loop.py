@@ -15,6 +15,7 @@ import numpy as np
 
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.control.controller import Controller
+from flightstack.control.gyro_filter import GyroFilter
 from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import SATURATING_STATUSES, ThrustGainEstimate, ThrustGainEstimator
 from flightstack.estimation.truth import Estimator
@@ -78,6 +79,9 @@ class FlightStack:
     recovery: told when the known failed motors change (None: nothing is).
     thrust_gain: each motor's thrust gain, learned in flight and allocated with (default: the
         parameters' settings, THR_EST_*).
+    gyro_filter: the low-pass on the angular velocity the control laws (the controller and the
+        planner) see (default: the parameters' settings, IMU_GYRO_CUTOFF; docs/rate_filter.md). Its
+        time counts in the "estimator" stage (PX4: the sensors module filters it).
 
     ``perf`` holds each stage's time per tick (``TICK_STAGES``).
     """
@@ -87,7 +91,7 @@ class FlightStack:
                  allocator: AllocatorStage | None = None,
                  reference_source: NullspaceReferenceSource | None = None,
                  health: MotorFailureMonitor | None = None, recovery: FailureListener | None = None,
-                 thrust_gain: ThrustGainEstimator | None = None) -> None:
+                 thrust_gain: ThrustGainEstimator | None = None, gyro_filter: GyroFilter | None = None) -> None:
         self.vehicle = vehicle
         self.allocator = allocator if allocator is not None else AllocatorStage(vehicle)
         # The default observer starts at the allocator's first command (its hover allocation).
@@ -97,6 +101,7 @@ class FlightStack:
         self.health = health
         self.recovery = recovery
         self.thrust_gain = thrust_gain if thrust_gain is not None else ThrustGainEstimator(vehicle)
+        self.gyro_filter = gyro_filter if gyro_filter is not None else GyroFilter(vehicle)
         self._reference_source = None
         self.reference_source = reference_source
         self.perf = PerfCounters(TICK_STAGES)
@@ -163,6 +168,8 @@ class FlightStack:
                 estimate = self._apply_motor_bounds(change, estimate)
                 if self.recovery is not None:
                     self.recovery.motors_changed(k, change.failed, estimate)
+        # Every tick, idle too, so that the filter is settled when the motors start.
+        control_estimate = self.gyro_filter.update(estimate)
         t1 = clock()
         reference = self.setpoint_source.update(k, estimate)
         t2 = clock()
@@ -177,10 +184,10 @@ class FlightStack:
             record(5, clock() - t0)
             return out
         integral = self.controller.position_integral
-        wrench = self.controller.update(estimate, reference)
+        wrench = self.controller.update(control_estimate, reference)
         t3 = clock()
         x_ref = None if self.reference_source is None else self.reference_source.reference(
-            k, self._planner_estimate(estimate), integral)
+            k, self._planner_estimate(control_estimate), integral)
         if reference.overrides_wrench:
             # The planner predicts the closed loop of the controller's laws, not a wrench given from
             # outside: MBNO allocates it (the planner still sees the tick, through after_tick).

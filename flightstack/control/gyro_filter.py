@@ -1,0 +1,160 @@
+"""The gyro low-pass: the angular velocity the control laws use, filtered as PX4's sensors module
+filters it for the rate controller (IMU_GYRO_CUTOFF; docs/rate_filter.md).
+
+A second-order Butterworth low-pass per axis, PX4's ``math::LowPassFilter2p``: the bilinear
+transform with the cutoff pre-warped (so its response is scipy.signal's ``butter(2, fc, fs=fs)``),
+in direct form II,
+
+    d0 = x - a1 d1 - a2 d2,    y = b0 d0 + b1 d1 + b2 d2,    (d2, d1) <- (d1, d0),
+
+with ohm = tan(pi fc / fs), c = 1 + sqrt(2) ohm + ohm^2:
+b0 = b2 = ohm^2 / c, b1 = 2 b0, a1 = 2 (ohm^2 - 1) / c, a2 = (1 - sqrt(2) ohm + ohm^2) / c.
+fs is the loop rate (1 / vehicle.dt). A cutoff of 0 (or at or above fs / 2, where the design has no
+meaning, as PX4's) disables it: y = x.
+
+The filter starts at the first finite sample (its state set so that a constant input is its steady
+state, PX4's ``reset``), and a change of the cutoff (a PARAM_SET, read at the loop's next tick)
+re-designs it and starts it again at its last output, so the rate the controller sees does not step.
+A sample with a non-finite component is rejected: the state is kept, the output is the last one,
+and the rejection is counted (before a first finite sample the input passes unchanged: there is
+nothing to hold).
+
+What is filtered: the estimate the control laws see (the controller, and the CiLQR planner that
+predicts them). The estimator's other consumers (the failure detector, the motor-gain estimator, the
+setpoint sources) keep the estimator's rate: they difference the motion against the motor
+observer's thrust and must not see the rate delayed against it (PX4's estimator and failure
+detection likewise run on the unfiltered IMU).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from flightstack.jit import KERNEL
+from flightstack.messages import StateEstimate
+from flightstack.params import default
+from flightstack.vehicle.params import VehicleParams
+
+# coefficient slots of the (5,) array
+_B0, _B1, _B2, _A1, _A2 = range(5)
+
+
+@dataclass
+class GyroFilterSettings:
+    """The filter's settings (flightstack/params/gyro_filter.py)."""
+
+    cutoff_hz: float = default("IMU_GYRO_CUTOFF")      # Hz; 0 disables
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(float(self.cutoff_hz)) and float(self.cutoff_hz) >= 0.0):
+            raise ValueError(f"gyro filter cutoff must be a finite frequency >= 0 Hz, got {self.cutoff_hz!r}")
+
+
+def lowpass2p_coefficients(sample_hz: float, cutoff_hz: float) -> np.ndarray:
+    """[b0, b1, b2, a1, a2] of the second-order Butterworth low-pass (a0 = 1); the identity
+    [1, 0, 0, 0, 0] when the filter is disabled (cutoff <= 0 or >= sample_hz / 2)."""
+    if not (sample_hz > 0.0 and 0.0 < cutoff_hz < 0.5 * sample_hz):
+        return np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    ohm = math.tan(math.pi * cutoff_hz / sample_hz)
+    c = 1.0 + 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm
+    b0 = ohm * ohm / c
+    return np.array([b0, 2.0 * b0, b0, 2.0 * (ohm * ohm - 1.0) / c,
+                     (1.0 - 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm) / c])
+
+
+@njit(**KERNEL)
+def lowpass2p_reset(delay, coefficients, sample):
+    """delay (m, 2) set so that ``sample`` (m,) is the steady state; returns nothing."""
+    gain = 1.0 + coefficients[3] + coefficients[4]      # = b0 + b1 + b2 (unit DC gain)
+    for i in range(sample.shape[0]):
+        delay[i, 0] = sample[i] / gain
+        delay[i, 1] = sample[i] / gain
+
+
+@njit(**KERNEL)
+def lowpass2p_step(delay, coefficients, sample, out):
+    """One sample of the filter per component of ``sample`` (m,) into ``out``; returns False (and
+    changes nothing) when a component is not finite."""
+    m = sample.shape[0]
+    for i in range(m):
+        if not np.isfinite(sample[i]):
+            return False
+    b0, b1, b2, a1, a2 = coefficients[0], coefficients[1], coefficients[2], coefficients[3], coefficients[4]
+    for i in range(m):
+        d1, d2 = delay[i, 0], delay[i, 1]
+        d0 = sample[i] - a1 * d1 - a2 * d2
+        out[i] = b0 * d0 + b1 * d1 + b2 * d2
+        delay[i, 1] = d1
+        delay[i, 0] = d0
+    return True
+
+
+class GyroFilter:
+    """period: every tick. ``update(estimate)`` -> the estimate with its angular velocity filtered
+    (disabled: passed through, a non-finite sample still rejected).
+
+    ``settings.cutoff_hz`` may be set from another thread (a PARAM_SET); the filter reads it at its
+    next update, on the loop thread, and re-designs itself there (a tick boundary).
+    """
+
+    period_ticks = 1
+
+    def __init__(self, vehicle: VehicleParams, settings: GyroFilterSettings | None = None) -> None:
+        self.sample_hz = 1.0 / vehicle.dt        # the loop rate: one sample a tick
+        self.settings = settings or GyroFilterSettings()
+        self.rejected = 0                     # non-finite samples rejected
+        self._delay = np.zeros((3, 2))
+        self._output = np.zeros(3)
+        self._started = False
+        self._design(float(self.settings.cutoff_hz))
+
+    def _design(self, cutoff_hz: float) -> None:
+        self.cutoff_in_use = cutoff_hz
+        self.coefficients = lowpass2p_coefficients(self.sample_hz, cutoff_hz)
+        self.enabled = bool(self.coefficients[_B0] != 1.0)
+
+    def reset(self, sample: np.ndarray) -> None:
+        """Start again at ``sample`` (3,) (finite): the output is ``sample`` until the input moves."""
+        sample = np.ascontiguousarray(sample, dtype=float)
+        lowpass2p_reset(self._delay, self.coefficients, sample)
+        self._output = sample.copy()
+        self._started = True
+
+    def filter(self, rate: np.ndarray) -> np.ndarray:
+        """The filtered angular velocity (3,) [rad/s] for this tick's ``rate`` (3,) [rad/s] (a new array)."""
+        cutoff = float(self.settings.cutoff_hz)
+        if cutoff != self.cutoff_in_use:
+            self._design(cutoff)
+            if self._started:
+                self.reset(self._output)
+        rate = np.ascontiguousarray(rate, dtype=float)
+        if rate.shape != (3,):
+            # a malformed estimate must not stop the loop (nor be read past its end): rejected like a NaN
+            self.rejected += 1
+            return self._output.copy() if self._started else np.full(3, np.nan)
+        if not self._started:
+            if not np.all(np.isfinite(rate)):
+                self.rejected += 1
+                return rate.copy()
+            self.reset(rate)
+            return self._output.copy()
+        out = np.empty(3)
+        if lowpass2p_step(self._delay, self.coefficients, rate, out):
+            self._output = out
+        else:
+            self.rejected += 1
+        return self._output.copy()
+
+    def update(self, estimate: StateEstimate) -> StateEstimate:
+        """The estimate the control laws use: ``estimate`` with its angular velocity filtered."""
+        rate = self.filter(estimate.angular_velocity)
+        return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude, rate,
+                             estimate.motor_thrust)
+
+    def metrics(self) -> dict:
+        """The metrics.json keys."""
+        return {"gyro_filter_cutoff_hz": self.cutoff_in_use, "gyro_filter_rejected": int(self.rejected)}

@@ -1,0 +1,14 @@
+"""Parameters of the gyro low-pass on the angular velocity the control laws use
+(flightstack/control/gyro_filter.py; docs/rate_filter.md). PX4's name, default, unit and range.
+
+PX4's IMU_DGYRO_CUTOFF (the D-term filter of its rate controller) is not declared: the attitude law
+here (flightstack/model/equations.py ``attitude_torque``) has no angular-acceleration feedback, so
+there is nothing for it to filter (docs/rate_filter.md)."""
+
+from flightstack.params import ParamDecl, ParamType
+
+PARAMS = (
+    ParamDecl("IMU_GYRO_CUTOFF", ParamType.REAL32, 40.0, 0.0, 1000.0, "Hz",
+              "gyro low-pass (2nd-order Butterworth) on the controllers' angular velocity: cutoff; "
+              "0, or at least half the loop rate, disables it (PX4)"),
+)
