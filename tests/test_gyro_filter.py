@@ -138,14 +138,15 @@ def _torque_commands(cutoff_hz: float, ticks: int = 750) -> np.ndarray:
     stack, plant = build(VEHICLE, get_scenario("hover"), "mbno", noise=SensorNoise(angular_velocity=sigma), seed=5,
                          gyro_filter=GyroFilterSettings(cutoff_hz=cutoff_hz))
     torques = []
-    SimulationLoop(stack, plant, LockstepClock(VEHICLE.dt), lambda k, out, c: torques.append(out.wrench.torque)).run(ticks)
+    SimulationLoop(stack, plant, LockstepClock(VEHICLE.dt), lambda k, out, c: torques.append(out.wrench.torque_body)).run(ticks)
     return np.array(torques)[250:]
 
 
 def _power_above(x: np.ndarray, frequency_hz: float) -> float:
-    spectrum = np.fft.rfft(x - x.mean(axis=0), axis=0)
-    f = np.fft.rfftfreq(x.shape[0], 1.0 / FS)
-    return float(np.sum(np.abs(spectrum[f > frequency_hz]) ** 2))
+    """Power of x's components above ``frequency_hz`` (Welch, Hann windows, linear trends removed:
+    the hover's slow settling must not leak into the band)."""
+    f, psd = signal.welch(x, fs=FS, nperseg=128, detrend="linear", axis=0)
+    return float(np.sum(psd[f > frequency_hz]))
 
 
 def test_in_the_closed_loop_the_filter_takes_the_gyro_noise_out_of_the_rate_command():
