@@ -1,6 +1,6 @@
 """Every declared parameter (flightstack.params.DECLARATIONS) bound to the part that holds it, for a
 run: each part binds its own (``param_bindings()``: the commander, the controller, the failure
-monitor, the recovery, the thrust-gain estimator, the planner's settings); the system's (the
+monitor, the recovery, the thrust-gain estimator, the gyro filter, the planner's settings); the system's (the
 allocator, the MAVLink identity, the log profile) are bound here. ``sitl serve`` serves the values
 and binds each to its setter; ``sitl run`` and the served flight log record them, as PX4's logger
 records every parameter at a log's start (Flight Review reads the configuration there).
@@ -40,7 +40,7 @@ def scenario_param_bindings(stack: FlightStack, allocator: str, planner: Planner
     so the commander's are the defaults a served vehicle starts with."""
     return [*Commander(stack.vehicle.dt).param_bindings(), *stack.controller.param_bindings(),
             *planner_param_bindings(lambda: planner), *stack.health.param_bindings(),
-            *stack.recovery.param_bindings(), *stack.thrust_gain.param_bindings(),
+            *stack.recovery.param_bindings(), *stack.thrust_gain.param_bindings(), *stack.gyro_filter.param_bindings(),
             *system_param_bindings(lambda: allocator, None, 1, lambda: profile, None)]
 
 

@@ -20,6 +20,7 @@ from flightstack.logging import LogLevel
 from flightstack.navigation import Commander, CommanderParams
 from flightstack.params import ParamBinding, bind_all, declaration
 from flightstack.health.failures import FailureSettings, MotorFailureMonitor
+from flightstack.control.gyro_filter import GyroFilter, GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings, planner_param_bindings
@@ -43,7 +44,7 @@ from flightstack.logging.topics import PROFILE_NAMES, LogProfile
 from sitl.loop import SimulationLoop
 from sitl.parameters import log_values, system_param_bindings
 from sitl.plant import Plant, PlantState
-from sitl.runner import realism, thrust_gain_settings
+from sitl.runner import rate_loop, realism, thrust_gain_settings
 from sitl.sensors import SensorSpec
 from sitl.wind import WindSpec
 
@@ -101,6 +102,7 @@ class ServeConfig:
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
     recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
+    gyro_filter: GyroFilterSettings | None = None  # the controllers' gyro low-pass (default: the sensing's, sitl.runner.rate_loop)
 
 
 class SitlServer:
@@ -108,8 +110,10 @@ class SitlServer:
 
     def __init__(self, vehicle: VehicleParams, config: ServeConfig | None = None,
                  planner_settings: PlannerSettings | None = None) -> None:
-        self.vehicle = vehicle
         self.config = cfg = config or ServeConfig()
+        # the rate loop of the sensing: with the EKF, the gyro low-pass and the gains tuned for it
+        vehicle, gyro_filter = rate_loop(vehicle, cfg.estimator, cfg.gyro_filter)
+        self.vehicle = vehicle
         allocator_spec(cfg.allocator)              # ValueError naming the choices
         if not cfg.speed > 0:
             raise ValueError(f"speed must be > 0, got {cfg.speed}")
@@ -137,7 +141,8 @@ class SitlServer:
             # MBNO alone allocates without the planner's thrust margin (a switch to it in flight keeps it)
             allocator=AllocatorStage(vehicle, algorithm=None if cfg.allocator == "mbno" else self._make_algorithm(cfg.allocator)),
             health=health, recovery=self.recovery,
-            thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None)))
+            thrust_gain=ThrustGainEstimator(vehicle, thrust_gain_settings(cfg.estimator, None)),
+            gyro_filter=GyroFilter(vehicle, gyro_filter))
         self.plant = Plant(vehicle, PlantState(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), np.zeros(n)),
                            ground=True, sensor_suite=suite, wind=wind)
         self._pending_source: object = ...          # set by the bridge thread, installed by the loop
@@ -283,7 +288,7 @@ class SitlServer:
         return [*self.commander.param_bindings(), *self.stack.controller.param_bindings(self._gains_changed),
                 *planner_param_bindings(lambda: self.planner_settings, self._set_model, self._set_max_iterations),
                 *self.stack.health.param_bindings(), *self.recovery.param_bindings(),
-                *self.stack.thrust_gain.param_bindings(),
+                *self.stack.thrust_gain.param_bindings(), *self.stack.gyro_filter.param_bindings(),
                 *system_param_bindings(lambda: self.allocator, self.set_allocator, self.config.sysid,
                                        lambda: PROFILE_NAMES[self.config.log_profile], self._set_log_profile)]
 

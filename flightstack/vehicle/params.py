@@ -8,6 +8,7 @@ constants; a bad file fails with :class:`VehicleConfigError` naming the field.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -57,6 +58,10 @@ class VehicleParams:
     rate_hz: float                   # Hz, the control loop rate
     source: str = ""                 # path of the file it came from
     battery: BatteryParams | None = None   # the [battery] table (None: the file has none)
+    #: the rate loop for a real gyro: the [filtered_rate_loop] table's attitude gains (the rest of
+    #: ``gains``), tuned for its gyro low-pass at ``filtered_gyro_cutoff_hz`` (None: the file has none)
+    filtered_gains: ControllerGains | None = None
+    filtered_gyro_cutoff_hz: float = 0.0   # Hz
     # Derived, filled in __post_init__:
     allocation_pinv: np.ndarray = field(init=False)   # (n, 6)
     nullspace: np.ndarray = field(init=False)         # (n, n - 6), orthonormal
@@ -156,6 +161,8 @@ VEHICLE_KEYS = {
     "battery": {"cells", "capacity", "internal_resistance", "cell_voltage_full", "cell_voltage_empty",
                 "rotor_diameter", "propulsion_efficiency", "air_density", "avionics_current"},
     "aerodynamics": {"rotor_drag", "body_drag_area"},   # plant data for the SITL's wind (sitl/wind.py)
+    # the rate loop for a real gyro: the attitude gains tuned for PX4's gyro low-pass (docs/rate_filter.md)
+    "filtered_rate_loop": {"gyro_cutoff_hz", "attitude_p", "attitude_d"},
 }
 
 
@@ -249,13 +256,26 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         attitude_p=_vector(ctrl, "attitude_p", "controller", 3, positive=True),
         attitude_d=_vector(ctrl, "attitude_d", "controller", 3, positive=True),
     )
+    filtered_gains, filtered_cutoff = _filtered_rate_loop(data, gains)
     name = data.get("vehicle", {}).get("name", Path(source).stem)
     return VehicleParams(
         name=str(name), mass=mass, inertia=np.ascontiguousarray(inertia), gravity=gravity,
         thrust_min=np.full(n, thrust_min), thrust_max=np.full(n, thrust_max),
         tau_rise=tau_rise, tau_fall=tau_fall, motor_discretization=discretization,
         allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source, battery=_battery(data),
+        filtered_gains=filtered_gains, filtered_gyro_cutoff_hz=filtered_cutoff,
     )
+
+
+def _filtered_rate_loop(data: dict, gains: ControllerGains) -> tuple[ControllerGains | None, float]:
+    """The [filtered_rate_loop] table: ``gains`` with its attitude gains, and its gyro cutoff [Hz]."""
+    table = data.get("filtered_rate_loop")
+    if table is None:
+        return None, 0.0
+    where = "filtered_rate_loop"
+    filtered = dataclasses.replace(gains, attitude_p=_vector(table, "attitude_p", where, 3, positive=True),
+                                   attitude_d=_vector(table, "attitude_d", where, 3, positive=True))
+    return filtered, _number(table, "gyro_cutoff_hz", where)
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from flightstack.control.gyro_filter import GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
 from flightstack.planning import rhno
 from flightstack.planning.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
@@ -23,10 +24,10 @@ from sitl.scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_
 
 #: run's options that can hold a bad value (choices are argparse's own check)
 OPTION_CHECKS: list[OptionCheck] = [
-        ("duration", *POSITIVE), ("substeps", *AT_LEAST_ONE), ("seed", in_range(0, 2**32 - 1), "in 0..2^32-1"),
-        ("max_iterations", *AT_LEAST_ONE), ("wrench_weight", *NON_NEGATIVE), ("smoothing", *NON_NEGATIVE),
-        ("thrust_margin", *NON_NEGATIVE), ("planner_threads", *AT_LEAST_ONE), ("time_budget", *POSITIVE),
-        *FAILURE_CHECKS,
+    ("duration", *POSITIVE), ("substeps", *AT_LEAST_ONE), ("seed", in_range(0, 2**32 - 1), "in 0..2^32-1"),
+    ("max_iterations", *AT_LEAST_ONE), ("wrench_weight", *NON_NEGATIVE), ("smoothing", *NON_NEGATIVE),
+    ("thrust_margin", *NON_NEGATIVE), ("planner_threads", *AT_LEAST_ONE), ("time_budget", *POSITIVE),
+    ("gyro_cutoff", *NON_NEGATIVE), *FAILURE_CHECKS,
 ]
 
 
@@ -69,6 +70,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_realism_options(run)
     add_failure_options(run)
     add_thrust_gain_options(run)
+    add_gyro_filter_options(run)
     run.set_defaults(func=cmd_run, option_checks=OPTION_CHECKS)
 
 
@@ -122,7 +124,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
                           log_profile=PROFILE_NAMES[args.log_profile], thrust_gain=thrust_gain_options(args),
-                          **realism, **failures)
+                          gyro_filter=gyro_filter_options(args), **realism, **failures)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -235,5 +237,25 @@ def thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
     mode = default.mode if args.thrust_gain is None else THRUST_GAIN_MODES[args.thrust_gain]
     try:
         return ThrustGainSettings(mode=mode, half_life=args.thrust_gain_half_life)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+# --- the gyro low-pass (issue 24) ---------------------------------------------------------------
+def add_gyro_filter_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("gyro low-pass (docs/rate_filter.md)")
+    group.add_argument("--gyro-cutoff", type=float, default=None, metavar="HZ",
+                       help="cutoff of the 2nd-order Butterworth low-pass on the controllers' angular velocity "
+                            "[Hz]; 0 disables it (IMU_GYRO_CUTOFF). Default: the sensing's, with the gains tuned "
+                            "for it: off with the truth estimator, the vehicle's [filtered_rate_loop] (40 Hz) "
+                            "with --estimator ekf")
+
+
+def gyro_filter_options(args: argparse.Namespace) -> GyroFilterSettings | None:
+    """--gyro-cutoff (None: the sensing's, sitl.runner.rate_loop)."""
+    if args.gyro_cutoff is None:
+        return None
+    try:
+        return GyroFilterSettings(cutoff_hz=args.gyro_cutoff)
     except ValueError as exc:
         raise CliError(str(exc)) from None

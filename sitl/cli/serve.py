@@ -16,16 +16,16 @@ from sitl.runner import ALLOCATORS
 
 #: serve's options that can hold a bad value (choices are argparse's own check)
 OPTION_CHECKS: list[OptionCheck] = [
-        ("speed", *POSITIVE), ("duration", *POSITIVE),
-        ("gcs_port", *PORT), ("gcs_local_port", *PORT), ("api_port", *PORT), ("api_local_port", *PORT),
-        ("sysid", *MAVLINK_ID), ("compid", *MAVLINK_ID),
-        ("host", is_address, "an IPv4 address or host name"), ("bind", is_address, "an IPv4 address or host name"),
-        ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
-        ("save_params", writable_parent, "a file in a writable directory"),
-        ("tlog", writable_parent, "a file in a writable directory"),
-        ("viz_grpc_port", *PORT), ("viz_web_port", *PORT),
-        ("viz_rrd", writable_parent, "a file in a writable directory"),
-        *FAILURE_CHECKS,
+    ("speed", *POSITIVE), ("duration", *POSITIVE),
+    ("gcs_port", *PORT), ("gcs_local_port", *PORT), ("api_port", *PORT), ("api_local_port", *PORT),
+    ("sysid", *MAVLINK_ID), ("compid", *MAVLINK_ID),
+    ("host", is_address, "an IPv4 address or host name"), ("bind", is_address, "an IPv4 address or host name"),
+    ("load_params", lambda p: Path(p).is_file(), "an existing QGroundControl .params file"),
+    ("save_params", writable_parent, "a file in a writable directory"),
+    ("tlog", writable_parent, "a file in a writable directory"),
+    ("viz_grpc_port", *PORT), ("viz_web_port", *PORT),
+    ("viz_rrd", writable_parent, "a file in a writable directory"),
+    *FAILURE_CHECKS,
 ]
 
 

@@ -82,6 +82,9 @@ def test_geometry_form_matches_moment_form(vehicle, raw):
     (lambda d: d["rotors"][2].update(moment=[0.1, "x", 0.2]), "rotors[2].moment"),
     (lambda d: d.update(rotors=d["rotors"][:5]), "rotors"),
     (lambda d: d["controller"].pop("attitude_p"), "controller.attitude_p"),
+    (lambda d: d["filtered_rate_loop"].update(attitude_d=[1.0, -1.0, 1.0]), "filtered_rate_loop.attitude_d"),
+    (lambda d: d["filtered_rate_loop"].update(gyro_cutoff_hz=-40.0), "filtered_rate_loop.gyro_cutoff_hz"),
+    (lambda d: d["filtered_rate_loop"].update(attitude_i=[1.0, 1.0, 1.0]), "filtered_rate_loop"),
 ])
 def test_bad_field_is_named(raw, mutate, field):
     data = copy.deepcopy(raw)
