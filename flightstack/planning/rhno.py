@@ -39,7 +39,27 @@ from flightstack.model.smallmat import mm, mtm, mtv, mv, mv_into
 from flightstack.vehicle.params import VehicleParams
 
 STAGE_SIZE = 24
+
+# -- The packed parameter vector P: pack_params writes it, the kernels read it by these names -------
+# (numba reads module-level integers as compile-time constants: naming a slot costs nothing)
+# The header, one number a slot:
+ROTORS = 0                 # n
+NULLSPACE_DIM = 1          # k = n - 6
+MASS = 2                   # kg
+GRAVITY = 3                # m/s^2
+DT = 4                     # s, the prediction step
+ALPHA_RISE = 5             # motor gain per step, rising (VehicleParams.motor_alphas)
+ALPHA_FALL = 6             # motor gain per step, falling
+SMOOTHING = 7              # N, eps of the smoothed motor kink (0: exact)
+POSITION_ERROR_MAX = 8     # m, the controller's saturation of e_p
+VELOCITY_ERROR_MAX = 9     # m/s, of e_v
+WRENCH_WEIGHT = 10         # 1/N^2, rho of the realized-wrench cost term (0: the paper's cost)
 HEADER = 11
+# Then the blocks, in order: the gains kp, kd, ki, kR, kw (3 each); J and J^-1 (9 each, row-major);
+# A (6 x n), A+ (n x 6), N (n x k); the bounds u_min + margin and u_max, and the increment weights (n each).
+GAINS = HEADER
+INERTIA = GAINS + 15
+ALLOCATION = INERTIA + 18
 
 
 def aux_size(n: int) -> int:
@@ -81,7 +101,7 @@ class ModelOptions:
 
 def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray | None = None,
                 u_max: np.ndarray | None = None) -> np.ndarray:
-    """Flatten everything the model needs into one float64 vector (layout: ``_unpack``).
+    """Flatten everything the model needs into one float64 vector (the layout above: ROTORS .. ALLOCATION).
 
     u_min, u_max: per-motor bounds (n,) [N] (default the vehicle's); a failed motor has [0, 0]. The
     constraint rows keep u_min + margin <= u_cmd <= u_max, the margin never lifting a pinned motor
@@ -98,9 +118,12 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray
     weights = np.ones(n) if options.increment_weights is None else np.asarray(options.increment_weights, float)
     if weights.shape != (n,) or np.any(weights <= 0):
         raise ValueError(f"increment_weights must be {n} positive numbers")
-    header = [n, k, vehicle.mass, vehicle.gravity, vehicle.dt, alpha_r, alpha_f, options.smoothing,
-              g.position_error_max, g.velocity_error_max, options.wrench_weight]
-    parts = [np.array(header, float), g.position_p, g.position_d, g.position_i, g.attitude_p, g.attitude_d,
+    header = np.empty(HEADER)
+    header[[ROTORS, NULLSPACE_DIM, MASS, GRAVITY, DT]] = n, k, vehicle.mass, vehicle.gravity, vehicle.dt
+    header[[ALPHA_RISE, ALPHA_FALL, SMOOTHING]] = alpha_r, alpha_f, options.smoothing
+    header[[POSITION_ERROR_MAX, VELOCITY_ERROR_MAX, WRENCH_WEIGHT]] = (g.position_error_max, g.velocity_error_max,
+                                                                       options.wrench_weight)
+    parts = [header, g.position_p, g.position_d, g.position_i, g.attitude_p, g.attitude_d,
              vehicle.inertia.ravel(), vehicle.inertia_inv.ravel(), vehicle.allocation_matrix.ravel(),
              vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(),
              np.minimum(u_min + options.thrust_margin, u_max), u_max, weights]
@@ -115,26 +138,30 @@ def _matrix(v, rows, cols):
 
 
 @njit(**KERNEL, inline='always')
+def _bounds_start(n, k):
+    """Where u_min + margin starts in P (then u_max, then the increment weights, n each)."""
+    return ALLOCATION + 12 * n + n * k
+
+
+@njit(**KERNEL, inline='always')
 def _unpack(P):
     # Slices of a contiguous vector are contiguous views in numba: nothing is copied.
-    n = int(P[0])
-    k = int(P[1])
-    i = HEADER
-    kp = P[i:i + 3]
-    kd = P[i + 3:i + 6]
-    ki = P[i + 6:i + 9]
-    kR = P[i + 9:i + 12]
-    kw = P[i + 12:i + 15]
-    i += 15
-    J = _matrix(P[i:i + 9], 3, 3)
-    Jinv = _matrix(P[i + 9:i + 18], 3, 3)
-    i += 18
+    n = int(P[ROTORS])
+    k = int(P[NULLSPACE_DIM])
+    kp = P[GAINS:GAINS + 3]
+    kd = P[GAINS + 3:GAINS + 6]
+    ki = P[GAINS + 6:GAINS + 9]
+    kR = P[GAINS + 9:GAINS + 12]
+    kw = P[GAINS + 12:GAINS + 15]
+    J = _matrix(P[INERTIA:INERTIA + 9], 3, 3)
+    Jinv = _matrix(P[INERTIA + 9:INERTIA + 18], 3, 3)
+    i = ALLOCATION
     A = _matrix(P[i:i + 6 * n], 6, n)
     i += 6 * n
     Apinv = _matrix(P[i:i + 6 * n], n, 6)
     i += 6 * n
     N = _matrix(P[i:i + n * k], n, k)
-    i += n * k
+    i = _bounds_start(n, k)
     lb = P[i:i + n]
     ub = P[i + n:i + 2 * n]
     W = P[i + 2 * n:i + 3 * n]
@@ -155,7 +182,7 @@ def _split_stage(s):
 @njit(**KERNEL)
 def closed_loop_step(x, X, s, P):
     """One prediction step. Returns (x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_body (6,))."""
-    n = int(P[0])
+    n = int(P[ROTORS])
     x_next = np.empty_like(x)
     u_cmd = np.empty(n)
     u_act_next = np.empty(n)
@@ -169,14 +196,14 @@ def closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, wor
     """``closed_loop_step`` written into x_next (nx,), u_cmd (n,), u_act_next (n,), wrench_req (6,);
     work: scratch (``work_size``)."""
     n, k, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W = _unpack(P)
-    mass, gravity, dt = P[2], P[3], P[4]
-    alpha_r, alpha_f, smoothing = P[5], P[6], P[7]
+    mass, gravity, dt = P[MASS], P[GRAVITY], P[DT]
+    alpha_r, alpha_f, smoothing = P[ALPHA_RISE], P[ALPHA_FALL], P[SMOOTHING]
     p, v, R, w, e_int, u_act = _split(x, n)
     p_r, v_r, a_r, R_r, w_r, dw_r = _split_stage(s)
     f_w = work[0:3]
     wrench_motors = work[3:9]
     E = _matrix(work[9:18], 3, 3)
-    position_force_into(f_w, x_next[18:21], p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[8], P[9], dt)
+    position_force_into(f_w, x_next[18:21], p, v, e_int, p_r, v_r, a_r, mass, gravity, kp, kd, ki, P[POSITION_ERROR_MAX], P[VELOCITY_ERROR_MAX], dt)
     attitude_torque_into(wrench_req[3:6], R, w, R_r, w_r, dw_r, J, kR, kw)
     body_wrench_request_into(wrench_req, R, f_w, wrench_req[3:6])
     nominal_allocation_into(u_cmd, wrench_req, Apinv)
@@ -197,22 +224,23 @@ def closed_loop_step_into(x_next, u_cmd, u_act_next, wrench_req, x, X, s, P, wor
 
 
 def _stage(x, u, k, s, P, c_out, aux_out, x_next, work):
-    n = int(P[0])
+    n = int(P[ROTORS])
     u_cmd = aux_out[0:n]
     u_act_next = aux_out[n:2 * n]
     closed_loop_step_into(x_next, u_cmd, u_act_next, aux_out[2 * n:2 * n + 6], x, u, s, P, work)
-    end = P.shape[0]
-    weights = P[end - n:]
+    b = _bounds_start(n, int(P[NULLSPACE_DIM]))
+    lb, ub, weights = P[b:b + n], P[b + n:b + 2 * n], P[b + 2 * n:b + 3 * n]
     cost = 0.0
     for i in range(n):
         delta = u_act_next[i] - x[21 + i]
         cost += weights[i] * delta * delta
-        c_out[i] = P[end - 3 * n + i] - u_cmd[i]          # u_min - u_cmd <= 0
-        c_out[n + i] = u_cmd[i] - P[end - 2 * n + i]      # u_cmd - u_max <= 0
-    if P[10] > 0.0:
-        A = _matrix(P[HEADER + 33:HEADER + 33 + 6 * n], 6, n)
+        c_out[i] = lb[i] - u_cmd[i]          # u_min - u_cmd <= 0
+        c_out[n + i] = u_cmd[i] - ub[i]      # u_cmd - u_max <= 0
+    rho = P[WRENCH_WEIGHT]
+    if rho > 0.0:
+        A = _matrix(P[ALLOCATION:ALLOCATION + 6 * n], 6, n)
         miss = mv(A, u_cmd - u_act_next)
-        cost += P[10] * (miss @ miss)
+        cost += rho * (miss @ miss)
     return cost
 
 
@@ -223,8 +251,8 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
     # only (tangent columns 0:15), and the motor block of the tangent (columns 15:) enters only
     # through its own diagonal.
     n, nk, kp, kd, ki, kR, kw, J, Jinv, A, Apinv, N, lb, ub, W = _unpack(P)
-    mass, gravity, dt = P[2], P[3], P[4]
-    alpha_r, alpha_f, smoothing, rho = P[5], P[6], P[7], P[10]
+    mass, gravity, dt = P[MASS], P[GRAVITY], P[DT]
+    alpha_r, alpha_f, smoothing, rho = P[ALPHA_RISE], P[ALPHA_FALL], P[SMOOTHING], P[WRENCH_WEIGHT]
     ndx = 15 + n
     p, v, R, w, e_int, u_act = _split(x, n)
     p_r, v_r, a_r, R_r, w_r, dw_r = _split_stage(s)
@@ -252,7 +280,7 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
     o += 216
     jac_work = work[o:o + RIGID_BODY_JACOBIAN_WORK]
     # Controller: d f_w and d tau over the tangent columns 0:15; d e_int+ (3, 3), all diagonal.
-    position_force_jacobian_into(dpos, p, v, p_r, v_r, kp, kd, ki, P[8], P[9], dt)
+    position_force_jacobian_into(dpos, p, v, p_r, v_r, kp, kd, ki, P[POSITION_ERROR_MAX], P[VELOCITY_ERROR_MAX], dt)
     attitude_torque_jacobian_into(dtau_dth, dtau_dw, R, w, R_r, w_r, dw_r, J, kR, kw)
     f_b = wrench_req[:3]
     dfb[:, :] = 0.0
@@ -432,7 +460,7 @@ def pack_stage(references: list[Reference]) -> np.ndarray:
 def simulate(x0, U, S, P):
     """Roll the prediction model over U (T, k): states (T+1, nx), u_cmd (T, n)."""
     T = U.shape[0]
-    n = int(P[0])
+    n = int(P[ROTORS])
     X = np.empty((T + 1, x0.shape[0]))
     Ucmd = np.empty((T, n))
     X[0] = x0

@@ -19,7 +19,7 @@ def _retract(x, dx, n):
 
 def _eval(x, u, s, P, nc):
     c = np.zeros(nc)
-    n = int(P[0])
+    n = int(P[rhno.ROTORS])
     aux = np.zeros(rhno.aux_size(n))
     x_next = np.empty_like(x)
     cost = rhno.stage(x, u, 0, s, P, c, aux, x_next, np.empty(rhno.work_size(n)))
