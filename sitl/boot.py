@@ -18,7 +18,9 @@ stages, saying how far it is as PX4 does while its modules start:
    the reason).
 
 ``python -m sitl.boot`` is that child: it reads its job (a pickled ``KernelJob``) on stdin and
-writes ``compile NAME`` / ``ready ALLOCATOR`` / ``failed ALLOCATOR: WHY`` lines on stdout.
+writes ``compile NAME`` / ``ready ALLOCATOR`` / ``failed ALLOCATOR: WHY`` lines on stdout, then
+``allocators done`` (the boot is done), and last ``surveys N`` once the recovery's capability surveys
+are stored (N computed, the rest were there; ``times["surveys"]``).
 """
 
 from __future__ import annotations
@@ -58,6 +60,10 @@ class KernelJob:
     nice: int = 0
     chosen: str = "mbno"
     help: tuple[str, ...] = ()
+    #: then, still at ``nice``, the recovery's capability survey of every single and pair failure into
+    #: this store (flightstack.analysis.survey_store; None: none): the loop then loads a set's survey
+    #: at its first failure instead of spending seconds of LPs on its own thread
+    survey_store: str | None = None
 
 
 def load_allocator_kernels(vehicle: VehicleParams, name: str, build_planner: Callable[[], object]) -> object | None:
@@ -97,7 +103,26 @@ def _child_main() -> int:
                 say(f"failed {name}: {type(exc).__name__}: {exc}")
                 continue
             say(f"ready {name}")
+        say("allocators done")            # the boot is done; what follows is the recovery's, in the background
+        if job.survey_store is not None:
+            say(f"surveys {precompute_recovery_surveys(job.vehicle, job.survey_store)}")
     return 0
+
+
+def precompute_recovery_surveys(vehicle: VehicleParams, store_dir: str, pairs: bool = True) -> int:
+    """Store the recovery's survey of every single (and pair) motor failure not yet stored; returns
+    how many were computed."""
+    import itertools
+
+    from flightstack.analysis.survey_store import SurveyStore
+    from flightstack.health.recovery import RecoveryAttitudes
+
+    store = SurveyStore(store_dir)
+    attitudes = RecoveryAttitudes(vehicle, store=store)
+    motors = range(vehicle.rotor_count)
+    sets = [(m,) for m in motors] + (list(itertools.combinations(motors, 2)) if pairs else [])
+    attitudes.precompute(sets)
+    return store.misses
 
 
 class Boot:
@@ -302,6 +327,10 @@ class Boot:
             elif kind == "failed":
                 name, _, why = rest.partition(": ")
                 self._child_ready.put((name, why))
+            elif kind == "allocators":
+                self._child_ready.put(None)             # the boot follows the child no further
+            elif kind == "surveys":
+                self.times["surveys"] = self.elapsed()
         child.wait()
         self._child_ready.put(None)
 

@@ -24,7 +24,8 @@ from flightstack.control.gyro_filter import GyroFilter, GyroFilterSettings
 from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings, planner_param_bindings
-from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoverySettings
+from flightstack.analysis.survey_store import SurveyStore
+from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoveryAttitudes, RecoverySettings
 from flightstack.allocation import ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.allocation.stage import AllocatorStage
@@ -103,6 +104,7 @@ class ServeConfig:
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
     recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
     gyro_filter: GyroFilterSettings | None = None  # the controllers' gyro low-pass (default: the sensing's, sitl.runner.rate_loop)
+    survey_store: str | None = None     # the recovery's capability surveys on disk (None: ~/.cache/omniocta/capability)
 
 
 class SitlServer:
@@ -123,8 +125,13 @@ class SitlServer:
         self.commander = Commander(vehicle.dt, CommanderParams())
         self.planner_settings = planner_settings or PlannerSettings()
         # After a motor failure the attitude comes from the recovery, the rest from the commander.
-        self.recovery = FeasibleAttitudeRecovery(self.commander, vehicle, report=self.commander.report,
-                                                 settings=cfg.recovery or RecoverySettings())
+        # The recovery's capability surveys come from the disk store the boot's child fills (sitl/boot.py),
+        # so the first failure of a set costs the loop a file read, not seconds of LPs.
+        self.survey_store = SurveyStore(cfg.survey_store)
+        recovery_settings = cfg.recovery or RecoverySettings()
+        self.recovery = FeasibleAttitudeRecovery(
+            self.commander, vehicle, report=self.commander.report, settings=recovery_settings,
+            attitudes=RecoveryAttitudes(vehicle, recovery_settings, store=self.survey_store))
         self.commander.set_booting("booting")
         self.commander.motor_count = n
         # The motors rest at zero thrust (as the plant's), and building the stack compiles nothing:
@@ -370,7 +377,8 @@ class SitlServer:
         self.bridge.start()
         self.boot = Boot(self.vehicle, self.allocator, self._load_allocator, self._start_loop,
                          self.commander.set_booting, self.commander.report,
-                         KernelJob(self.vehicle, self.planner_settings, not self.config.lockstep, []), background)
+                         KernelJob(self.vehicle, self.planner_settings, not self.config.lockstep, [],
+                                   survey_store=str(self.survey_store.directory)), background)
         self.boot.start()
 
     def _start_loop(self) -> None:

@@ -6,6 +6,21 @@ import pytest
 from flightstack.vehicle.params import load_vehicle
 
 
+@pytest.fixture(scope="session", autouse=True)
+def survey_store(tmp_path_factory):
+    """The recovery's capability surveys (flightstack.analysis.survey_store) go to a directory of the
+    session, not the user's cache: served vehicles' boot children fill it as they run."""
+    import os
+    path = tmp_path_factory.mktemp("omniocta-cache")
+    previous = os.environ.get("OMNIOCTA_CACHE_DIR")
+    os.environ["OMNIOCTA_CACHE_DIR"] = str(path)
+    yield path
+    if previous is None:
+        os.environ.pop("OMNIOCTA_CACHE_DIR", None)
+    else:
+        os.environ["OMNIOCTA_CACHE_DIR"] = previous
+
+
 @pytest.fixture(scope="session")
 def vehicle():
     return load_vehicle()

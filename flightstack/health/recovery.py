@@ -35,6 +35,7 @@ from typing import Callable
 import numpy as np
 
 from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
+from flightstack.analysis.survey_store import SurveyStore
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
@@ -118,16 +119,19 @@ def nearest_with_up(attitude: np.ndarray, up_body: np.ndarray) -> np.ndarray:
 class RecoveryAttitudes:
     """Per failure set, the capability survey (with margins) and the recovery attitude choice.
 
-    A survey costs 1-3.5 s (HiGHS, loaded 2-core machine; docs/failures.md): computed at the first
-    failure of a set and kept (``precompute`` does every set up to a size beforehand)."""
+    A survey costs 1-3.5 s (HiGHS, loaded 2-core machine; docs/failures.md): taken from ``store``
+    (flightstack.analysis.survey_store) when it holds it, else computed at the first failure of a set
+    (and stored); kept in memory either way. ``precompute`` does every set given beforehand."""
 
     def __init__(self, vehicle: VehicleParams, settings: RecoverySettings | None = None,
-                 step_deg: float = RECOVERY_GRID_STEP_DEG) -> None:
+                 step_deg: float = RECOVERY_GRID_STEP_DEG, store: SurveyStore | None = None) -> None:
         self.vehicle = vehicle
         self.settings = settings or RecoverySettings()
         self._step_deg = step_deg
         self._grid: AttitudeGrid | None = None
         self._surveys: dict[tuple[int, ...], AttitudeSurvey] = {}
+        #: surveys on disk (None: computed here every time): a served vehicle's boot fills it beforehand
+        self.store = store
 
     @property
     def grid(self) -> AttitudeGrid:
@@ -140,7 +144,13 @@ class RecoveryAttitudes:
     def survey(self, failed: tuple[int, ...]) -> AttitudeSurvey:
         key = tuple(sorted(failed))
         if key not in self._surveys:
-            self._surveys[key] = survey_attitudes(ActuatorSet.from_vehicle(self.vehicle, key), self.grid, margins=True)
+            actuators = ActuatorSet.from_vehicle(self.vehicle, key)
+            found = None if self.store is None else self.store.load(actuators, self.grid, margins=True)
+            if found is None:
+                found = survey_attitudes(actuators, self.grid, margins=True)
+                if self.store is not None:
+                    self.store.save(actuators, found, margins=True)
+            self._surveys[key] = found
         return self._surveys[key]
 
     def precompute(self, failure_sets) -> None:
