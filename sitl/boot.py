@@ -112,16 +112,11 @@ def _child_main() -> int:
 def precompute_recovery_surveys(vehicle: VehicleParams, store_dir: str, pairs: bool = True) -> int:
     """Store the recovery's survey of every single (and pair) motor failure not yet stored; returns
     how many were computed."""
-    import itertools
-
     from flightstack.analysis.survey_store import SurveyStore
-    from flightstack.health.recovery import RecoveryAttitudes
+    from flightstack.health.recovery import RecoveryAttitudes, failure_sets
 
     store = SurveyStore(store_dir)
-    attitudes = RecoveryAttitudes(vehicle, store=store)
-    motors = range(vehicle.rotor_count)
-    sets = [(m,) for m in motors] + (list(itertools.combinations(motors, 2)) if pairs else [])
-    attitudes.precompute(sets)
+    RecoveryAttitudes(vehicle, store=store).precompute(failure_sets(vehicle.rotor_count, pairs))
     return store.misses
 
 
@@ -139,8 +134,10 @@ class Boot:
     def __init__(self, vehicle: VehicleParams, chosen: str, load: Callable[[str], None],
                  start_loop: Callable[[], None], set_booting: Callable[[str | None], None],
                  announce: Callable[[str], None], job: KernelJob, background: bool = True,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, on_surveys: Callable[[], None] | None = None) -> None:
         self.vehicle = vehicle
+        #: called (on the boot's reader thread) once the child has stored the recovery's surveys
+        self.on_surveys = on_surveys
         self.chosen = chosen
         self.background = background
         self._load, self._start_loop, self._set_booting, self._announce = load, start_loop, set_booting, announce
@@ -331,6 +328,8 @@ class Boot:
                 self._child_ready.put(None)             # the boot follows the child no further
             elif kind == "surveys":
                 self.times["surveys"] = self.elapsed()
+                if self.on_surveys is not None:
+                    self.on_surveys()
         child.wait()
         self._child_ready.put(None)
 

@@ -25,7 +25,7 @@ from flightstack.estimation.thrust_gain import ThrustGainEstimator
 from flightstack.messages import TelemetrySnapshot
 from flightstack.planning.planner import CiLQRPlanner, PlannerSettings, planner_param_bindings
 from flightstack.analysis.survey_store import SurveyStore
-from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoveryAttitudes, RecoverySettings
+from flightstack.health.recovery import FeasibleAttitudeRecovery, RecoveryAttitudes, RecoverySettings, failure_sets
 from flightstack.allocation import ControlAllocation, allocator_spec
 from flightstack.allocation.effectiveness import normalized_force_scale
 from flightstack.allocation.stage import AllocatorStage
@@ -378,8 +378,14 @@ class SitlServer:
         self.boot = Boot(self.vehicle, self.allocator, self._load_allocator, self._start_loop,
                          self.commander.set_booting, self.commander.report,
                          KernelJob(self.vehicle, self.planner_settings, not self.config.lockstep, [],
-                                   survey_store=str(self.survey_store.directory)), background)
+                                   survey_store=str(self.survey_store.directory)), background,
+                         on_surveys=self._preload_surveys)
         self.boot.start()
+
+    def _preload_surveys(self) -> None:
+        """The stored surveys of every single and pair failure into the recovery's memory (the boot's
+        reader thread), so a failure's first choice costs the loop 0.1 ms, not a 7 ms file read."""
+        self.recovery.attitudes.preload(failure_sets(self.vehicle.rotor_count))
 
     def _start_loop(self) -> None:
         if self._stopped:

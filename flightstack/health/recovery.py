@@ -29,6 +29,7 @@ recovery attitude.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -116,6 +117,12 @@ def nearest_with_up(attitude: np.ndarray, up_body: np.ndarray) -> np.ndarray:
     return np.asarray(attitude, float) @ Q
 
 
+def failure_sets(rotors: int, pairs: bool = True) -> list[tuple[int, ...]]:
+    """Every single motor failure, and (``pairs``) every pair: the sets a served vehicle stores surveys of."""
+    singles = [(m,) for m in range(rotors)]
+    return singles + (list(itertools.combinations(range(rotors), 2)) if pairs else [])
+
+
 class RecoveryAttitudes:
     """Per failure set, the capability survey (with margins) and the recovery attitude choice.
 
@@ -156,6 +163,22 @@ class RecoveryAttitudes:
     def precompute(self, failure_sets) -> None:
         for failed in failure_sets:
             self.survey(tuple(failed))
+
+    def preload(self, failure_sets) -> int:
+        """Take the stored surveys of these sets into memory (never computing one); returns how many.
+        Off the loop thread: a load costs about 7 ms (the key's hash, the file), a choice from memory 0.1 ms."""
+        loaded = 0
+        if self.store is None:
+            return loaded
+        for failed in failure_sets:
+            key = tuple(sorted(failed))
+            if key in self._surveys:
+                continue
+            found = self.store.load(ActuatorSet.from_vehicle(self.vehicle, key), self.grid, margins=True)
+            if found is not None:
+                self._surveys[key] = found          # one dict store: atomic for the loop thread's reads
+                loaded += 1
+        return loaded
 
     def _met(self, survey: AttitudeSurvey) -> np.ndarray:
         s = self.settings

@@ -9,7 +9,7 @@ from flightstack.analysis import capability
 from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, survey_attitudes
 from flightstack.analysis.survey_store import SurveyStore, survey_key
 from flightstack.health import recovery as recovery_module
-from flightstack.health.recovery import RecoveryAttitudes
+from flightstack.health.recovery import RecoveryAttitudes, failure_sets
 from sitl.boot import precompute_recovery_surveys
 
 STEP = 30.0        # a coarse grid: the LPs take a fraction of a second
@@ -67,6 +67,9 @@ def test_with_a_filled_store_the_recovery_computes_nothing(vehicle, tmp_path, mo
     monkeypatch.setattr(recovery_module, "survey_attitudes", no_lp)
     monkeypatch.setattr(capability, "survey_attitudes", no_lp)
     attitudes = RecoveryAttitudes(vehicle, store=SurveyStore(tmp_path))
+    assert attitudes.preload(failure_sets(vehicle.rotor_count, pairs=False)) == vehicle.rotor_count
+    assert attitudes.preload(failure_sets(vehicle.rotor_count, pairs=False)) == 0            # in memory now
+    assert attitudes.preload([(0, 1)]) == 0                                                  # not stored: not computed
     for motor in range(vehicle.rotor_count):
         choice = attitudes.choose((motor,), np.eye(3))
         assert choice.failed == (motor,)
