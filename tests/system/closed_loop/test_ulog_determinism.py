@@ -100,11 +100,11 @@ def test_the_log_holds_every_declared_parameter_with_the_value_the_run_used(tmp_
     assert {d.name for d in DECLARATIONS} <= params.keys()
     gains = load_vehicle().gains
     expected = {"RHNO_THR_MARGIN": 0.7, "RHNO_MAX_ITER": 2, "FD_MOTOR_EN": 1, "CA_ALLOCATOR": 1,
-                "CTL_POS_P": gains.position_p[0], "CTL_ATT_D_Z": gains.attitude_d[2], "SDLOG_MODE": 2}
+                "CTL_POS_P": gains.position_p[0], "CTL_ATT_D_Z": gains.attitude_d[2], "SDLOG_MODE": 2,
+                "IMU_GYRO_CUTOFF": 0.0}                  # the truth estimator's rate loop: unfiltered
     for name, value in expected.items():
         assert params[name] == pytest.approx(value, rel=1e-6), name
     for decl in DECLARATIONS:
-        if decl.name not in expected and decl.name not in ("CA_ALLOCATOR", "SDLOG_PROFILE", "MAV_TYPE", "MAV_SYS_ID") \
-                and not decl.name.startswith("CTL_"):
+        if decl.name not in expected and decl.default is not None:
             assert params[decl.name] == pytest.approx(decl.default, rel=1e-6), decl.name
         assert isinstance(params[decl.name], int) == (decl.type == ParamType.INT32), decl.name
