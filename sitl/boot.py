@@ -156,6 +156,7 @@ class Boot:
         self._child: subprocess.Popen | None = None
         self._child_failed = False
         self._child_ready: queue.Queue[tuple[str, str | None] | None] = queue.Queue()
+        self._child_exited = threading.Event()     # the child has ended (or never started)
         self._thread: threading.Thread | None = None
         self._ticker: threading.Thread | None = None
         self._lock = threading.Lock()
@@ -218,6 +219,17 @@ class Boot:
     def wait(self, timeout: float | None = None) -> bool:
         """Block until the whole boot is done (True) or ``timeout`` passes (False)."""
         return self._done.wait(timeout)
+
+    def wait_background(self, timeout: float | None = None) -> bool:
+        """Wait until the boot's child has ended: the other allocators' kernels and the recovery's
+        surveys (which it computes after the boot is done). For a measurement of the running vehicle
+        alone (tools/rt_budget.py): a first serve on a machine spends about a minute of CPU on them.
+        True when it has ended (or was never started)."""
+        if not self._done.wait(timeout):
+            return False
+        if self._child is None:
+            return True
+        return self._child_exited.wait(timeout)
 
     def stop(self) -> None:
         """Stop the child (a vehicle stopped while it boots); the boot thread ends with it."""
@@ -331,6 +343,7 @@ class Boot:
                 if self.on_surveys is not None:
                     self.on_surveys()
         child.wait()
+        self._child_exited.set()
         self._child_ready.put(None)
 
     def _follow_child(self) -> None:

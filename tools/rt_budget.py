@@ -68,6 +68,11 @@ DEFAULT_BUDGET = ROOT / "tools" / "budgets" / "default.toml"         # the stack
 ABSOLUTE_BUDGET = ROOT / "tools" / "budgets" / "absolute.toml"       # the platform's, against the period
 
 
+#: Both flights start once the boot's background work is done (the other allocators' kernels, the
+#: recovery's capability surveys: about a minute of CPU on a machine's first serve, sitl/boot.py): the
+#: budget is the running vehicle's, not its first minute's.
+BOOT_BACKGROUND_TIMEOUT_S = 300.0
+
 def _burn(stop_at: float) -> None:
     x = 0
     while time.time() < stop_at:
@@ -244,6 +249,7 @@ def paced_alone(vehicle, allocator: str, seconds: float, offboard: bool = False)
     server = SitlServer(vehicle, ServeConfig(allocator=allocator, bridge="none"))
     with switch_interval_kept():
         server.start()
+        server.boot.wait_background(BOOT_BACKGROUND_TIMEOUT_S)
         try:
             fly(server, seconds, offboard_in_process=offboard)
         finally:
@@ -484,6 +490,7 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
         burner.start()
     server = SitlServer(vehicle, cfg)
     server.start()
+    server.boot.wait_background(BOOT_BACKGROUND_TIMEOUT_S)
     try:
         if stall is not None:
             # after the boot: the planner (the handoff stage's part) is built there (sitl/boot.py)
