@@ -297,6 +297,7 @@ def run_scenario(scenario: str | Scenario = "paper", allocator: str = "mbno",
             "planner_max_iterations": planner_settings.max_iterations,
             "planner_smoothing_N": planner_settings.model.smoothing,
             "planner_wrench_weight": planner_settings.model.wrench_weight,
+            "planner_leak_weight": planner_settings.model.leak_weight,
             "planner_thrust_margin_N": planner_settings.model.thrust_margin,
         })
     if ulog is not None:

@@ -133,6 +133,12 @@ THRUST_GAIN_PARAM_FIELDS: dict[str, SettingsField] = {
 }
 
 
+def prior_gain_std(n: int, prior_std: float = ThrustGainSettings.prior_std) -> np.ndarray:
+    """Each motor's std (n,) of its differential gain before any data: prior_std sqrt(1 - 1/n) (the
+    diagonal of B B^T is 1 - 1/n). What the planner assumes unknown when nothing is estimated."""
+    return np.full(n, prior_std * np.sqrt((n - 1) / n))
+
+
 def zero_mean_basis(n: int) -> np.ndarray:
     """An orthonormal basis B (n, n - 1) of the vectors with zero mean (B^T 1 = 0, B^T B = I)."""
     q, _ = np.linalg.qr(np.eye(n) - np.full((n, n), 1.0 / n))
@@ -380,7 +386,7 @@ class ThrustGainEstimator:
         self.theta = np.zeros(n + 1)
         self.P = np.diag(self.prior_var)
         self.delta = np.zeros(n)
-        self.std = np.full(n, self.settings.prior_std * np.sqrt((n - 1) / n))   # B B^T's diagonal is 1 - 1/n
+        self.std = prior_gain_std(n, self.settings.prior_std)
         self._filt = np.zeros((2, 6 + n))
         self._anchor = np.zeros(6 + n)
         self._istate = np.array([1, 0, 0, 0], dtype=np.int64)
@@ -451,6 +457,15 @@ class ThrustGainEstimator:
             return None
         self.gain = gain
         return gain.copy()
+
+    def allocation_error_variance(self) -> np.ndarray:
+        """E[(delta_i - (g_i - 1))^2] (n,): what is still unknown of each motor's gain relative to the
+        gain g the allocators use now, std_i^2 + (delta_hat_i + 1 - g_i)^2. It is std_i^2 once the
+        allocated gains have reached the estimate (THR_EST_EN 1), grows by the estimate itself when
+        they are not allocated with (2), and is the prior's (``prior_gain_std``) with the estimator
+        off (0) or reset. The CiLQR planner's leakage term weighs its moves along N by it."""
+        lag = 1.0 + self.delta - self.gain
+        return self.std * self.std + lag * lag
 
     def output(self, tick: int) -> ThrustGainEstimate:
         return ThrustGainEstimate(tick, self.delta.copy(), self.std.copy(), self.gain.copy(), self.last_outcome)

@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 
 from flightstack import cilqr
+from flightstack.estimation.thrust_gain import prior_gain_std
 from flightstack.planning import rhno
 from flightstack.messages import ActuatorCommand, StateEstimate
 from flightstack.params import ParamBinding, default
@@ -198,7 +199,8 @@ class _Plan:
 
 
 #: The planner's model options the RHNO_* parameters set (declared in flightstack/params/planner.py).
-MODEL_PARAM_FIELDS = {"RHNO_SMOOTH": "smoothing", "RHNO_WRENCH_W": "wrench_weight", "RHNO_THR_MARGIN": "thrust_margin"}
+MODEL_PARAM_FIELDS = {"RHNO_SMOOTH": "smoothing", "RHNO_WRENCH_W": "wrench_weight", "RHNO_LEAK_W": "leak_weight",
+                      "RHNO_THR_MARGIN": "thrust_margin"}
 
 
 def planner_param_bindings(settings: Callable[[], PlannerSettings], set_model: Callable[..., None] | None = None,
@@ -237,7 +239,10 @@ class CiLQRPlanner:
         self.report = report or (lambda message: None)
         self.u_min = np.array(vehicle.thrust_min, float)      # per-motor bounds [N] (a failed motor: [0, 0])
         self.u_max = np.array(vehicle.thrust_max, float)
-        self.params = rhno.pack_params(vehicle, s.model)
+        # What is still unknown of each motor's gain (sigma_i^2, the leakage term's): the estimator's
+        # prior until the stack shares its variance (set_gain_variance).
+        self.gain_variance = prior_gain_std(vehicle.rotor_count) ** 2
+        self.params = rhno.pack_params(vehicle, s.model, gain_variance=self.gain_variance)
         self.problem = rhno.problem(vehicle)
         self.solver = cilqr.Solver(self.problem, s.horizon, cilqr.Settings(
             max_iterations=s.max_iterations, max_outer=s.max_outer,
@@ -285,14 +290,24 @@ class CiLQRPlanner:
         """Per-motor bounds (n,) [N] for the solves handed off from now on (a failed motor: [0, 0]).
         A solve in progress keeps the bounds it started with (each handoff carries its params); the
         plan-tracking QP enforces the new bounds on every tick meanwhile."""
-        params = rhno.pack_params(self.vehicle, self.settings.model, u_min, u_max)
+        params = rhno.pack_params(self.vehicle, self.settings.model, u_min, u_max, self.gain_variance)
         self.u_min, self.u_max = np.array(u_min, float), np.array(u_max, float)
         self.params = params
 
+    def set_gain_variance(self, variance: np.ndarray) -> None:
+        """sigma_i^2 (n,), what is still unknown of each motor's thrust gain relative to the gains the
+        allocator uses (``ThrustGainEstimator.allocation_error_variance``), for the solves handed off
+        from now on (as ``set_actuator_bounds``: each handoff carries its params)."""
+        variance = np.array(variance, float)
+        if np.array_equal(variance, self.gain_variance):
+            return
+        self.params = rhno.with_gain_variance(self.params, variance)
+        self.gain_variance = variance
+
     def repack(self, vehicle: VehicleParams, model: rhno.ModelOptions) -> None:
-        """New gains or model options (parameters set in flight), keeping the motor bounds."""
+        """New gains or model options (parameters set in flight), keeping the motor bounds and gain variances."""
         self.vehicle = vehicle
-        self.params = rhno.pack_params(vehicle, model, self.u_min, self.u_max)
+        self.params = rhno.pack_params(vehicle, model, self.u_min, self.u_max, self.gain_variance)
 
     # -- NullspaceReferenceSource ------------------------------------------------------------
     def reference(self, tick: int, estimate: StateEstimate, controller_integral: np.ndarray) -> np.ndarray | None:

@@ -11,7 +11,10 @@ Tangent dx (ndx = 15 + n): [dp, dv, dtheta (R = R_bar Exp(dtheta)), dw, de_int, 
 Stage row s (24): [p_r, v_r, a_r, R_r (9), w_r, dw_r] of the step's reference.
 
 Cost per step (paper): |u_act,k - u_act,k-1|^2_W, W = diag(weights); optionally
-+ rho |A (u_cmd,k - u_act,k)|^2, the wrench the motors fail to deliver (default rho = 0).
++ rho |A (u_cmd,k - u_act,k)|^2, the wrench the motors fail to deliver (default rho = 0); and
++ rho_L sum_i sigma_i^2 (N X_k)_i^2 a_i^T W_L a_i, the expected squared wrench that moving along the
+model's N leaks through motor gains still unknown by sigma_i (docs/thrust_estimation.md, "Planning
+for what is still unknown"; rho_L = 0 or sigma = 0: the paper's cost).
 Constraints per step: u_min + m <= u_cmd,k <= u_max (2n rows, c <= 0), m the thrust margin
 (default 0: the paper's bounds).
 Hessians are Gauss-Newton (exact for the residual forms above up to second-order model terms).
@@ -54,9 +57,11 @@ SMOOTHING = 7              # N, eps of the smoothed motor kink (0: exact)
 POSITION_ERROR_MAX = 8     # m, the controller's saturation of e_p
 VELOCITY_ERROR_MAX = 9     # m/s, of e_v
 WRENCH_WEIGHT = 10         # 1/N^2, rho of the realized-wrench cost term (0: the paper's cost)
-HEADER = 11
+LEAK_WEIGHT = 11           # 1/N^2, rho_L of the gain-leakage cost term (0: the paper's cost)
+HEADER = 12
 # Then the blocks, in order: the gains kp, kd, ki, kR, kw (3 each); J and J^-1 (9 each, row-major);
-# A (6 x n), A+ (n x 6), N (n x k); the bounds u_min + margin and u_max, and the increment weights (n each).
+# A (6 x n), A+ (n x 6), N (n x k); the bounds u_min + margin and u_max, and the increment weights (n each);
+# the leakage term's wrench weights W_L (6, the diagonal) and the motor gains' variances sigma_i^2 (n).
 GAINS = HEADER
 INERTIA = GAINS + 15
 ALLOCATION = INERTIA + 18
@@ -78,6 +83,22 @@ def work_size(n: int) -> int:
     return 126 + n + 15 * n + 6 * (15 + n) + 6 * n + 216 + RIGID_BODY_JACOBIAN_WORK
 
 
+def rotor_torque_arm(vehicle: VehicleParams) -> float:
+    """The vehicle's torque per newton of rotor thrust [m]: sqrt(sum_i |a_t,i|^2 / sum_i |a_f,i|^2) over
+    A's columns (force rows a_f, torque rows a_t); the omniocta's is 0.43 m."""
+    A = vehicle.allocation_matrix
+    return float(np.sqrt(np.sum(A[3:] ** 2) / np.sum(A[:3] ** 2)))
+
+
+def leak_wrench_weights(vehicle: VehicleParams, options: "ModelOptions") -> np.ndarray:
+    """W_L (6,), the diagonal that weighs a leaked force against a leaked torque: the inverse squares of
+    their scales, normalized to the force's, diag(1, 1, 1, 1/L^2, 1/L^2, 1/L^2) with L the torque scale
+    per newton (``ModelOptions.leak_torque_arm``; None: ``rotor_torque_arm``). A torque of L newton
+    metres then weighs as much as one newton, and a_i^T W_L a_i is about 2 for every motor."""
+    arm = rotor_torque_arm(vehicle) if options.leak_torque_arm is None else float(options.leak_torque_arm)
+    return np.array([1.0, 1.0, 1.0, arm ** -2, arm ** -2, arm ** -2])
+
+
 @dataclass(frozen=True)
 class ModelOptions:
     """Options of the prediction model and its cost."""
@@ -89,6 +110,9 @@ class ModelOptions:
                                     # (u_min + margin <= u_cmd); the allocator applies the same bound.
                                     # 0.5 N (0.9 % of u_max): the smallest margin of the measured
                                     # trade-off (docs/paper.md) that costs no tracking; 0 = the paper's bounds
+    leak_weight: float = default("RHNO_LEAK_W")        # 1/N^2; rho_L of the gain-leakage term (0: the paper's cost)
+    leak_torque_arm: float | None = None     # m; the torque that weighs as one newton of leaked force, per
+                                    # newton (W_L, ``leak_wrench_weights``); None: the vehicle's rotor arm
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.thrust_margin) and self.thrust_margin >= 0.0):
@@ -97,16 +121,23 @@ class ModelOptions:
             raise ValueError(f"smoothing must be a finite number >= 0 N, got {self.smoothing!r}")
         if not (np.isfinite(self.wrench_weight) and self.wrench_weight >= 0.0):
             raise ValueError(f"wrench_weight must be a finite number >= 0, got {self.wrench_weight!r}")
+        if not (np.isfinite(self.leak_weight) and self.leak_weight >= 0.0):
+            raise ValueError(f"leak_weight must be a finite number >= 0, got {self.leak_weight!r}")
+        if self.leak_torque_arm is not None and not (np.isfinite(self.leak_torque_arm) and self.leak_torque_arm > 0.0):
+            raise ValueError(f"leak_torque_arm must be None or a finite number > 0 m, got {self.leak_torque_arm!r}")
 
 
 def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray | None = None,
-                u_max: np.ndarray | None = None) -> np.ndarray:
+                u_max: np.ndarray | None = None, gain_variance: np.ndarray | None = None) -> np.ndarray:
     """Flatten everything the model needs into one float64 vector (the layout above: ROTORS .. ALLOCATION).
 
     u_min, u_max: per-motor bounds (n,) [N] (default the vehicle's); a failed motor has [0, 0]. The
     constraint rows keep u_min + margin <= u_cmd <= u_max, the margin never lifting a pinned motor
     (the allocator's rule): with a motor pinned at 0 its two rows make u_cmd,i = 0, a line in the
     2-D nullspace coordinates, so the problem keeps its dimensions and the solver the same kernels.
+    gain_variance: sigma_i^2 (n,), what is still unknown of each motor's relative thrust gain (the
+    leakage term's; default zeros: the model's gains are the truth). A motor pinned at [0, 0] leaks
+    nothing whatever its gain: its variance is packed as 0.
     """
     n, k = vehicle.nullspace.shape
     u_min = vehicle.thrust_min if u_min is None else np.asarray(u_min, float)
@@ -123,11 +154,41 @@ def pack_params(vehicle: VehicleParams, options: ModelOptions, u_min: np.ndarray
     header[[ALPHA_RISE, ALPHA_FALL, SMOOTHING]] = alpha_r, alpha_f, options.smoothing
     header[[POSITION_ERROR_MAX, VELOCITY_ERROR_MAX, WRENCH_WEIGHT]] = (g.position_error_max, g.velocity_error_max,
                                                                        options.wrench_weight)
+    header[LEAK_WEIGHT] = options.leak_weight
+    variance = _checked_gain_variance(gain_variance, n)
     parts = [header, g.position_p, g.position_d, g.position_i, g.attitude_p, g.attitude_d,
              vehicle.inertia.ravel(), vehicle.inertia_inv.ravel(), vehicle.allocation_matrix.ravel(),
              vehicle.allocation_pinv.ravel(), vehicle.nullspace.ravel(),
-             np.minimum(u_min + options.thrust_margin, u_max), u_max, weights]
+             np.minimum(u_min + options.thrust_margin, u_max), u_max, weights,
+             leak_wrench_weights(vehicle, options), np.where(u_max > 0.0, variance, 0.0)]
     return np.ascontiguousarray(np.concatenate(parts))
+
+
+def _checked_gain_variance(gain_variance: np.ndarray | None, n: int) -> np.ndarray:
+    variance = np.zeros(n) if gain_variance is None else np.array(gain_variance, dtype=float)
+    if variance.shape != (n,) or not np.all(np.isfinite(variance)) or np.any(variance < 0.0):
+        raise ValueError(f"gain_variance must be {n} finite numbers >= 0, got {gain_variance!r}")
+    return variance
+
+
+def with_gain_variance(P: np.ndarray, gain_variance: np.ndarray) -> np.ndarray:
+    """A copy of the packed P with new motor-gain variances sigma_i^2 (n,) (a pinned motor's stay 0:
+    ``pack_params``' rule). A copy: a handoff in flight keeps the P it was given."""
+    n, k = int(P[ROTORS]), int(P[NULLSPACE_DIM])
+    variance = _checked_gain_variance(gain_variance, n)
+    out = P.copy()
+    b = _bounds_start(n, k)
+    upper = P[b + n:b + 2 * n]
+    v = _leak_start(n, k) + 6
+    out[v:v + n] = np.where(upper > 0.0, variance, 0.0)
+    return out
+
+
+def gain_variance_of(P: np.ndarray) -> np.ndarray:
+    """The motor-gain variances sigma_i^2 (n,) packed in P (a copy)."""
+    n, k = int(P[ROTORS]), int(P[NULLSPACE_DIM])
+    v = _leak_start(n, k) + 6
+    return P[v:v + n].copy()
 
 
 @njit(**KERNEL, inline='always')
@@ -141,6 +202,28 @@ def _matrix(v, rows, cols):
 def _bounds_start(n, k):
     """Where u_min + margin starts in P (then u_max, then the increment weights, n each)."""
     return ALLOCATION + 12 * n + n * k
+
+
+@njit(**KERNEL, inline='always')
+def _leak_start(n, k):
+    """Where the leakage term's W_L diagonal starts in P (6, then the gain variances, n)."""
+    return _bounds_start(n, k) + 3 * n
+
+
+@njit(**KERNEL, inline='always')
+def _unpack_leak(P, n, k):
+    """The leakage term's data: its W_L diagonal (6,) and the motor-gain variances sigma_i^2 (n,)."""
+    i = _leak_start(n, k)
+    return P[i:i + 6], P[i + 6:i + 6 + n]
+
+
+@njit(**KERNEL, inline='always')
+def _leak_coefficient(A, leak_W, gain_variance, i):
+    """sigma_i^2 a_i^T W_L a_i: the expected squared leak per squared newton along motor i."""
+    q = 0.0
+    for r in range(6):
+        q += leak_W[r] * A[r, i] * A[r, i]
+    return gain_variance[i] * q
 
 
 @njit(**KERNEL, inline='always')
@@ -241,6 +324,17 @@ def _stage(x, u, k, s, P, c_out, aux_out, x_next, work):
         A = _matrix(P[ALLOCATION:ALLOCATION + 6 * n], 6, n)
         miss = mv(A, u_cmd - u_act_next)
         cost += rho * (miss @ miss)
+    rho_leak = P[LEAK_WEIGHT]
+    if rho_leak > 0.0:
+        nk = int(P[NULLSPACE_DIM])
+        A = _matrix(P[ALLOCATION:ALLOCATION + 6 * n], 6, n)
+        N = _matrix(P[ALLOCATION + 12 * n:ALLOCATION + 12 * n + n * nk], n, nk)
+        leak_W, gain_variance = _unpack_leak(P, n, nk)
+        for i in range(n):
+            along = 0.0                      # (N X)_i
+            for j in range(nk):
+                along += N[i, j] * u[j]
+            cost += rho_leak * _leak_coefficient(A, leak_W, gain_variance, i) * along * along
     return cost
 
 
@@ -389,6 +483,23 @@ def _derivatives(x, u, k, s, P, aux, fx, fu, lx, lu, lxx, luu, lux, cx, cu, work
         lxx[:, :] += 2.0 * rho * mtm(dr2_dx, dr2_dx)
         luu[:, :] += 2.0 * rho * mtm(dr2_du, dr2_du)
         lux[:, :] += 2.0 * rho * mtm(dr2_du, dr2_dx)
+    rho_leak = P[LEAK_WEIGHT]
+    if rho_leak > 0.0:
+        # rho_L sum_i c_i (N X)_i^2 is quadratic in X alone: exact gradient 2 rho_L N^T C N X and
+        # Hessian 2 rho_L N^T C N (C = diag(c_i)); nothing in x.
+        leak_W, gain_variance = _unpack_leak(P, n, nk)
+        for i in range(n):
+            c2 = 2.0 * rho_leak * _leak_coefficient(A, leak_W, gain_variance, i)
+            if c2 == 0.0:
+                continue
+            along = 0.0
+            for j in range(nk):
+                along += N[i, j] * u[j]
+            for j in range(nk):
+                hj = c2 * N[i, j]
+                lu[j] += hj * along
+                for m in range(nk):
+                    luu[j, m] += hj * N[i, m]
     # Constraints: c = [lb - u_cmd; u_cmd - ub], du_cmd/dx = [du0, 0], du_cmd/dX = N.
     cx[:, :] = 0.0
     for i in range(n):

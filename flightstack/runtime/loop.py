@@ -122,6 +122,14 @@ class FlightStack:
         set_bounds = getattr(source, "set_actuator_bounds", None)
         if set_bounds is not None:
             set_bounds(*self.allocator.effective_bounds())
+        self._share_gain_variance(source)
+
+    def _share_gain_variance(self, source: NullspaceReferenceSource | None) -> None:
+        """What is still unknown of the motor gains the allocator uses, to a source that plans for it
+        (the planner's leakage term; docs/thrust_estimation.md)."""
+        set_variance = getattr(source, "set_gain_variance", None)
+        if set_variance is not None:
+            set_variance(self.thrust_gain.allocation_error_variance())
 
     def _learn_thrust_gain(self, k: int, estimate: StateEstimate, reference: Reference) -> ThrustGainEstimate | None:
         """The motor-gain estimator's tick; at its cadence the allocator and the planner take the
@@ -136,6 +144,8 @@ class FlightStack:
             if gain is not None:
                 self.allocator.set_thrust_gain(gain)
                 self._share_bounds(self._reference_source)
+        if k % learner.settings.apply_ticks == 0:     # the planner's window: its handoff takes the variance
+            self._share_gain_variance(self._reference_source)
         return learner.output(k) if learning else None
 
     def _planner_estimate(self, estimate: StateEstimate) -> StateEstimate:

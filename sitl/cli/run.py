@@ -25,7 +25,8 @@ from sitl.scenarios import SCENARIOS, ScenarioFileError, is_scenario_file, load_
 #: run's options that can hold a bad value (choices are argparse's own check)
 OPTION_CHECKS: list[OptionCheck] = [
     ("duration", *POSITIVE), ("substeps", *AT_LEAST_ONE), ("seed", in_range(0, 2**32 - 1), "in 0..2^32-1"),
-    ("max_iterations", *AT_LEAST_ONE), ("wrench_weight", *NON_NEGATIVE), ("smoothing", *NON_NEGATIVE),
+    ("max_iterations", *AT_LEAST_ONE), ("wrench_weight", *NON_NEGATIVE), ("leak_weight", *NON_NEGATIVE),
+    ("smoothing", *NON_NEGATIVE),
     ("thrust_margin", *NON_NEGATIVE), ("planner_threads", *AT_LEAST_ONE), ("time_budget", *POSITIVE),
     ("gyro_cutoff", *NON_NEGATIVE), *FAILURE_CHECKS,
 ]
@@ -58,6 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cilqr.add_argument("--max-iterations", type=int, default=PlannerSettings.max_iterations)
     cilqr.add_argument("--wrench-weight", type=float, default=0.0,
                        help="weight of the realized-wrench error term [1/N^2] (0: the paper's cost)")
+    cilqr.add_argument("--leak-weight", type=float, default=rhno.ModelOptions.leak_weight,
+                       help="weight of the expected wrench leaked along the nullspace by motor gains still "
+                            "unknown [1/N^2] (RHNO_LEAK_W; 0: the paper's cost)")
     cilqr.add_argument("--smoothing", type=float, default=rhno.ModelOptions.smoothing,
                        help="eps of the smoothed motor kink in the prediction model [N] (0: exact)")
     cilqr.add_argument("--thrust-margin", type=float, default=rhno.ModelOptions.thrust_margin,
@@ -109,6 +113,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             threads=args.planner_threads, time_budget=args.time_budget, seed=args.seed,
             keep_predictions=args.viz,
             model=rhno.ModelOptions(smoothing=args.smoothing, wrench_weight=args.wrench_weight,
+                                   leak_weight=args.leak_weight,
                                    thrust_margin=args.thrust_margin))
         if args.realtime and args.latency == "zero":
             raise ValueError("--latency zero needs lockstep (drop --realtime)")
