@@ -3,7 +3,7 @@
 same OCP snapshots, alternately, each in a worker process of its own.
 
     python tools/bench_cilqr_ab.py [--baseline-rev main] [--snapshots 30,34] [--pairs 15] [--threads 1,2]
-                                   [--dense-baseline] [--json FILE]
+                                   [--dense-baseline] [--leak-weight 1] [--json FILE]
 
 Baseline ("A"): git revision ``--baseline-rev``, exported with ``git archive`` (its flightstack
 package, cached per commit under the temp dir), whole: its own model, problem contract and solver
@@ -50,7 +50,7 @@ CONVERGED = dict(max_iterations=300, max_outer=20, cost_tolerance=1e-10, constra
 
 #: A worker, run as ``python -c WORKER CONFIG`` in its tree: imports that tree's flightstack only.
 WORKER = r'''
-import json, os, sys
+import inspect, json, os, sys
 from dataclasses import fields
 from pathlib import Path
 
@@ -70,8 +70,16 @@ config = json.loads(sys.argv[1])
 data = np.load(config["snapshots"])
 vehicle = load_vehicle()
 problem = rhno.problem(vehicle)
+# A tree whose model plans for unknown motor gains packs the planner's prior variances with the
+# leakage weight --leak-weight (its term at work, as in flight before an estimate); an older tree
+# has no such term.
+pack_extra, option_extra = {}, {}
+if "gain_variance" in inspect.signature(rhno.pack_params).parameters:
+    from flightstack.estimation.thrust_gain import prior_gain_std
+    pack_extra = {"gain_variance": prior_gain_std(vehicle.rotor_count) ** 2}
+    option_extra = {"leak_weight": float(config["leak_weight"])}
 ocps = [([data[f"{name}_{i}"] for name in config["ocp_fields"]],
-         rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=float(margin))))
+         rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=float(margin), **option_extra), **pack_extra))
         for i, margin in enumerate(data["thrust_margin"])]
 dense = config["dense_backward_pass"] and "dense_backward_pass" in {f.name for f in fields(cilqr.Settings)}
 extra = {"dense_backward_pass": True} if dense else {}
@@ -226,6 +234,9 @@ def main() -> int:
     ap.add_argument("--dense-baseline", action="store_true",
                     help="A uses its reference dense backward pass (if its Settings has one)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--leak-weight", type=float, default=1.0,
+                    help="RHNO_LEAK_W of a side whose model has the gain-leakage term, at the prior's variances "
+                         "(default 1: the term at work; 0: off)")
     args = ap.parse_args()
     try:
         baseline = export_revision(args.baseline_rev)
@@ -240,7 +251,7 @@ def main() -> int:
         save_snapshots(Path(scratch) / "snapshots.npz", shots)
         config = {"snapshots": str(Path(scratch) / "snapshots.npz"), "ocp_fields": OCP_FIELDS, "split": SPLIT,
                   "budget": {"max_iterations": budget.max_iterations, "max_outer": budget.max_outer},
-                  "converged": CONVERGED}
+                  "converged": CONVERGED, "leak_weight": args.leak_weight}
         workers = {v: stack.enter_context(Worker(v, tree, config | {"dense_backward_pass": dense}))
                    for v, tree, dense in (("A", baseline, args.dense_baseline), ("B", ROOT, False))}
         try:

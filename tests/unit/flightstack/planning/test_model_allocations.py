@@ -22,11 +22,14 @@ import numpy as np
 from numba.core.runtime import rtsys
 from flightstack import cilqr
 from flightstack.planning import rhno
+from flightstack.estimation.thrust_gain import prior_gain_std
 from flightstack.vehicle.params import load_vehicle
 
 vehicle = load_vehicle()
 data = np.load(sys.argv[1])
-P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0))
+# Every optional cost term on (the gain-leakage term at the planner's prior variances): their code runs too.
+P = rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=0.0, leak_weight=1.0),
+                     gain_variance=prior_gain_std(vehicle.rotor_count) ** 2)
 problem = rhno.problem(vehicle)
 T = data["stage"].shape[0]
 solver = cilqr.Solver(problem, T, cilqr.Settings(threads=1, max_iterations=2))
