@@ -8,7 +8,8 @@ from flightstack.allocation import ALLOCATORS
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.model.equations import rigid_body_step
 from flightstack.estimation.thrust_gain import (SampleOutcome, ThrustGainEstimator, ThrustGainMode,
-                                                ThrustGainSettings, regressor_into, rls_update, zero_mean_basis)
+                                                ThrustGainSettings, prior_gain_std, regressor_into, rls_update,
+                                                zero_mean_basis)
 from flightstack.messages import AllocationStatus, StateEstimate, WrenchRequest
 from flightstack.vehicle.params import load_vehicle
 
@@ -288,3 +289,57 @@ def test_allocated_gains_ignore_changes_within_the_deadband(vehicle):
     est.delta[0] = 0.002
     gain = est.allocation_gain(2 * est.settings.apply_ticks)
     np.testing.assert_array_equal(gain, 1.0 + est.delta)       # beyond it: all the way (one step here)
+
+
+def test_allocation_error_variance_is_the_prior_then_std_and_lag(vehicle):
+    """What the planner's leakage term is given: the prior's std^2 before any data (and with the
+    estimator off), std^2 + (1 + delta_hat - g)^2 once estimated (the rate-limited lag counts)."""
+    n = vehicle.rotor_count
+    for mode in ThrustGainMode:
+        est = ThrustGainEstimator(vehicle, ThrustGainSettings(mode=mode))
+        np.testing.assert_allclose(est.allocation_error_variance(), prior_gain_std(n) ** 2)
+        np.testing.assert_allclose(prior_gain_std(n), 0.1 * np.sqrt(7 / 8))
+    est = ThrustGainEstimator(vehicle)
+    est.delta[:] = np.linspace(-0.04, 0.04, n)
+    est.std[:] = 1e-3
+    est.gain[:] = 1.0 + 0.5 * est.delta
+    np.testing.assert_allclose(est.allocation_error_variance(), 1e-6 + (0.5 * est.delta) ** 2)
+    est.gain[:] = 1.0 + est.delta
+    np.testing.assert_allclose(est.allocation_error_variance(), 1e-6)
+
+
+class _VarianceSink:
+    """A nullspace reference source that only records the variances the stack shares."""
+
+    def __init__(self):
+        self.variances = []
+
+    def set_gain_variance(self, variance):
+        self.variances.append(np.array(variance))
+
+    def reference(self, tick, estimate, integral):
+        return None
+
+    def after_tick(self, tick, command):
+        pass
+
+
+def test_the_stack_shares_the_gain_variance_at_each_planner_window(vehicle):
+    from flightstack.runtime import FlightStack
+    from flightstack.setpoint.sources import TrajectorySetpoint
+    from flightstack.setpoint.trajectory import paper_trajectory
+    from sitl.plant import Plant, PlantState
+
+    sink = _VarianceSink()
+    stack = FlightStack(vehicle, TrajectorySetpoint(paper_trajectory(), vehicle.dt), reference_source=sink)
+    assert len(sink.variances) == 1                       # installed: the estimator's (the prior) at once
+    np.testing.assert_allclose(sink.variances[0], stack.thrust_gain.allocation_error_variance())
+    ref = paper_trajectory().sample(0.0)
+    u = stack.allocator.last_command.thrust.copy()
+    plant = Plant(vehicle, PlantState(ref.position, ref.velocity, ref.attitude, np.zeros(3), u))
+    ticks = 2 * stack.thrust_gain.settings.apply_ticks
+    for k in range(ticks):
+        plant.step(stack.tick(plant.sensors(k)).command.thrust)
+    # one at each window (and one more with each change of the allocated gains, if any)
+    assert len(sink.variances) >= 1 + ticks // stack.thrust_gain.settings.apply_ticks
+    np.testing.assert_allclose(sink.variances[-1], stack.thrust_gain.allocation_error_variance())
