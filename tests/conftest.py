@@ -1,24 +1,12 @@
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flightstack.vehicle.params import load_vehicle
-
-
-@pytest.fixture(scope="session", autouse=True)
-def survey_store(tmp_path_factory):
-    """The recovery's capability surveys (flightstack.analysis.survey_store) go to a directory of the
-    session, not the user's cache: served vehicles' boot children fill it as they run."""
-    import os
-    path = tmp_path_factory.mktemp("omniocta-cache")
-    previous = os.environ.get("OMNIOCTA_CACHE_DIR")
-    os.environ["OMNIOCTA_CACHE_DIR"] = str(path)
-    yield path
-    if previous is None:
-        os.environ.pop("OMNIOCTA_CACHE_DIR", None)
-    else:
-        os.environ["OMNIOCTA_CACHE_DIR"] = previous
 
 
 @pytest.fixture(scope="session")
@@ -46,8 +34,37 @@ def rng():
 SYSTEM_TESTS = Path(__file__).resolve().parent / "system"
 
 
+def pytest_configure(config):
+    """The recovery's capability surveys (flightstack.analysis.survey_store) go to a directory of this
+    session, not the user's cache."""
+    config._survey_store = tempfile.mkdtemp(prefix="omniocta-cache-")
+    config._previous_cache = os.environ.get("OMNIOCTA_CACHE_DIR")
+    os.environ["OMNIOCTA_CACHE_DIR"] = config._survey_store
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "_survey_store", None) is None:
+        return
+    shutil.rmtree(config._survey_store, ignore_errors=True)
+    if config._previous_cache is None:
+        os.environ.pop("OMNIOCTA_CACHE_DIR", None)
+    else:
+        os.environ["OMNIOCTA_CACHE_DIR"] = config._previous_cache
+
+
 def pytest_collection_modifyitems(config, items):
-    """Everything under tests/system/ is a system test (marked by where it lives, not by hand)."""
+    """Everything under tests/system/ is a system test (marked by where it lives, not by hand). A session
+    that flies served vehicles fills the survey store first (about 50 s, once): otherwise the first
+    served vehicles' boot children compute the surveys beside the tests, and the load-sensitive ones
+    (the bridge's answer budget under a flood) see a busier machine than they were written for."""
+    served = False
     for item in items:
-        if SYSTEM_TESTS in Path(str(item.fspath)).resolve().parents:
+        path = Path(str(item.fspath)).resolve()
+        if SYSTEM_TESTS in path.parents:
             item.add_marker(pytest.mark.system)
+            served = served or (SYSTEM_TESTS / "served") in path.parents or (SYSTEM_TESTS / "clients") in path.parents
+    deselected = config.getoption("-m") or ""
+    if served and "not system" not in deselected:
+        from flightstack.analysis.survey_store import default_store_dir
+        from sitl.boot import precompute_recovery_surveys
+        precompute_recovery_surveys(load_vehicle(), str(default_store_dir()))

@@ -77,7 +77,7 @@ pack_extra, option_extra = {}, {}
 if "gain_variance" in inspect.signature(rhno.pack_params).parameters:
     from flightstack.estimation.thrust_gain import prior_gain_std
     pack_extra = {"gain_variance": prior_gain_std(vehicle.rotor_count) ** 2}
-    option_extra = {"leak_weight": float(config["leak_weight"])}
+    option_extra = {"leak_weight": float(config.get("leak_weight", 0.0))}   # a config without it: the term off
 ocps = [([data[f"{name}_{i}"] for name in config["ocp_fields"]],
          rhno.pack_params(vehicle, rhno.ModelOptions(thrust_margin=float(margin), **option_extra), **pack_extra))
         for i, margin in enumerate(data["thrust_margin"])]
