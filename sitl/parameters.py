@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Callable, Iterable
 
 from flightstack.allocation import ALLOCATOR_NAMES
-from flightstack.logging.topics import MAV_TYPE_OCTOROTOR, LogProfile, sdlog_from_profile
+from flightstack.logging.topics import MAV_TYPE_OCTOROTOR, LogProfile, profile_from_sdlog, sdlog_from_profile
 from flightstack.navigation import Commander
 from flightstack.params import DECLARATIONS, ParamBinding, ParamType, bind_all
 from flightstack.planning.planner import PlannerSettings, planner_param_bindings
@@ -23,7 +23,6 @@ def system_param_bindings(allocator: Callable[[], str], set_allocator: Callable[
                           set_profile: Callable[[LogProfile], None] | None) -> list[ParamBinding]:
     """CA_ALLOCATOR (a registry name; switched in flight by ``set_allocator``), MAV_SYS_ID and
     MAV_TYPE (read only) and SDLOG_PROFILE (PX4's bits; None setters: read only)."""
-    from flightstack.logging.topics import profile_from_sdlog
     return [
         ParamBinding("CA_ALLOCATOR", lambda: float(ALLOCATOR_NAMES.index(allocator())),
                      None if set_allocator is None else (lambda v: set_allocator(ALLOCATOR_NAMES[int(v)]))),
