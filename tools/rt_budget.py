@@ -233,10 +233,37 @@ def mbno_tick_baseline(vehicle, seconds: float) -> dict:
 
 #: The first ticks of a flight load caches; the baselines leave them out.
 WARM_TICKS = 50
+#: Shortest half of the paced-alone flight [s] (take-off takes about 5 s).
+MIN_PACED_S = 10.0
 
 
-def _stage_summaries(perf) -> dict:
-    return {name: perf.summary(name) for name in TICK_STAGES}
+#: Length of the windows of the robust p99 [s]: a platform burst lasts one to a few seconds on our VM.
+WINDOW_S = 1.0
+
+
+def windowed_p99(samples_ms: np.ndarray, windows: int) -> float:
+    """The median over ``windows`` consecutive windows of each window's p99: a stage that is slower is
+    slower in every window, a burst of the platform's (a neighbour VM, the hypervisor) lifts a few of
+    them, so this moves with the first and not with the second, as long as the bursts cover fewer than
+    half of the windows. NaN without samples."""
+    x = np.asarray(samples_ms, float)
+    if x.size == 0:
+        return math.nan
+    chunks = [c for c in np.array_split(x, max(1, min(windows, x.size))) if c.size]
+    return float(np.median([np.percentile(c, 99) for c in chunks]))
+
+
+def _stage_summaries(perf, seconds: float) -> dict:
+    """perf.summary of every stage, with ``p99_windowed_ms`` (:func:`windowed_p99` over WINDOW_S windows:
+    the stage's samples are one per call, at a fixed cadence, so equal counts are equal times)."""
+    windows = max(1, int(seconds / WINDOW_S))
+    out = {}
+    for name in TICK_STAGES:
+        summary = perf.summary(name)
+        if summary.get("count"):
+            summary["p99_windowed_ms"] = windowed_p99(perf.samples(name) * 1e3, windows)
+        out[name] = summary
+    return out
 
 
 def paced_alone(vehicle, allocator: str, seconds: float, offboard: bool = False) -> dict:
@@ -256,17 +283,51 @@ def paced_alone(vehicle, allocator: str, seconds: float, offboard: bool = False)
             server.stop()
     t = server.tick_compute[WARM_TICKS:min(server.tick, server.tick_compute.size)] * 1e3
     out = {"seconds": seconds, "allocator": allocator, "ticks": server.tick, "overruns": server.clock.overruns,
-           "stages": _stage_summaries(server.stack.perf),
+           "stages": _stage_summaries(server.stack.perf, seconds),
            "p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)), "max_ms": float(t.max())}
     planner = server.stack.reference_source
     if isinstance(planner, CiLQRPlanner):
-        out["planner"] = _planner_summary(planner)
+        out["planner"] = _planner_summary(planner, seconds)
     return out
 
 
-def _planner_summary(planner: CiLQRPlanner) -> dict:
+def merged_paced(before: dict, after: dict) -> dict:
+    """The paced-alone flights before and after the served run as one reference: per stage the half with
+    the larger windowed p99 (a platform that got noisier during the run is not blamed on the stack),
+    events and exposures summed, and the drift (after / before) of each stage for the report."""
+    def worse(a: dict, b: dict) -> dict:
+        if not a.get("count"):
+            return b
+        if not b.get("count"):
+            return a
+        return a if a["p99_windowed_ms"] >= b["p99_windowed_ms"] else b
+
+    stages = {name: worse(before["stages"].get(name, {}), after["stages"].get(name, {})) for name in before["stages"]}
+    drift = {name: after["stages"][name]["p99_windowed_ms"] / before["stages"][name]["p99_windowed_ms"]
+             for name in before["stages"] if before["stages"][name].get("count") and after["stages"][name].get("count")}
+    out = {"seconds": before["seconds"] + after["seconds"], "allocator": before["allocator"],
+           "ticks": before["ticks"] + after["ticks"], "overruns": before["overruns"] + after["overruns"],
+           "stages": stages, "drift_after_before": drift,
+           "halves": {"before": {k: v for k, v in before.items() if k != "stages"},
+                      "after": {k: v for k, v in after.items() if k != "stages"}},
+           **{k: max(before[k], after[k]) for k in ("p50_ms", "p99_ms", "max_ms")}}
+    if "planner" in before and "planner" in after:
+        a, b = before["planner"], after["planner"]
+        planner = dict(a if (a["planner_solve_ms_p99_windowed"] or 0) >= (b["planner_solve_ms_p99_windowed"] or 0)
+                       else b)
+        for key in ("planner_windows", "planner_fallback_windows", "planner_solves"):
+            planner[key] = a[key] + b[key]
+        planner["fallback_rate"] = planner["planner_fallback_windows"] / max(1, planner["planner_windows"])
+        out["planner"] = planner
+    return out
+
+
+def _planner_summary(planner: CiLQRPlanner, seconds: float) -> dict:
     summary = planner.stats.summary()
     summary["fallback_rate"] = summary["planner_fallback_windows"] / max(1, summary["planner_windows"])
+    solves = planner.stats.solve_times.values() * 1e3
+    summary["planner_solve_ms_p99_windowed"] = (windowed_p99(solves, max(1, int(seconds / WINDOW_S)))
+                                                if solves.size else None)
     return summary
 
 
@@ -385,23 +446,23 @@ def stack_share_checks(report: dict, budget: dict) -> list[Check]:
     for stage, ratio in share["stage_p99_ratio"].items():
         run_stage, ref_stage = report["stages"].get(stage, {}), paced["stages"].get(stage, {})
         if run_stage.get("count") and ref_stage.get("count"):
-            rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_ms"], ref_stage["p99_ms"], float(ratio), slack))
+            rows.append(_ratio_check(f"{stage} p99 [ms]", run_stage["p99_windowed_ms"], ref_stage["p99_windowed_ms"],
+                                     float(ratio), slack))
     floor = report["platform_floor"]
     unit = floor["unit_p99_ms"]
     for stage, units in share.get("stage_p99_units", {}).items():
         run_stage = report["stages"].get(stage, {})
         if run_stage.get("count"):
-            limit = float(units) * unit
-            rows.append(Check(STACK, f"{stage} p99 in platform units", run_stage["p99_ms"], limit,
-                              run_stage["p99_ms"] <= limit,
-                              f"{run_stage['p99_ms'] / unit:.2f} units of {unit:.4f} ms (budget {float(units):g})"))
+            limit, measured = float(units) * unit, run_stage["p99_windowed_ms"]
+            rows.append(Check(STACK, f"{stage} p99 in platform units", measured, limit, measured <= limit,
+                              f"{measured / unit:.2f} units of {unit:.4f} ms (budget {float(units):g})"))
     rows.append(_events_check("tick overruns beyond the floor", report["overruns"], report["ticks"],
                               floor["overruns"], floor["ticks"], alpha, "ticks; the floor's"))
     if report.get("planner") and paced.get("planner"):
         run_p, ref_p = report["planner"], paced["planner"]
-        if run_p["planner_solve_ms_p99"] is not None and ref_p["planner_solve_ms_p99"] is not None:
-            rows.append(_ratio_check("planner solve p99 [ms]", run_p["planner_solve_ms_p99"],
-                                     ref_p["planner_solve_ms_p99"], float(share["planner"]["solve_p99_ratio"])))
+        if run_p["planner_solve_ms_p99_windowed"] is not None and ref_p["planner_solve_ms_p99_windowed"] is not None:
+            rows.append(_ratio_check("planner solve p99 [ms]", run_p["planner_solve_ms_p99_windowed"],
+                                     ref_p["planner_solve_ms_p99_windowed"], float(share["planner"]["solve_p99_ratio"])))
         rows.append(_events_check("planner fallback windows", run_p["planner_fallback_windows"],
                                   run_p["planner_windows"], ref_p["planner_fallback_windows"],
                                   ref_p["planner_windows"], alpha, "windows; paced alone"))
@@ -464,7 +525,7 @@ def platform_checks(report: dict, budget: dict) -> list[Check]:
 def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, client: bool = False,
         load: bool = False, plot: Path | None = None, baseline_seconds: float = 10.0, bridge: str = "thread",
         floor_seconds: float = 30.0, absolute_budget_path: Path = ABSOLUTE_BUDGET,
-        stall: tuple[str, float] | None = None, paced_seconds: float = 20.0) -> tuple[dict, list[Check]]:
+        stall: tuple[str, float] | None = None, paced_seconds: float = 30.0) -> tuple[dict, list[Check]]:
     """Measure the references (lockstep tick, paced-alone flight, platform floor), then the served run
     (with ``stall`` = (stage, seconds) injected, if given); return the report and both verdicts' checks."""
     budget = tomllib.loads(Path(budget_path).read_text())
@@ -473,11 +534,12 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
     for name, period in (("budget", budget["stack"]["period_ms"]), ("absolute budget", absolute["tick"]["period_ms"])):
         if abs(period - vehicle.dt * 1e3) > 1e-9:
             raise SystemExit(f"error: {name} tick period {period} ms, the vehicle's is {vehicle.dt * 1e3} ms")
-    if baseline_seconds <= 0 or floor_seconds <= 0 or paced_seconds < 10:
+    if baseline_seconds <= 0 or floor_seconds <= 0 or paced_seconds < 2 * MIN_PACED_S:
         raise SystemExit("error: the stack's share needs its references: --baseline-seconds and --floor-seconds > 0, "
-                         "--paced-seconds >= 10")
+                         f"--paced-seconds >= {2 * MIN_PACED_S:g}")
     baseline = mbno_tick_baseline(vehicle, baseline_seconds)
-    paced = paced_alone(vehicle, allocator, paced_seconds, offboard=client)
+    # The paced-alone flight, like the floor, in two halves around the served run (see merged_paced).
+    paced_before = paced_alone(vehicle, allocator, paced_seconds / 2, offboard=client)
     # The floor in two halves, before and after the served run, so that a platform whose noise drifts
     # (a neighbour VM, a CI runner's other jobs) is sampled on both sides of it.
     floor_before = platform_floor(vehicle.dt, floor_seconds / 2)
@@ -502,13 +564,14 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
         if burner is not None:
             burner.terminate()
     floor = merged_floor(floor_before, platform_floor(vehicle.dt, floor_seconds / 2))
+    paced = merged_paced(paced_before, paced_alone(vehicle, allocator, paced_seconds / 2, offboard=client))
     report = {"allocator": allocator, "duration_s": duration, "client": client, "load": load, "bridge_kind": bridge,
               "stall": None if stall is None else {"stage": stall[0], "ms": 1e3 * stall[1]},
               "baseline": baseline, "paced_alone": paced, "platform_floor": floor,
               "loop_scheduling": server.scheduling.policy if server.scheduling else None,
               "ticks": server.tick, "overruns": server.clock.overruns,
               "overrun_rate": server.clock.overruns / max(1, server.tick),
-              "stages": _stage_summaries(server.stack.perf),
+              "stages": _stage_summaries(server.stack.perf, duration),
               "start_jitter": server.clock.perf.summary("start_jitter"),
               "bridge": server.bridge.perf.summary("bridge_work"),
               "bridge_cpu": server.bridge.perf.summary("bridge_cpu"),
@@ -517,7 +580,7 @@ def run(allocator: str, duration: float, budget_path: Path = DEFAULT_BUDGET, cli
               "final_mode": server.commander.mode.name}
     planner = server.stack.reference_source
     if isinstance(planner, CiLQRPlanner):
-        report["planner"] = _planner_summary(planner)
+        report["planner"] = _planner_summary(planner, duration)
     checks = stack_share_checks(report, budget) + platform_checks(report, absolute)
     if plot is not None:
         _plot(server, planner, plot, absolute)
@@ -566,9 +629,15 @@ def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> No
     base, paced, floor = report["baseline"], report["paced_alone"], report["platform_floor"]
     print(f"lockstep MBNO baseline ({base['seconds']:g} s, this machine, this run): tick p50 {base['p50_ms']:.4f} "
           f"p99 {base['p99_ms']:.4f} max {base['max_ms']:.3f} ms")
-    print(f"the same vehicle and flight paced in real time, alone ({paced['seconds']:g} s, this run): tick p50 {paced['p50_ms']:.4f} "
+    print(f"the same vehicle and flight paced in real time, alone ({paced['seconds']:g} s in halves before and after "
+          f"the flight, this run; the worse half): tick p50 {paced['p50_ms']:.4f} "
           f"p99 {paced['p99_ms']:.4f} max {paced['max_ms']:.3f} ms, {paced['overruns']} overruns; pacing alone: "
           f"p50 / p99 x lockstep {paced['p50_ms'] / base['p50_ms']:.2f} / {paced['p99_ms'] / base['p99_ms']:.2f}")
+    halves = paced.get("halves", {})
+    if halves:
+        print("  halves, tick p99 before / after [ms]: "
+              f"{halves['before']['p99_ms']:.4f} / {halves['after']['p99_ms']:.4f}; windowed p99 drift after / before: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in paced.get("drift_after_before", {}).items()))
     print(f"platform floor (ticks of reference work only on the loop's clock, {floor['seconds']:g} s in halves before and after the flight, "
           f"{floor['scheduling']}, this run): overruns {floor['overruns']} {tuple(floor['overruns_before_after'])} "
           f"({60 * floor['overruns'] / floor['seconds']:.1f} per minute), start jitter "
@@ -580,12 +649,13 @@ def print_report(report: dict, checks: list[Check], enforced: str = STACK) -> No
           f"false-failure sample): p = {excess_events_p_value(after, half, before, half):.2g}")
     print(f"loop thread scheduling: {report.get('loop_scheduling')}; idle CPUs "
           f"{'kept polling (--low-latency-idle)' if report.get('low_latency_idle') else 'may halt'}")
-    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9}   p99 paced alone [ms]")
+    print(f"windowed p99: the median over {WINDOW_S:g} s windows of each window's p99 (what the stack's share judges)")
+    print(f"{'stage':<12} {'p50 [ms]':>9} {'p99 [ms]':>9} {'max [ms]':>9} {'wp99 [ms]':>9}   wp99 paced alone [ms]")
     for name, s in report["stages"].items():
         if s.get("count"):
             ref = paced["stages"][name]
-            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f}   "
-                  + (f"{ref['p99_ms']:9.4f}" if ref.get("count") else "        -"))
+            print(f"{name:<12} {s['p50_ms']:9.4f} {s['p99_ms']:9.4f} {s['max_ms']:9.3f} {s['p99_windowed_ms']:9.4f}   "
+                  + (f"{ref['p99_windowed_ms']:9.4f}" if ref.get("count") else "        -"))
     per_minute = 60 * report["overruns"] / report["duration_s"]
     print(f"ticks {report['ticks']}, overruns {report['overruns']} ({per_minute:.1f} per minute); start jitter p99 {report['start_jitter']['p99_ms']:.3f} ms; "
           f"flight mode at the end: {report.get('final_mode')}")
@@ -637,8 +707,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--baseline-seconds", type=float, default=10.0,
                     help="seconds of the lockstep MBNO flight measured first (this machine's speed)")
-    ap.add_argument("--paced-seconds", type=float, default=20.0,
-                    help="seconds of the paced-alone flight (the same vehicle and program, no bridge, no client)")
+    ap.add_argument("--paced-seconds", type=float, default=30.0,
+                    help="seconds of the paced-alone flight (the same vehicle and program, no bridge, no client), "
+                         "half before and half after the served run")
     ap.add_argument("--floor-seconds", type=float, default=30.0,
                     help="seconds of reference-work ticks on the loop's clock, half before and half after the flight, as this machine's own "
                          "real-time floor (its overruns are the platform's)")
@@ -650,8 +721,8 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(path).exists():
             print(f"error: no budget file {path}", file=sys.stderr)
             return 2
-    if not (args.baseline_seconds > 0 and args.floor_seconds > 0 and args.paced_seconds >= 10):
-        print("error: --baseline-seconds and --floor-seconds must be > 0 and --paced-seconds >= 10 "
+    if not (args.baseline_seconds > 0 and args.floor_seconds > 0 and args.paced_seconds >= 2 * MIN_PACED_S):
+        print(f"error: --baseline-seconds and --floor-seconds must be > 0 and --paced-seconds >= {2 * MIN_PACED_S:g} "
               "(the stack's share is judged against them)", file=sys.stderr)
         return 2
     stall = None

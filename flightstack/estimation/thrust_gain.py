@@ -57,6 +57,10 @@ class ThrustGainMode(enum.IntEnum):
     LOG_ONLY = 2       # estimated and logged; allocation with the nominal gains
 
 
+#: THR_EST_EN's modes by the names the command line and campaign files use (allocate, log-only, off)
+THRUST_GAIN_MODE_NAMES = {m.name.lower().replace("_", "-"): m for m in ThrustGainMode}
+
+
 class SampleOutcome(enum.IntEnum):
     """What the estimator did with a tick (counted in ``ThrustGainEstimator.counts``)."""
 

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from flightstack.control.gyro_filter import GyroFilterSettings
-from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
+from flightstack.estimation.thrust_gain import THRUST_GAIN_MODE_NAMES, ThrustGainMode, ThrustGainSettings
 from flightstack.planning import rhno
 from flightstack.planning.planner import LATENCY_MODES, WARM_STARTS, PlannerSettings
 from flightstack.vehicle.params import VehicleConfigError, load_vehicle
@@ -218,13 +218,9 @@ def format_metrics(metrics: dict) -> str:
 
 
 # --- motor thrust gains (issue 21) ------------------------------------------------------------
-#: --thrust-gain's values -> THR_EST_EN's modes
-THRUST_GAIN_MODES = {m.name.lower().replace("_", "-"): m for m in ThrustGainMode}
-
-
 def add_thrust_gain_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("motor thrust gains (docs/thrust_estimation.md)")
-    group.add_argument("--thrust-gain", default=None, choices=tuple(THRUST_GAIN_MODES),
+    group.add_argument("--thrust-gain", default=None, choices=tuple(THRUST_GAIN_MODE_NAMES),
                        help="allocate: learn each motor's thrust gain in flight and allocate with it (the default "
                             "with the truth estimator); log-only: learn and log it (the default with --estimator "
                             "ekf, where allocating with it was measured to hurt: docs/thrust_estimation.md); "
@@ -239,7 +235,7 @@ def thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
     if args.thrust_gain is None and default.mode == ThrustGainMode.LOG_ONLY:
         print("note: --estimator ekf: motor thrust gains learned and logged, not allocated with "
               "(--thrust-gain allocate to use them; docs/thrust_estimation.md)", file=sys.stderr)
-    mode = default.mode if args.thrust_gain is None else THRUST_GAIN_MODES[args.thrust_gain]
+    mode = default.mode if args.thrust_gain is None else THRUST_GAIN_MODE_NAMES[args.thrust_gain]
     try:
         return ThrustGainSettings(mode=mode, half_life=args.thrust_gain_half_life)
     except ValueError as exc:

@@ -108,7 +108,8 @@ def write_outputs(config: SweepConfig, store: RunStore, out: Path) -> list[Path]
     (out / "summary.md").write_text(markdown(config, stats, paired, status_counts(config, store)))
     (out / "sweep.json").write_text(json.dumps({
         "name": config.name, "source": config.source, "scenarios": config.scenarios,
-        "allocators": config.allocators, "conditions": config.conditions, "seeds": config.seeds,
+        "allocators": config.allocators, "conditions": config.conditions, "variants": config.variants,
+        "seeds": config.seeds,
         "metrics": config.metrics, "baseline": config.baseline, "duration": config.duration,
         "vehicle": config.vehicle, "runs": len(config.runs)}, indent=2))
     files += [out / "summary.md", out / "sweep.json"]

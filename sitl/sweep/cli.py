@@ -35,7 +35,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return _fail(f"{args.config}: {exc}")
     workers = args.workers or len(os.sched_getaffinity(0))
     print(f"sweep {config.name}: {len(config.runs)} runs ({len(config.scenarios)} scenarios x "
-          f"{len(config.conditions)} conditions x {len(config.seeds)} seeds x {len(config.allocators)} allocators), "
+          f"{len(config.conditions)} conditions x {len(config.variants)} variants x {len(config.seeds)} seeds x "
+          f"{len(config.allocators)} allocators), "
           f"engine {engine.name.lower()}, {workers} workers, out {args.out}", flush=True)
     try:
         outcome = run_sweep(config, args.out, engine, workers, args.address, args.limit, progress=not args.quiet)
@@ -54,7 +55,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def add_sweep_parser(sub: argparse._SubParsersAction) -> None:
-    sweep = sub.add_parser("sweep", help="run a campaign (scenarios x conditions x seeds x allocators)")
+    sweep = sub.add_parser("sweep", help="run a campaign (scenarios x conditions x variants x seeds x allocators)")
     sweep.add_argument("config", help="campaign TOML file (see sweeps/ and docs/campaigns.md)")
     sweep.add_argument("--out", required=True, help="output directory (a second call resumes in it)")
     sweep.add_argument("--workers", type=int, default=None, help="parallel runs (default: the usable cores)")

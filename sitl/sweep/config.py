@@ -1,8 +1,9 @@
 """Sweep configuration: parse and validate a campaign TOML file and expand it into runs.
 
-A run is one flight: (scenario, condition, seed, allocator). Conditions are perturbation distributions
-(``sitl.mismatch`` specs); the seed draws the truth vehicle, so every allocator of a (scenario, condition,
-seed) flies the same perturbed vehicle (paired design). Every error names its field, e.g.
+A run is one flight: (scenario, condition, variant, seed, allocator). Conditions are perturbation
+distributions (``sitl.mismatch`` specs); variants are stack configurations (``sitl.sweep.variants``); the
+seed draws the truth vehicle, so every allocator and variant of a (scenario, condition, seed) flies the
+same perturbed vehicle (paired design). Every error names its field, e.g.
 ``sweep.allocators[2]: unknown allocator 'pinv'; choose from mbno, cilqr``.
 """
 
@@ -23,10 +24,11 @@ import numpy as np
 from flightstack.vehicle.params import VEHICLE_DIR, VehicleConfigError, load_vehicle
 
 from sitl.log import TickLog
-from sitl.metrics import compute_metrics
+from sitl.metrics import compute_metrics, thrust_gain_metrics
 from sitl.mismatch import MismatchError, parse_mismatch
 from sitl.runner import ALLOCATORS
 from sitl.scenarios import SCENARIOS
+from sitl.sweep.variants import DEFAULT_VARIANT, VariantError, parse_variants
 
 DEFAULT_METRICS = (
     "pos_err_mean_m", "pos_err_rms_m", "ori_err_geodesic_mean_rad", "ori_err_geodesic_rms_rad",
@@ -62,12 +64,17 @@ class RunSpec:
     vehicle_sha256: str           # content of that file (a changed vehicle is a new run)
     substeps: int
     planner_threads: int
+    variant: str = DEFAULT_VARIANT
+    options: dict = field(default_factory=dict)   # the variant's run options (sitl.sweep.variants)
 
     @property
     def key(self) -> str:
-        """Hash of the run's full configuration (not its index): the resume key."""
+        """Hash of the run's full configuration (not its index): the resume key. A run of the default
+        variant hashes as it did before variants existed, so older stores resume."""
         config = asdict(self)
         del config["index"]
+        if self.variant == DEFAULT_VARIANT and not self.options:
+            del config["variant"], config["options"]
         return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -86,6 +93,7 @@ class SweepConfig:
     vehicle_sha256: str
     substeps: int
     planner_threads: int
+    variants: dict[str, dict] = field(default_factory=lambda: {DEFAULT_VARIANT: {}})
     runs: tuple[RunSpec, ...] = field(repr=False, default=())
 
 
@@ -145,7 +153,9 @@ def known_metrics(rotors: int, nullspace_dim: int) -> set[str]:
     """The scalar metric names a run reports (sitl.metrics' keys of a two-tick log, and the runner's)."""
     log = TickLog(2, rotors, nullspace_dim, 0.002).data       # two zero rows
     log["attitude"][:] = log["ref_attitude"][:] = np.eye(3)
-    scalar = {k for k, v in compute_metrics(log).items() if not isinstance(v, list)}
+    log["thrust_gain"] = np.zeros((2, rotors))
+    found = compute_metrics(log) | thrust_gain_metrics(log)
+    scalar = {k for k, v in found.items() if not isinstance(v, list)}
     return scalar | set(RUN_METRICS)
 
 
@@ -158,9 +168,10 @@ def _check_metric(name: str, where: str, known: set[str]) -> None:
 
 def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] = ALLOCATORS) -> SweepConfig:
     """Validate a parsed campaign document and expand its runs. ``allocators``: the registry to check."""
-    unknown = sorted(set(data) - {"sweep", "conditions"})
+    unknown = sorted(set(data) - {"sweep", "conditions", "variants"})
     if unknown:
-        raise SweepConfigError(f"{unknown[0]}: unknown table; a campaign has [sweep] and [conditions.NAME]")
+        raise SweepConfigError(f"{unknown[0]}: unknown table; a campaign has [sweep], [conditions.NAME] "
+                               "and [variants.NAME]")
     sweep = data.get("sweep")
     if not isinstance(sweep, dict):
         raise SweepConfigError("sweep: missing [sweep] table")
@@ -229,14 +240,19 @@ def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] 
         except MismatchError as exc:
             raise SweepConfigError(str(exc)) from None
 
+    try:
+        variants = parse_variants(data.get("variants"))
+    except VariantError as exc:
+        raise SweepConfigError(str(exc)) from None
+
     name = sweep.get("name", Path(source).stem)
     runs = tuple(
         RunSpec(i, scenario, condition, conditions[condition], seed, allocator, duration, vehicle_ref,
-                vehicle_sha, substeps, planner_threads)
-        for i, (scenario, condition, seed, allocator) in
-        enumerate(itertools.product(scenarios, conditions, seeds, chosen)))
+                vehicle_sha, substeps, planner_threads, variant, variants[variant])
+        for i, (scenario, condition, variant, seed, allocator) in
+        enumerate(itertools.product(scenarios, conditions, variants, seeds, chosen)))
     return SweepConfig(str(name), source, tuple(scenarios), tuple(chosen), conditions, seeds, tuple(metrics),
-                       baseline, duration, vehicle_ref, vehicle_sha, substeps, planner_threads, runs)
+                       baseline, duration, vehicle_ref, vehicle_sha, substeps, planner_threads, variants, runs)
 
 
 def load_sweep(path: str | Path, allocators: tuple[str, ...] = ALLOCATORS) -> SweepConfig:

@@ -11,8 +11,8 @@ from sitl.sweep.config import SweepConfig
 from sitl.sweep.worker import RunStatus
 
 STORE = "runs.jsonl"
-CONFIG_COLUMNS = ("index", "key", "scenario", "condition", "allocator", "seed", "duration", "vehicle", "status",
-                  "error", "wall_time_s")
+CONFIG_COLUMNS = ("index", "key", "scenario", "condition", "variant", "allocator", "seed", "duration", "vehicle",
+                  "status", "error", "wall_time_s")
 
 
 class RunStore:
@@ -51,6 +51,7 @@ def run_rows(config: SweepConfig, store: RunStore) -> list[dict]:
             continue
         row = {c: record.get(c) for c in CONFIG_COLUMNS}
         row["index"] = run.index
+        row["variant"] = run.variant              # records from before variants have none
         row["vehicle"] = Path(run.vehicle).name
         for name in config.metrics:
             value = record["metrics"].get(name)

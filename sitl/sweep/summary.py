@@ -11,6 +11,7 @@ import numpy as np
 import scipy.stats
 
 from sitl.sweep.config import SweepConfig
+from sitl.sweep.variants import DEFAULT_VARIANT
 from sitl.sweep.worker import RunStatus
 
 CONFIDENCE = 0.95
@@ -21,6 +22,7 @@ _OK = RunStatus.OK.name.lower()
 class GroupStat:
     scenario: str
     condition: str
+    variant: str
     allocator: str
     metric: str
     n: int
@@ -32,13 +34,18 @@ class GroupStat:
 
 @dataclass(frozen=True)
 class PairedStat:
+    """(variant, allocator) minus (baseline_variant, baseline) over the same seeds: allocators against the
+    baseline allocator within a variant, and each variant against the first one for the same allocator."""
+
     scenario: str
     condition: str
+    variant: str
     allocator: str
+    baseline_variant: str
     baseline: str
     metric: str
     n: int                 # seeds where both runs are OK and finite
-    mean_diff: float       # allocator - baseline
+    mean_diff: float       # (variant, allocator) - (baseline_variant, baseline)
     ci95_low: float
     ci95_high: float
     p_value: float         # two-sided paired t-test
@@ -65,51 +72,64 @@ def _values(rows: list[dict], metric: str) -> dict[int, float]:
     return out
 
 
-def _groups(config: SweepConfig, rows: list[dict]) -> dict[tuple[str, str, str], list[dict]]:
-    groups: dict[tuple[str, str, str], list[dict]] = {}
+Group = tuple[str, str, str, str]          # scenario, condition, variant, allocator
+
+
+def _groups(rows: list[dict]) -> dict[Group, list[dict]]:
+    groups: dict[Group, list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["scenario"], r["condition"], r["allocator"]), []).append(r)
+        key = (r["scenario"], r["condition"], r.get("variant") or DEFAULT_VARIANT, r["allocator"])
+        groups.setdefault(key, []).append(r)
     return groups
 
 
-def group_stats(config: SweepConfig, rows: list[dict]) -> list[GroupStat]:
-    groups = _groups(config, rows)
-    stats = []
+def _cells(config: SweepConfig):
+    """(scenario, condition, variant, allocator) in table order."""
     for scenario in config.scenarios:
         for condition in config.conditions:
-            for allocator in config.allocators:
-                members = groups.get((scenario, condition, allocator), [])
-                for metric in config.metrics:
-                    x = np.array(list(_values(members, metric).values()))
-                    low, high = t_interval(x)
-                    stats.append(GroupStat(scenario, condition, allocator, metric, int(x.size),
-                                           float(x.mean()) if x.size else math.nan,
-                                           float(x.std(ddof=1)) if x.size > 1 else math.nan, low, high))
+            for variant in config.variants:
+                for allocator in config.allocators:
+                    yield scenario, condition, variant, allocator
+
+
+def group_stats(config: SweepConfig, rows: list[dict]) -> list[GroupStat]:
+    groups = _groups(rows)
+    stats = []
+    for cell in _cells(config):
+        members = groups.get(cell, [])
+        for metric in config.metrics:
+            x = np.array(list(_values(members, metric).values()))
+            low, high = t_interval(x)
+            stats.append(GroupStat(*cell, metric, int(x.size), float(x.mean()) if x.size else math.nan,
+                                   float(x.std(ddof=1)) if x.size > 1 else math.nan, low, high))
     return stats
 
 
+def _pairs(config: SweepConfig):
+    """(cell, reference cell): every allocator against the baseline in its variant, then every variant
+    after the first against the first, allocator by allocator."""
+    first = next(iter(config.variants))
+    for scenario, condition, variant, allocator in _cells(config):
+        if config.baseline is not None and allocator != config.baseline:
+            yield (scenario, condition, variant, allocator), (scenario, condition, variant, config.baseline)
+        if variant != first:
+            yield (scenario, condition, variant, allocator), (scenario, condition, first, allocator)
+
+
 def paired_stats(config: SweepConfig, rows: list[dict]) -> list[PairedStat]:
-    if config.baseline is None:
-        return []
-    groups = _groups(config, rows)
+    groups = _groups(rows)
     stats = []
-    for scenario in config.scenarios:
-        for condition in config.conditions:
-            base_rows = groups.get((scenario, condition, config.baseline), [])
-            for allocator in config.allocators:
-                if allocator == config.baseline:
-                    continue
-                members = groups.get((scenario, condition, allocator), [])
-                for metric in config.metrics:
-                    base, other = _values(base_rows, metric), _values(members, metric)
-                    seeds = sorted(set(base) & set(other))
-                    d = np.array([other[s] - base[s] for s in seeds])
-                    low, high = t_interval(d)
-                    p = math.nan
-                    if d.size >= 2 and np.any(d != d[0]):
-                        p = float(scipy.stats.ttest_rel([other[s] for s in seeds], [base[s] for s in seeds]).pvalue)
-                    stats.append(PairedStat(scenario, condition, allocator, config.baseline, metric, int(d.size),
-                                            float(d.mean()) if d.size else math.nan, low, high, p))
+    for cell, reference in _pairs(config):
+        for metric in config.metrics:
+            base, other = _values(groups.get(reference, []), metric), _values(groups.get(cell, []), metric)
+            seeds = sorted(set(base) & set(other))
+            d = np.array([other[s] - base[s] for s in seeds])
+            low, high = t_interval(d)
+            p = math.nan
+            if d.size >= 2 and np.any(d != d[0]):
+                p = float(scipy.stats.ttest_rel([other[s] for s in seeds], [base[s] for s in seeds]).pvalue)
+            stats.append(PairedStat(*cell, reference[2], reference[3], metric, int(d.size),
+                                    float(d.mean()) if d.size else math.nan, low, high, p))
     return stats
 
 
@@ -117,32 +137,42 @@ def _fmt(x: float) -> str:
     return "nan" if not math.isfinite(x) else f"{x:.4g}"
 
 
+def _interval(mean: float, low: float, high: float) -> str:
+    return f"{_fmt(mean)} [{_fmt(low)}, {_fmt(high)}]"
+
+
 def markdown(config: SweepConfig, stats: list[GroupStat], paired: list[PairedStat], counts: dict[str, int]) -> str:
-    """A human summary: one table per (scenario, condition), mean [95 % CI] per allocator and metric."""
+    """A human summary: one table per (scenario, condition, variant), mean [95 % CI] per allocator and
+    metric, with the paired difference against the baseline allocator (d) and, after the first variant,
+    against the first variant (dv)."""
+    first = next(iter(config.variants))
     lines = [f"# Sweep {config.name}", "",
              "runs: " + ", ".join(f"{k} {v}" for k, v in counts.items()), "",
-             "Mean [95 % t-interval] over seeds; paired: allocator minus "
-             f"{config.baseline or '(no baseline)'} over the same seeds (paired t-interval).", ""]
-    by_group = {(s.scenario, s.condition, s.allocator, s.metric): s for s in stats}
-    by_pair = {(p.scenario, p.condition, p.allocator, p.metric): p for p in paired}
+             "Mean [95 % t-interval] over seeds; d: allocator minus "
+             f"{config.baseline or '(no baseline)'} over the same seeds (paired t-interval)"
+             + (f"; dv: this variant minus {first}, same allocator." if len(config.variants) > 1 else "."), ""]
+    by_group = {(s.scenario, s.condition, s.variant, s.allocator, s.metric): s for s in stats}
+    by_pair = {(p.scenario, p.condition, p.variant, p.allocator, p.baseline_variant, p.baseline, p.metric): p
+               for p in paired}
     for scenario in config.scenarios:
         for condition in config.conditions:
-            lines += [f"## {scenario} / {condition}", "",
-                      "| allocator | n | " + " | ".join(config.metrics) + " |",
-                      "|---|---|" + "---|" * len(config.metrics)]
-            for allocator in config.allocators:
-                cells = []
-                n = 0
-                for metric in config.metrics:
-                    s = by_group[(scenario, condition, allocator, metric)]
-                    n = max(n, s.n)
-                    cell = f"{_fmt(s.mean)} [{_fmt(s.ci95_low)}, {_fmt(s.ci95_high)}]"
-                    p = by_pair.get((scenario, condition, allocator, metric))
-                    if p is not None:
-                        cell += f"<br>d {_fmt(p.mean_diff)} [{_fmt(p.ci95_low)}, {_fmt(p.ci95_high)}]"
-                    cells.append(cell)
-                lines.append(f"| {allocator} | {n} | " + " | ".join(cells) + " |")
-            lines.append("")
+            for variant in config.variants:
+                title = f"## {scenario} / {condition}" + (f" / {variant}" if len(config.variants) > 1 else "")
+                lines += [title, "", "| allocator | n | " + " | ".join(config.metrics) + " |",
+                          "|---|---|" + "---|" * len(config.metrics)]
+                for allocator in config.allocators:
+                    cells, n = [], 0
+                    for metric in config.metrics:
+                        s = by_group[(scenario, condition, variant, allocator, metric)]
+                        n = max(n, s.n)
+                        cell = _interval(s.mean, s.ci95_low, s.ci95_high)
+                        for tag, ref in (("d", (variant, config.baseline)), ("dv", (first, allocator))):
+                            p = by_pair.get((scenario, condition, variant, allocator, *ref, metric))
+                            if p is not None:
+                                cell += f"<br>{tag} {_interval(p.mean_diff, p.ci95_low, p.ci95_high)}"
+                        cells.append(cell)
+                    lines.append(f"| {allocator} | {n} | " + " | ".join(cells) + " |")
+                lines.append("")
     return "\n".join(lines)
 
 
@@ -153,18 +183,18 @@ def box_plots(config: SweepConfig, rows: list[dict], out_dir: Path) -> list[Path
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    groups = _groups(config, rows)
+    groups = _groups(rows)
     written = []
     for metric in config.metrics:
         fig, axes = plt.subplots(1, len(config.scenarios), squeeze=False,
-                                 figsize=(max(4.0, 0.6 * len(config.allocators) * len(config.conditions)) *
-                                          len(config.scenarios), 4.0))
+                                 figsize=(max(4.0, 0.6 * len(config.allocators) * len(config.conditions)
+                                               * len(config.variants)) * len(config.scenarios), 4.0))
         for ax, scenario in zip(axes[0], config.scenarios):
             data, labels = [], []
-            for condition in config.conditions:
-                for allocator in config.allocators:
-                    data.append(list(_values(groups.get((scenario, condition, allocator), []), metric).values()))
-                    labels.append(f"{allocator}\n{condition}")
+            for _, condition, variant, allocator in (c for c in _cells(config) if c[0] == scenario):
+                data.append(list(_values(groups.get((scenario, condition, variant, allocator), []), metric).values()))
+                label = f"{allocator}\n{condition}" + (f"\n{variant}" if len(config.variants) > 1 else "")
+                labels.append(label)
             ax.boxplot([d if d else [math.nan] for d in data])
             ax.set_xticks(range(1, len(labels) + 1), labels)
             ax.set_title(scenario)

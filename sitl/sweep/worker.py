@@ -19,6 +19,7 @@ from flightstack.vehicle.params import VehicleParams, load_vehicle
 from sitl.mismatch import parse_mismatch, realize
 from sitl.runner import run_scenario
 from sitl.sweep.config import RunSpec, resolve_scenario
+from sitl.sweep.variants import apply_variant
 
 
 class RunStatus(IntEnum):
@@ -57,9 +58,9 @@ def execute(run: RunSpec) -> dict:
         spec = parse_mismatch(run.mismatch, where=f"conditions.{run.condition}")
         mismatch = None if spec.empty else realize(spec, vehicle, run.seed)
         planner = PlannerSettings(seed=run.seed, threads=run.planner_threads)
-        result = run_scenario(resolve_scenario(run.scenario)(), run.allocator, vehicle=vehicle,
-                              duration=run.duration, substeps=run.substeps, seed=run.seed, planner=planner,
-                              mismatch=mismatch)
+        options = apply_variant(run.options, dict(vehicle=vehicle, duration=run.duration, substeps=run.substeps,
+                                                  seed=run.seed, planner=planner, mismatch=mismatch))
+        result = run_scenario(resolve_scenario(run.scenario)(), run.allocator, **options)
     except Exception as exc:                                    # a failing run is a row, never the end
         record = base_record(run, RunStatus.FAILED, f"{type(exc).__name__}: {exc}")
         record["traceback"] = traceback.format_exc(limit=8)

@@ -57,7 +57,7 @@ def test_noise_alone_fails_the_overrun_test_at_most_alpha_and_a_real_excess_fail
 
 
 def _stage(p99_ms: float, count: int = 30000) -> dict:
-    return {"count": count, "p50_ms": p99_ms / 3, "p99_ms": p99_ms, "max_ms": 3 * p99_ms}
+    return {"count": count, "p50_ms": p99_ms / 3, "p99_ms": p99_ms, "max_ms": 3 * p99_ms, "p99_windowed_ms": p99_ms}
 
 
 def _report(stall_stage: str | None = None, stall_ms: float = 0.5, planner: bool = True) -> dict:
@@ -68,7 +68,8 @@ def _report(stall_stage: str | None = None, stall_ms: float = 0.5, planner: bool
     if stall_stage is not None:
         run[stall_stage] += stall_ms
         run["tick"] += stall_ms
-    planner_summary = {"planner_solve_ms_p99": 14.0, "planner_solve_ms_max": 17.0, "planner_fallback_windows": 1,
+    planner_summary = {"planner_solve_ms_p99": 14.0, "planner_solve_ms_p99_windowed": 14.0,
+                       "planner_solve_ms_max": 17.0, "planner_fallback_windows": 1,
                        "planner_windows": 1500, "fallback_rate": 1 / 1500}
     report = {
         "allocator": "cilqr", "ticks": 30000, "overruns": 6, "overrun_rate": 2e-4,
@@ -190,3 +191,56 @@ def test_the_handoff_stall_needs_a_planner():
     stack, _ = build(vehicle, get_scenario("paper"), "mbno")
     with pytest.raises(ValueError, match="needs a planning allocator"):
         inject_stall(stack, "handoff", 1e-3)
+
+
+def _paced_tick_samples(rng, windows: int, per_window: int = 500, burst_windows: int = 0, burst: float = 4.0,
+                        stall_ms: float = 0.0) -> np.ndarray:
+    """A stage's samples [ms]: log-normal around 0.05 ms, the first ``burst_windows`` windows slowed
+    ``burst`` times (a platform burst), every call + ``stall_ms`` (a slower stage)."""
+    x = 0.05 * rng.lognormal(0.0, 0.3, (windows, per_window))
+    x[:burst_windows] *= burst
+    return (x + stall_ms).ravel()
+
+
+def test_windowed_p99_is_the_median_of_the_windows_p99():
+    rng = np.random.default_rng(3)
+    x = _paced_tick_samples(rng, 15)
+    expected = np.median([np.percentile(w, 99) for w in x.reshape(15, -1)])
+    assert rt_budget.windowed_p99(x, 15) == pytest.approx(expected, rel=1e-12)
+    assert math.isnan(rt_budget.windowed_p99(np.array([]), 15))
+    assert rt_budget.windowed_p99(np.array([0.2]), 15) == 0.2
+
+
+def test_windowed_p99_ignores_bursts_in_fewer_than_half_the_windows_and_sees_a_stall_in_every_one():
+    rng = np.random.default_rng(4)
+    clean = rt_budget.windowed_p99(_paced_tick_samples(rng, 15), 15)
+    bursty = _paced_tick_samples(rng, 15, burst_windows=6)
+    assert np.percentile(bursty, 99) > 2.5 * clean, "the plain p99 is the burst's"
+    assert rt_budget.windowed_p99(bursty, 15) == pytest.approx(clean, rel=0.15)
+    assert rt_budget.windowed_p99(_paced_tick_samples(rng, 15, burst_windows=9), 15) > 2.5 * clean
+    stalled = rt_budget.windowed_p99(_paced_tick_samples(rng, 15, stall_ms=0.5), 15)
+    assert stalled == pytest.approx(clean + 0.5, rel=0.05)
+
+
+def test_the_paced_reference_is_the_worse_half_per_stage_with_events_summed():
+    def half(scale: float, overruns: int, fallbacks: int) -> dict:
+        stages = {name: _stage(p99 * scale, 5000) for name, p99 in
+                  {"estimator": 0.02, "controller": 0.03, "tick": 0.25}.items()}
+        stages["handoff"] = {"count": 0}
+        return {"seconds": 15.0, "allocator": "cilqr", "ticks": 7500, "overruns": overruns, "stages": stages,
+                "p50_ms": 0.08 * scale, "p99_ms": 0.25 * scale, "max_ms": 1.0,
+                "planner": {"planner_solve_ms_p99_windowed": 14.0 * scale, "planner_windows": 375,
+                            "planner_fallback_windows": fallbacks, "planner_solves": 375}}
+    before, after = half(1.0, 2, 1), half(1.5, 3, 0)
+    after["stages"]["estimator"] = _stage(0.01, 5000)            # quieter after, for this stage only
+    merged = rt_budget.merged_paced(before, after)
+    assert merged["stages"]["controller"] is after["stages"]["controller"]
+    assert merged["stages"]["estimator"] is before["stages"]["estimator"]
+    assert merged["stages"]["handoff"] == {"count": 0}
+    assert (merged["ticks"], merged["overruns"], merged["seconds"]) == (15000, 5, 30.0)
+    assert merged["p99_ms"] == pytest.approx(0.375)
+    p = merged["planner"]
+    assert p["planner_solve_ms_p99_windowed"] == pytest.approx(21.0)
+    assert (p["planner_windows"], p["planner_fallback_windows"]) == (750, 1)
+    assert merged["drift_after_before"]["controller"] == pytest.approx(1.5)
+    assert merged["drift_after_before"]["estimator"] == pytest.approx(0.5)

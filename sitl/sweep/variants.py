@@ -1,0 +1,117 @@
+"""Stack variants of a campaign: named sets of run options flown by every allocator.
+
+A campaign's ``[variants.NAME]`` tables compare configurations of the stack over the same perturbed
+vehicles, e.g. the motor-gain estimator on and off (issue 21):
+
+    [variants.estimator_on]
+    thrust_gain = "allocate"
+    [variants.estimator_off]
+    thrust_gain = "off"
+
+Each option is one entry of :data:`OPTIONS`: how its value is checked (the error names the field) and
+how it reaches :func:`sitl.runner.run_scenario`. A campaign without variants flies one, ``default``
+(every option at the run's own default), and its run keys are those of a campaign before variants.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+from flightstack.estimation.thrust_gain import THRUST_GAIN_MODE_NAMES, ThrustGainSettings
+from flightstack.planning.planner import PlannerSettings
+
+DEFAULT_VARIANT = "default"
+ESTIMATORS = ("truth", "ekf")
+
+
+class VariantError(ValueError):
+    """A variant's option is malformed; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Option:
+    """One run option: ``check(value, where)`` returns the value to store (plain data, it pickles and
+    hashes into the run key); ``apply(kwargs, value)`` sets it in run_scenario's keyword arguments."""
+
+    check: Callable[[Any, str], Any]
+    apply: Callable[[dict, Any], None]
+    help: str
+
+
+def _choice(choices: tuple[str, ...]) -> Callable[[Any, str], str]:
+    def check(value: Any, where: str) -> str:
+        if value not in choices:
+            raise VariantError(f"{where}: expected one of {', '.join(choices)}, got {value!r}")
+        return value
+    return check
+
+
+def _non_negative(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise VariantError(f"{where}: expected a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def _sensor_preset(value: Any, where: str) -> str:
+    from sitl.sensors import SensorConfigError, load_sensor_spec
+    if not isinstance(value, str):
+        raise VariantError(f"{where}: expected a sensor preset name or file, got {value!r}")
+    try:
+        load_sensor_spec(value)
+    except SensorConfigError as exc:
+        raise VariantError(f"{where}: {exc}") from None
+    return value
+
+
+def _set_thrust_gain(kwargs: dict, mode: str) -> None:
+    kwargs["thrust_gain"] = ThrustGainSettings(mode=THRUST_GAIN_MODE_NAMES[mode])
+
+
+def _set_leak_weight(kwargs: dict, weight: float) -> None:
+    planner: PlannerSettings = kwargs["planner"]
+    kwargs["planner"] = replace(planner, model=replace(planner.model, leak_weight=weight))
+
+
+def _set_sensors(kwargs: dict, name: str) -> None:
+    from sitl.sensors import load_sensor_spec
+    kwargs["sensors"] = load_sensor_spec(name)
+
+
+OPTIONS: dict[str, Option] = {
+    "thrust_gain": Option(_choice(tuple(THRUST_GAIN_MODE_NAMES)), _set_thrust_gain,
+                          "THR_EST_EN as --thrust-gain: allocate, log-only or off"),
+    "leak_weight": Option(_non_negative, _set_leak_weight, "RHNO_LEAK_W as --leak-weight [1/N^2]"),
+    "estimator": Option(_choice(ESTIMATORS), lambda kwargs, name: kwargs.__setitem__("estimator", name),
+                        "--estimator: truth or ekf"),
+    "sensors": Option(_sensor_preset, _set_sensors, "--sensors: a preset (mocap, ...) or a sensor file"),
+}
+
+
+def parse_variants(tables: Any, where: str = "variants") -> dict[str, dict]:
+    """{name: {option: value}} in file order; ``{"default": {}}`` when there are none."""
+    if tables is None:
+        return {DEFAULT_VARIANT: {}}
+    if not isinstance(tables, dict) or not tables:
+        raise VariantError(f"{where}: expected one or more [{where}.NAME] tables, got {tables!r}")
+    variants = {}
+    for name, table in tables.items():
+        if not isinstance(table, dict):
+            raise VariantError(f"{where}.{name}: expected a table of options, got {table!r}")
+        unknown = sorted(set(table) - set(OPTIONS))
+        if unknown:
+            raise VariantError(f"{where}.{name}.{unknown[0]}: unknown option; choose from {', '.join(OPTIONS)}")
+        variants[name] = {key: OPTIONS[key].check(value, f"{where}.{name}.{key}") for key, value in table.items()}
+    if any(v.get("sensors") for v in variants.values() if v.get("estimator") != "ekf"):
+        name = next(n for n, v in variants.items() if v.get("sensors") and v.get("estimator") != "ekf")
+        raise VariantError(f"{where}.{name}.sensors: sensors feed the EKF; add estimator = \"ekf\"")
+    return variants
+
+
+def apply_variant(options: dict, kwargs: dict) -> dict:
+    """run_scenario's keyword arguments with a variant's options applied (a copy)."""
+    kwargs = dict(kwargs)
+    for key, value in options.items():
+        OPTIONS[key].apply(kwargs, value)
+    return kwargs
