@@ -109,6 +109,7 @@ def write_outputs(config: SweepConfig, store: RunStore, out: Path) -> list[Path]
     (out / "sweep.json").write_text(json.dumps({
         "name": config.name, "source": config.source, "scenarios": config.scenarios,
         "allocators": config.allocators, "conditions": config.conditions, "variants": config.variants,
+        "baseline_variant": config.baseline_variant,
         "seeds": config.seeds,
         "metrics": config.metrics, "baseline": config.baseline, "duration": config.duration,
         "vehicle": config.vehicle, "runs": len(config.runs)}, indent=2))

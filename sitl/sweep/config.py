@@ -18,13 +18,14 @@ import re
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from flightstack.vehicle.params import VEHICLE_DIR, VehicleConfigError, load_vehicle
 
 from sitl.log import TickLog
-from sitl.metrics import compute_metrics, thrust_gain_metrics
+from sitl.metrics import compute_metrics, failure_metrics, thrust_gain_metrics
 from sitl.mismatch import MismatchError, parse_mismatch
 from sitl.runner import ALLOCATORS
 from sitl.scenarios import SCENARIOS
@@ -94,10 +95,11 @@ class SweepConfig:
     substeps: int
     planner_threads: int
     variants: dict[str, dict] = field(default_factory=lambda: {DEFAULT_VARIANT: {}})
+    baseline_variant: str | None = None     # the variant the others are paired against (None: no such pairs)
     runs: tuple[RunSpec, ...] = field(repr=False, default=())
 
 
-_SWEEP_KEYS = {"name", "vehicle", "scenarios", "allocators", "seeds", "duration", "metrics", "baseline",
+_SWEEP_KEYS = {"name", "vehicle", "scenarios", "allocators", "seeds", "duration", "metrics", "baseline", "baseline_variant",
                "substeps", "planner_threads"}
 
 
@@ -154,7 +156,10 @@ def known_metrics(rotors: int, nullspace_dim: int) -> set[str]:
     log = TickLog(2, rotors, nullspace_dim, 0.002).data       # two zero rows
     log["attitude"][:] = log["ref_attitude"][:] = np.eye(3)
     log["thrust_gain"] = np.zeros((2, rotors))
-    found = compute_metrics(log) | thrust_gain_metrics(log)
+    # a failure at the first tick, so that failure_metrics names every key it can report
+    injector = SimpleNamespace(first_failure=SimpleNamespace(tick=0, motor=0), dt=0.002, applied=[])
+    monitor = SimpleNamespace(failures=[], emergency_tick=None, emergency_reason="")
+    found = compute_metrics(log) | thrust_gain_metrics(log) | failure_metrics(log, injector, monitor)
     scalar = {k for k, v in found.items() if not isinstance(v, list)}
     return scalar | set(RUN_METRICS)
 
@@ -244,6 +249,14 @@ def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] 
         variants = parse_variants(data.get("variants"))
     except VariantError as exc:
         raise SweepConfigError(str(exc)) from None
+    # Each variant against the first by default; false: none (variants that are not treatments of one
+    # another, e.g. one failed motor each).
+    baseline_variant = sweep.get("baseline_variant", next(iter(variants)))
+    if baseline_variant is False or len(variants) == 1:
+        baseline_variant = None
+    elif baseline_variant not in variants:
+        raise SweepConfigError(f"sweep.baseline_variant: expected one of the [variants.NAME] ({', '.join(variants)}) "
+                               f"or false, got {baseline_variant!r}")
 
     name = sweep.get("name", Path(source).stem)
     runs = tuple(
@@ -252,7 +265,8 @@ def parse_sweep(data: dict, source: str = "<dict>", allocators: tuple[str, ...] 
         for i, (scenario, condition, variant, seed, allocator) in
         enumerate(itertools.product(scenarios, conditions, variants, seeds, chosen)))
     return SweepConfig(str(name), source, tuple(scenarios), tuple(chosen), conditions, seeds, tuple(metrics),
-                       baseline, duration, vehicle_ref, vehicle_sha, substeps, planner_threads, variants, runs)
+                       baseline, duration, vehicle_ref, vehicle_sha, substeps, planner_threads, variants,
+                       baseline_variant, runs)
 
 
 def load_sweep(path: str | Path, allocators: tuple[str, ...] = ALLOCATORS) -> SweepConfig:

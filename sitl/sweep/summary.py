@@ -106,14 +106,14 @@ def group_stats(config: SweepConfig, rows: list[dict]) -> list[GroupStat]:
 
 
 def _pairs(config: SweepConfig):
-    """(cell, reference cell): every allocator against the baseline in its variant, then every variant
-    after the first against the first, allocator by allocator."""
-    first = next(iter(config.variants))
+    """(cell, reference cell): every allocator against the baseline in its variant, then every other
+    variant against the baseline variant, allocator by allocator."""
+    reference = config.baseline_variant
     for scenario, condition, variant, allocator in _cells(config):
         if config.baseline is not None and allocator != config.baseline:
             yield (scenario, condition, variant, allocator), (scenario, condition, variant, config.baseline)
-        if variant != first:
-            yield (scenario, condition, variant, allocator), (scenario, condition, first, allocator)
+        if reference is not None and variant != reference:
+            yield (scenario, condition, variant, allocator), (scenario, condition, reference, allocator)
 
 
 def paired_stats(config: SweepConfig, rows: list[dict]) -> list[PairedStat]:
@@ -143,14 +143,14 @@ def _interval(mean: float, low: float, high: float) -> str:
 
 def markdown(config: SweepConfig, stats: list[GroupStat], paired: list[PairedStat], counts: dict[str, int]) -> str:
     """A human summary: one table per (scenario, condition, variant), mean [95 % CI] per allocator and
-    metric, with the paired difference against the baseline allocator (d) and, after the first variant,
-    against the first variant (dv)."""
-    first = next(iter(config.variants))
+    metric, with the paired difference against the baseline allocator (d) and against the baseline
+    variant (dv)."""
+    first = config.baseline_variant
     lines = [f"# Sweep {config.name}", "",
              "runs: " + ", ".join(f"{k} {v}" for k, v in counts.items()), "",
              "Mean [95 % t-interval] over seeds; d: allocator minus "
              f"{config.baseline or '(no baseline)'} over the same seeds (paired t-interval)"
-             + (f"; dv: this variant minus {first}, same allocator." if len(config.variants) > 1 else "."), ""]
+             + (f"; dv: this variant minus {first}, same allocator." if first is not None else "."), ""]
     by_group = {(s.scenario, s.condition, s.variant, s.allocator, s.metric): s for s in stats}
     by_pair = {(p.scenario, p.condition, p.variant, p.allocator, p.baseline_variant, p.baseline, p.metric): p
                for p in paired}

@@ -65,6 +65,33 @@ def _sensor_preset(value: Any, where: str) -> str:
     return value
 
 
+def _failure_specs(value: Any, where: str) -> list[str]:
+    from sitl.failures import parse_failure_spec
+    if not isinstance(value, list) or not value or not all(isinstance(x, str) for x in value):
+        raise VariantError(f"{where}: expected a list of motor failures I@T (as --fail-motor), got {value!r}")
+    for i, text in enumerate(value):
+        try:
+            parse_failure_spec(text, 1 << 31)          # the rotor count is the vehicle's, checked at the run
+        except ValueError as exc:
+            raise VariantError(f"{where}[{i}]: {exc}") from None
+    return list(value)
+
+
+def _set_fail_motor(kwargs: dict, specs: list[str]) -> None:
+    from sitl.failures import parse_failure_spec
+    kwargs["fail_motor"] = [parse_failure_spec(text, kwargs["vehicle"].rotor_count) for text in specs]
+
+
+def _set_failure_detection(kwargs: dict, name: str) -> None:
+    from flightstack.health.failures import DetectionMode, FailureSettings
+    kwargs["failure"] = FailureSettings(mode=DetectionMode[name.upper()])
+
+
+def _set_recovery(kwargs: dict, state: str) -> None:
+    from flightstack.health.recovery import RecoverySettings
+    kwargs["recovery"] = RecoverySettings(enabled=state == "on")
+
+
 def _set_thrust_gain(kwargs: dict, mode: str) -> None:
     kwargs["thrust_gain"] = ThrustGainSettings(mode=THRUST_GAIN_MODE_NAMES[mode])
 
@@ -86,6 +113,10 @@ OPTIONS: dict[str, Option] = {
     "estimator": Option(_choice(ESTIMATORS), lambda kwargs, name: kwargs.__setitem__("estimator", name),
                         "--estimator: truth or ekf"),
     "sensors": Option(_sensor_preset, _set_sensors, "--sensors: a preset (mocap, ...) or a sensor file"),
+    "fail_motor": Option(_failure_specs, _set_fail_motor, "--fail-motor, a list: [\"3@5\", ...]"),
+    "failure_detection": Option(_choice(("known", "residual")), _set_failure_detection,
+                                "--failure-detection: known (told at once) or residual (detected)"),
+    "recovery": Option(_choice(("on", "off")), _set_recovery, "--recovery (FD_REC_EN)"),
 }
 
 

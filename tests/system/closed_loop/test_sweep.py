@@ -252,3 +252,69 @@ def test_progress_bar_counts_and_eta():
     assert "6/10 runs" in line and "1 failed" in line
     eta = float(line.split("ETA ")[1].split(" s")[0])
     assert 0.4 <= eta < 2.0                                  # 2 runs in ~0.2 s: 4 more need ~0.4 s
+
+
+VARIANTS = """
+[sweep]
+name = "variants"
+scenarios = ["hover"]
+allocators = ["mbno", "pinv"]
+seeds = [2, 3]
+duration = 1.5
+metrics = ["pos_err_mean_m", "u_act_tv_total", "thrust_gain_error_final", "min_altitude_after_failure_m"]
+
+[conditions.spread]
+thrust_gain = { uniform = [-0.05, 0.05] }
+
+[variants.learn]
+thrust_gain = "allocate"
+
+[variants.off]
+thrust_gain = "off"
+
+[variants.failed]
+thrust_gain = "off"
+fail_motor = ["1@0.5"]
+"""
+
+
+def test_each_variant_flies_as_run_scenario_with_its_options(tmp_path):
+    """Every record of a variant equals the flight run_scenario makes with that option given directly
+    (the independent path: the same call the command line makes), the variants differ from one
+    another, and the paired dv is the difference of the two variants' runs seed by seed."""
+    from flightstack.estimation.thrust_gain import ThrustGainMode, ThrustGainSettings
+    from flightstack.planning.planner import PlannerSettings
+    from flightstack.vehicle.params import load_vehicle
+    from sitl.failures import FailureEvent
+    from sitl.mismatch import parse_mismatch, realize
+    from sitl.runner import run_scenario
+
+    config = _config(tmp_path, VARIANTS)
+    out = tmp_path / "out"
+    outcome = run_sweep(config, out, Engine.LOCAL, workers=2, progress=False)
+    assert outcome.counts["ok"] == 12
+    records = {(r["variant"], r["seed"], r["allocator"]): r for r in _records(out)}
+    vehicle = load_vehicle()
+    direct = {"learn": {"thrust_gain": ThrustGainSettings(mode=ThrustGainMode.ALLOCATE)},
+              "off": {"thrust_gain": ThrustGainSettings(mode=ThrustGainMode.OFF)},
+              "failed": {"thrust_gain": ThrustGainSettings(mode=ThrustGainMode.OFF),
+                         "fail_motor": [FailureEvent(0, 0.5)]}}
+    spec = parse_mismatch({"thrust_gain": {"uniform": [-0.05, 0.05]}})
+    for variant, options in direct.items():
+        result = run_scenario("hover", "pinv", vehicle=vehicle, duration=1.5, seed=3,
+                              planner=PlannerSettings(seed=3), mismatch=realize(spec, vehicle, 3), **options)
+        record = records[(variant, 3, "pinv")]["metrics"]
+        for metric in ("pos_err_mean_m", "u_act_tv_total"):
+            assert record[metric] == result.metrics[metric], (variant, metric)
+    m = {k: r["metrics"] for k, r in records.items()}
+    assert m[("learn", 3, "pinv")]["u_act_tv_total"] != m[("off", 3, "pinv")]["u_act_tv_total"]
+    assert m[("failed", 3, "pinv")]["min_altitude_after_failure_m"] is not None
+    assert "min_altitude_after_failure_m" not in m[("off", 3, "pinv")]
+    with open(out / "paired.csv") as fh:
+        paired = {(r["variant"], r["allocator"], r["baseline_variant"], r["baseline"], r["metric"]): r
+                  for r in csv.DictReader(fh)}
+    d = [m[("off", s, "mbno")]["pos_err_mean_m"] - m[("learn", s, "mbno")]["pos_err_mean_m"] for s in (2, 3)]
+    p = paired[("off", "mbno", "learn", "mbno", "pos_err_mean_m")]
+    assert float(p["mean_diff"]) == pytest.approx(np.mean(d), rel=1e-9) and int(p["n"]) == 2
+    assert ("learn", "mbno", "learn", "mbno", "pos_err_mean_m") not in paired
+    assert "## hover / spread / failed" in (out / "summary.md").read_text()

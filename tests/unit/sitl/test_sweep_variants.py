@@ -9,6 +9,9 @@ import pytest
 
 from flightstack.estimation.thrust_gain import ThrustGainMode
 from flightstack.planning.planner import PlannerSettings
+from flightstack.health.failures import DetectionMode
+from flightstack.vehicle.params import load_vehicle
+from sitl.failures import FailureEvent
 from sitl.sensors import load_sensor_spec
 from sitl.sweep import SweepConfigError, parse_sweep
 from sitl.sweep.variants import DEFAULT_VARIANT, apply_variant, parse_variants
@@ -47,6 +50,10 @@ def test_variants_multiply_the_grid_and_pair_the_seeds():
     ({"e": {"estimator": "ekf", "sensors": "no_such_preset"}}, "variants.e.sensors"),
     ({"e": {"sensors": "mocap"}}, "variants.e.sensors"),
     ({"e": 3}, "variants.e"),
+    ({"f": {"fail_motor": "3@5"}}, "variants.f.fail_motor"),
+    ({"f": {"fail_motor": ["3@5", "0@5"]}}, "variants.f.fail_motor[1]"),
+    ({"f": {"failure_detection": "guess"}}, "variants.f.failure_detection"),
+    ({"f": {"recovery": True}}, "variants.f.recovery"),
     ({}, "variants"),
 ])
 def test_a_bad_variant_is_named(variants, field):
@@ -65,3 +72,21 @@ def test_options_reach_run_scenarios_arguments():
     assert kwargs["estimator"] == "ekf" and repr(kwargs["sensors"]) == repr(load_sensor_spec("mocap"))
     assert planner.model.leak_weight == 0.0, "the caller's settings are not modified"
     assert apply_variant({}, {"planner": planner}) == {"planner": planner}
+
+
+def test_failure_options_reach_run_scenarios_arguments():
+    vehicle = load_vehicle()
+    options = parse_variants({"v": {"fail_motor": ["3@5", "7@5.5"], "failure_detection": "residual",
+                                    "recovery": "off"}})["v"]
+    kwargs = apply_variant(options, {"vehicle": vehicle})
+    assert kwargs["fail_motor"] == [FailureEvent(2, 5.0), FailureEvent(6, 5.5)]
+    assert kwargs["failure"].mode == DetectionMode.RESIDUAL and kwargs["recovery"].enabled is False
+    with pytest.raises(ValueError, match="motor must be in 1..8"):
+        apply_variant(parse_variants({"v": {"fail_motor": ["9@5"]}})["v"], {"vehicle": vehicle})
+
+
+def test_a_campaign_may_name_the_failure_metrics():
+    config = parse_sweep({**BASE, "sweep": {**BASE["sweep"], "metrics": [
+        "pos_err_after_failure_max_m", "min_altitude_after_failure_m", "touchdown_speed_mps", "emergency_t_s",
+        "thrust_gain_error_final"]}})
+    assert "touchdown_speed_mps" in config.metrics
