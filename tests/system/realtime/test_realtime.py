@@ -37,7 +37,7 @@ def test_the_stack_adds_nothing_beyond_the_platform(allocator):
 def test_a_half_millisecond_stall_in_any_stage_fails_it_naming_the_stage(stage):
     """Shorter references than the default (a 0.5 ms stall is many times the noise of a p99)."""
     import rt_budget
-    report, checks = rt_budget.run("cilqr", 10.0, baseline_seconds=3.0, floor_seconds=5.0, paced_seconds=10.0,
+    report, checks = rt_budget.run("cilqr", 10.0, baseline_seconds=3.0, floor_seconds=5.0, paced_seconds=20.0,
                                    stall=(stage, 5e-4))
     failed = {c.what for c in rt_budget.verdict(checks, rt_budget.STACK)}
     assert f"{stage} p99 [ms]" in failed, failed
