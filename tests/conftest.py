@@ -52,19 +52,27 @@ def pytest_unconfigure(config):
         os.environ["OMNIOCTA_CACHE_DIR"] = config._previous_cache
 
 
+#: system tests that fly served vehicles (their boot children would compute the surveys)
+SERVED_TESTS = tuple(SYSTEM_TESTS / name for name in ("served", "clients", "realtime"))
+
+
 def pytest_collection_modifyitems(config, items):
-    """Everything under tests/system/ is a system test (marked by where it lives, not by hand). A session
-    that flies served vehicles fills the survey store first (about 50 s, once): otherwise the first
-    served vehicles' boot children compute the surveys beside the tests, and the load-sensitive ones
-    (the bridge's answer budget under a flood) see a busier machine than they were written for."""
-    served = False
+    """Everything under tests/system/ is a system test (marked by where it lives, not by hand). The
+    tests that fly served vehicles use ``filled_survey_store`` (below)."""
     for item in items:
         path = Path(str(item.fspath)).resolve()
         if SYSTEM_TESTS in path.parents:
             item.add_marker(pytest.mark.system)
-            served = served or (SYSTEM_TESTS / "served") in path.parents or (SYSTEM_TESTS / "clients") in path.parents
-    deselected = config.getoption("-m") or ""
-    if served and "not system" not in deselected:
-        from flightstack.analysis.survey_store import default_store_dir
-        from sitl.boot import precompute_recovery_surveys
-        precompute_recovery_surveys(load_vehicle(), str(default_store_dir()))
+            if any(d in path.parents for d in SERVED_TESTS) and "filled_survey_store" not in item.fixturenames:
+                item.fixturenames.append("filled_survey_store")       # (parametrized items share the list)
+
+
+@pytest.fixture(scope="session")
+def filled_survey_store():
+    """The session's survey store filled before the first served vehicle (about 50 s, once, and only
+    when such a test runs): otherwise the first served vehicles' boot children compute the surveys
+    beside the tests, and the load-sensitive ones (the bridge's answer budget under a flood) see a
+    busier machine than they were written for."""
+    from flightstack.analysis.survey_store import default_store_dir
+    from sitl.boot import precompute_recovery_surveys
+    precompute_recovery_surveys(load_vehicle(), str(default_store_dir()))
