@@ -1,5 +1,6 @@
-"""Campaign statistics and plots: per (scenario, condition, allocator) mean with a 95 % t-interval, paired
-differences against the baseline allocator (paired t-interval over seeds) and box plots per metric."""
+"""Campaign statistics and plots: per (scenario, condition, variant, allocator) mean with a 95 % t-interval,
+paired differences against the baseline allocator and the baseline variant (paired t-interval over seeds)
+and box plots per metric."""
 
 from __future__ import annotations
 
