@@ -253,10 +253,16 @@ def windowed_p99(samples_ms: np.ndarray, windows: int) -> float:
     return float(np.median([np.percentile(c, 99) for c in chunks]))
 
 
+def _windows(seconds: float) -> int:
+    """How many WINDOW_S windows a flight of ``seconds`` has (samples come at a fixed cadence, one per
+    call, so equal counts are equal times)."""
+    return max(1, int(seconds / WINDOW_S))
+
+
 def _stage_summaries(perf, seconds: float) -> dict:
-    """perf.summary of every stage, with ``p99_windowed_ms`` (:func:`windowed_p99` over WINDOW_S windows:
-    the stage's samples are one per call, at a fixed cadence, so equal counts are equal times)."""
-    windows = max(1, int(seconds / WINDOW_S))
+    """perf.summary of every stage, with ``p99_windowed_ms`` (:func:`windowed_p99` over the flight's
+    windows)."""
+    windows = _windows(seconds)
     out = {}
     for name in TICK_STAGES:
         summary = perf.summary(name)
@@ -326,8 +332,7 @@ def _planner_summary(planner: CiLQRPlanner, seconds: float) -> dict:
     summary = planner.stats.summary()
     summary["fallback_rate"] = summary["planner_fallback_windows"] / max(1, summary["planner_windows"])
     solves = planner.stats.solve_times.values() * 1e3
-    summary["planner_solve_ms_p99_windowed"] = (windowed_p99(solves, max(1, int(seconds / WINDOW_S)))
-                                                if solves.size else None)
+    summary["planner_solve_ms_p99_windowed"] = windowed_p99(solves, _windows(seconds)) if solves.size else None
     return summary
 
 

@@ -52,6 +52,10 @@ class DetectionMode(enum.IntEnum):
     RESIDUAL = 1       # the flight stack detects it from the observer residual
 
 
+#: FD_MOTOR_EN's modes by the names the command line and campaign files use (known, residual)
+DETECTION_MODE_NAMES = {m.name.lower(): m for m in DetectionMode}
+
+
 @dataclass
 class FailureSettings:
     """The stage's settings; defaults are the declarations' (flightstack/params/failure.py)."""

@@ -11,7 +11,7 @@ import socket
 from pathlib import Path
 from typing import Callable
 
-from flightstack.health.failures import DetectionMode, FailureSettings
+from flightstack.health.failures import DETECTION_MODE_NAMES, FailureSettings
 from flightstack.health.recovery import RecoverySettings
 
 from sitl.failures import parse_failure_spec
@@ -80,7 +80,7 @@ def realism_options(args: argparse.Namespace) -> dict:
 
 # --- motor failures (issue 14): --fail-motor, detection, recovery ------------------------------
 #: --failure-detection's values (and a scenario file's failure_detection) -> FD_MOTOR_EN's modes.
-FAILURE_DETECTION = {m.name.lower(): m for m in DetectionMode}
+FAILURE_DETECTION = DETECTION_MODE_NAMES
 
 
 def add_failure_options(parser: argparse.ArgumentParser) -> None:

@@ -19,11 +19,15 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
-from flightstack.estimation.thrust_gain import THRUST_GAIN_MODE_NAMES, ThrustGainSettings
+from flightstack.estimation.thrust_gain import (
+    THRUST_GAIN_MODE_NAMES,
+    ThrustGainSettings,
+)
+from flightstack.health.failures import DETECTION_MODE_NAMES, FailureSettings
 from flightstack.planning.planner import PlannerSettings
+from sitl.runner import ESTIMATORS
 
 DEFAULT_VARIANT = "default"
-ESTIMATORS = ("truth", "ekf")
 
 
 class VariantError(ValueError):
@@ -83,8 +87,7 @@ def _set_fail_motor(kwargs: dict, specs: list[str]) -> None:
 
 
 def _set_failure_detection(kwargs: dict, name: str) -> None:
-    from flightstack.health.failures import DetectionMode, FailureSettings
-    kwargs["failure"] = FailureSettings(mode=DetectionMode[name.upper()])
+    kwargs["failure"] = FailureSettings(mode=DETECTION_MODE_NAMES[name])
 
 
 def _set_recovery(kwargs: dict, state: str) -> None:
@@ -114,7 +117,7 @@ OPTIONS: dict[str, Option] = {
                         "--estimator: truth or ekf"),
     "sensors": Option(_sensor_preset, _set_sensors, "--sensors: a preset (mocap, ...) or a sensor file"),
     "fail_motor": Option(_failure_specs, _set_fail_motor, "--fail-motor, a list: [\"3@5\", ...]"),
-    "failure_detection": Option(_choice(("known", "residual")), _set_failure_detection,
+    "failure_detection": Option(_choice(tuple(DETECTION_MODE_NAMES)), _set_failure_detection,
                                 "--failure-detection: known (told at once) or residual (detected)"),
     "recovery": Option(_choice(("on", "off")), _set_recovery, "--recovery (FD_REC_EN)"),
 }
@@ -134,9 +137,9 @@ def parse_variants(tables: Any, where: str = "variants") -> dict[str, dict]:
         if unknown:
             raise VariantError(f"{where}.{name}.{unknown[0]}: unknown option; choose from {', '.join(OPTIONS)}")
         variants[name] = {key: OPTIONS[key].check(value, f"{where}.{name}.{key}") for key, value in table.items()}
-    if any(v.get("sensors") for v in variants.values() if v.get("estimator") != "ekf"):
-        name = next(n for n, v in variants.items() if v.get("sensors") and v.get("estimator") != "ekf")
-        raise VariantError(f"{where}.{name}.sensors: sensors feed the EKF; add estimator = \"ekf\"")
+    for name, options in variants.items():
+        if "sensors" in options and options.get("estimator") != "ekf":
+            raise VariantError(f"{where}.{name}.sensors: sensors feed the EKF; add estimator = \"ekf\"")
     return variants
 
 
