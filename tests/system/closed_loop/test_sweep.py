@@ -230,6 +230,20 @@ def test_shipped_configs_validate_against_the_full_registry():
     assert spec["thrust_gain"] == {"uniform": [-0.05, 0.05]}
 
 
+def test_the_campaigns_of_issues_21_and_24_load_with_the_runs_their_headers_promise():
+    """Every other shipped campaign is a valid config, with the grid its comment states."""
+    expected = {"thrust_spread": (240, 4, 30), "failures_hover": (64, 32, 1), "failures_paper": (16, 8, 1),
+                "failure_pairs": (56, 28, 1)}
+    for name, (runs, variants, seeds) in expected.items():
+        config = load_sweep(ROOT / "sweeps" / f"{name}.toml")
+        assert (len(config.runs), len(config.variants), len(config.seeds)) == (runs, variants, seeds), name
+        assert f"= {runs} runs" in (ROOT / "sweeps" / f"{name}.toml").read_text(), name
+    assert sorted(p.stem for p in (ROOT / "sweeps").glob("*.toml")) == sorted(
+        [*expected, "smoke", "paper_mismatch"]), "a new campaign file: add it here"
+    assert load_sweep(ROOT / "sweeps" / "thrust_spread.toml").baseline_variant == "estimator_on"
+    assert load_sweep(ROOT / "sweeps" / "failure_pairs.toml").baseline_variant is None
+
+
 def test_parse_sweep_defaults_to_one_nominal_condition():
     config = parse_sweep({"sweep": {"scenarios": ["hover"], "allocators": ["mbno"], "seeds": {"start": 3, "count": 2}}})
     assert list(config.conditions) == ["nominal"] and config.seeds == (3, 4) and len(config.runs) == 2
