@@ -97,11 +97,12 @@ def rate_loop(vehicle: VehicleParams, estimator: str,
     """The rate loop of the sensing (docs/rate_filter.md): with the truth estimator, the vehicle's
     [controller] gains on the rate as measured (the paper's ideal rate measurement, no filter); with
     the EKF (a real gyro), its [filtered_rate_loop]: PX4's gyro low-pass at that cutoff and the
-    attitude gains tuned for it (the paper's gains diverge with the filter's lag). ``gyro_filter``
+    attitude gains tuned for it (the paper's gains diverge with the filter's lag). The gains after a
+    motor failure ([failure_rate_loop]) follow the sensing too. ``gyro_filter``
     (--gyro-cutoff) sets the cutoff instead; the gains still follow the sensing."""
     cutoff = 0.0
     if estimator == "ekf" and vehicle.filtered_gains is not None:
-        vehicle = dataclasses.replace(vehicle, gains=vehicle.filtered_gains)
+        vehicle = dataclasses.replace(vehicle, gains=vehicle.filtered_gains, failure_gains=vehicle.filtered_failure_gains)
         cutoff = vehicle.filtered_gyro_cutoff_hz
     return vehicle, gyro_filter or GyroFilterSettings(cutoff_hz=cutoff)
 

@@ -27,6 +27,12 @@ on the paper run, docs/rate_filter.md). The method:
    crossover given up:
 3. K_R and K_w scaled by one factor s (the paper's K_w / K_R = 0.5 s kept, so the attitude error's
    time constant stays), the largest s <= 1 with worst-case PM(filtered, s K_R, s K_w) = PM0.
+
+After a motor failure (the vehicle file's [failure_rate_loop]; docs/failures.md, "The rate loop
+after a failure"): each loop (the paper's gains without the filter, the filtered gains with it)
+scaled by the largest s <= 1 that gives its half-rising, half-falling motor model a phase margin of
+FAILURE_PHASE_MARGIN_DEG (30 degrees, the textbook least margin). The paper's loop has 17.9 there
+and is scaled; the filtered loop has 30.5 and keeps its gains.
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ from flightstack.control.gyro_filter import lowpass2p_coefficients  # noqa: E402
 from flightstack.vehicle.params import load_vehicle  # noqa: E402
 
 AXES = ("x", "y", "z")
+#: the phase margin [deg] of the loop after a motor failure, on the nominal (half rising) motor model
+FAILURE_PHASE_MARGIN_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -103,16 +111,18 @@ class AxisModel:
         return float((np.degrees(np.angle(L)) + 360.0) % 360.0 - 180.0)
 
 
-def worst_phase_margin(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float) -> float:
-    """The smallest phase margin [deg] over the motor models."""
-    return min(model.margins(k_R, k_w, cutoff_hz, motor).phase_margin for motor in model.motors)
+def worst_phase_margin(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float,
+                       motors: tuple[str, ...] | None = None) -> float:
+    """The smallest phase margin [deg] over the motor models (``motors``; default all three)."""
+    return min(model.margins(k_R, k_w, cutoff_hz, motor).phase_margin for motor in (motors or tuple(model.motors)))
 
 
-def retune_scale(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float, target_pm: float) -> float:
+def retune_scale(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float, target_pm: float,
+                 motors: tuple[str, ...] | None = None) -> float:
     """The largest factor s <= 1 on both gains for which the filtered loop's worst-case phase
-    margin is ``target_pm`` (scanned down from 1, then bisected: far down, the crossover nears the
-    PD's zero K_R / K_w and the margin falls again)."""
-    shortfall = lambda s: worst_phase_margin(model, s * k_R, s * k_w, cutoff_hz) - target_pm  # noqa: E731
+    margin (over ``motors``, default all three) is ``target_pm`` (scanned down from 1, then
+    bisected: far down, the crossover nears the PD's zero K_R / K_w and the margin falls again)."""
+    shortfall = lambda s: worst_phase_margin(model, s * k_R, s * k_w, cutoff_hz, motors) - target_pm  # noqa: E731
     if shortfall(1.0) >= 0.0:
         return 1.0
     scales = np.geomspace(1.0, 0.01, 200)
@@ -120,6 +130,12 @@ def retune_scale(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float, tar
         if shortfall(low) >= 0.0:
             return float(optimize.brentq(shortfall, low, high, xtol=1e-6))
     raise ValueError(f"no gain scale in [0.01, 1] restores a {target_pm:.1f} deg phase margin")
+
+
+def failure_gains(model: AxisModel, k_R: float, k_w: float, cutoff_hz: float) -> tuple[float, float, float]:
+    """(s, s K_R, s K_w): the loop after a motor failure (module docstring), rounded as the vehicle file holds them."""
+    s = retune_scale(model, k_R, k_w, cutoff_hz, FAILURE_PHASE_MARGIN_DEG, motors=("nominal",))
+    return s, round(s * k_R, 2), round(s * k_w, 2)
 
 
 def _row(label: str, m: Margins) -> str:
@@ -177,7 +193,38 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"the vehicle file's [filtered_rate_loop] holds {'these' if in_file else 'other'} gains: attitude_p "
               f"{held.attitude_p.tolist()}, attitude_d {held.attitude_d.tolist()}")
+    _failure_section(vehicle, alpha_rise, alpha_fall, args.cutoff, retuned_p, retuned_d)
     return 0
+
+
+def _failure_section(vehicle, alpha_rise: float, alpha_fall: float, cutoff: float, filtered_p: np.ndarray,
+                     filtered_d: np.ndarray) -> bool:
+    """Print the [failure_rate_loop] gains; whether the vehicle file holds them."""
+    print(f"\nafter a motor failure: {FAILURE_PHASE_MARGIN_DEG:g} deg phase margin on the nominal motor model")
+    found = {"attitude_p": [], "attitude_d": [], "filtered_attitude_p": [], "filtered_attitude_d": []}
+    for axis in range(3):
+        model = AxisModel(float(vehicle.inertia[axis, axis]), vehicle.dt, alpha_rise, alpha_fall)
+        for prefix, k_R, k_w, cut in (("", vehicle.gains.attitude_p[axis], vehicle.gains.attitude_d[axis], 0.0),
+                                      ("filtered_", filtered_p[axis], filtered_d[axis], cutoff)):
+            s, p, d = failure_gains(model, k_R, k_w, cut)
+            found[f"{prefix}attitude_p"].append(float(p))
+            found[f"{prefix}attitude_d"].append(float(d))
+            before = model.margins(k_R, k_w, cut, "nominal").phase_margin
+            after = model.margins(p, d, cut, "nominal")
+            print(f"  axis {AXES[axis]} {'filtered' if prefix else 'unfiltered'}: PM {before:5.1f} -> "
+                  f"{after.phase_margin:5.1f} deg (s = {s:.3f}; all rising {model.margins(p, d, cut, 'rise').phase_margin:.1f}), "
+                  f"K_R {p:g}, K_w {d:g}, crossover {after.crossover:.1f} rad/s")
+    print("[failure_rate_loop]")
+    for key, values in found.items():
+        print(f"{key} = {values}")
+    held = vehicle.failure_gains
+    holds = held is not None and np.array_equal(held.attitude_p, found["attitude_p"]) and np.array_equal(
+        held.attitude_d, found["attitude_d"])
+    filtered = vehicle.filtered_failure_gains
+    holds = holds and filtered is not None and np.array_equal(filtered.attitude_p, found["filtered_attitude_p"]) \
+        and np.array_equal(filtered.attitude_d, found["filtered_attitude_d"])
+    print(f"the vehicle file's [failure_rate_loop] holds {'these' if holds else 'other'} gains")
+    return holds
 
 
 if __name__ == "__main__":

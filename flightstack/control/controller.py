@@ -7,6 +7,11 @@ The equations are in ``flightstack.model.equations``; this stage holds the integ
 as PX4's rate controller does with control_allocator_status: the allocator publishes the wrench
 it could not make, and on an axis whose world force is saturated the integrator does not grow in
 the direction that asks for more of it (it may still unwind).
+
+After a motor failure the attitude law flies the vehicle's failure gains ([failure_rate_loop],
+``set_failure_mode``): the torque then comes from fewer motors, many at a bound, and the paper's
+gains, whose loop has a phase margin of 18 degrees, limit-cycle there (docs/failures.md, "The rate
+loop after a failure").
 """
 
 from __future__ import annotations
@@ -45,6 +50,23 @@ class Controller:
         self.dt = vehicle.dt
         self.position_integral = np.zeros(3)
         self.unallocated_wrench = np.zeros(6)
+        #: the attitude gains (K_R, K_w) flown after a motor failure (None: the vehicle has none)
+        self.failure_attitude = None if vehicle.failure_gains is None else (
+            vehicle.failure_gains.attitude_p.copy(), vehicle.failure_gains.attitude_d.copy())
+        self.failure_mode = False
+
+    def set_failure_mode(self, failed: bool) -> None:
+        """A motor failure is known (True) or every motor works again (False): the attitude law
+        takes the failure gains, or its own back. The position gains stay."""
+        self.failure_mode = bool(failed)
+
+    @property
+    def active_gains(self) -> ControllerGains:
+        """The gains the laws fly this tick: ``gains``, with the failure attitude gains in failure mode."""
+        if self.failure_mode and self.failure_attitude is not None:
+            return dataclasses.replace(self.gains, attitude_p=self.failure_attitude[0],
+                                       attitude_d=self.failure_attitude[1])
+        return self.gains
 
     def param_bindings(self, on_change: Callable[[ControllerGains], None] | None = None) -> list[ParamBinding]:
         """CTL_POS_P/D/I (all three axes), CTL_ATT_P_XY/Z, CTL_ATT_D_XY/Z: the gains, replaced whole
@@ -69,7 +91,10 @@ class Controller:
         self.unallocated_wrench = unallocated_wrench_body
 
     def update(self, estimate: StateEstimate, reference: Reference) -> WrenchRequest:
-        g, veh = self.gains, self.vehicle
+        veh = self.vehicle
+        g = self.gains
+        if self.failure_mode and self.failure_attitude is not None:
+            g = self.active_gains
         force, integral = position_force(
             estimate.position, estimate.velocity, self.position_integral,
             reference.position, reference.velocity, reference.acceleration,

@@ -268,6 +268,11 @@ class FeasibleAttitudeRecovery:
         #: every message reported, in order
         self.reports: list[str] = []
 
+    @property
+    def enabled(self) -> bool:
+        """FD_REC_EN: the recovery flies (and with it the controller's failure gains, FlightStack)."""
+        return bool(self.settings.enabled)
+
     def param_bindings(self) -> list[ParamBinding]:
         """FD_REC_EN, FD_REC_MARG_F, FD_REC_MARG_M, FD_REC_SETTLE: fields of ``settings``."""
         return settings_bindings(lambda: self.settings, RECOVERY_PARAM_FIELDS)

@@ -62,6 +62,11 @@ class VehicleParams:
     #: ``gains``), tuned for its gyro low-pass at ``filtered_gyro_cutoff_hz`` (None: the file has none)
     filtered_gains: ControllerGains | None = None
     filtered_gyro_cutoff_hz: float = 0.0   # Hz
+    #: the rate loop after a motor failure: the [failure_rate_loop] table's attitude gains on ``gains``
+    #: (``failure_gains``) and on ``filtered_gains`` (``filtered_failure_gains``); None: the file has none,
+    #: and a failure keeps the gains it had (docs/failures.md, "The rate loop after a failure")
+    failure_gains: ControllerGains | None = None
+    filtered_failure_gains: ControllerGains | None = None
     # Derived, filled in __post_init__:
     allocation_pinv: np.ndarray = field(init=False)   # (n, 6)
     nullspace: np.ndarray = field(init=False)         # (n, n - 6), orthonormal
@@ -163,6 +168,8 @@ VEHICLE_KEYS = {
     "aerodynamics": {"rotor_drag", "body_drag_area"},   # plant data for the SITL's wind (sitl/wind.py)
     # the rate loop for a real gyro: the attitude gains tuned for PX4's gyro low-pass (docs/rate_filter.md)
     "filtered_rate_loop": {"gyro_cutoff_hz", "attitude_p", "attitude_d"},
+    # the attitude gains after a motor failure, unfiltered and filtered (docs/failures.md)
+    "failure_rate_loop": {"attitude_p", "attitude_d", "filtered_attitude_p", "filtered_attitude_d"},
 }
 
 
@@ -257,6 +264,7 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         attitude_d=_vector(ctrl, "attitude_d", "controller", 3, positive=True),
     )
     filtered_gains, filtered_cutoff = _filtered_rate_loop(data, gains)
+    failure_gains, filtered_failure_gains = _failure_rate_loop(data, gains, filtered_gains)
     name = data.get("vehicle", {}).get("name", Path(source).stem)
     return VehicleParams(
         name=str(name), mass=mass, inertia=np.ascontiguousarray(inertia), gravity=gravity,
@@ -264,6 +272,7 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         tau_rise=tau_rise, tau_fall=tau_fall, motor_discretization=discretization,
         allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source, battery=_battery(data),
         filtered_gains=filtered_gains, filtered_gyro_cutoff_hz=filtered_cutoff,
+        failure_gains=failure_gains, filtered_failure_gains=filtered_failure_gains,
     )
 
 
@@ -276,6 +285,27 @@ def _filtered_rate_loop(data: dict, gains: ControllerGains) -> tuple[ControllerG
     filtered = dataclasses.replace(gains, attitude_p=_vector(table, "attitude_p", where, 3, positive=True),
                                    attitude_d=_vector(table, "attitude_d", where, 3, positive=True))
     return filtered, _number(table, "gyro_cutoff_hz", where)
+
+
+def _failure_rate_loop(data: dict, gains: ControllerGains, filtered: ControllerGains | None
+                       ) -> tuple[ControllerGains | None, ControllerGains | None]:
+    """The [failure_rate_loop] table: its attitude gains on ``gains`` and, with filtered_attitude_p/d,
+    on the filtered rate loop's (which then must exist)."""
+    table = data.get("failure_rate_loop")
+    if table is None:
+        return None, None
+    where = "failure_rate_loop"
+
+    def attitude(base: ControllerGains, prefix: str) -> ControllerGains:
+        return dataclasses.replace(base, attitude_p=_vector(table, f"{prefix}attitude_p", where, 3, positive=True),
+                                   attitude_d=_vector(table, f"{prefix}attitude_d", where, 3, positive=True))
+
+    unfiltered = attitude(gains, "")
+    if "filtered_attitude_p" not in table and "filtered_attitude_d" not in table:
+        return unfiltered, None
+    if filtered is None:
+        raise VehicleConfigError(f"{where}.filtered_attitude_p: the file has no [filtered_rate_loop] to apply it to")
+    return unfiltered, attitude(filtered, "filtered_")
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> VehicleParams:

@@ -1,5 +1,5 @@
-"""The feasible-attitude recovery in flight: hover with each motor failing (position bound, no ground
-contact; motors 3 and 7 still miss it: strict xfail with the reason), and the touchdown speed
+"""The feasible-attitude recovery in flight: hover with each motor failing (the issue's position bound,
+no ground contact; motor 3 still misses it: strict xfail with the reason), and the touchdown speed
 against the plant's own contact event."""
 
 import numpy as np
@@ -51,9 +51,11 @@ def _quasi_static_excursion(v, failed):
 
 
 NOT_YET = {
-    (2,): "motor 3: the 90 deg turn costs ~20 m and the vehicle comes down (touchdown ~1.2 m/s)",
-    (6,): "motor 7: the vehicle is 27 deg off its recovery attitude at the end (the emergency lands it)",
+    (2,): "motor 3: the 90 deg turn to a 76 deg tilt costs metres and the vehicle comes down (docs/failures.md)",
 }
+#: the issue's bound on the position error after the failure [m]: 1.5 m where the capability analysis
+#: needs more than 45 deg of tilt (motors 3 and 6), 0.5 m for the others and for the pair
+ISSUE_BOUND_M = {(2,): 1.5, (5,): 1.5}
 
 
 @pytest.mark.parametrize("failed", [pytest.param(f, marks=pytest.mark.xfail(strict=True, reason=NOT_YET[f]))
@@ -61,9 +63,10 @@ NOT_YET = {
 def test_hover_recovers_at_a_feasible_attitude(failed):
     """Every single failure and the pair 1 + 5: no ground contact, at most 0.5 m of height lost
     (lift first), the vehicle ends at the recovery attitude (up direction within 15 deg), and the
-    largest position error at most the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque; tools/
-    recovery_excursion.py) where level hover is lost; where it is not, the wrench made on the last
-    0.5 s and 0.15 m (test_motor_failure's bound). (The issue's 0.5 / 1.5 m are not met: docs/failures.md.)"""
+    largest position error within the issue's bound (0.5 m; 1.5 m for motors 3 and 6) and within
+    the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque;
+    tools/recovery_excursion.py) where level hover is lost; where it is not, the wrench made on
+    the last 0.5 s and 0.15 m (test_motor_failure's bound)."""
     v = load_vehicle()
     result = run_scenario("hover", "mbno", duration=RECOVERY_DURATION,
                           fail_motor=[FailureEvent(m, RECOVERY_FAIL_T) for m in failed])
@@ -82,4 +85,4 @@ def test_hover_recovers_at_a_feasible_attitude(failed):
         return
     up_end = log["attitude"][-1][2]
     assert np.degrees(np.arccos(np.clip(up_end @ recovery.target.up_body, -1, 1))) < 15.0
-    assert m["pos_err_after_failure_max_m"] <= _quasi_static_excursion(v, failed)
+    assert m["pos_err_after_failure_max_m"] <= min(ISSUE_BOUND_M.get(failed, 0.5), _quasi_static_excursion(v, failed))

@@ -85,6 +85,9 @@ def test_geometry_form_matches_moment_form(vehicle, raw):
     (lambda d: d["filtered_rate_loop"].update(attitude_d=[1.0, -1.0, 1.0]), "filtered_rate_loop.attitude_d"),
     (lambda d: d["filtered_rate_loop"].update(gyro_cutoff_hz=-40.0), "filtered_rate_loop.gyro_cutoff_hz"),
     (lambda d: d["filtered_rate_loop"].update(attitude_i=[1.0, 1.0, 1.0]), "filtered_rate_loop"),
+    (lambda d: d["failure_rate_loop"].update(attitude_p=[1.0, 0.0, 1.0]), "failure_rate_loop.attitude_p"),
+    (lambda d: d["failure_rate_loop"].pop("attitude_d"), "failure_rate_loop.attitude_d"),
+    (lambda d: d.pop("filtered_rate_loop"), "failure_rate_loop.filtered_attitude_p"),
 ])
 def test_bad_field_is_named(raw, mutate, field):
     data = copy.deepcopy(raw)
@@ -110,3 +113,21 @@ def test_no_positive_internal_force_rejected(raw):
         r["moment"] = [-x for x in r["moment"]]
     with pytest.raises(VehicleConfigError, match="positive internal force"):
         parse_vehicle(data)
+
+
+def test_failure_rate_loop_table(vehicle, raw):
+    """[failure_rate_loop]: its attitude gains on the [controller] gains and on the filtered ones, the
+    position gains kept; without the filtered keys only the unfiltered set exists."""
+    table = raw["failure_rate_loop"]
+    for gains, base, prefix in ((vehicle.failure_gains, vehicle.gains, ""),
+                                (vehicle.filtered_failure_gains, vehicle.filtered_gains, "filtered_")):
+        assert np.array_equal(gains.attitude_p, table[f"{prefix}attitude_p"])
+        assert np.array_equal(gains.attitude_d, table[f"{prefix}attitude_d"])
+        assert np.array_equal(gains.position_p, base.position_p) and gains.position_error_max == base.position_error_max
+    data = copy.deepcopy(raw)
+    data["failure_rate_loop"].pop("filtered_attitude_p")
+    data["failure_rate_loop"].pop("filtered_attitude_d")
+    v = parse_vehicle(data)
+    assert v.failure_gains is not None and v.filtered_failure_gains is None
+    data.pop("failure_rate_loop")
+    assert parse_vehicle(data).failure_gains is None
