@@ -267,11 +267,11 @@ class FeasibleAttitudeRecovery:
         self.history: list[tuple[int, RecoveryAttitude]] = []
         #: every message reported, in order
         self.reports: list[str] = []
-
-    @property
-    def enabled(self) -> bool:
-        """FD_REC_EN: the recovery flies (and with it the controller's failure gains, FlightStack)."""
-        return bool(self.settings.enabled)
+        #: the controller flies its failure gains (FlightStack reads it after ``motors_changed``): a
+        #: failure is known, the recovery flies, and some attitude hovers. Where none does, the
+        #: descent keeps the vehicle's gains: the campaigns measured the failure gains' lower
+        #: stiffness losing the descent's attitude (docs/failures.md, "The rate loop after a failure")
+        self.failure_gains = False
 
     def param_bindings(self) -> list[ParamBinding]:
         """FD_REC_EN, FD_REC_MARG_F, FD_REC_MARG_M, FD_REC_SETTLE: fields of ``settings``."""
@@ -282,6 +282,7 @@ class FeasibleAttitudeRecovery:
         """The known failed motors changed (FlightStack, at the tick their bounds change)."""
         self.failed = tuple(int(i) for i in np.flatnonzero(failed))
         self._estimate = estimate
+        self.failure_gains = False
         if not self.settings.enabled:
             return
         if not self.failed:
@@ -296,6 +297,7 @@ class FeasibleAttitudeRecovery:
             self._say(f"Motor {motors} failed: no attitude hovers, descending")
             self.inner.emergency_land(tick, "no attitude hovers")
             return
+        self.failure_gains = True
         inner = self._inner_attitude
         if self.target is None and inner is not None and self.attitudes.flyable(self.failed, inner):
             return                                         # the setpoint's attitude still flies

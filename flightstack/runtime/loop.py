@@ -59,10 +59,10 @@ TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "t
 class FailureListener(Protocol):
     """Told when the known failed motors change (the feasible-attitude recovery:
     ``flightstack.health.recovery.FeasibleAttitudeRecovery``, the setpoint source that flies a
-    hover-feasible attitude after a failure). ``enabled``: whether it flies (FD_REC_EN); the
-    controller's failure gains go with it."""
+    hover-feasible attitude after a failure). ``failure_gains``: whether the controller flies its
+    failure gains from then on (the recovery decides: docs/failures.md)."""
 
-    enabled: bool
+    failure_gains: bool
 
     def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None: ...
 
@@ -181,9 +181,8 @@ class FlightStack:
                 estimate = self._apply_motor_bounds(change, estimate)
                 if self.recovery is not None:
                     self.recovery.motors_changed(k, change.failed, estimate)
-                # the rate loop for fewer motors (docs/failures.md), with the recovery it belongs to
-                recovering = self.recovery is not None and self.recovery.enabled
-                self.controller.set_failure_mode(recovering and bool(change.failed.any()))
+                # the rate loop for fewer motors (docs/failures.md), as the recovery says
+                self.controller.set_failure_mode(self.recovery is not None and self.recovery.failure_gains)
         # Every tick, idle too, so that the filter is settled when the motors start.
         control_estimate = self.gyro_filter.update(estimate)
         t1 = clock()
