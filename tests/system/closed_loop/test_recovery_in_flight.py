@@ -53,9 +53,14 @@ def _quasi_static_excursion(v, failed):
 NOT_YET = {
     (2,): "motor 3: the 90 deg turn to a 76 deg tilt costs metres and the vehicle comes down (docs/failures.md)",
 }
-#: the issue's bound on the position error after the failure [m]: 1.5 m where the capability analysis
-#: needs more than 45 deg of tilt (motors 3 and 6), 0.5 m for the others and for the pair
+#: the issue's bound on a single failure's position error after it [m]: 1.5 m where the capability
+#: analysis needs more than 45 deg of tilt (motors 3 and 6), 0.5 m for the others (the issue asks a
+#: pair only to fly on: the quasi-static turn's excursion bounds it)
 ISSUE_BOUND_M = {(2,): 1.5, (5,): 1.5}
+
+
+def _issue_bound(failed: tuple[int, ...]) -> float:
+    return ISSUE_BOUND_M.get(failed, 0.5) if len(failed) == 1 else np.inf
 
 
 @pytest.mark.parametrize("failed", [pytest.param(f, marks=pytest.mark.xfail(strict=True, reason=NOT_YET[f]))
@@ -63,7 +68,8 @@ ISSUE_BOUND_M = {(2,): 1.5, (5,): 1.5}
 def test_hover_recovers_at_a_feasible_attitude(failed):
     """Every single failure and the pair 1 + 5: no ground contact, at most 0.5 m of height lost
     (lift first), the vehicle ends at the recovery attitude (up direction within 15 deg), and the
-    largest position error within the issue's bound (0.5 m; 1.5 m for motors 3 and 6) and within
+    largest position error within the issue's bound for a single failure (0.5 m; 1.5 m for motors 3
+    and 6) and within
     the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque;
     tools/recovery_excursion.py) where level hover is lost; where it is not, the wrench made on
     the last 0.5 s and 0.15 m (test_motor_failure's bound)."""
@@ -85,4 +91,4 @@ def test_hover_recovers_at_a_feasible_attitude(failed):
         return
     up_end = log["attitude"][-1][2]
     assert np.degrees(np.arccos(np.clip(up_end @ recovery.target.up_body, -1, 1))) < 15.0
-    assert m["pos_err_after_failure_max_m"] <= min(ISSUE_BOUND_M.get(failed, 0.5), _quasi_static_excursion(v, failed))
+    assert m["pos_err_after_failure_max_m"] <= min(_issue_bound(failed), _quasi_static_excursion(v, failed))
