@@ -62,6 +62,7 @@ class RecoverySettings:
     force_margin: float = default("FD_REC_MARG_F")        # N: hover's force box margin the target keeps
     torque_margin: float = default("FD_REC_MARG_M")       # N m: its torque box margin
     settle_time: float = default("FD_REC_SETTLE")         # s: emergency held off after the turn ends
+    failure_gains: bool = bool(default("FD_REC_GAINS"))   # the controller's failure gains where hover exists
 
     def __post_init__(self) -> None:
         for name in ("force_margin", "torque_margin", "settle_time"):
@@ -76,6 +77,7 @@ RECOVERY_PARAM_FIELDS: dict[str, SettingsField] = {
     "FD_REC_MARG_F": ("force_margin", float),
     "FD_REC_MARG_M": ("torque_margin", float),
     "FD_REC_SETTLE": ("settle_time", float),
+    "FD_REC_GAINS": ("failure_gains", lambda v: bool(int(v))),
 }
 
 
@@ -268,13 +270,13 @@ class FeasibleAttitudeRecovery:
         #: every message reported, in order
         self.reports: list[str] = []
         #: the controller flies its failure gains (FlightStack reads it after ``motors_changed``): a
-        #: failure is known, the recovery flies, and some attitude hovers. Where none does, the
-        #: descent keeps the vehicle's gains: the campaigns measured the failure gains' lower
-        #: stiffness losing the descent's attitude (docs/failures.md, "The rate loop after a failure")
-        self.failure_gains = False
+        #: failure is known, the recovery flies with FD_REC_GAINS 1, and some attitude hovers. Where
+        #: none does, the descent keeps the vehicle's gains: the campaigns measured the failure gains'
+        #: lower stiffness losing the descent's attitude (docs/failures.md, "The rate loop after a failure")
+        self.flies_failure_gains = False
 
     def param_bindings(self) -> list[ParamBinding]:
-        """FD_REC_EN, FD_REC_MARG_F, FD_REC_MARG_M, FD_REC_SETTLE: fields of ``settings``."""
+        """FD_REC_EN, FD_REC_MARG_F, FD_REC_MARG_M, FD_REC_SETTLE, FD_REC_GAINS: fields of ``settings``."""
         return settings_bindings(lambda: self.settings, RECOVERY_PARAM_FIELDS)
 
     # -- told by the flight stack ------------------------------------------------------------------
@@ -282,7 +284,7 @@ class FeasibleAttitudeRecovery:
         """The known failed motors changed (FlightStack, at the tick their bounds change)."""
         self.failed = tuple(int(i) for i in np.flatnonzero(failed))
         self._estimate = estimate
-        self.failure_gains = False
+        self.flies_failure_gains = False
         if not self.settings.enabled:
             return
         if not self.failed:
@@ -297,7 +299,7 @@ class FeasibleAttitudeRecovery:
             self._say(f"Motor {motors} failed: no attitude hovers, descending")
             self.inner.emergency_land(tick, "no attitude hovers")
             return
-        self.failure_gains = True
+        self.flies_failure_gains = self.settings.failure_gains
         inner = self._inner_attitude
         if self.target is None and inner is not None and self.attitudes.flyable(self.failed, inner):
             return                                         # the setpoint's attitude still flies

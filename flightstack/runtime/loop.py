@@ -59,10 +59,10 @@ TICK_STAGES = ("estimator", "setpoint", "controller", "handoff", "allocator", "t
 class FailureListener(Protocol):
     """Told when the known failed motors change (the feasible-attitude recovery:
     ``flightstack.health.recovery.FeasibleAttitudeRecovery``, the setpoint source that flies a
-    hover-feasible attitude after a failure). ``failure_gains``: whether the controller flies its
-    failure gains from then on (the recovery decides: docs/failures.md)."""
+    hover-feasible attitude after a failure). ``flies_failure_gains``: whether the controller flies
+    its failure gains from then on (the recovery decides: docs/failures.md)."""
 
-    failure_gains: bool
+    flies_failure_gains: bool
 
     def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None: ...
 
@@ -182,7 +182,7 @@ class FlightStack:
                 if self.recovery is not None:
                     self.recovery.motors_changed(k, change.failed, estimate)
                 # the rate loop for fewer motors (docs/failures.md), as the recovery says
-                self.controller.set_failure_mode(self.recovery is not None and self.recovery.failure_gains)
+                self.controller.set_failure_mode(self.recovery is not None and self.recovery.flies_failure_gains)
         # Every tick, idle too, so that the filter is settled when the motors start.
         control_estimate = self.gyro_filter.update(estimate)
         t1 = clock()

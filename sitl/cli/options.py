@@ -95,6 +95,9 @@ def add_failure_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--recovery", default=None, choices=("on", "off"),
                        help="on a failure fly at an attitude where hover is feasible (FD_REC_EN, default on) "
                             "or keep the setpoint's attitude (off)")
+    group.add_argument("--failure-gains", default=None, choices=("on", "off"),
+                       help="after a failure the attitude law flies the vehicle file's [failure_rate_loop] gains "
+                            "(FD_REC_GAINS, default on) or keeps its own (off)")
 
 
 def failure_options(args: argparse.Namespace, vehicle) -> dict:
@@ -113,6 +116,8 @@ def failure_options(args: argparse.Namespace, vehicle) -> dict:
     recovery = RecoverySettings()
     if getattr(args, "recovery", None) is not None:
         recovery.enabled = args.recovery == "on"
+    if getattr(args, "failure_gains", None) is not None:
+        recovery.failure_gains = args.failure_gains == "on"
     return {"fail_motor": tuple(events), "failure": settings, "recovery": recovery}
 
 

@@ -90,9 +90,12 @@ def _set_failure_detection(kwargs: dict, name: str) -> None:
     kwargs["failure"] = FailureSettings(mode=DETECTION_MODE_NAMES[name])
 
 
-def _set_recovery(kwargs: dict, state: str) -> None:
-    from flightstack.health.recovery import RecoverySettings
-    kwargs["recovery"] = RecoverySettings(enabled=state == "on")
+def _recovery_setter(field: str):
+    """Sets one field of the run's RecoverySettings from "on"/"off", keeping the other options'."""
+    def apply(kwargs: dict, state: str) -> None:
+        from flightstack.health.recovery import RecoverySettings
+        kwargs["recovery"] = replace(kwargs.get("recovery") or RecoverySettings(), **{field: state == "on"})
+    return apply
 
 
 def _set_thrust_gain(kwargs: dict, mode: str) -> None:
@@ -119,7 +122,9 @@ OPTIONS: dict[str, Option] = {
     "fail_motor": Option(_failure_specs, _set_fail_motor, "--fail-motor, a list: [\"3@5\", ...]"),
     "failure_detection": Option(_choice(tuple(DETECTION_MODE_NAMES)), _set_failure_detection,
                                 "--failure-detection: known (told at once) or residual (detected)"),
-    "recovery": Option(_choice(("on", "off")), _set_recovery, "--recovery (FD_REC_EN)"),
+    "recovery": Option(_choice(("on", "off")), _recovery_setter("enabled"), "--recovery (FD_REC_EN)"),
+    "failure_gains": Option(_choice(("on", "off")), _recovery_setter("failure_gains"),
+                            "--failure-gains (FD_REC_GAINS)"),
 }
 
 

@@ -5,7 +5,8 @@ against the plant's own contact event."""
 import numpy as np
 import pytest
 
-from flightstack.health.recovery import RecoveryAttitudes
+from flightstack.health.recovery import RecoveryAttitudes, RecoverySettings
+from flightstack.model.equations import attitude_torque
 from flightstack.vehicle.params import load_vehicle
 from sitl.failures import FailureEvent
 from sitl.runner import run_scenario
@@ -33,6 +34,29 @@ def test_touchdown_speed_is_the_plants_contact_event():
     assert abs(-vz[k] - first.vertical_speed) <= a_max * v.dt
     assert m["min_altitude_after_failure_m"] == 0.0
     assert any("no attitude hovers" in text for text in result.flight_stack.setpoint_source.reports)
+
+
+@pytest.mark.parametrize("failed, recovery, flies", [
+    ((6,), RecoverySettings(), True),                       # motor 7: hover at (0, 50) deg
+    ((6,), RecoverySettings(failure_gains=False), False),   # FD_REC_GAINS 0
+    ((6,), RecoverySettings(enabled=False), False),         # FD_REC_EN 0: no recovery, no failure gains
+    ((1, 2), RecoverySettings(), False),                    # 2 + 3: no attitude hovers, the descent keeps its gains
+])
+def test_the_failure_gains_follow_the_recovery(failed, recovery, flies):
+    """The attitude torque the controller asks after the failure is the law's with the failure gains
+    exactly when the recovery flies them, and with the vehicle's otherwise (recomputed from the
+    logged state and reference, the reference's angular acceleration from its logged rates)."""
+    v = load_vehicle()
+    result = run_scenario("hover", "mbno", duration=0.6, fail_motor=[FailureEvent(m, 0.2) for m in failed],
+                          recovery=recovery)
+    log = result.log
+    assert result.flight_stack.controller.failure_mode is flies
+    gains = v.failure_gains if flies else v.gains
+    k = int(0.5 / v.dt)
+    dw_ref = (log["ref_angular_vel"][k + 1] - log["ref_angular_vel"][k - 1]) / (2 * v.dt)
+    torque = attitude_torque(log["attitude"][k], log["angular_velocity"][k], log["ref_attitude"][k],
+                             log["ref_angular_vel"][k], dw_ref, v.inertia, gains.attitude_p, gains.attitude_d)
+    assert np.allclose(log["wrench_request"][k][3:], torque, atol=0.05 + 0.01 * np.abs(torque).max())
 
 
 # --- closed loop: hover at 3 m, the failure at 1 s, told at once ----------------------------------
