@@ -54,6 +54,8 @@ class Controller:
         self.failure_attitude = None if vehicle.failure_gains is None else (
             vehicle.failure_gains.attitude_p.copy(), vehicle.failure_gains.attitude_d.copy())
         self.failure_mode = False
+        self._failure_base: ControllerGains | None = None     # the gains the cached failure gains were made from
+        self._failure_gains: ControllerGains | None = None
 
     def set_failure_mode(self, failed: bool) -> None:
         """A motor failure is known (True) or every motor works again (False): the attitude law
@@ -62,11 +64,15 @@ class Controller:
 
     @property
     def active_gains(self) -> ControllerGains:
-        """The gains the laws fly this tick: ``gains``, with the failure attitude gains in failure mode."""
-        if self.failure_mode and self.failure_attitude is not None:
-            return dataclasses.replace(self.gains, attitude_p=self.failure_attitude[0],
-                                       attitude_d=self.failure_attitude[1])
-        return self.gains
+        """The gains the laws fly this tick: ``gains``, with the failure attitude gains in failure mode
+        (made once per ``gains``: a CTL_* set replaces ``gains`` whole, and the tick must not allocate)."""
+        if not (self.failure_mode and self.failure_attitude is not None):
+            return self.gains
+        if self._failure_base is not self.gains:
+            self._failure_base = self.gains
+            self._failure_gains = dataclasses.replace(self.gains, attitude_p=self.failure_attitude[0],
+                                                      attitude_d=self.failure_attitude[1])
+        return self._failure_gains
 
     def param_bindings(self, on_change: Callable[[ControllerGains], None] | None = None) -> list[ParamBinding]:
         """CTL_POS_P/D/I (all three axes), CTL_ATT_P_XY/Z, CTL_ATT_D_XY/Z: the gains, replaced whole
@@ -91,10 +97,7 @@ class Controller:
         self.unallocated_wrench = unallocated_wrench_body
 
     def update(self, estimate: StateEstimate, reference: Reference) -> WrenchRequest:
-        veh = self.vehicle
-        g = self.gains
-        if self.failure_mode and self.failure_attitude is not None:
-            g = self.active_gains
+        g, veh = self.active_gains, self.vehicle
         force, integral = position_force(
             estimate.position, estimate.velocity, self.position_integral,
             reference.position, reference.velocity, reference.acceleration,
