@@ -233,7 +233,7 @@ def test_shipped_configs_validate_against_the_full_registry():
 def test_the_campaigns_of_issues_21_and_24_load_with_the_runs_their_headers_promise():
     """Every other shipped campaign is a valid config, with the grid its comment states."""
     expected = {"thrust_spread": (240, 4, 30), "failures_hover": (64, 32, 1), "failures_paper": (16, 8, 1),
-                "failure_pairs": (56, 28, 1)}
+                "failure_pairs": (56, 28, 1), "failures_hover_ekf": (100, 5, 10)}
     for name, (runs, variants, seeds) in expected.items():
         config = load_sweep(ROOT / "sweeps" / f"{name}.toml")
         assert (len(config.runs), len(config.variants), len(config.seeds)) == (runs, variants, seeds), name
