@@ -198,8 +198,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _failure_section(vehicle, alpha_rise: float, alpha_fall: float, cutoff: float, filtered_p: np.ndarray,
-                     filtered_d: np.ndarray) -> bool:
-    """Print the [failure_rate_loop] gains; whether the vehicle file holds them."""
+                     filtered_d: np.ndarray) -> None:
+    """Print the [failure_rate_loop] gains, and whether the vehicle file holds them."""
     print(f"\nafter a motor failure: {FAILURE_PHASE_MARGIN_DEG:g} deg phase margin on the nominal motor model")
     found = {"attitude_p": [], "attitude_d": [], "filtered_attitude_p": [], "filtered_attitude_d": []}
     for axis in range(3):
@@ -217,14 +217,10 @@ def _failure_section(vehicle, alpha_rise: float, alpha_fall: float, cutoff: floa
     print("[failure_rate_loop]")
     for key, values in found.items():
         print(f"{key} = {values}")
-    held = vehicle.failure_gains
-    holds = held is not None and np.array_equal(held.attitude_p, found["attitude_p"]) and np.array_equal(
-        held.attitude_d, found["attitude_d"])
-    filtered = vehicle.filtered_failure_gains
-    holds = holds and filtered is not None and np.array_equal(filtered.attitude_p, found["filtered_attitude_p"]) \
-        and np.array_equal(filtered.attitude_d, found["filtered_attitude_d"])
+    holds = all(held is not None and np.array_equal(held.attitude_p, found[f"{prefix}attitude_p"])
+                and np.array_equal(held.attitude_d, found[f"{prefix}attitude_d"])
+                for held, prefix in ((vehicle.failure_gains, ""), (vehicle.filtered_failure_gains, "filtered_")))
     print(f"the vehicle file's [failure_rate_loop] holds {'these' if holds else 'other'} gains")
-    return holds
 
 
 if __name__ == "__main__":

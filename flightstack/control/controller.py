@@ -50,9 +50,6 @@ class Controller:
         self.dt = vehicle.dt
         self.position_integral = np.zeros(3)
         self.unallocated_wrench = np.zeros(6)
-        #: the attitude gains (K_R, K_w) flown after a motor failure (None: the vehicle has none)
-        self.failure_attitude = None if vehicle.failure_gains is None else (
-            vehicle.failure_gains.attitude_p.copy(), vehicle.failure_gains.attitude_d.copy())
         self.failure_mode = False
         self._failure_base: ControllerGains | None = None     # the gains the cached failure gains were made from
         self._failure_gains: ControllerGains | None = None
@@ -66,12 +63,13 @@ class Controller:
     def active_gains(self) -> ControllerGains:
         """The gains the laws fly this tick: ``gains``, with the failure attitude gains in failure mode
         (made once per ``gains``: a CTL_* set replaces ``gains`` whole, and the tick must not allocate)."""
-        if not (self.failure_mode and self.failure_attitude is not None):
+        failure = self.vehicle.failure_gains        # its attitude gains (K_R, K_w); None: the vehicle has none
+        if not self.failure_mode or failure is None:
             return self.gains
         if self._failure_base is not self.gains:
             self._failure_base = self.gains
-            self._failure_gains = dataclasses.replace(self.gains, attitude_p=self.failure_attitude[0],
-                                                      attitude_d=self.failure_attitude[1])
+            self._failure_gains = dataclasses.replace(self.gains, attitude_p=failure.attitude_p,
+                                                      attitude_d=failure.attitude_d)
         return self._failure_gains
 
     def param_bindings(self, on_change: Callable[[ControllerGains], None] | None = None) -> list[ParamBinding]:
