@@ -134,6 +134,7 @@ class AllocationSource(enum.IntEnum):
     MBNO = 0        # X_ref = 0: the single-step baseline
     PLAN = 1        # a planner's X_plan for this tick
     IDLE = 2        # motors off: disarmed or landed
+    MANEUVER = 3    # a recovery maneuver's command replaced the allocation (flightstack/health/maneuver.py)
 
 
 @dataclass(slots=True)

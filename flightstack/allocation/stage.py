@@ -161,6 +161,25 @@ class AllocatorStage:
         self.best_effort_ticks += 1
         return Allocation(u, coordinates, result.nominal, result.status, result.qp_iterations, allocated, unallocated)
 
+    def maneuver_command(self, tick: int, wrench: WrenchRequest, thrust: np.ndarray,
+                         allocated: ActuatorCommand) -> ActuatorCommand:
+        """A recovery maneuver's thrust (n,) [N] in place of the tick's allocation ``allocated``: clipped to
+        the bounds (SATURATED if that changed it), with what it leaves of the controller's wrench as the
+        unallocated wrench. A non-finite thrust is rejected, counted and reported: the allocation stands."""
+        if not all_finite(thrust):
+            self.status_counts[AllocationStatus.INPUT_REJECTED] += 1
+            self.report(f"allocator: non-finite maneuver command at tick {tick} rejected, allocation used")
+            return allocated
+        clipped = np.minimum(np.maximum(thrust, self.actuator_min), self.actuator_max)
+        status = AllocationStatus.OK if np.array_equal(clipped, thrust) else AllocationStatus.SATURATED
+        self.status_counts[allocated.status] -= 1          # the tick counts once, as what was sent
+        self.status_counts[status] += 1
+        unallocated = np.asarray(wrench.wrench_body, float) - self.vehicle.allocation_matrix @ clipped
+        command = ActuatorCommand(tick, clipped, allocated.nullspace_coordinates, allocated.nominal, status,
+                                  AllocationSource.MANEUVER, unallocated)
+        self._last = command
+        return command
+
     def update(self, tick: int, wrench: WrenchRequest, nullspace_reference: np.ndarray | None = None,
                motor_thrust: np.ndarray | None = None, up_body: np.ndarray | None = None) -> ActuatorCommand:
         """motor_thrust: the estimator's u_act (n,) [N], for the algorithms that model the motors.

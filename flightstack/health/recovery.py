@@ -37,6 +37,7 @@ import numpy as np
 
 from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
 from flightstack.analysis.survey_store import SurveyStore
+from flightstack.health.maneuver import ManeuverLibrary, ManeuverTracker, near_level_hover
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
@@ -63,6 +64,7 @@ class RecoverySettings:
     torque_margin: float = default("FD_REC_MARG_M")       # N m: its torque box margin
     settle_time: float = default("FD_REC_SETTLE")         # s: emergency held off after the turn ends
     failure_gains: bool = bool(default("FD_REC_GAINS"))   # the controller's failure gains where hover exists
+    maneuvers: bool = bool(default("FD_REC_MAN"))         # a stored recovery maneuver from level hover
 
     def __post_init__(self) -> None:
         for name in ("force_margin", "torque_margin", "settle_time"):
@@ -78,6 +80,7 @@ RECOVERY_PARAM_FIELDS: dict[str, SettingsField] = {
     "FD_REC_MARG_M": ("torque_margin", float),
     "FD_REC_SETTLE": ("settle_time", float),
     "FD_REC_GAINS": ("failure_gains", lambda v: bool(int(v))),
+    "FD_REC_MAN": ("maneuvers", lambda v: bool(int(v))),
 }
 
 
@@ -242,19 +245,28 @@ class FeasibleAttitudeRecovery:
         report: callable(str) for STATUSTEXT messages.
         settings: thresholds (default: the declared parameters).
         limits: the attitude shaping limits (default: the shaper's, SHP_ATT_*).
+        attitudes: the surveys and the choice (default: computed for the vehicle, cached on disk).
+        maneuvers: the recovery maneuvers (default: those stored beside the vehicle file, if designed
+            for its values; ``flightstack/health/maneuver.py``).
     """
 
     period_ticks = 1
 
     def __init__(self, inner: SetpointSource, vehicle: VehicleParams, report: Callable[[str], None] | None = None,
                  settings: RecoverySettings | None = None, limits: ShaperLimits | None = None,
-                 attitudes: RecoveryAttitudes | None = None) -> None:
+                 attitudes: RecoveryAttitudes | None = None, maneuvers: ManeuverLibrary | None = None) -> None:
         self.inner = inner
         self.vehicle = vehicle
         self.report = report or (lambda message: None)
         self.settings = settings or RecoverySettings()
         self.attitudes = attitudes or RecoveryAttitudes(vehicle, self.settings)
         self.shaper = SetpointShaper(vehicle.dt, limits)
+        if maneuvers is None:
+            maneuvers, self.maneuvers_note = ManeuverLibrary.for_vehicle(vehicle)
+        else:
+            self.maneuvers_note = f"{len(maneuvers)} recovery maneuvers given"
+        self.maneuvers = maneuvers
+        self.maneuver: ManeuverTracker | None = None      # the maneuver being flown
         self.failed: tuple[int, ...] = ()
         self.target: RecoveryAttitude | None = None       # the attitude flown (None: the inner one)
         self.target_attitude: np.ndarray | None = None
@@ -285,6 +297,7 @@ class FeasibleAttitudeRecovery:
         self.failed = tuple(int(i) for i in np.flatnonzero(failed))
         self._estimate = estimate
         self.flies_failure_gains = False
+        self.maneuver = None
         if not self.settings.enabled:
             return
         if not self.failed:
@@ -303,7 +316,30 @@ class FeasibleAttitudeRecovery:
         inner = self._inner_attitude
         if self.target is None and inner is not None and self.attitudes.flyable(self.failed, inner):
             return                                         # the setpoint's attitude still flies
+        maneuver = None if self.maneuvers is None or not self.settings.maneuvers else self.maneuvers.get(self.failed)
+        if maneuver is not None and near_level_hover(estimate):
+            self._start_maneuver(tick, ManeuverTracker(maneuver, tick, estimate))
+            return
         self._override(tick, estimate.attitude)
+
+    def _start_maneuver(self, tick: int, tracker: ManeuverTracker) -> None:
+        """Fly the stored maneuver; the shaped recovery waits at its end attitude."""
+        end = tracker.end_attitude()
+        choice = self.attitudes.choose(self.failed, end)
+        self.maneuver = tracker
+        self.target = choice
+        self.target_attitude = end
+        self.shaper.sync_angular(end, np.zeros(3), np.zeros(3))
+        self.shaper.set_angular(end, np.zeros(3))
+        self.arrived_tick = None
+        self.started_tick = tick
+        self.history.append((tick, choice))
+        motors = ",".join(str(i + 1) for i in self.failed)
+        self._say(f"Motor {motors} off: maneuver to r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f}")
+
+    def maneuver_command(self, tick: int, estimate: StateEstimate) -> np.ndarray | None:
+        """The thrust (n,) of the maneuver being flown (the flight stack sends it instead of the allocation)."""
+        return None if self.maneuver is None else self.maneuver.command(tick, estimate)
 
     def _override(self, tick: int, attitude: np.ndarray) -> None:
         choice = self.attitudes.choose(self.failed, attitude)
@@ -337,6 +373,10 @@ class FeasibleAttitudeRecovery:
             self._override(tick, estimate.attitude)        # the setpoint's attitude stops flying
         if self.target is None or ref.idle:
             return ref
+        if self.maneuver is not None and estimate is not None:
+            flown = self._maneuver_reference(tick, estimate, ref)
+            if flown is not None:
+                return flown
         shaped = self.shaper.step()
         if self.arrived_tick is None and self._arrived(shaped):
             self.arrived_tick = tick
@@ -350,6 +390,21 @@ class FeasibleAttitudeRecovery:
             self._heading = attitude @ shaped.attitude.T
         return Reference(ref.position, ref.velocity, ref.acceleration, attitude, shaped.angular_velocity,
                          shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body)
+
+    def _maneuver_reference(self, tick: int, estimate: StateEstimate, ref: Reference) -> Reference | None:
+        """The maneuver's reference while it flies; at its end the hold at its end attitude, and if
+        tracking is lost the shaped turn from the state then (None for both)."""
+        tracker = self.maneuver
+        tracker.update(tick, estimate)
+        if tracker.active:
+            return tracker.reference(tick, ref.idle)
+        self.maneuver = None
+        if tracker.lost:
+            self._say("Recovery maneuver lost: shaped turn")
+            self._override(tick, estimate.attitude)
+        else:
+            self.arrived_tick = tick
+        return None
 
     def _arrived(self, shaped: Reference) -> bool:
         error = np.linalg.norm(so3_log(np.ascontiguousarray(self.target_attitude.T @ shaped.attitude)))

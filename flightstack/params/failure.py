@@ -30,6 +30,9 @@ PARAMS = (
     ParamDecl("FD_REC_GAINS", ParamType.INT32, 1, 0, 1, "",
               "recovery: after a failure the attitude law flies the vehicle file's [failure_rate_loop] gains (1) "
               "or keeps its own (0); never in a descent where no attitude hovers"),
+    ParamDecl("FD_REC_MAN", ParamType.INT32, 1, 0, 1, "",
+              "recovery: a failure known in level hover flies the vehicle's stored recovery maneuver (1; "
+              "python -m sitl maneuvers) or the shaped turn (0)"),
     ParamDecl("FD_REC_SETTLE", ParamType.REAL32, 1.0, 0.0, 10.0, "s",
               "recovery: emergency held off while turning to the recovery attitude and this long after"),
 )

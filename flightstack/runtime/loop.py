@@ -60,11 +60,14 @@ class FailureListener(Protocol):
     """Told when the known failed motors change (the feasible-attitude recovery:
     ``flightstack.health.recovery.FeasibleAttitudeRecovery``, the setpoint source that flies a
     hover-feasible attitude after a failure). ``flies_failure_gains``: whether the controller flies
-    its failure gains from then on (the recovery decides: docs/failures.md)."""
+    its failure gains from then on (the recovery decides: docs/failures.md). ``maneuver_command``: the
+    thrust of a recovery maneuver being flown this tick, which replaces the allocation, or None."""
 
     flies_failure_gains: bool
 
     def motors_changed(self, tick: int, failed: np.ndarray, estimate: StateEstimate) -> None: ...
+
+    def maneuver_command(self, tick: int, estimate: StateEstimate) -> np.ndarray | None: ...
 
 
 class FlightStack:
@@ -209,6 +212,11 @@ class FlightStack:
             x_ref = None
         t4 = clock()
         command = self.allocator.update(k, wrench, x_ref, estimate.motor_thrust, estimate.attitude[2])
+        if self.recovery is not None:
+            # a recovery maneuver flies its own command (flightstack/health/maneuver.py)
+            thrust = self.recovery.maneuver_command(k, estimate)
+            if thrust is not None:
+                command = self.allocator.maneuver_command(k, wrench, thrust, command)
         self.controller.set_allocator_status(command.unallocated_wrench)
         if self.health is not None:
             self.health.after_allocation(k, command)

@@ -1,11 +1,12 @@
 """The feasible-attitude recovery in flight: hover with each motor failing (the issue's position bound,
-no ground contact; motor 3 still misses it: strict xfail with the reason), and the touchdown speed
-against the plant's own contact event."""
+no ground contact), flying the stored recovery maneuver where level hover is lost and the shaped
+turn with FD_REC_MAN 0, and the touchdown speed against the plant's own contact event."""
 
 import numpy as np
 import pytest
 
 from flightstack.health.recovery import RecoveryAttitudes, RecoverySettings
+from flightstack.messages import AllocationSource
 from flightstack.model.equations import attitude_torque
 from flightstack.vehicle.params import load_vehicle
 from sitl.failures import FailureEvent
@@ -36,9 +37,12 @@ def test_touchdown_speed_is_the_plants_contact_event():
     assert any("no attitude hovers" in text for text in result.flight_stack.setpoint_source.reports)
 
 
+# On the shaped turn (FD_REC_MAN 0): the torque asked is then what is flown. A maneuver sends its own
+# command; the gains are switched for the hold after it all the same (``failure_mode``).
 @pytest.mark.parametrize("failed, recovery, flies", [
-    ((6,), RecoverySettings(), True),                       # motor 7: hover at (0, 50) deg
-    ((6,), RecoverySettings(failure_gains=False), False),   # FD_REC_GAINS 0
+    ((6,), RecoverySettings(maneuvers=False), True),        # motor 7: hover at (0, 50) deg
+    ((6,), RecoverySettings(), True),                       # the maneuver first
+    ((6,), RecoverySettings(failure_gains=False, maneuvers=False), False),   # FD_REC_GAINS 0
     ((6,), RecoverySettings(enabled=False), False),         # FD_REC_EN 0: no recovery, no failure gains
     ((1, 2), RecoverySettings(), False),                    # 2 + 3: no attitude hovers, the descent keeps its gains
 ])
@@ -52,6 +56,8 @@ def test_the_failure_gains_follow_the_recovery(failed, recovery, flies):
     log = result.log
     assert result.flight_stack.controller.failure_mode is flies
     gains = v.failure_gains if flies else v.gains
+    if recovery.maneuvers and result.flight_stack.setpoint_source.maneuver is not None:
+        return                                  # still flying its maneuver: the torque asked is not sent
     k = int(0.5 / v.dt)
     dw_ref = (log["ref_angular_vel"][k + 1] - log["ref_angular_vel"][k - 1]) / (2 * v.dt)
     torque = attitude_torque(log["attitude"][k], log["angular_velocity"][k], log["ref_attitude"][k],
@@ -75,7 +81,9 @@ def _quasi_static_excursion(v, failed):
 
 
 NOT_YET = {
-    (2,): "motor 3: the 90 deg turn to a 76 deg tilt costs metres and the vehicle comes down (docs/failures.md)",
+    # the shaped turn (FD_REC_MAN 0) is what a failure away from level hover gets
+    ((2,), False): "motor 3: the shaped 90 deg turn to a 76 deg tilt costs metres and the vehicle comes down "
+                   "(docs/failures.md); the maneuver holds it",
 }
 #: the issue's bound on a single failure's position error after it [m]: 1.5 m where the capability
 #: analysis needs more than 45 deg of tilt (motors 3 and 6), 0.5 m for the others (the issue asks a
@@ -87,19 +95,25 @@ def _issue_bound(failed: tuple[int, ...]) -> float:
     return ISSUE_BOUND_M.get(failed, 0.5) if len(failed) == 1 else np.inf
 
 
-@pytest.mark.parametrize("failed", [pytest.param(f, marks=pytest.mark.xfail(strict=True, reason=NOT_YET[f]))
-                                    if f in NOT_YET else f for f in [(m,) for m in range(8)] + [(0, 4)]])
-def test_hover_recovers_at_a_feasible_attitude(failed):
-    """Every single failure and the pair 1 + 5: no ground contact, at most 0.5 m of height lost
-    (lift first), the vehicle ends at the recovery attitude (up direction within 15 deg), and the
-    largest position error within the issue's bound for a single failure (0.5 m; 1.5 m for motors 3
-    and 6) and within
+CASES = [((m,), True) for m in range(8)] + [((0, 4), True), ((2,), False), ((6,), False)]
+
+
+@pytest.mark.parametrize("failed, maneuvers", [
+    pytest.param(f, on, marks=pytest.mark.xfail(strict=True, reason=NOT_YET[(f, on)])) if (f, on) in NOT_YET
+    else (f, on) for f, on in CASES])
+def test_hover_recovers_at_a_feasible_attitude(failed, maneuvers):
+    """Every single failure and the pair 1 + 5, with the stored maneuvers, and motors 3 and 7 with the
+    shaped turn (FD_REC_MAN 0): no ground contact, at most 0.5 m of height lost (lift first), the
+    vehicle ends at the recovery attitude (up direction within 15 deg), and the largest position
+    error within the issue's bound for a single failure (0.5 m; 1.5 m for motors 3 and 6) and within
     the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque;
     tools/recovery_excursion.py) where level hover is lost; where it is not, the wrench made on
-    the last 0.5 s and 0.15 m (test_motor_failure's bound)."""
+    the last 0.5 s and 0.15 m (test_motor_failure's bound). Where level hover is lost and a
+    maneuver is stored, the maneuver's command is what was sent, from the failure for its length."""
     v = load_vehicle()
     result = run_scenario("hover", "mbno", duration=RECOVERY_DURATION,
-                          fail_motor=[FailureEvent(m, RECOVERY_FAIL_T) for m in failed])
+                          fail_motor=[FailureEvent(m, RECOVERY_FAIL_T) for m in failed],
+                          recovery=RecoverySettings(maneuvers=maneuvers))
     m, log = result.metrics, result.log
     recovery = result.flight_stack.setpoint_source
     assert m["touchdown_speed_mps"] is None and not result.plant.contacts
@@ -115,4 +129,10 @@ def test_hover_recovers_at_a_feasible_attitude(failed):
         return
     up_end = log["attitude"][-1][2]
     assert np.degrees(np.arccos(np.clip(up_end @ recovery.target.up_body, -1, 1))) < 15.0
+    maneuver = recovery.maneuvers.get(failed) if maneuvers else None
+    flown = log["alloc_source"][k:] == AllocationSource.MANEUVER
+    if maneuver is None:
+        assert not flown.any()
+    else:
+        assert flown[:maneuver.ticks].all() and not flown[maneuver.ticks:].any()
     assert m["pos_err_after_failure_max_m"] <= min(_issue_bound(failed), _quasi_static_excursion(v, failed))

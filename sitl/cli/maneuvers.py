@@ -1,0 +1,107 @@
+"""``python -m sitl maneuvers``: design the recovery maneuvers of a vehicle and store them beside its
+file (flightstack/health/maneuver.py; docs/failures.md, "Recovery maneuvers"). Needs the optional
+extra: ``pip install '.[ocp]'`` (CasADi with IPOPT)."""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+from pathlib import Path
+
+from sitl.cli.options import CliError, writable_parent
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    man = sub.add_parser("maneuvers", help="design the recovery maneuvers (the turn after a motor failure in "
+                                           "hover) and store them beside the vehicle file; needs '.[ocp]'")
+    man.add_argument("--vehicle", default="omniocta", help="vehicle TOML file or built-in name")
+    man.add_argument("--fail", type=int, action="append", default=None, metavar="MOTOR",
+                     help="design for this failure set only, 1-based; repeat for a pair (default: every single "
+                          "failure and pair where level hover is infeasible and some attitude hovers)")
+    man.add_argument("--singles", action="store_true", help="single failures only")
+    man.add_argument("--out", default=None, metavar="FILE",
+                     help="where to write (default: <vehicle>.maneuvers.npz beside the vehicle file)")
+    man.add_argument("--workers", type=int, default=max(1, multiprocessing.cpu_count()), metavar="N",
+                     help="processes that solve in parallel (default: the CPU count)")
+    man.set_defaults(func=cmd_maneuvers)
+
+
+def needs_maneuver(vehicle, failed: tuple[int, ...], attitudes) -> bool:
+    """Level hover infeasible, and some attitude hovers: the turn the recovery must make."""
+    from flightstack.analysis.capability import ActuatorSet, check_hover
+    if check_hover(ActuatorSet.from_vehicle(vehicle, failed)).feasible:
+        return False
+    return bool(attitudes.survey(failed).feasible.any())
+
+
+def _design_one(job: tuple[str, tuple[int, ...]]):
+    import numpy as np
+
+    from flightstack.health.maneuver import level_hover_thrust
+    from flightstack.health.maneuver_design import DesignError, design
+    from flightstack.health.recovery import RecoveryAttitudes
+    from flightstack.vehicle.params import load_vehicle
+    path, failed = job
+    vehicle = load_vehicle(path)
+    choice = RecoveryAttitudes(vehicle).choose(failed, np.eye(3))
+    try:
+        stored, seconds = design(vehicle, failed, level_hover_thrust(vehicle), choice.up_body)
+    except DesignError as exc:
+        return failed, None, str(exc), choice
+    return failed, stored, seconds, choice
+
+
+def cmd_maneuvers(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from flightstack.health.maneuver import ManeuverLibrary, library_key, library_path, level_hover_thrust, sample
+    from flightstack.health.maneuver_design import DesignError, require_casadi
+    from flightstack.health.recovery import RecoveryAttitudes, failure_sets
+    from flightstack.vehicle.params import VehicleConfigError, load_vehicle
+    try:
+        vehicle = load_vehicle(args.vehicle)
+    except VehicleConfigError as exc:
+        raise CliError(f"vehicle: {exc}") from None
+    try:
+        require_casadi()
+    except DesignError as exc:
+        raise CliError(str(exc)) from None
+    out = Path(args.out) if args.out else library_path(vehicle)
+    if out is None or not writable_parent(str(out)):
+        raise CliError(f"--out must be a file in a writable directory, got {out}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    n = vehicle.rotor_count
+    if args.fail:
+        bad = [m for m in args.fail if not 1 <= m <= n]
+        if bad:
+            raise CliError(f"--fail: motor {bad[0]} does not exist: the vehicle has motors 1..{n}")
+        sets = [tuple(sorted({m - 1 for m in args.fail}))]
+    else:
+        attitudes = RecoveryAttitudes(vehicle)
+        sets = [s for s in failure_sets(n, pairs=not args.singles) if needs_maneuver(vehicle, s, attitudes)]
+    print(f"designing {len(sets)} recovery maneuvers for {vehicle.source} on {args.workers} processes "
+          "(about 30 s each)")
+    hover = level_hover_thrust(vehicle)
+    library = ManeuverLibrary(library_key(vehicle, hover), hover, {}, vehicle)
+    if out.exists():                                   # keep the sets not designed again, if still valid
+        old, _ = ManeuverLibrary.for_vehicle(vehicle, out)
+        if old is not None:
+            library.stored.update(old.stored)
+    jobs = [(str(vehicle.source), s) for s in sets]
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(args.workers) as pool:
+        for failed, stored, detail, choice in pool.imap_unordered(_design_one, jobs):
+            motors = "+".join(str(i + 1) for i in failed)
+            if stored is None:
+                print(f"  motors {motors}: {detail}")
+                continue
+            library.stored[failed] = stored
+            maneuver = sample(vehicle, stored.turn)
+            tilt = np.degrees(np.arccos(np.clip(maneuver.final_attitude[2, 2], -1.0, 1.0)))
+            print(f"  motor {motors}: least excursion {maneuver.excursion * 100:5.1f} cm, to r{choice.roll_deg:.0f} "
+                  f"p{choice.pitch_deg:.0f} (tilt {tilt:.0f} deg), largest body rate "
+                  f"{np.abs(maneuver.angular_velocity).max():.1f} rad/s, solved in {detail:.0f} s")
+    library.save(out)
+    print(f"wrote {len(library)} maneuvers to {out} ({out.stat().st_size / 1e6:.1f} MB)")
+    return 0
