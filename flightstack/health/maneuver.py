@@ -37,10 +37,15 @@ from flightstack.messages import Reference, StateEstimate
 from flightstack.model.equations import so3_log
 from flightstack.vehicle.params import VehicleParams
 
-#: a maneuver starts only from near level hover, the state it was designed from
-MANEUVER_START_TILT_RAD = np.radians(5.0)      # the body's up direction within this of the world's
-MANEUVER_START_RATE_RADPS = 0.5                # body rates below this
-MANEUVER_START_SPEED_MPS = 0.5                 # velocity below this
+#: a maneuver starts only near the state it was designed from (placed at the vehicle's position and
+#: heading): the up directions within this, and body rates and velocity within these of its start's
+MANEUVER_START_TILT_RAD = np.radians(5.0)
+MANEUVER_START_RATE_RADPS = 2.0
+MANEUVER_START_SPEED_MPS = 0.5
+#: the states a failure in hover is known in: told at once (level hover, at rest), or found by the
+#: residual detector FD_MOT_TTRI later, the vehicle already turning (``python -m sitl maneuvers``
+#: flies the stack to that tick to find the state)
+VARIANTS = ("known", "detected")
 #: tracking is lost past these: the shaped recovery takes over from the state then
 MANEUVER_ABORT_ANGLE_RAD = np.radians(30.0)
 MANEUVER_ABORT_POSITION_M = 1.0
@@ -139,30 +144,47 @@ def error_state(maneuver: RecoveryManeuver, j: int, position: np.ndarray, veloci
                            (thrust - maneuver.thrust[j])[maneuver.working]])
 
 
-def _heading(attitude: np.ndarray) -> np.ndarray:
-    """The world yaw rotation of attitude R (3, 3)."""
-    yaw = np.arctan2(attitude[1, 0], attitude[0, 0])
+def _yaw(attitude: np.ndarray) -> float:
+    return float(np.arctan2(attitude[1, 0], attitude[0, 0]))
+
+
+def _heading(yaw: float) -> np.ndarray:
+    """The world yaw rotation by ``yaw`` [rad]."""
     c, s = np.cos(yaw), np.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def near_level_hover(estimate: StateEstimate) -> bool:
-    """Whether the state is one a maneuver may start from (``MANEUVER_START_*``)."""
-    tilt = np.arccos(np.clip(estimate.attitude[2, 2], -1.0, 1.0))
-    return bool(tilt < MANEUVER_START_TILT_RAD
-                and np.linalg.norm(estimate.angular_velocity) < MANEUVER_START_RATE_RADPS
-                and np.linalg.norm(estimate.velocity) < MANEUVER_START_SPEED_MPS)
+def placement(maneuver: RecoveryManeuver, estimate: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
+    """(heading H, origin o): the maneuver's frame placed so that its start has the vehicle's position
+    and heading (world = o + H x). A state in hover is the same up to both (gravity is along z)."""
+    H = _heading(_yaw(estimate.attitude) - _yaw(maneuver.attitude[0]))
+    return H, np.asarray(estimate.position, float) - H @ maneuver.position[0]
+
+
+def start_mismatch(maneuver: RecoveryManeuver, estimate: StateEstimate) -> tuple[float, float, float]:
+    """(angle between the up directions [rad], body-rate error [rad/s], velocity error [m/s]) of the
+    state against the maneuver's start, placed there."""
+    H, _ = placement(maneuver, estimate)
+    R = H.T @ estimate.attitude
+    up = np.clip((R.T @ np.array([0.0, 0.0, 1.0])) @ (maneuver.attitude[0].T @ np.array([0.0, 0.0, 1.0])), -1, 1)
+    return (float(np.arccos(up)), float(np.linalg.norm(estimate.angular_velocity - maneuver.angular_velocity[0])),
+            float(np.linalg.norm(H.T @ estimate.velocity - maneuver.velocity[0])))
+
+
+def can_start(maneuver: RecoveryManeuver, estimate: StateEstimate) -> bool:
+    """Whether the state is near enough the maneuver's start (``MANEUVER_START_*``)."""
+    angle, rate, speed = start_mismatch(maneuver, estimate)
+    return angle < MANEUVER_START_TILT_RAD and rate < MANEUVER_START_RATE_RADPS and speed < MANEUVER_START_SPEED_MPS
 
 
 class ManeuverTracker:
-    """Flies one maneuver, placed at the start's position and heading. ``active`` until it ends or
-    tracking is lost."""
+    """Flies one maneuver, placed at the vehicle's position and heading (``placement``). ``active``
+    until it ends or tracking is lost."""
 
     def __init__(self, maneuver: RecoveryManeuver, tick: int, estimate: StateEstimate) -> None:
         self.maneuver = maneuver
         self.start_tick = tick
-        self.heading = _heading(estimate.attitude)       # maneuver frame -> world
-        self.origin = np.array(estimate.position, float)
+        self.heading, self.origin = placement(maneuver, estimate)     # maneuver frame -> world
         self.active = True
         self.lost = False
 
@@ -251,12 +273,12 @@ class StoredManeuver:
 
 @dataclass
 class ManeuverLibrary:
-    """The stored maneuvers by failure set, and the key they were designed for. ``get`` gives a set's
-    maneuver at the loop's ticks (sampled on first use)."""
+    """The stored maneuvers by failure set and variant (``VARIANTS``), and the key they were designed
+    for. ``get`` gives one at the loop's ticks (sampled on first use)."""
 
     key: str
     hover_thrust: np.ndarray                             # (rotors,) N, the level hover they start from
-    stored: dict[tuple[int, ...], StoredManeuver]
+    stored: dict[tuple[tuple[int, ...], str], StoredManeuver]
     vehicle: VehicleParams | None = None                 # the loop's (sampling needs its period and motors)
 
     def __post_init__(self) -> None:
@@ -265,23 +287,28 @@ class ManeuverLibrary:
     def __len__(self) -> int:
         return len(self.stored)
 
-    def failure_sets(self) -> list[tuple[int, ...]]:
-        return sorted(self.stored)
+    def failure_sets(self, variant: str = "known") -> list[tuple[int, ...]]:
+        return sorted(failed for failed, v in self.stored if v == variant)
 
-    def get(self, failed: tuple[int, ...]) -> RecoveryManeuver | None:
-        failed = tuple(failed)
-        if failed not in self.stored or self.vehicle is None:
+    def get(self, failed: tuple[int, ...], variant: str = "known") -> RecoveryManeuver | None:
+        key = (tuple(failed), variant)
+        if key not in self.stored or self.vehicle is None:
             return None
-        if failed not in self._sampled:
-            entry = self.stored[failed]
-            self._sampled[failed] = sample(self.vehicle, entry.turn, entry.gains, entry.gain_stride)
-        return self._sampled[failed]
+        if key not in self._sampled:
+            entry = self.stored[key]
+            self._sampled[key] = sample(self.vehicle, entry.turn, entry.gains, entry.gain_stride)
+        return self._sampled[key]
+
+    def start(self, failed: tuple[int, ...], estimate: StateEstimate) -> RecoveryManeuver | None:
+        """The set's maneuver whose start the state is nearest (body rates first), if it can start there."""
+        candidates = [m for m in (self.get(failed, v) for v in VARIANTS) if m is not None and can_start(m, estimate)]
+        return min(candidates, key=lambda m: start_mismatch(m, estimate)[1], default=None)
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         arrays: dict[str, np.ndarray] = {"key": np.array(self.key), "hover_thrust": self.hover_thrust}
-        for failed, entry in self.stored.items():
-            tag = "m" + "_".join(str(i) for i in failed)
+        for (failed, variant), entry in self.stored.items():
+            tag = f"{variant}-m" + "_".join(str(i) for i in failed)
             arrays[f"{tag}.working"] = entry.turn.working
             arrays[f"{tag}.dt"] = np.array(entry.turn.dt)
             arrays[f"{tag}.state"] = entry.turn.state
@@ -297,13 +324,14 @@ class ManeuverLibrary:
     @classmethod
     def load(cls, path: str | Path, vehicle: VehicleParams | None = None) -> "ManeuverLibrary":
         with np.load(path) as data:
-            tags = sorted({name.split(".")[0] for name in data.files if name.startswith("m")})
+            tags = sorted({name.split(".")[0] for name in data.files if "-m" in name})
             stored = {}
             for tag in tags:
-                failed = tuple(int(i) for i in tag[1:].split("_"))
+                variant, motors = tag.split("-m")
+                failed = tuple(int(i) for i in motors.split("_"))
                 turn = Turn(failed, np.array(data[f"{tag}.working"], dtype=int), float(data[f"{tag}.dt"]),
                             np.array(data[f"{tag}.state"], float), np.array(data[f"{tag}.thrust_rate"], float))
-                stored[failed] = StoredManeuver(turn, np.array(data[f"{tag}.gains"], float),
+                stored[(failed, variant)] = StoredManeuver(turn, np.array(data[f"{tag}.gains"], float),
                                                 int(data[f"{tag}.gain_stride"]))
             return cls(str(data["key"]), np.array(data["hover_thrust"], dtype=float), stored, vehicle)
 

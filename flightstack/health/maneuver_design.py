@@ -28,11 +28,14 @@ from __future__ import annotations
 
 import time
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from flightstack.health.maneuver import RecoveryManeuver, StoredManeuver, Turn, error_state, sample
 from flightstack.model.equations import motor_step, rigid_body_step, so3_exp
+from flightstack.model.frames import rotation_to_quaternion
 from flightstack.vehicle.params import VehicleParams
 
 #: the turn's length [s] and intervals (20 ms: the motors' fall time is in the thrust-rate bound, so
@@ -63,6 +66,23 @@ FINITE_DIFFERENCE_STEP = 1e-5
 GAIN_STRIDE = 5
 
 
+@dataclass(frozen=True)
+class StartState:
+    """Where a turn starts, in the maneuver's frame: position, velocity (world), attitude, body rate,
+    and every motor's thrust."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    attitude: np.ndarray
+    angular_velocity: np.ndarray
+    thrust: np.ndarray
+
+    def state(self, working: np.ndarray) -> np.ndarray:
+        """The optimizer's state vector (13 + w,)."""
+        return np.concatenate([self.position, self.velocity, rotation_to_quaternion(self.attitude),
+                               self.angular_velocity, np.clip(self.thrust[working], 0.0, None)])
+
+
 class DesignError(RuntimeError):
     """The optimizer found no turn (IPOPT's status says why), or CasADi is not installed."""
 
@@ -77,9 +97,9 @@ def require_casadi():
 
 def solve_turn(vehicle: VehicleParams, failed: tuple[int, ...], hover_thrust: np.ndarray, up_end: np.ndarray,
                duration: float = TURN_DURATION_S, intervals: int = TURN_INTERVALS,
-               end_margin: float = END_THRUST_MARGIN_N) -> tuple[Turn, float]:
-    """The turn of least excursion from level hover to rest near the body's up direction ``up_end``, and
-    IPOPT's time [s]."""
+               end_margin: float = END_THRUST_MARGIN_N, start: "StartState | None" = None) -> tuple[Turn, float]:
+    """The turn of least excursion from level hover (or ``start``) to rest near the body's up direction
+    ``up_end``, and IPOPT's time [s]."""
     ca = require_casadi()
     n = vehicle.rotor_count
     working = np.array([i for i in range(n) if i not in failed], dtype=int)
@@ -112,7 +132,8 @@ def solve_turn(vehicle: VehicleParams, failed: tuple[int, ...], hover_thrust: np
     X = opti.variable(13 + w_count, intervals + 1)
     U = opti.variable(w_count, intervals)
     excursion = opti.variable()
-    x0 = np.concatenate([np.zeros(6), [1.0, 0.0, 0.0, 0.0], np.zeros(3), hover_thrust[working]])
+    x0 = (np.concatenate([np.zeros(6), [1.0, 0.0, 0.0, 0.0], np.zeros(3), hover_thrust[working]]) if start is None
+          else start.state(working))
     opti.subject_to(X[:, 0] == x0)
     for k in range(intervals):
         x, du = X[:, k], U[:, k]
@@ -210,13 +231,13 @@ def tvlqr_gains(vehicle: VehicleParams, maneuver: RecoveryManeuver) -> np.ndarra
 
 
 def design(vehicle: VehicleParams, failed: tuple[int, ...], hover_thrust: np.ndarray,
-           up_end: np.ndarray) -> tuple[StoredManeuver, float]:
+           up_end: np.ndarray, start: StartState | None = None) -> tuple[StoredManeuver, float]:
     """The whole design of one failure set's maneuver (turn, reference, gains every GAIN_STRIDE ticks)
     and IPOPT's time [s]. Where no turn ends with END_THRUST_MARGIN_N, one that ends with none."""
     try:
-        turn, seconds = solve_turn(vehicle, failed, hover_thrust, up_end)
+        turn, seconds = solve_turn(vehicle, failed, hover_thrust, up_end, start=start)
     except DesignError:
         # some pairs' hover near the recovery attitude has a motor within the margin of a bound
-        turn, seconds = solve_turn(vehicle, failed, hover_thrust, up_end, end_margin=0.0)
+        turn, seconds = solve_turn(vehicle, failed, hover_thrust, up_end, end_margin=0.0, start=start)
     gains = tvlqr_gains(vehicle, sample(vehicle, turn))
     return StoredManeuver(turn, gains[::GAIN_STRIDE].copy(), GAIN_STRIDE), seconds

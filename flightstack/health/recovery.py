@@ -37,7 +37,7 @@ import numpy as np
 
 from flightstack.analysis.capability import ActuatorSet, AttitudeGrid, AttitudeSurvey, survey_attitudes
 from flightstack.analysis.survey_store import SurveyStore
-from flightstack.health.maneuver import ManeuverLibrary, ManeuverTracker, near_level_hover
+from flightstack.health.maneuver import ManeuverLibrary, ManeuverTracker
 from flightstack.model.equations import so3_exp, so3_log
 from flightstack.messages import Reference, StateEstimate
 from flightstack.params import ParamBinding, SettingsField, default, settings_bindings
@@ -316,8 +316,9 @@ class FeasibleAttitudeRecovery:
         inner = self._inner_attitude
         if self.target is None and inner is not None and self.attitudes.flyable(self.failed, inner):
             return                                         # the setpoint's attitude still flies
-        maneuver = None if self.maneuvers is None or not self.settings.maneuvers else self.maneuvers.get(self.failed)
-        if maneuver is not None and near_level_hover(estimate):
+        maneuver = None if self.maneuvers is None or not self.settings.maneuvers else \
+            self.maneuvers.start(self.failed, estimate)
+        if maneuver is not None:
             self._start_maneuver(tick, ManeuverTracker(maneuver, tick, estimate))
             return
         self._override(tick, estimate.attitude)

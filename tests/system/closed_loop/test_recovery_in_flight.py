@@ -136,3 +136,24 @@ def test_hover_recovers_at_a_feasible_attitude(failed, maneuvers):
     else:
         assert flown[:maneuver.ticks].all() and not flown[maneuver.ticks:].any()
     assert m["pos_err_after_failure_max_m"] <= min(_issue_bound(failed), _quasi_static_excursion(v, failed))
+
+
+def test_motor_3_found_by_the_detector_flies_the_detected_maneuver():
+    """Motor 3 off in hover, found by the residual detector 30 ms later with the vehicle already
+    turning at 6 rad/s: the detected variant's maneuver is flown from there (its start matches), and
+    the issue's bound for a detected failure holds (1.5 + 0.3 m), with no ground contact. With the
+    maneuvers off (the shaped turn) the same failure misses it by metres: the check can fail."""
+    from flightstack.health.failures import DetectionMode, FailureSettings
+    errors = {}
+    for maneuvers in (True, False):
+        result = run_scenario("hover", "mbno", duration=RECOVERY_DURATION, fail_motor=[FailureEvent(2, RECOVERY_FAIL_T)],
+                              failure=FailureSettings(mode=DetectionMode.RESIDUAL),
+                              recovery=RecoverySettings(maneuvers=maneuvers))
+        m = result.metrics
+        assert m["failure_detection_delay_s"] > 0.0
+        errors[maneuvers] = m["pos_err_after_failure_max_m"]
+        flown = result.log["alloc_source"] == AllocationSource.MANEUVER
+        assert bool(flown.any()) is maneuvers
+        if maneuvers:
+            assert m["touchdown_speed_mps"] is None and not result.plant.contacts
+    assert errors[True] <= 1.5 + 0.3 < errors[False]

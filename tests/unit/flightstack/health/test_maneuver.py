@@ -14,8 +14,9 @@ from scipy.spatial.transform import Rotation
 
 from flightstack.allocation.stage import AllocatorStage
 from flightstack.health.maneuver_design import END_THRUST_MARGIN_N, END_UP_TOLERANCE_DEG
-from flightstack.health.maneuver import ManeuverLibrary, ManeuverTracker, level_hover_thrust, sample
-from flightstack.health.recovery import RecoveryAttitudes, failure_sets
+from flightstack.health.maneuver import (MANEUVER_START_RATE_RADPS, VARIANTS, ManeuverLibrary, ManeuverTracker,
+                                         level_hover_thrust, sample)
+from flightstack.health.recovery import HELD_ATTITUDE_RAD, RecoveryAttitudes, failure_sets
 from flightstack.messages import AllocationSource, AllocationStatus, StateEstimate, WrenchRequest
 from flightstack.vehicle.params import load_vehicle, parse_vehicle
 
@@ -41,6 +42,7 @@ def test_the_library_covers_every_failure_that_must_turn():
                  and attitudes.survey(s).feasible.any()}
     assert {(1,), (2,), (4,), (5,), (6,)} <= must_turn       # motors 2, 3, 5, 6, 7
     assert set(LIBRARY.failure_sets()) == must_turn
+    assert set(LIBRARY.failure_sets("detected")) == {s for s in must_turn if len(s) == 1}
     assert np.allclose(V.allocation_matrix @ LIBRARY.hover_thrust, V.hover_wrench_body(), atol=1e-6)
 
 
@@ -98,19 +100,31 @@ def _motor_rate(u, c):
     return np.where(c >= u, (c - u) / V.tau_rise, (c - u) / V.tau_fall)
 
 
+#: the issue's bound on a single failure's position error in hover [m] (1.5 m where it needs more than
+#: 45 deg of tilt: motors 3 and 6)
+ISSUE_BOUND_M = {(2,): 1.5, (5,): 1.5}
+
+
+@pytest.mark.parametrize("rate_off", [0.0, 0.9 * MANEUVER_START_RATE_RADPS])
+@pytest.mark.parametrize("variant", VARIANTS)
 @pytest.mark.parametrize("failed", [(1,), (2,), (4,), (5,), (6,)])
-def test_the_lqr_flies_each_maneuver_from_a_perturbed_start(failed):
+def test_the_lqr_flies_each_maneuver_from_a_perturbed_start(failed, variant, rate_off):
     """On a continuous plant (scipy's integrator, the continuous asymmetric motor), the command held
-    over each tick, starting 1 N off on every working motor and 3 deg off in attitude: the vehicle
-    stays within the maneuver's excursion + 5 cm and ends at its attitude, at rest."""
-    m = LIBRARY.get(failed)
+    over each tick, starting from the maneuver's start 1 N off on every working motor and 3 deg off in
+    attitude: the vehicle stays within the maneuver's excursion + 5 cm and ends at its attitude, at
+    rest. With the body rates also 0.9 MANEUVER_START_RATE_RADPS off (the most a maneuver is started
+    with, as an EKF's detection one tick late gives), it ends within the recovery hold's band (15 deg) with half the rate error or less, within the issue's bound."""
+    m = LIBRARY.get(failed, variant)
+    assert m is not None
     rng = np.random.default_rng(1)
     u = m.thrust[0].copy()
     u[m.working] = np.clip(u[m.working] + rng.choice([-1.0, 1.0], len(m.working)), 0, V.thrust_max[m.working])
     tilt = Rotation.from_rotvec(np.radians(3.0) * np.array([0.6, 0.8, 0.0]))
-    x = np.concatenate([np.zeros(6), tilt.as_quat(), np.zeros(3), u])
-    estimate = StateEstimate(0, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3), m.thrust[0])
-    tracker = ManeuverTracker(m, 0, estimate)
+    rate = m.angular_velocity[0] + rate_off * np.array([0.0, 0.6, -0.8])
+    R0 = Rotation.from_matrix(m.attitude[0]) * tilt
+    x = np.concatenate([m.position[0], m.velocity[0], R0.as_quat(), rate, u])
+    start = StateEstimate(0, m.position[0], m.velocity[0], m.attitude[0], m.angular_velocity[0], m.thrust[0])
+    tracker = ManeuverTracker(m, 0, start)
     worst = 0.0
     for j in range(m.ticks):
         R = Rotation.from_quat(x[6:10] / np.linalg.norm(x[6:10])).as_matrix()
@@ -123,9 +137,12 @@ def test_the_lqr_flies_each_maneuver_from_a_perturbed_start(failed):
         x = solve_ivp(plant, (0, m.dt), x, rtol=1e-8, atol=1e-9).y[:, -1]
         worst = max(worst, np.linalg.norm(x[0:3]))
     R = Rotation.from_quat(x[6:10] / np.linalg.norm(x[6:10])).as_matrix()
-    assert worst < m.excursion + 0.05
-    assert np.degrees(np.arccos(np.clip((R.T @ E3) @ (m.final_attitude.T @ E3), -1, 1))) < 3.0
-    assert np.linalg.norm(x[10:13]) < 0.3 and np.linalg.norm(x[3:6]) < 0.1
+    assert worst < (m.excursion + 0.05 if rate_off == 0.0 else ISSUE_BOUND_M.get(failed, 0.5))
+    # at its end: tight from a near start; from the far one within the recovery hold's band, with
+    # less body-rate error left than it started with (the hold takes it from there)
+    angle, rate, speed = (3.0, 0.3, 0.1) if rate_off == 0.0 else (np.degrees(HELD_ATTITUDE_RAD), 0.5 * rate_off, 0.3)
+    assert np.degrees(np.arccos(np.clip((R.T @ E3) @ (m.final_attitude.T @ E3), -1, 1))) < angle
+    assert np.linalg.norm(x[10:13]) < rate and np.linalg.norm(x[3:6]) < speed
 
 
 def test_the_tracker_places_the_maneuver_at_the_vehicles_position_and_heading():
