@@ -384,8 +384,11 @@ class SitlServer:
 
     def _preload_surveys(self) -> None:
         """The stored surveys of every single and pair failure into the recovery's memory (the boot's
-        reader thread), so a failure's first choice costs the loop 0.1 ms, not a 7 ms file read."""
+        reader thread), so a failure's first choice costs the loop 0.1 ms, not a 7 ms file read; and
+        the recovery maneuvers sampled at the loop's ticks (5 ms each, 0.2 s for all) for the same reason."""
         self.recovery.attitudes.preload(failure_sets(self.vehicle.rotor_count))
+        if self.recovery.maneuvers is not None:
+            self.recovery.maneuvers.sample_all()
 
     def _start_loop(self) -> None:
         if self._stopped:

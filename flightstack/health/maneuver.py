@@ -35,6 +35,7 @@ import numpy as np
 from flightstack.allocation.mbno import MBNOAllocator
 from flightstack.messages import Reference, StateEstimate
 from flightstack.model.equations import so3_log
+from flightstack.model.frames import quaternion_to_rotation
 from flightstack.vehicle.params import VehicleParams
 
 #: a maneuver starts only near the state it was designed from (placed at the vehicle's position and
@@ -122,12 +123,7 @@ def sample(vehicle: VehicleParams, turn: Turn, gains: np.ndarray | None = None, 
     tau = np.where(rate >= 0.0, vehicle.tau_rise, vehicle.tau_fall)
     command = np.clip(thrust[:-1] + tau * rate, vehicle.thrust_min, vehicle.thrust_max)
     command[:, list(turn.failed)] = 0.0
-    q = x[:, 6:10] / np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
-    qw, qx, qy, qz = q.T
-    attitude = np.stack([
-        np.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)], -1),
-        np.stack([2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)], -1),
-        np.stack([2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)], -1)], 1)
+    attitude = np.array([quaternion_to_rotation(q) for q in x[:, 6:10]])      # normalized first
     if gains is None:
         gains = np.zeros((0, len(turn.working), 12 + len(turn.working)))
     return RecoveryManeuver(tuple(turn.failed), turn.working, vehicle.dt, x[:, 0:3], x[:, 3:6], attitude,
@@ -298,6 +294,11 @@ class ManeuverLibrary:
             entry = self.stored[key]
             self._sampled[key] = sample(self.vehicle, entry.turn, entry.gains, entry.gain_stride)
         return self._sampled[key]
+
+    def sample_all(self) -> None:
+        """Sample every stored maneuver now (a served vehicle's boot thread: not the loop's, at a failure)."""
+        for failed, variant in list(self.stored):
+            self.get(failed, variant)
 
     def start(self, failed: tuple[int, ...], estimate: StateEstimate) -> RecoveryManeuver | None:
         """The set's maneuver whose start the state is nearest (body rates first), if it can start there."""

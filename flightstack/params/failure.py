@@ -27,9 +27,10 @@ PARAMS = (
               "recovery: hover's force box margin the recovery attitude keeps (nearest such attitude)"),
     ParamDecl("FD_REC_MARG_M", ParamType.REAL32, 0.3, 0.0, 10.0, "N m",
               "recovery: hover's torque box margin the recovery attitude keeps"),
-    ParamDecl("FD_REC_GAINS", ParamType.INT32, 1, 0, 1, "",
+    ParamDecl("FD_REC_GAINS", ParamType.INT32, 0, 0, 1, "",
               "recovery: after a failure the attitude law flies the vehicle file's [failure_rate_loop] gains (1) "
-              "or keeps its own (0); never in a descent where no attitude hovers"),
+              "or keeps its own (0, default since the recovery maneuvers: docs/failures.md); never in a descent "
+              "where no attitude hovers"),
     ParamDecl("FD_REC_MAN", ParamType.INT32, 1, 0, 1, "",
               "recovery: a failure known in level hover flies the vehicle's stored recovery maneuver (1; "
               "python -m sitl maneuvers) or the shaped turn (0)"),

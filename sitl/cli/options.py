@@ -97,7 +97,14 @@ def add_failure_options(parser: argparse.ArgumentParser) -> None:
                             "or keep the setpoint's attitude (off)")
     group.add_argument("--failure-gains", default=None, choices=("on", "off"),
                        help="after a failure the attitude law flies the vehicle file's [failure_rate_loop] gains "
-                            "(FD_REC_GAINS, default on) or keeps its own (off)")
+                            "(FD_REC_GAINS, default off: keeps its own)")
+    group.add_argument("--maneuvers", default=None, choices=("on", "off"),
+                       help="a failure in hover flies the vehicle's stored recovery maneuver (FD_REC_MAN, default "
+                            "on) or the shaped turn (off)")
+
+
+#: the on/off options of the recovery: command-line name -> RecoverySettings field
+RECOVERY_SWITCHES = {"recovery": "enabled", "failure_gains": "failure_gains", "maneuvers": "maneuvers"}
 
 
 def failure_options(args: argparse.Namespace, vehicle) -> dict:
@@ -114,10 +121,10 @@ def failure_options(args: argparse.Namespace, vehicle) -> dict:
     if args.detection_delay is not None:
         settings.known_delay_ticks = args.detection_delay
     recovery = RecoverySettings()
-    if getattr(args, "recovery", None) is not None:
-        recovery.enabled = args.recovery == "on"
-    if getattr(args, "failure_gains", None) is not None:
-        recovery.failure_gains = args.failure_gains == "on"
+    for name, field in RECOVERY_SWITCHES.items():
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(recovery, field, value == "on")
     return {"fail_motor": tuple(events), "failure": settings, "recovery": recovery}
 
 

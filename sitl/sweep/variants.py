@@ -125,6 +125,7 @@ OPTIONS: dict[str, Option] = {
     "recovery": Option(_choice(("on", "off")), _recovery_setter("enabled"), "--recovery (FD_REC_EN)"),
     "failure_gains": Option(_choice(("on", "off")), _recovery_setter("failure_gains"),
                             "--failure-gains (FD_REC_GAINS)"),
+    "maneuvers": Option(_choice(("on", "off")), _recovery_setter("maneuvers"), "--maneuvers (FD_REC_MAN)"),
 }
 
 

@@ -40,11 +40,11 @@ def test_touchdown_speed_is_the_plants_contact_event():
 # On the shaped turn (FD_REC_MAN 0): the torque asked is then what is flown. A maneuver sends its own
 # command; the gains are switched for the hold after it all the same (``failure_mode``).
 @pytest.mark.parametrize("failed, recovery, flies", [
-    ((6,), RecoverySettings(maneuvers=False), True),        # motor 7: hover at (0, 50) deg
-    ((6,), RecoverySettings(), True),                       # the maneuver first
-    ((6,), RecoverySettings(failure_gains=False, maneuvers=False), False),   # FD_REC_GAINS 0
-    ((6,), RecoverySettings(enabled=False), False),         # FD_REC_EN 0: no recovery, no failure gains
-    ((1, 2), RecoverySettings(), False),                    # 2 + 3: no attitude hovers, the descent keeps its gains
+    ((6,), RecoverySettings(failure_gains=True, maneuvers=False), True),   # motor 7: hover at (0, 50) deg
+    ((6,), RecoverySettings(failure_gains=True), True),                    # the maneuver first
+    ((6,), RecoverySettings(maneuvers=False), False),                      # FD_REC_GAINS 0, the default
+    ((6,), RecoverySettings(enabled=False, failure_gains=True), False),    # FD_REC_EN 0: no recovery, no failure gains
+    ((1, 2), RecoverySettings(failure_gains=True), False),  # 2 + 3: no attitude hovers, the descent keeps its gains
 ])
 def test_the_failure_gains_follow_the_recovery(failed, recovery, flies):
     """The attitude torque the controller asks after the failure is the law's with the failure gains
@@ -103,7 +103,7 @@ CASES = [((m,), True) for m in range(8)] + [((0, 4), True), ((2,), False), ((6,)
     else (f, on) for f, on in CASES])
 def test_hover_recovers_at_a_feasible_attitude(failed, maneuvers):
     """Every single failure and the pair 1 + 5, with the stored maneuvers, and motors 3 and 7 with the
-    shaped turn (FD_REC_MAN 0): no ground contact, at most 0.5 m of height lost (lift first), the
+    shaped turn (FD_REC_MAN 0, with FD_REC_GAINS 1): no ground contact, at most 0.5 m of height lost (lift first), the
     vehicle ends at the recovery attitude (up direction within 15 deg), and the largest position
     error within the issue's bound for a single failure (0.5 m; 1.5 m for motors 3 and 6) and within
     the excursion of the quasi-static turn (the ideal turn on the shaped profile with zero torque;
@@ -111,9 +111,10 @@ def test_hover_recovers_at_a_feasible_attitude(failed, maneuvers):
     the last 0.5 s and 0.15 m (test_motor_failure's bound). Where level hover is lost and a
     maneuver is stored, the maneuver's command is what was sent, from the failure for its length."""
     v = load_vehicle()
+    # the shaped turn with the failure gains (FD_REC_GAINS 1), which it needs in hover (docs/failures.md)
     result = run_scenario("hover", "mbno", duration=RECOVERY_DURATION,
                           fail_motor=[FailureEvent(m, RECOVERY_FAIL_T) for m in failed],
-                          recovery=RecoverySettings(maneuvers=maneuvers))
+                          recovery=RecoverySettings(maneuvers=maneuvers, failure_gains=not maneuvers))
     m, log = result.metrics, result.log
     recovery = result.flight_stack.setpoint_source
     assert m["touchdown_speed_mps"] is None and not result.plant.contacts

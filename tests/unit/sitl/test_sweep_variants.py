@@ -77,13 +77,15 @@ def test_options_reach_run_scenarios_arguments():
 def test_failure_options_reach_run_scenarios_arguments():
     vehicle = load_vehicle()
     options = parse_variants({"v": {"fail_motor": ["3@5", "7@5.5"], "failure_detection": "residual",
-                                    "recovery": "off", "failure_gains": "off"}})["v"]
+                                    "recovery": "off", "failure_gains": "on", "maneuvers": "off"}})["v"]
     kwargs = apply_variant(options, {"vehicle": vehicle})
     assert kwargs["fail_motor"] == [FailureEvent(2, 5.0), FailureEvent(6, 5.5)]
     assert kwargs["failure"].mode == DetectionMode.RESIDUAL and kwargs["recovery"].enabled is False
-    assert kwargs["recovery"].failure_gains is False, "both recovery options land in one RecoverySettings"
-    gains_only = apply_variant(parse_variants({"v": {"failure_gains": "off"}})["v"], {"vehicle": vehicle})
-    assert gains_only["recovery"].enabled is True and gains_only["recovery"].failure_gains is False
+    # each against its default (FD_REC_GAINS 0, FD_REC_MAN 1): all three land in one RecoverySettings
+    assert kwargs["recovery"].failure_gains is True and kwargs["recovery"].maneuvers is False
+    gains_only = apply_variant(parse_variants({"v": {"failure_gains": "on"}})["v"], {"vehicle": vehicle})
+    assert gains_only["recovery"].enabled is True and gains_only["recovery"].failure_gains is True
+    assert gains_only["recovery"].maneuvers is True
     with pytest.raises(ValueError, match="motor must be in 1..8"):
         apply_variant(parse_variants({"v": {"fail_motor": ["9@5"]}})["v"], {"vehicle": vehicle})
 
