@@ -35,7 +35,8 @@ import numpy as np
 from flightstack.allocation.mbno import MBNOAllocator
 from flightstack.messages import Reference, StateEstimate
 from flightstack.model.equations import so3_log
-from flightstack.model.frames import quaternion_to_rotation
+from flightstack.model.frames import euler_zyx, quaternion_to_rotation
+from flightstack.navigation.poses import level_attitude
 from flightstack.vehicle.params import VehicleParams
 
 #: a maneuver starts only near the state it was designed from (placed at the vehicle's position and
@@ -140,20 +141,10 @@ def error_state(maneuver: RecoveryManeuver, j: int, position: np.ndarray, veloci
                            (thrust - maneuver.thrust[j])[maneuver.working]])
 
 
-def _yaw(attitude: np.ndarray) -> float:
-    return float(np.arctan2(attitude[1, 0], attitude[0, 0]))
-
-
-def _heading(yaw: float) -> np.ndarray:
-    """The world yaw rotation by ``yaw`` [rad]."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def placement(maneuver: RecoveryManeuver, estimate: StateEstimate) -> tuple[np.ndarray, np.ndarray]:
     """(heading H, origin o): the maneuver's frame placed so that its start has the vehicle's position
     and heading (world = o + H x). A state in hover is the same up to both (gravity is along z)."""
-    H = _heading(_yaw(estimate.attitude) - _yaw(maneuver.attitude[0]))
+    H = level_attitude(euler_zyx(estimate.attitude)[2] - euler_zyx(maneuver.attitude[0])[2])
     return H, np.asarray(estimate.position, float) - H @ maneuver.position[0]
 
 
@@ -161,8 +152,8 @@ def start_mismatch(maneuver: RecoveryManeuver, estimate: StateEstimate) -> tuple
     """(angle between the up directions [rad], body-rate error [rad/s], velocity error [m/s]) of the
     state against the maneuver's start, placed there."""
     H, _ = placement(maneuver, estimate)
-    R = H.T @ estimate.attitude
-    up = np.clip((R.T @ np.array([0.0, 0.0, 1.0])) @ (maneuver.attitude[0].T @ np.array([0.0, 0.0, 1.0])), -1, 1)
+    # the up directions in the body, R^T e3: the third rows (a heading H changes neither)
+    up = np.clip(estimate.attitude[2] @ maneuver.attitude[0][2], -1.0, 1.0)
     return (float(np.arccos(up)), float(np.linalg.norm(estimate.angular_velocity - maneuver.angular_velocity[0])),
             float(np.linalg.norm(H.T @ estimate.velocity - maneuver.velocity[0])))
 
@@ -278,7 +269,7 @@ class ManeuverLibrary:
     vehicle: VehicleParams | None = None                 # the loop's (sampling needs its period and motors)
 
     def __post_init__(self) -> None:
-        self._sampled: dict[tuple[int, ...], RecoveryManeuver] = {}
+        self._sampled: dict[tuple[tuple[int, ...], str], RecoveryManeuver] = {}
 
     def __len__(self) -> int:
         return len(self.stored)

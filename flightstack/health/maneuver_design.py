@@ -27,7 +27,6 @@
 from __future__ import annotations
 
 import time
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -166,7 +165,7 @@ def solve_turn(vehicle: VehicleParams, failed: tuple[int, ...], hover_thrust: np
     opti.set_initial(X, np.tile(x0[:, None], (1, intervals + 1)))
     opti.set_initial(excursion, 1.0)
     opti.solver("ipopt", {"print_time": False}, dict(IPOPT_OPTIONS))
-    start = time.perf_counter()
+    began = time.perf_counter()
     try:
         solution = opti.solve()
     except RuntimeError as exc:
@@ -174,7 +173,7 @@ def solve_turn(vehicle: VehicleParams, failed: tuple[int, ...], hover_thrust: np
                           f"({opti.stats().get('return_status', exc)})") from exc
     state = np.asarray(solution.value(X))
     return (Turn(tuple(failed), working, dt, state, np.asarray(solution.value(U)).reshape(w_count, intervals)),
-            time.perf_counter() - start)
+            time.perf_counter() - began)
 
 
 def _step(vehicle: VehicleParams, p, v, R, w, u, command, alphas):

@@ -308,8 +308,7 @@ class FeasibleAttitudeRecovery:
         if not survey.feasible.any():
             self._override(tick, estimate.attitude)
             self.descending = True
-            motors = ",".join(str(i + 1) for i in self.failed)
-            self._say(f"Motor {motors} failed: no attitude hovers, descending")
+            self._say(f"Motor {self._motors()} failed: no attitude hovers, descending")
             self.inner.emergency_land(tick, "no attitude hovers")
             return
         self.flies_failure_gains = self.settings.failure_gains
@@ -324,19 +323,12 @@ class FeasibleAttitudeRecovery:
         self._override(tick, estimate.attitude)
 
     def _start_maneuver(self, tick: int, tracker: ManeuverTracker) -> None:
-        """Fly the stored maneuver; the shaped recovery waits at its end attitude."""
+        """Fly the stored maneuver; the shaped recovery waits at its end attitude, at rest."""
         end = tracker.end_attitude()
         choice = self.attitudes.choose(self.failed, end)
         self.maneuver = tracker
-        self.target = choice
-        self.target_attitude = end
-        self.shaper.sync_angular(end, np.zeros(3), np.zeros(3))
-        self.shaper.set_angular(end, np.zeros(3))
-        self.arrived_tick = None
-        self.started_tick = tick
-        self.history.append((tick, choice))
-        motors = ",".join(str(i + 1) for i in self.failed)
-        self._say(f"Motor {motors} off: maneuver to r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f}")
+        self._aim(tick, choice, end, end, np.zeros(3))
+        self._say(f"Motor {self._motors()} off: maneuver to r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f}")
 
     def maneuver_command(self, tick: int, estimate: StateEstimate) -> np.ndarray | None:
         """The thrust (n,) of the maneuver being flown (the flight stack sends it instead of the allocation)."""
@@ -344,19 +336,27 @@ class FeasibleAttitudeRecovery:
 
     def _override(self, tick: int, attitude: np.ndarray) -> None:
         choice = self.attitudes.choose(self.failed, attitude)
-        self.target = choice
-        self.target_attitude = nearest_with_up(attitude, choice.up_body)
         e = self._estimate
         rates = np.zeros(3) if e is None else e.angular_velocity
+        self._aim(tick, choice, nearest_with_up(attitude, choice.up_body), attitude, rates)
+        # one STATUSTEXT (50 characters): the override and where to
+        self._say(f"Motor {self._motors()} off: attitude r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f} "
+                  f"{'hovers' if choice.hovers else 'most lift'}")
+
+    def _aim(self, tick: int, choice: RecoveryAttitude, target_attitude: np.ndarray, attitude: np.ndarray,
+             rates: np.ndarray) -> None:
+        """The shaped reference from (attitude, rates) towards ``target_attitude``, the recovery's target."""
+        self.target = choice
+        self.target_attitude = target_attitude
         self.shaper.sync_angular(attitude, rates, np.zeros(3), clip=True)
-        self.shaper.set_angular(self.target_attitude, np.zeros(3))
+        self.shaper.set_angular(target_attitude, np.zeros(3))
         self.arrived_tick = None
         self.started_tick = tick
         self.history.append((tick, choice))
-        motors = ",".join(str(i + 1) for i in self.failed)
-        # one STATUSTEXT (50 characters): the override and where to
-        self._say(f"Motor {motors} off: attitude r{choice.roll_deg:.0f} p{choice.pitch_deg:.0f} "
-                  f"{'hovers' if choice.hovers else 'most lift'}")
+
+    def _motors(self) -> str:
+        """The failed motors, 1-based, for a message: "2,3"."""
+        return ",".join(str(i + 1) for i in self.failed)
 
     def _say(self, text: str) -> None:
         self.reports.append(text)

@@ -47,6 +47,8 @@ def detected_start(vehicle, failed: tuple[int, ...]):
     from flightstack.health.failures import DetectionMode, FailureSettings
     from flightstack.health.maneuver_design import StartState
     from flightstack.health.recovery import RecoverySettings
+    from flightstack.model.frames import euler_zyx
+    from flightstack.navigation.poses import level_attitude
     from sitl.failures import FailureEvent
     from sitl.runner import run_scenario
     result = run_scenario("hover", "mbno", vehicle=vehicle, duration=DETECTION_RUN_FAIL_T + 0.5,
@@ -57,9 +59,7 @@ def detected_start(vehicle, failed: tuple[int, ...]):
         return None
     log, k0 = result.log, int(round(DETECTION_RUN_FAIL_T / vehicle.dt))
     k = int(round(known / vehicle.dt))
-    yaw = np.arctan2(log["attitude"][k0][1, 0], log["attitude"][k0][0, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    H = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    H = level_attitude(euler_zyx(log["attitude"][k0])[2])     # the heading at the failure
     thrust = np.array(log["u_act"][k - 1], float)       # the motors entering the tick
     thrust[list(failed)] = 0.0
     return StartState(H.T @ (log["position"][k] - log["position"][k0]), H.T @ log["velocity"][k],
