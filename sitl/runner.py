@@ -100,10 +100,14 @@ def rate_loop(vehicle: VehicleParams, estimator: str,
     attitude gains tuned for it (the paper's gains diverge with the filter's lag). The gains after a
     motor failure ([failure_rate_loop]) follow the sensing too. ``gyro_filter``
     (--gyro-cutoff) sets the cutoff instead; the gains still follow the sensing."""
-    cutoff = 0.0
-    if estimator == "ekf" and vehicle.filtered_gains is not None:
-        vehicle = dataclasses.replace(vehicle, gains=vehicle.filtered_gains, failure_gains=vehicle.filtered_failure_gains)
-        cutoff = vehicle.filtered_gyro_cutoff_hz
+    if estimator != "ekf" or vehicle.filtered_gains is None:
+        return vehicle, gyro_filter or GyroFilterSettings()
+    observer = vehicle.filtered_observer_hz if gyro_filter is None else gyro_filter.observer_hz
+    if observer > 0.0:
+        # the observer's rate has no lag for the torque it models: the vehicle's own gains fly on it
+        return vehicle, gyro_filter or GyroFilterSettings(observer_hz=observer)
+    cutoff = vehicle.filtered_gyro_cutoff_hz
+    vehicle = dataclasses.replace(vehicle, gains=vehicle.filtered_gains, failure_gains=vehicle.filtered_failure_gains)
     return vehicle, gyro_filter or GyroFilterSettings(cutoff_hz=cutoff)
 
 

@@ -24,6 +24,22 @@ predicts them). The estimator's other consumers (the failure detector, the motor
 setpoint sources) keep the estimator's rate: they difference the motion against the motor
 observer's thrust and must not see the rate delayed against it (PX4's estimator and failure
 detection likewise run on the unfiltered IMU).
+
+**The rate observer** (IMU_GYRO_OBS > 0, the EKF's default; docs/rate_filter.md): instead of the
+low-pass, the rate the control laws use is predicted from the torque the motors make and corrected
+towards the gyro, a Kalman-form observer with the rigid body as its model and a torque disturbance
+d (what the model misses: a thrust spread, a failure not yet known) as a second state,
+
+    w_pred = w_hat + dt J^-1 (B_tau f + d - w_hat x J w_hat),   e = gyro - w_pred,
+    w_hat+ = w_pred + k_w e,   d+ = d + k_d J e / dt,
+
+f the motor observer's thrust over the step that led to the sample (``StateEstimate.motor_thrust``),
+B_tau the torque rows of the allocation matrix; both poles of the error dynamics at
+p = exp(-2 pi f_obs dt): k_w = 1 - p^2, k_d = (1 - p)^2. The gyro noise reaches the estimate through
+a second-order low-pass at f_obs, the commanded motion through the model without lag: the
+low-pass's lag, which forced the attitude gains 7.8 times down, is gone for all the torque the model
+knows, and a constant model error is learned into d (no steady lag). A non-finite sample gets the
+prediction alone (counted as rejected).
 """
 
 from __future__ import annotations
@@ -50,10 +66,14 @@ class GyroFilterSettings:
     # Hz; 0 disables. IMU_GYRO_CUTOFF has no one default: the rate loop follows the sensing
     # (sitl.runner.rate_loop: off with the truth estimator, the vehicle's [filtered_rate_loop] with the EKF).
     cutoff_hz: float = 0.0
+    # Hz; the rate observer's correction cutoff, 0 disables it (IMU_GYRO_OBS; > 0 replaces the low-pass)
+    observer_hz: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(float(self.cutoff_hz)) and float(self.cutoff_hz) >= 0.0):
-            raise ValueError(f"gyro filter cutoff must be a finite frequency >= 0 Hz, got {self.cutoff_hz!r}")
+        for name, what in (("cutoff_hz", "gyro filter cutoff"), ("observer_hz", "rate observer cutoff")):
+            value = getattr(self, name)
+            if not (math.isfinite(float(value)) and float(value) >= 0.0):
+                raise ValueError(f"{what} must be a finite frequency >= 0 Hz, got {value!r}")
 
 
 def lowpass2p_coefficients(sample_hz: float, cutoff_hz: float) -> np.ndarray:
@@ -95,12 +115,55 @@ def lowpass2p_step(delay, coefficients, sample, out):
     return True
 
 
+def observer_gains(sample_hz: float, observer_hz: float) -> tuple[float, float]:
+    """(k_rate, k_torque) of the rate observer: both poles of its error dynamics at
+    p = exp(-2 pi f_obs / fs) (critically damped), k_rate = 1 - p^2, k_torque = (1 - p)^2 (times
+    J / dt in the update); (0, 0) when the observer is off."""
+    if observer_hz <= 0.0:
+        return 0.0, 0.0
+    p = math.exp(-2.0 * math.pi * observer_hz / sample_hz)
+    return 1.0 - p * p, (1.0 - p) ** 2
+
+
+@njit(**KERNEL)
+def rate_observer_step(rate, disturbance, k_rate, k_torque, torque_matrix, inertia, inertia_inv, dt, thrust,
+                       gyro, out):
+    """One tick of the rate observer into ``out`` (3,) from its last ``rate`` (3,), ``disturbance``
+    (3,) [N m] updated in place: the rigid body's rate change under torque_matrix @ thrust plus the
+    disturbance, corrected towards ``gyro`` (3,). A non-finite gyro sample gets the prediction alone
+    and returns False (a non-finite thrust: no prediction either, the last rate is kept)."""
+    tau = np.zeros(3)
+    for i in range(3):
+        for j in range(thrust.shape[0]):
+            tau[i] += torque_matrix[i, j] * thrust[j]
+    finite_thrust = np.all(np.isfinite(tau))
+    jw = inertia @ rate
+    rhs = np.empty(3)
+    rhs[0] = tau[0] + disturbance[0] - (rate[1] * jw[2] - rate[2] * jw[1])
+    rhs[1] = tau[1] + disturbance[1] - (rate[2] * jw[0] - rate[0] * jw[2])
+    rhs[2] = tau[2] + disturbance[2] - (rate[0] * jw[1] - rate[1] * jw[0])
+    dw = inertia_inv @ rhs
+    predicted = np.empty(3)
+    for i in range(3):
+        predicted[i] = rate[i] + dt * dw[i] if finite_thrust else rate[i]
+    if not np.all(np.isfinite(gyro)):
+        out[:] = predicted
+        return False
+    innovation = gyro - predicted
+    correction = inertia @ innovation
+    for i in range(3):
+        out[i] = predicted[i] + k_rate * innovation[i]
+        disturbance[i] += k_torque / dt * correction[i]
+    return True
+
+
 class GyroFilter:
     """period: every tick. ``update(estimate)`` -> the estimate with its angular velocity filtered
     (disabled: passed through, a non-finite sample still rejected).
 
-    ``settings.cutoff_hz`` may be set from another thread (a PARAM_SET); the filter reads it at its
-    next update, on the loop thread, and re-designs itself there (a tick boundary).
+    ``settings.cutoff_hz`` and ``settings.observer_hz`` may be set from another thread (a PARAM_SET);
+    the filter reads them at its next update, on the loop thread, and re-designs itself there (a tick
+    boundary).
     """
 
     period_ticks = 1
@@ -111,32 +174,46 @@ class GyroFilter:
         self.rejected = 0                     # non-finite samples rejected
         self._delay = np.zeros((3, 2))
         self._output = np.zeros(3)
+        self._disturbance = np.zeros(3)           # the observer's torque the model misses [N m]
         self._started = False
-        self._design(float(self.settings.cutoff_hz))
+        # the observer's model: the rigid body under the motors' torque (the plant's equations)
+        self._dt = float(vehicle.dt)
+        self._torque_matrix = np.ascontiguousarray(vehicle.allocation_matrix[3:], dtype=float)
+        self._inertia = np.ascontiguousarray(vehicle.inertia, dtype=float)
+        self._inertia_inv = np.ascontiguousarray(np.linalg.inv(vehicle.inertia))
+        self._design(float(self.settings.cutoff_hz), float(self.settings.observer_hz))
 
     def param_bindings(self) -> list[ParamBinding]:
-        """IMU_GYRO_CUTOFF: ``settings.cutoff_hz`` (the filter takes a change at its next update)."""
-        return settings_bindings(lambda: self.settings, {"IMU_GYRO_CUTOFF": ("cutoff_hz", float)})
+        """IMU_GYRO_CUTOFF, IMU_GYRO_OBS: ``settings.cutoff_hz``, ``settings.observer_hz`` (taken at
+        the next update)."""
+        return settings_bindings(lambda: self.settings, {"IMU_GYRO_CUTOFF": ("cutoff_hz", float),
+                                                         "IMU_GYRO_OBS": ("observer_hz", float)})
 
-    def _design(self, cutoff_hz: float) -> None:
+    def _design(self, cutoff_hz: float, observer_hz: float) -> None:
         self.cutoff_in_use = cutoff_hz
+        self.observer_in_use = observer_hz
         self.coefficients = lowpass2p_coefficients(self.sample_hz, cutoff_hz)
-        self.enabled = bool(self.coefficients[_B0] != 1.0)
+        self.observer_gains = observer_gains(self.sample_hz, observer_hz)
+        self.observing = self.observer_gains[0] > 0.0
+        self.enabled = self.observing or bool(self.coefficients[_B0] != 1.0)
 
     def reset(self, sample: np.ndarray) -> None:
         """Start again at ``sample`` (3,) (finite): the output is ``sample`` until the input moves."""
         sample = np.ascontiguousarray(sample, dtype=float)
         lowpass2p_reset(self._delay, self.coefficients, sample)
         self._output = sample.copy()
+        self._disturbance = np.zeros(3)
         self._started = True
 
-    def filter(self, rate: np.ndarray) -> np.ndarray:
-        """The filtered angular velocity (3,) [rad/s] for this tick's ``rate`` (3,) [rad/s] (a new array)."""
-        cutoff = float(self.settings.cutoff_hz)
-        if cutoff != self.cutoff_in_use:
-            self._design(cutoff)
+    def filter(self, rate: np.ndarray, thrust: np.ndarray | None = None) -> np.ndarray:
+        """The angular velocity (3,) [rad/s] the control laws use for this tick's ``rate`` (3,) [rad/s]
+        (a new array): the observer's, given the motor ``thrust`` (rotors,) [N] over the step that led
+        to the sample, where IMU_GYRO_OBS > 0, else the low-pass's."""
+        cutoff, observer = float(self.settings.cutoff_hz), float(self.settings.observer_hz)
+        if cutoff != self.cutoff_in_use or observer != self.observer_in_use:
+            self._design(cutoff, observer)
             if self._started:
-                self.reset(self._output)
+                self.reset(self._output)      # either way on from the last output: no step
         rate = np.ascontiguousarray(rate, dtype=float)
         if rate.shape != (3,):
             # a malformed estimate must not stop the loop (nor be read past its end): rejected like a NaN
@@ -149,18 +226,27 @@ class GyroFilter:
             self.reset(rate)
             return self._output.copy()
         out = np.empty(3)
-        if lowpass2p_step(self._delay, self.coefficients, rate, out):
+        if self.observing and thrust is not None and np.shape(thrust) == (self._torque_matrix.shape[1],):
+            accepted = rate_observer_step(self._output, self._disturbance, *self.observer_gains,
+                                          self._torque_matrix, self._inertia,
+                                          self._inertia_inv, self._dt, np.ascontiguousarray(thrust, dtype=float),
+                                          rate, out)
             self._output = out
         else:
+            accepted = lowpass2p_step(self._delay, self.coefficients, rate, out)
+            if accepted:
+                self._output = out
+        if not accepted:
             self.rejected += 1
         return self._output.copy()
 
     def update(self, estimate: StateEstimate) -> StateEstimate:
         """The estimate the control laws use: ``estimate`` with its angular velocity filtered."""
-        rate = self.filter(estimate.angular_velocity)
+        rate = self.filter(estimate.angular_velocity, estimate.motor_thrust)
         return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude, rate,
                              estimate.motor_thrust)
 
     def metrics(self) -> dict:
         """The metrics.json keys."""
-        return {"gyro_filter_cutoff_hz": self.cutoff_in_use, "gyro_filter_rejected": int(self.rejected)}
+        return {"gyro_filter_cutoff_hz": self.cutoff_in_use, "gyro_observer_hz": self.observer_in_use,
+                "gyro_filter_rejected": int(self.rejected)}

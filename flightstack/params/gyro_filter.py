@@ -1,4 +1,4 @@
-"""Parameters of the gyro low-pass on the angular velocity the control laws use
+"""Parameters of the gyro low-pass and the rate observer on the angular velocity the control laws use
 (flightstack/control/gyro_filter.py; docs/rate_filter.md). PX4's name, default, unit and range.
 
 PX4's IMU_DGYRO_CUTOFF (the D-term filter of its rate controller) is not declared: the attitude law
@@ -12,5 +12,11 @@ PARAMS = (
               "gyro low-pass (2nd-order Butterworth) on the controllers' angular velocity: cutoff; "
               "0, or at least half the loop rate, disables it (PX4)",
               default_from="the sensing: 0 with the truth estimator (the paper's ideal rate), the vehicle file's "
-                           "[filtered_rate_loop] gyro_cutoff_hz with the EKF (40 Hz, PX4's default)"),
+                           "[filtered_rate_loop] gyro_cutoff_hz with the EKF (40 Hz, PX4's default), used where "
+                           "IMU_GYRO_OBS is 0"),
+    ParamDecl("IMU_GYRO_OBS", ParamType.REAL32, None, 0.0, 250.0, "Hz",
+              "rate observer (the rigid body under the motors' torque, corrected towards the gyro) on the "
+              "controllers' angular velocity: correction cutoff; > 0 replaces the low-pass, 0 disables it",
+              default_from="the sensing: 0 with the truth estimator, the vehicle file's [filtered_rate_loop] "
+                           "observer_hz with the EKF"),
 )

@@ -62,6 +62,9 @@ class VehicleParams:
     #: ``gains``), tuned for its gyro low-pass at ``filtered_gyro_cutoff_hz`` (None: the file has none)
     filtered_gains: ControllerGains | None = None
     filtered_gyro_cutoff_hz: float = 0.0   # Hz
+    #: the rate observer's correction cutoff with a real gyro (its observer_hz; 0: the file has none, the
+    #: low-pass and ``filtered_gains`` fly): where > 0 the rate loop flies ``gains`` on the observer's rate
+    filtered_observer_hz: float = 0.0      # Hz
     #: the rate loop after a motor failure: the [failure_rate_loop] table's attitude gains on ``gains``
     #: (``failure_gains``) and on ``filtered_gains`` (``filtered_failure_gains``); None: the file has none,
     #: and a failure keeps the gains it had (docs/failures.md, "The rate loop after a failure")
@@ -167,7 +170,7 @@ VEHICLE_KEYS = {
                 "rotor_diameter", "propulsion_efficiency", "air_density", "avionics_current"},
     "aerodynamics": {"rotor_drag", "body_drag_area"},   # plant data for the SITL's wind (sitl/wind.py)
     # the rate loop for a real gyro: the attitude gains tuned for PX4's gyro low-pass (docs/rate_filter.md)
-    "filtered_rate_loop": {"gyro_cutoff_hz", "attitude_p", "attitude_d"},
+    "filtered_rate_loop": {"gyro_cutoff_hz", "attitude_p", "attitude_d", "observer_hz"},
     # the attitude gains after a motor failure, unfiltered and filtered (docs/failures.md)
     "failure_rate_loop": {"attitude_p", "attitude_d", "filtered_attitude_p", "filtered_attitude_d"},
 }
@@ -263,7 +266,7 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         attitude_p=_vector(ctrl, "attitude_p", "controller", 3, positive=True),
         attitude_d=_vector(ctrl, "attitude_d", "controller", 3, positive=True),
     )
-    filtered_gains, filtered_cutoff = _filtered_rate_loop(data, gains)
+    filtered_gains, filtered_cutoff, filtered_observer = _filtered_rate_loop(data, gains)
     failure_gains, filtered_failure_gains = _failure_rate_loop(data, gains, filtered_gains)
     name = data.get("vehicle", {}).get("name", Path(source).stem)
     return VehicleParams(
@@ -271,20 +274,24 @@ def parse_vehicle(data: dict, source: str = "<dict>") -> VehicleParams:
         thrust_min=np.full(n, thrust_min), thrust_max=np.full(n, thrust_max),
         tau_rise=tau_rise, tau_fall=tau_fall, motor_discretization=discretization,
         allocation_matrix=A, gains=gains, rate_hz=rate_hz, source=source, battery=_battery(data),
-        filtered_gains=filtered_gains, filtered_gyro_cutoff_hz=filtered_cutoff,
+        filtered_gains=filtered_gains, filtered_gyro_cutoff_hz=filtered_cutoff, filtered_observer_hz=filtered_observer,
         failure_gains=failure_gains, filtered_failure_gains=filtered_failure_gains,
     )
 
 
-def _filtered_rate_loop(data: dict, gains: ControllerGains) -> tuple[ControllerGains | None, float]:
-    """The [filtered_rate_loop] table: ``gains`` with its attitude gains, and its gyro cutoff [Hz]."""
+def _filtered_rate_loop(data: dict, gains: ControllerGains) -> tuple[ControllerGains | None, float, float]:
+    """The [filtered_rate_loop] table: ``gains`` with its attitude gains, its gyro cutoff [Hz] and its
+    rate observer's cutoff [Hz] (observer_hz, optional: 0 without)."""
     table = data.get("filtered_rate_loop")
     if table is None:
-        return None, 0.0
+        return None, 0.0, 0.0
     where = "filtered_rate_loop"
     filtered = dataclasses.replace(gains, attitude_p=_vector(table, "attitude_p", where, 3, positive=True),
                                    attitude_d=_vector(table, "attitude_d", where, 3, positive=True))
-    return filtered, _number(table, "gyro_cutoff_hz", where)
+    observer = _number(table, "observer_hz", where, positive=False) if "observer_hz" in table else 0.0
+    if observer < 0.0:
+        raise VehicleConfigError(f"{where}.observer_hz: must be >= 0 (0: no observer), got {observer}")
+    return filtered, _number(table, "gyro_cutoff_hz", where), observer
 
 
 def _failure_rate_loop(data: dict, gains: ControllerGains, filtered: ControllerGains | None

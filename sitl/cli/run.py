@@ -28,7 +28,7 @@ OPTION_CHECKS: list[OptionCheck] = [
     ("max_iterations", *AT_LEAST_ONE), ("wrench_weight", *NON_NEGATIVE), ("leak_weight", *NON_NEGATIVE),
     ("smoothing", *NON_NEGATIVE),
     ("thrust_margin", *NON_NEGATIVE), ("planner_threads", *AT_LEAST_ONE), ("time_budget", *POSITIVE),
-    ("gyro_cutoff", *NON_NEGATIVE), *FAILURE_CHECKS,
+    ("gyro_cutoff", *NON_NEGATIVE), ("gyro_observer", *NON_NEGATIVE), *FAILURE_CHECKS,
 ]
 
 
@@ -244,19 +244,23 @@ def thrust_gain_options(args: argparse.Namespace) -> ThrustGainSettings:
 
 # --- the gyro low-pass (issue 24) ---------------------------------------------------------------
 def add_gyro_filter_options(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("gyro low-pass (docs/rate_filter.md)")
+    group = parser.add_argument_group("the controllers' rate: gyro low-pass or rate observer (docs/rate_filter.md)")
     group.add_argument("--gyro-cutoff", type=float, default=None, metavar="HZ",
                        help="cutoff of the 2nd-order Butterworth low-pass on the controllers' angular velocity "
-                            "[Hz]; 0 disables it (IMU_GYRO_CUTOFF). Default: the sensing's, with the gains tuned "
-                            "for it: off with the truth estimator, the vehicle's [filtered_rate_loop] (40 Hz) "
-                            "with --estimator ekf")
+                            "[Hz]; 0 disables it (IMU_GYRO_CUTOFF). With --estimator ekf and no --gyro-observer it "
+                            "flies the vehicle's [filtered_rate_loop] gains, tuned for the low-pass")
+    group.add_argument("--gyro-observer", type=float, default=None, metavar="HZ",
+                       help="the rate observer's correction cutoff [Hz] (IMU_GYRO_OBS): the rigid body under the "
+                            "motors' torque, corrected towards the gyro; > 0 replaces the low-pass and flies the "
+                            "vehicle's own gains, 0 disables it. Default: the sensing's: off with the truth "
+                            "estimator, the vehicle's [filtered_rate_loop] observer_hz with --estimator ekf")
 
 
 def gyro_filter_options(args: argparse.Namespace) -> GyroFilterSettings | None:
-    """--gyro-cutoff (None: the sensing's, sitl.runner.rate_loop)."""
-    if args.gyro_cutoff is None:
+    """--gyro-cutoff and --gyro-observer (None for both: the sensing's, sitl.runner.rate_loop)."""
+    if args.gyro_cutoff is None and args.gyro_observer is None:
         return None
     try:
-        return GyroFilterSettings(cutoff_hz=args.gyro_cutoff)
+        return GyroFilterSettings(cutoff_hz=args.gyro_cutoff or 0.0, observer_hz=args.gyro_observer or 0.0)
     except ValueError as exc:
         raise CliError(str(exc)) from None

@@ -122,33 +122,43 @@ def test_param_set_in_flight_reaches_the_filter_at_the_next_tick():
                                              estimator="ekf"))
     server.bridge.stop()
     stack = server.stack
-    assert server.params.get("IMU_GYRO_CUTOFF").value == 40.0 == stack.gyro_filter.cutoff_in_use
+    # the EKF's rate loop: the observer (the vehicle file's observer_hz), no low-pass
+    assert server.params.get("IMU_GYRO_OBS").value == VEHICLE.filtered_observer_hz == stack.gyro_filter.observer_in_use
+    assert server.params.get("IMU_GYRO_CUTOFF").value == 0.0 and stack.gyro_filter.observing
+    server.params.set("IMU_GYRO_OBS", 0.0)
     server.params.set("IMU_GYRO_CUTOFF", 25.0)
-    assert stack.gyro_filter.settings.cutoff_hz == 25.0 and stack.gyro_filter.cutoff_in_use == 40.0
+    assert stack.gyro_filter.settings.cutoff_hz == 25.0 and stack.gyro_filter.cutoff_in_use == 0.0
     stack.tick(SensorData(0, np.zeros(3), np.zeros(3), np.eye(3), np.array([0.01, 0.0, 0.0])))
-    assert stack.gyro_filter.cutoff_in_use == 25.0
+    assert stack.gyro_filter.cutoff_in_use == 25.0 and not stack.gyro_filter.observing
     assert np.allclose(stack.gyro_filter.coefficients, lowpass2p_coefficients(FS, 25.0))
     server.params.set("IMU_GYRO_CUTOFF", 0.0)
     stack.tick(SensorData(1, np.zeros(3), np.zeros(3), np.eye(3), np.array([0.02, 0.0, 0.0])))
     assert not stack.gyro_filter.enabled
+    server.params.set("IMU_GYRO_OBS", 10.0)
+    stack.tick(SensorData(2, np.zeros(3), np.zeros(3), np.eye(3), np.array([0.02, 0.0, 0.0])))
+    assert stack.gyro_filter.observing and stack.gyro_filter.observer_in_use == 10.0
 
 
 FILTERED_LOOP = dataclasses.replace(VEHICLE, gains=VEHICLE.filtered_gains)
 
 
 def test_the_rate_loop_follows_the_sensing():
-    """Truth: the paper's gains, no filter (Table I's configuration); EKF: the vehicle file's
-    [filtered_rate_loop] gains and cutoff; --gyro-cutoff sets the cutoff, not the gains."""
+    """Truth: the paper's gains, no filter (Table I's configuration); EKF: the rate observer at the
+    vehicle file's observer_hz with the vehicle's own gains; --gyro-cutoff alone: the low-pass with
+    the [filtered_rate_loop] gains tuned for it; --gyro-observer sets the observer's cutoff."""
     from sitl.runner import rate_loop
     ideal, ideal_filter = rate_loop(VEHICLE, "truth")
-    assert ideal is VEHICLE and ideal_filter.cutoff_hz == 0.0
+    assert ideal is VEHICLE and ideal_filter.cutoff_hz == 0.0 and ideal_filter.observer_hz == 0.0
     real, real_filter = rate_loop(VEHICLE, "ekf")
-    assert real_filter.cutoff_hz == VEHICLE.filtered_gyro_cutoff_hz == 40.0
-    np.testing.assert_array_equal(real.gains.attitude_p, VEHICLE.filtered_gains.attitude_p)
-    np.testing.assert_array_equal(real.gains.position_p, VEHICLE.gains.position_p)
-    assert real.gains.attitude_p[0] < VEHICLE.gains.attitude_p[0]
-    chosen, chosen_filter = rate_loop(VEHICLE, "ekf", GyroFilterSettings(cutoff_hz=25.0))
-    assert chosen_filter.cutoff_hz == 25.0 and chosen.gains == real.gains
+    assert real is VEHICLE and real_filter.observer_hz == VEHICLE.filtered_observer_hz == 5.0
+    assert real_filter.cutoff_hz == 0.0
+    low, low_filter = rate_loop(VEHICLE, "ekf", GyroFilterSettings(cutoff_hz=40.0))
+    assert low_filter.cutoff_hz == VEHICLE.filtered_gyro_cutoff_hz == 40.0 and low_filter.observer_hz == 0.0
+    np.testing.assert_array_equal(low.gains.attitude_p, VEHICLE.filtered_gains.attitude_p)
+    np.testing.assert_array_equal(low.gains.position_p, VEHICLE.gains.position_p)
+    assert low.gains.attitude_p[0] < VEHICLE.gains.attitude_p[0]
+    chosen, chosen_filter = rate_loop(VEHICLE, "ekf", GyroFilterSettings(observer_hz=10.0))
+    assert chosen_filter.observer_hz == 10.0 and chosen.gains == VEHICLE.gains
     assert _served_cutoff() == 0.0          # a truth-served vehicle flies the paper's loop
 
 
@@ -162,13 +172,12 @@ def _served_cutoff() -> float:
         server.bridge.stop()
 
 
-def _torque_commands(cutoff_hz: float, ticks: int = 750) -> np.ndarray:
+def _torque_commands(settings: GyroFilterSettings, vehicle=FILTERED_LOOP, ticks: int = 750) -> np.ndarray:
     """The attitude law's torque (ticks, 3) in a hover with EKF-like gyro noise on the rate."""
     # the mocap preset's gyro: 4.887e-5 rad/s/sqrt(Hz) white, so 1.1e-3 rad/s a 2 ms sample
     sigma = 4.887e-5 * np.sqrt(FS)
-    # the gains tuned for the filter (the paper's diverge with it: docs/rate_filter.md), with and without it
-    stack, plant = build(FILTERED_LOOP, get_scenario("hover"), "mbno", noise=SensorNoise(angular_velocity=sigma), seed=5,
-                         gyro_filter=GyroFilterSettings(cutoff_hz=cutoff_hz))
+    stack, plant = build(vehicle, get_scenario("hover"), "mbno", noise=SensorNoise(angular_velocity=sigma), seed=5,
+                         gyro_filter=settings)
     torques = []
     SimulationLoop(stack, plant, LockstepClock(VEHICLE.dt), lambda k, out, c: torques.append(out.wrench.torque_body)).run(ticks)
     return np.array(torques)[250:]
@@ -182,8 +191,20 @@ def _power_above(x: np.ndarray, frequency_hz: float) -> float:
 
 
 def test_in_the_closed_loop_the_filter_takes_the_gyro_noise_out_of_the_rate_command():
-    filtered, unfiltered = _torque_commands(40.0), _torque_commands(0.0)
+    # the gains tuned for the filter (the paper's diverge with it: docs/rate_filter.md), with and without it
+    filtered = _torque_commands(GyroFilterSettings(cutoff_hz=40.0))
+    unfiltered = _torque_commands(GyroFilterSettings(cutoff_hz=0.0))
     assert np.all(np.isfinite(filtered))
     # above 100 Hz the Butterworth is below -16 dB (1/40 in power), and the noise there is what the
     # motors rectify; the command's content there must drop at least tenfold
     assert _power_above(filtered, 100.0) < 0.1 * _power_above(unfiltered, 100.0)
+
+
+def test_in_the_closed_loop_the_observer_takes_the_gyro_noise_out_with_the_vehicles_own_gains():
+    """The paper's gains (7.8 times the low-pass loop's on x, y) on the observer's rate: the
+    command's content above 100 Hz drops at least tenfold against the same gains on the raw gyro
+    (the observer passes k_w = 0.12 of the gyro there: 1/70 in power), and the hover holds."""
+    observed = _torque_commands(GyroFilterSettings(observer_hz=VEHICLE.filtered_observer_hz), VEHICLE)
+    raw = _torque_commands(GyroFilterSettings(), VEHICLE)
+    assert np.all(np.isfinite(observed))
+    assert _power_above(observed, 100.0) < 0.1 * _power_above(raw, 100.0)
