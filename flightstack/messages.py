@@ -100,6 +100,10 @@ class Reference:
     # controller's own.
     force_body: np.ndarray | None = None    # (3,) N, body frame
     torque_body: np.ndarray | None = None   # (3,) N m, body frame
+    # The position loop's force beyond the weight, limited to this box in the body frame [N]: what
+    # the attitude flown leaves (the failure recovery's landing, flightstack/health/recovery.py).
+    # None: unlimited.
+    force_limit: float | None = None
 
     @property
     def overrides_wrench(self) -> bool:

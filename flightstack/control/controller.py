@@ -108,6 +108,8 @@ class Controller:
         # |R u_f| = |u_f|: below the threshold in the body frame, no world axis can exceed it
         if u[0] * u[0] + u[1] * u[1] + u[2] * u[2] > SATURATION_THRESHOLD_N * SATURATION_THRESHOLD_N:
             force, integral = self._hold_saturated_axes(estimate.attitude @ u[:3], force, integral)
+        if reference.force_limit is not None:
+            force, integral = self._limit_force(estimate.attitude, force, integral, reference.force_limit)
         if reference.force_body is not None:
             # The position loop is open: its integrator holds (it must not wind up meanwhile).
             integral = self.position_integral
@@ -120,6 +122,28 @@ class Controller:
             self.position_integral = integral
         return WrenchRequest(force, torque, wrench, self.position_integral)
 
+    def _limit_force(self, attitude: np.ndarray, force: np.ndarray, integral: np.ndarray,
+                     limit: float) -> tuple[np.ndarray, np.ndarray]:
+        """The force beyond the weight brought into the body box |df_i| <= limit, the vertical part
+        first (a descent's), then as much of the horizontal as still fits; the integrator held
+        while it is limited. The position loop must not ask a force the attitude flown cannot
+        make, where the allocation's best effort would give up torque for it."""
+        veh = self.vehicle
+        extra = force.copy()
+        extra[2] -= veh.mass * veh.gravity
+        vertical = attitude[2] * extra[2]                      # R^T (0, 0, e_z): body frame
+        horizontal = attitude[0] * extra[0] + attitude[1] * extra[1]
+        largest = float(np.max(np.abs(vertical + horizontal)))
+        if largest <= limit:
+            return force, integral
+        vertical_peak = float(np.max(np.abs(vertical)))
+        if vertical_peak > limit:
+            vertical = vertical * (limit / vertical_peak)
+        share = _largest_share(vertical, horizontal, limit)
+        limited = attitude @ (vertical + share * horizontal)
+        limited[2] += veh.mass * veh.gravity
+        return limited, self.position_integral
+
     def _hold_saturated_axes(self, unallocated_force_world: np.ndarray, force: np.ndarray,
                              integral: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Undo this tick's integrator step on each world axis where it pushes further into saturation."""
@@ -130,3 +154,14 @@ class Controller:
         if not held.any():
             return force, integral
         return force - np.where(held, growth, 0.0), np.where(held, self.position_integral, integral)
+
+
+def _largest_share(base: np.ndarray, extra: np.ndarray, limit: float) -> float:
+    """The largest s in [0, 1] with |base_i + s extra_i| <= limit on every axis (|base_i| <= limit)."""
+    share = 1.0
+    for b, e in zip(base, extra):
+        if e > 0.0:
+            share = min(share, (limit - b) / e)
+        elif e < 0.0:
+            share = min(share, (-limit - b) / e)
+    return max(0.0, share)

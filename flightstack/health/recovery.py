@@ -53,6 +53,10 @@ ARRIVED_RATE_RADPS = 1e-3
 #: after the settle time, the emergency stays held while the vehicle's up direction is within this of the
 #: recovery attitude's [rad]
 HELD_ATTITUDE_RAD = np.radians(15.0)
+#: the share of the target's hover force margin the position loop may ask beyond the weight while the
+#: emergency lands: the allocation's set is convex, so hover + half the force box with zero torque and
+#: hover + half the torque box with the weight's force can be asked together
+RECOVERY_FORCE_SHARE = 0.5
 
 
 @dataclass
@@ -267,6 +271,7 @@ class FeasibleAttitudeRecovery:
             self.maneuvers_note = f"{len(maneuvers)} recovery maneuvers given"
         self.maneuvers = maneuvers
         self.maneuver: ManeuverTracker | None = None      # the maneuver being flown
+        self.land_speed = float(default("MPC_LAND_SPEED"))  # m/s, the limited landing's descent
         self.failed: tuple[int, ...] = ()
         self.target: RecoveryAttitude | None = None       # the attitude flown (None: the inner one)
         self.target_attitude: np.ndarray | None = None
@@ -389,8 +394,17 @@ class FeasibleAttitudeRecovery:
             # the attitude loop spends no torque turning the heading back.
             attitude = nearest_with_up(self._estimate.attitude, up_direction(shaped.attitude))
             self._heading = attitude @ shaped.attitude.T
-        return Reference(ref.position, ref.velocity, ref.acceleration, attitude, shaped.angular_velocity,
-                         shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body)
+        limit = self._force_limit()
+        position, velocity, acceleration = ref.position, ref.velocity, ref.acceleration
+        if limit is not None and self._estimate is not None:
+            # Landing on a limited force: where the vehicle is, down at the landing speed (PX4's
+            # land). Held to a point, the position loop's saturated force would overshoot it back
+            # and forth, and a descent to a point on the ground ends hovering above it.
+            position = np.array(self._estimate.position, dtype=float)
+            velocity = np.array([0.0, 0.0, -self.land_speed])
+            acceleration = np.zeros(3)
+        return Reference(position, velocity, acceleration, attitude, shaped.angular_velocity,
+                         shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body, limit)
 
     def _maneuver_reference(self, tick: int, estimate: StateEstimate, ref: Reference) -> Reference | None:
         """The maneuver's reference while it flies; at its end the hold at its end attitude, and if
@@ -406,6 +420,17 @@ class FeasibleAttitudeRecovery:
         else:
             self.arrived_tick = tick
         return None
+
+    def _force_limit(self) -> float | None:
+        """The position loop's force box [N] while the emergency lands the vehicle at a recovery
+        attitude where hover exists: a share of that attitude's hover force margin. The emergency
+        comes when the wrench asked has not been made for FD_UNALLOC_T; landing with the same
+        demands, the allocation's best effort gives up the torque that holds the attitude. None
+        otherwise: holding, the position loop may ask more (the margin is the box's, not the set's)."""
+        margin = None if self.target is None else self.target.force_margin
+        if margin is None or not self.descending:
+            return None
+        return RECOVERY_FORCE_SHARE * margin
 
     def _arrived(self, shaped: Reference) -> bool:
         error = np.linalg.norm(so3_log(np.ascontiguousarray(self.target_attitude.T @ shaped.attitude)))

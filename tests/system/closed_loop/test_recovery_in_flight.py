@@ -158,3 +158,29 @@ def test_motor_3_found_by_the_detector_flies_the_detected_maneuver():
         if maneuvers:
             assert m["touchdown_speed_mps"] is None and not result.plant.contacts
     assert errors[True] <= 1.5 + 0.3 < errors[False]
+
+
+def test_a_mid_turn_failure_lands_where_the_vehicle_is_with_its_attitude_held():
+    """Motor 4 off at 20 s in the paper's turn (MBNO): the recovery attitude hovers but the position
+    loop asks more than it makes, so the emergency lands. The landing's force is limited to the
+    attitude's margin: from half a second after the emergency (23 deg off then) the vehicle stays
+    within 15 deg of the recovery attitude's up direction all the way down, and touches down (the
+    plant's contact) at the landing speed. Before the
+    limit the best-effort allocation gave the torque up for the force: it tumbled and was still
+    coming down at 45 s, 155 m away."""
+    from flightstack.health.recovery import HELD_ATTITUDE_RAD
+    from flightstack.params import default
+    v = load_vehicle()
+    result = run_scenario("paper", "mbno", duration=31.0, fail_motor=[FailureEvent(3, 20.0)])
+    m, log = result.metrics, result.log
+    recovery = result.flight_stack.setpoint_source
+    assert m["emergency_t_s"] is not None and recovery.descending and recovery.target.hovers
+    contacts = result.plant.contacts
+    assert contacts, "the vehicle did not touch down"
+    assert m["touchdown_speed_mps"] == pytest.approx(contacts[0].vertical_speed)
+    assert m["touchdown_speed_mps"] <= 1.0
+    assert m["touchdown_speed_mps"] == pytest.approx(default("MPC_LAND_SPEED"), abs=0.1)
+    landing = slice(int((m["emergency_t_s"] + 0.5) / v.dt), contacts[0].step)
+    up = log["attitude"][landing][:, 2, :]                     # R^T e3 per tick
+    tilt = np.arccos(np.clip(up @ recovery.target.up_body, -1.0, 1.0))
+    assert tilt.max() < HELD_ATTITUDE_RAD

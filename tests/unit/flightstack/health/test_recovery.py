@@ -3,6 +3,8 @@ independent answers: hover and its margins at the chosen attitude from scipy LPs
 of each margin box, not the capability module's block LP), the geometry of the target attitude,
 free fall onto the ground, and closed-loop runs."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.optimize import linprog
@@ -102,3 +104,39 @@ def test_the_recovery_says_landed_as_its_inner_source_does():
     assert commander.landed and recovery.landed
     commander.landed = False
     assert not recovery.landed
+
+
+@pytest.mark.parametrize("motor", [2, 3, 4, 5])
+def test_the_landings_force_limit_leaves_a_wrench_the_attitude_can_make(motor):
+    """While the emergency lands at a recovery attitude, the position loop's force beyond the weight
+    is limited to half the attitude's force margin (RECOVERY_FORCE_SHARE): a position error of
+    metres in any direction then asks a wrench, with half the torque margin on top, that the motors
+    left can make (independent LPs), where the unlimited request is out of reach."""
+    from flightstack.control.controller import Controller
+    from flightstack.health.recovery import RECOVERY_FORCE_SHARE
+    from flightstack.messages import Reference, StateEstimate
+    v = load_vehicle()
+    choice = RecoveryAttitudes(v, RecoverySettings()).choose((motor,), np.eye(3))
+    R = nearest_with_up(np.eye(3), choice.up_body)
+    limit = RECOVERY_FORCE_SHARE * choice.force_margin
+    A = v.allocation_matrix
+    lo, hi = np.array(v.thrust_min, float), np.array(v.thrust_max, float)
+    lo[motor] = hi[motor] = 0.0
+    rng = np.random.default_rng(motor)
+    unlimited_out_of_reach = 0
+    for direction in rng.normal(size=(12, 3)):
+        error = 3.0 * direction / np.linalg.norm(direction)
+        estimate = StateEstimate(0, np.zeros(3), rng.normal(scale=0.5, size=3), R, np.zeros(3), np.zeros(8))
+        reference = Reference(error, np.zeros(3), np.zeros(3), R, np.zeros(3), np.zeros(3))
+        free = Controller(v).update(estimate, reference)
+        limited = Controller(v).update(estimate, dataclasses.replace(reference, force_limit=limit))
+        extra = R.T @ (limited.force_world - np.array([0.0, 0.0, v.mass * v.gravity]))
+        assert np.max(np.abs(extra)) <= limit + 1e-9
+        for torque in 0.5 * choice.torque_margin * CORNERS:
+            assert attainable(A, lo, hi, np.concatenate([limited.wrench_body[:3], torque]))
+        unlimited_out_of_reach += not attainable(A, lo, hi, np.concatenate([free.wrench_body[:3], np.zeros(3)]))
+        # the vertical part first: a descent asked is kept whole when it fits alone
+        vertical = R.T @ np.array([0.0, 0.0, free.force_world[2] - v.mass * v.gravity])
+        if np.max(np.abs(vertical)) <= limit:
+            assert limited.force_world[2] == pytest.approx(free.force_world[2], abs=1e-9)
+    assert unlimited_out_of_reach > 0
