@@ -96,10 +96,12 @@ def rate_loop(vehicle: VehicleParams, estimator: str,
               gyro_filter: GyroFilterSettings | None = None) -> tuple[VehicleParams, GyroFilterSettings]:
     """The rate loop of the sensing (docs/rate_filter.md): with the truth estimator, the vehicle's
     [controller] gains on the rate as measured (the paper's ideal rate measurement, no filter); with
-    the EKF (a real gyro), its [filtered_rate_loop]: PX4's gyro low-pass at that cutoff and the
-    attitude gains tuned for it (the paper's gains diverge with the filter's lag). The gains after a
-    motor failure ([failure_rate_loop]) follow the sensing too. ``gyro_filter``
-    (--gyro-cutoff) sets the cutoff instead; the gains still follow the sensing."""
+    the EKF (a real gyro), the rate observer at the vehicle's [filtered_rate_loop] observer_hz with
+    the [controller] gains (its rate has no lag for the torque it models), or, where observer_hz is
+    0, PX4's gyro low-pass at its gyro_cutoff_hz with the attitude gains tuned for it (the paper's
+    gains diverge with the low-pass's lag). The gains after a motor failure ([failure_rate_loop])
+    follow the gains chosen. ``gyro_filter`` (--gyro-cutoff, --gyro-observer) sets the cutoffs
+    instead: an observer cutoff > 0 flies the observer, else the low-pass with its gains."""
     if estimator != "ekf" or vehicle.filtered_gains is None:
         return vehicle, gyro_filter or GyroFilterSettings()
     observer = vehicle.filtered_observer_hz if gyro_filter is None else gyro_filter.observer_hz

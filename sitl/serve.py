@@ -103,7 +103,7 @@ class ServeConfig:
     fail_motor: tuple = ()              # FailureEvent schedule (--fail-motor I@T)
     failure: FailureSettings | None = None   # detection mode and thresholds (default: the parameters')
     recovery: RecoverySettings | None = None  # feasible-attitude recovery (default: the parameters')
-    gyro_filter: GyroFilterSettings | None = None  # the controllers' gyro low-pass (default: the sensing's, sitl.runner.rate_loop)
+    gyro_filter: GyroFilterSettings | None = None  # the controllers' rate observer or gyro low-pass (default: the sensing's, sitl.runner.rate_loop)
     survey_store: str | None = None     # the recovery's capability surveys on disk (None: ~/.cache/omniocta/capability)
 
 
@@ -113,7 +113,7 @@ class SitlServer:
     def __init__(self, vehicle: VehicleParams, config: ServeConfig | None = None,
                  planner_settings: PlannerSettings | None = None) -> None:
         self.config = cfg = config or ServeConfig()
-        # the rate loop of the sensing: with the EKF, the gyro low-pass and the gains tuned for it
+        # the rate loop of the sensing: with the EKF, the rate observer with the vehicle's gains
         vehicle, gyro_filter = rate_loop(vehicle, cfg.estimator, cfg.gyro_filter)
         self.vehicle = vehicle
         allocator_spec(cfg.allocator)              # ValueError naming the choices

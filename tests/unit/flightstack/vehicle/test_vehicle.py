@@ -84,6 +84,8 @@ def test_geometry_form_matches_moment_form(vehicle, raw):
     (lambda d: d["controller"].pop("attitude_p"), "controller.attitude_p"),
     (lambda d: d["filtered_rate_loop"].update(attitude_d=[1.0, -1.0, 1.0]), "filtered_rate_loop.attitude_d"),
     (lambda d: d["filtered_rate_loop"].update(gyro_cutoff_hz=-40.0), "filtered_rate_loop.gyro_cutoff_hz"),
+    (lambda d: d["filtered_rate_loop"].update(observer_hz=-5.0), "filtered_rate_loop.observer_hz"),
+    (lambda d: d["filtered_rate_loop"].update(observer_hz="5 Hz"), "filtered_rate_loop.observer_hz"),
     (lambda d: d["filtered_rate_loop"].update(attitude_i=[1.0, 1.0, 1.0]), "filtered_rate_loop"),
     (lambda d: d["failure_rate_loop"].update(attitude_p=[1.0, 0.0, 1.0]), "failure_rate_loop.attitude_p"),
     (lambda d: d["failure_rate_loop"].pop("attitude_d"), "failure_rate_loop.attitude_d"),
