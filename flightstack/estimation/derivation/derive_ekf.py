@@ -13,7 +13,6 @@ Error state dx = [dp, dv, dtheta, dbg, dba] (15); IMU noise n = [n_gyro, n_accel
 from __future__ import annotations
 
 import re
-import shutil
 import tempfile
 from pathlib import Path
 
