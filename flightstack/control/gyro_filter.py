@@ -213,7 +213,11 @@ class GyroFilter:
         if cutoff != self.cutoff_in_use or observer != self.observer_in_use:
             self._design(cutoff, observer)
             if self._started:
-                self.reset(self._output)      # either way on from the last output: no step
+                # on from the last output either way (no step), and with the torque the model misses,
+                # which a new cutoff does not change
+                disturbance = self._disturbance
+                self.reset(self._output)
+                self._disturbance = disturbance
         rate = np.ascontiguousarray(rate, dtype=float)
         if rate.shape != (3,):
             # a malformed estimate must not stop the loop (nor be read past its end): rejected like a NaN

@@ -74,14 +74,18 @@ def test_the_modelled_torque_reaches_the_rate_without_lag():
 def test_a_torque_the_model_misses_is_learned_without_a_steady_error():
     """The plant has 0.3 N m on x and -0.2 on z that the model does not know (a thrust spread's
     torque): after 1 s (5 time constants of 5 Hz) the disturbance is that torque and the rate error
-    is gone."""
+    is gone; a new cutoff (a PARAM_SET) goes on from there, with what was learned."""
     ticks = 1000
     thrusts = _thrust_profile(ticks)
     extra = np.array([0.3, 0.0, -0.2])
     truth = _rigid_body(thrusts, extra, np.zeros(3))
-    observed, f = _fly(GyroFilterSettings(observer_hz=5.0), thrusts, truth)
+    observed, f = _fly(GyroFilterSettings(observer_hz=5.0), thrusts, truth[:-1])
     assert np.allclose(f._disturbance, extra, atol=0.01)
-    assert np.abs(observed - truth)[-100:].max() < 2e-3
+    assert np.abs(observed - truth[:-1])[-100:].max() < 2e-3
+    f.settings.observer_hz = 10.0
+    after = f.filter(truth[-1], thrusts[len(truth) - 2])
+    assert f.observer_in_use == 10.0 and np.allclose(f._disturbance, extra, atol=0.01)
+    assert np.abs(after - truth[-1]).max() < 2e-3
 
 
 @pytest.mark.parametrize("observer_hz", [VEHICLE.filtered_observer_hz, 20.0])
