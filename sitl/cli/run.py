@@ -129,7 +129,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                           progress=not args.quiet, planner=planner, mismatch=mismatch,
                           ulog_path=None if out is None else out / "log.ulg",
                           log_profile=PROFILE_NAMES[args.log_profile], thrust_gain=thrust_gain_options(args),
-                          gyro_filter=gyro_filter_options(args), **realism, **failures)
+                          gyro_filter=gyro_filter_options(args, vehicle), **realism, **failures)
     print(f"scenario {args.scenario}, allocator {args.allocator}, vehicle {vehicle.name}")
     print(format_metrics(result.metrics))
     if out is not None:
@@ -252,15 +252,23 @@ def add_gyro_filter_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--gyro-observer", type=float, default=None, metavar="HZ",
                        help="the rate observer's correction cutoff [Hz] (IMU_GYRO_OBS): the rigid body under the "
                             "motors' torque, corrected towards the gyro; > 0 replaces the low-pass and flies the "
-                            "vehicle's own gains, 0 disables it. Default: the sensing's: off with the truth "
-                            "estimator, the vehicle's [filtered_rate_loop] observer_hz with --estimator ekf")
+                            "vehicle's own gains, 0 disables it (with --estimator ekf: the low-pass at the "
+                            "vehicle's cutoff instead). Default: the sensing's: off with the truth estimator, the "
+                            "vehicle's [filtered_rate_loop] observer_hz with --estimator ekf")
 
 
-def gyro_filter_options(args: argparse.Namespace) -> GyroFilterSettings | None:
-    """--gyro-cutoff and --gyro-observer (None for both: the sensing's, sitl.runner.rate_loop)."""
+def gyro_filter_options(args: argparse.Namespace, vehicle: VehicleParams) -> GyroFilterSettings | None:
+    """--gyro-cutoff and --gyro-observer (None for both: the sensing's, sitl.runner.rate_loop). The one
+    not given: no observer; no low-pass beside an observer, else the sensing's (the vehicle's cutoff
+    with the EKF, so that --gyro-observer 0 flies PX4's low-pass, not the raw gyro)."""
     if args.gyro_cutoff is None and args.gyro_observer is None:
         return None
+    observer = args.gyro_observer or 0.0
+    cutoff = args.gyro_cutoff
+    if cutoff is None:
+        ekf_loop = args.estimator == "ekf" and vehicle.filtered_gains is not None
+        cutoff = vehicle.filtered_gyro_cutoff_hz if ekf_loop and observer == 0.0 else 0.0
     try:
-        return GyroFilterSettings(cutoff_hz=args.gyro_cutoff or 0.0, observer_hz=args.gyro_observer or 0.0)
+        return GyroFilterSettings(cutoff_hz=cutoff, observer_hz=observer)
     except ValueError as exc:
         raise CliError(str(exc)) from None

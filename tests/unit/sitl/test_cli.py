@@ -69,3 +69,26 @@ def test_out_dir_that_is_a_file_fails_cleanly(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot create output directory" in lines[0]
+
+
+# The controllers' rate (docs/rate_filter.md): what each combination of --gyro-observer and
+# --gyro-cutoff flies, read back from the run's own metrics.
+@pytest.mark.parametrize("args, observer_hz, cutoff_hz", [
+    (["--estimator", "ekf"], 5.0, 0.0),                               # the EKF's default: the observer
+    (["--estimator", "ekf", "--gyro-observer", "0"], 0.0, 40.0),      # observer off: PX4's low-pass, not the raw gyro
+    (["--estimator", "ekf", "--gyro-cutoff", "40"], 0.0, 40.0),       # the low-pass alone
+    (["--estimator", "ekf", "--gyro-observer", "10"], 10.0, 0.0),
+    ([], 0.0, 0.0),                                                   # truth: the rate as measured
+    (["--gyro-observer", "5"], 5.0, 0.0),
+])
+def test_the_rate_options_fly_what_they_say(tmp_path, args, observer_hz, cutoff_hz):
+    out = tmp_path / "run"
+    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--quiet", "--out", str(out), *args]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["gyro_observer_hz"], metrics["gyro_filter_cutoff_hz"]) == (observer_hz, cutoff_hz)
+
+
+def test_a_negative_observer_cutoff_is_one_line(capsys):
+    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--quiet", "--gyro-observer", "-1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--gyro-observer" in err
