@@ -156,7 +156,7 @@ def build(vehicle: VehicleParams, scenario: Scenario, allocator: str = "mbno", s
     recovery: the feasible-attitude recovery's settings (flightstack.health.recovery; default the parameters').
     thrust_gain: the motor-gain estimator's settings (flightstack.estimation.thrust_gain; default the
     parameters': learned in flight and allocated with).
-    gyro_filter: the low-pass on the controllers' angular velocity (flightstack.control.gyro_filter;
+    gyro_filter: the rate observer or low-pass on the controllers' angular velocity (flightstack.control.gyro_filter;
     default: the sensing's, with its gains: :func:`rate_loop`).
     """
     spec = allocator_spec(allocator)

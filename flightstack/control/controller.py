@@ -129,6 +129,7 @@ class Controller:
         while it is limited. The position loop must not ask a force the attitude flown cannot
         make, where the allocation's best effort would give up torque for it."""
         veh = self.vehicle
+        limit = max(float(limit), 0.0)
         extra = force.copy()
         extra[2] -= veh.mass * veh.gravity
         vertical = attitude[2] * extra[2]                      # R^T (0, 0, e_z): body frame

@@ -15,8 +15,8 @@ meaning, as PX4's) disables it: y = x.
 The filter starts at the first finite sample (its state set so that a constant input is its steady
 state, PX4's ``reset``), and a change of the cutoff (a PARAM_SET, read at the loop's next tick)
 re-designs it and starts it again at its last output, so the rate the controller sees does not step.
-A sample with a non-finite component is rejected: the state is kept, the output is the last one,
-and the rejection is counted (before a first finite sample the input passes unchanged: there is
+A sample with a non-finite component is rejected: the state is kept, the output is the last one
+(the observer's: its prediction), and the rejection is counted (before a first finite sample the input passes unchanged: there is
 nothing to hold).
 
 What is filtered: the estimate the control laws see (the controller, and the CiLQR planner that
@@ -130,13 +130,15 @@ def rate_observer_step(rate, disturbance, k_rate, k_torque, torque_matrix, inert
                        gyro, out):
     """One tick of the rate observer into ``out`` (3,) from its last ``rate`` (3,), ``disturbance``
     (3,) [N m] updated in place: the rigid body's rate change under torque_matrix @ thrust plus the
-    disturbance, corrected towards ``gyro`` (3,). A non-finite gyro sample gets the prediction alone
-    and returns False (a non-finite thrust: no prediction either, the last rate is kept)."""
+    disturbance, corrected towards ``gyro`` (3,). A non-finite gyro sample gets the prediction alone;
+    a non-finite thrust keeps the last rate; either returns False and leaves the disturbance alone."""
     tau = np.zeros(3)
     for i in range(3):
         for j in range(thrust.shape[0]):
             tau[i] += torque_matrix[i, j] * thrust[j]
-    finite_thrust = np.all(np.isfinite(tau))
+    if not np.all(np.isfinite(tau)):
+        out[:] = rate
+        return False
     jw = inertia @ rate
     rhs = np.empty(3)
     rhs[0] = tau[0] + disturbance[0] - (rate[1] * jw[2] - rate[2] * jw[1])
@@ -145,7 +147,7 @@ def rate_observer_step(rate, disturbance, k_rate, k_torque, torque_matrix, inert
     dw = inertia_inv @ rhs
     predicted = np.empty(3)
     for i in range(3):
-        predicted[i] = rate[i] + dt * dw[i] if finite_thrust else rate[i]
+        predicted[i] = rate[i] + dt * dw[i]
     if not np.all(np.isfinite(gyro)):
         out[:] = predicted
         return False
@@ -211,11 +213,12 @@ class GyroFilter:
         to the sample, where IMU_GYRO_OBS > 0, else the low-pass's."""
         cutoff, observer = float(self.settings.cutoff_hz), float(self.settings.observer_hz)
         if cutoff != self.cutoff_in_use or observer != self.observer_in_use:
+            was_observing = self.observing
             self._design(cutoff, observer)
             if self._started:
                 # on from the last output either way (no step), and with the torque the model misses,
-                # which a new cutoff does not change
-                disturbance = self._disturbance
+                # which a new cutoff does not change (an observer that was off starts from none)
+                disturbance = self._disturbance if was_observing else np.zeros(3)
                 self.reset(self._output)
                 self._disturbance = disturbance
         rate = np.ascontiguousarray(rate, dtype=float)
@@ -235,7 +238,11 @@ class GyroFilter:
                                           self._torque_matrix, self._inertia,
                                           self._inertia_inv, self._dt, np.ascontiguousarray(thrust, dtype=float),
                                           rate, out)
-            self._output = out
+            if np.all(np.isfinite(out)):
+                self._output = out
+            elif np.all(np.isfinite(rate)):
+                self.reset(rate)              # the model ran away (an absurd thrust): start again at the gyro
+                accepted = False
         else:
             accepted = lowpass2p_step(self._delay, self.coefficients, rate, out)
             if accepted:
@@ -243,6 +250,14 @@ class GyroFilter:
         if not accepted:
             self.rejected += 1
         return self._output.copy()
+
+    def motors_changed(self) -> None:
+        """The known failed motors changed (the motor observer's thrust of a stopped motor set to 0):
+        the observer's disturbance starts again from 0. It held the part of the stopped motor's
+        torque it had learned while the failure was unknown (all of it after a long detection, none
+        when it is told at once), which the model now has; kept, that part would count twice. What
+        else it held (a thrust spread) is learned again within about 1 / f_obs."""
+        self._disturbance = np.zeros(3)
 
     def update(self, estimate: StateEstimate) -> StateEstimate:
         """The estimate the control laws use: ``estimate`` with its angular velocity filtered."""

@@ -12,8 +12,8 @@ PARAMS = (
               "gyro low-pass (2nd-order Butterworth) on the controllers' angular velocity: cutoff; "
               "0, or at least half the loop rate, disables it (PX4)",
               default_from="the sensing: 0 with the truth estimator (the paper's ideal rate), the vehicle file's "
-                           "[filtered_rate_loop] gyro_cutoff_hz with the EKF (40 Hz, PX4's default), used where "
-                           "IMU_GYRO_OBS is 0"),
+                           "[filtered_rate_loop] gyro_cutoff_hz with the EKF where its observer_hz is 0 (40 Hz, "
+                           "PX4's default; the EKF's default is the observer, and this 0)"),
     ParamDecl("IMU_GYRO_OBS", ParamType.REAL32, None, 0.0, 250.0, "Hz",
               "rate observer (the rigid body under the motors' torque, corrected towards the gyro) on the "
               "controllers' angular velocity: correction cutoff; > 0 replaces the low-pass, 0 disables it",

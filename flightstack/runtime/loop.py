@@ -167,6 +167,8 @@ class FlightStack:
         self.allocator.set_actuator_bounds(change.u_min, change.u_max)
         self._share_bounds(self._reference_source)
         self.estimator.motor_thrust = np.where(change.failed, 0.0, self.estimator.motor_thrust)
+        # the rate observer's disturbance held the stopped motor's missing torque: now the model does
+        self.gyro_filter.motors_changed()
         # What the motor-gain estimator learned while the failure was unknown is the failure, not a gain.
         self.thrust_gain.reset()
         return StateEstimate(estimate.tick, estimate.position, estimate.velocity, estimate.attitude,

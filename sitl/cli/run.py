@@ -264,6 +264,8 @@ def gyro_filter_options(args: argparse.Namespace, vehicle: VehicleParams) -> Gyr
     if args.gyro_cutoff is None and args.gyro_observer is None:
         return None
     observer = args.gyro_observer or 0.0
+    if observer > 0.0 and args.gyro_cutoff:
+        raise CliError("--gyro-cutoff with --gyro-observer > 0: the observer replaces the low-pass (give one)")
     cutoff = args.gyro_cutoff
     if cutoff is None:
         ekf_loop = args.estimator == "ekf" and vehicle.filtered_gains is not None

@@ -88,7 +88,8 @@ def test_the_rate_options_fly_what_they_say(tmp_path, args, observer_hz, cutoff_
     assert (metrics["gyro_observer_hz"], metrics["gyro_filter_cutoff_hz"]) == (observer_hz, cutoff_hz)
 
 
-def test_a_negative_observer_cutoff_is_one_line(capsys):
-    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--quiet", "--gyro-observer", "-1"]) == 2
+@pytest.mark.parametrize("args", [["--gyro-observer", "-1"], ["--gyro-observer", "5", "--gyro-cutoff", "40"]])
+def test_a_bad_rate_option_is_one_line(capsys, args):
+    assert main(["run", "--scenario", "hover", "--duration", "0.1", "--quiet", *args]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--gyro-observer" in err

@@ -142,3 +142,38 @@ def test_a_bad_observer_cutoff_is_refused():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="rate observer"):
             GyroFilterSettings(observer_hz=bad)
+
+
+def test_a_failure_made_known_is_not_counted_twice():
+    """Motor 3 stops at 0.2 s; until the failure is known (0.5 s) the model still has its thrust and
+    the disturbance learns the torque it lost. When the motor observer's thrust is set to 0, the
+    flight stack tells the observer (``motors_changed``, at the bounds change): the disturbance
+    starts again, the model has the torque now, and the rate error left from the unknown failure
+    only decays. Kept, the learned torque counts twice and the error doubles first."""
+    ticks = 1000
+    commanded = _thrust_profile(ticks)
+    actual = commanded.copy()
+    actual[100:, 2] = 0.0                                   # motor 3 stops at tick 100
+    truth = _rigid_body(actual, np.zeros(3), np.zeros(3))
+    known = 250                                             # the failure becomes known at tick 250
+
+    def fly(move: bool) -> np.ndarray:
+        f = GyroFilter(VEHICLE, GyroFilterSettings(observer_hz=5.0))
+        out = [f.filter(truth[0], np.zeros(8))]
+        for k in range(1, len(truth)):
+            model = commanded[k - 1].copy()
+            if k >= known:
+                model[2] = 0.0
+            if k == known and move:
+                f.motors_changed()
+            out.append(f.filter(truth[k], model))
+        return np.array(out)
+
+    moved = np.abs(fly(True) - truth).max(axis=1)
+    not_moved = np.abs(fly(False) - truth).max(axis=1)
+    before = moved[known - 1]                 # the lag on the torque lost while the failure was unknown
+    assert before > 0.1
+    after = slice(known, known + 100)
+    assert moved[after].max() <= 1.05 * before             # from there it only decays
+    assert not_moved[after].max() > 1.8 * before           # counted twice: it doubles first
+    assert moved[known + 100] < 0.01 and moved[known + 100] < 0.25 * not_moved[known + 100]

@@ -132,6 +132,22 @@ def test_the_landings_force_limit_leaves_a_wrench_the_attitude_can_make(motor):
         limited = Controller(v).update(estimate, dataclasses.replace(reference, force_limit=limit))
         extra = R.T @ (limited.force_world - np.array([0.0, 0.0, v.mass * v.gravity]))
         assert np.max(np.abs(extra)) <= limit + 1e-9
+        # the horizontal part as far as it fits (found by bisection here), the integrator held
+        weight = np.array([0.0, 0.0, v.mass * v.gravity])
+        request = R.T @ (free.force_world - weight)
+        vertical = R[2] * (free.force_world[2] - weight[2])
+        vertical = vertical * min(1.0, limit / np.max(np.abs(vertical)))
+        horizontal = request - R[2] * (free.force_world[2] - weight[2])
+        lo_s, hi_s = 0.0, 1.0
+        if np.max(np.abs(vertical + horizontal)) > limit:
+            for _ in range(60):
+                mid = 0.5 * (lo_s + hi_s)
+                lo_s, hi_s = (mid, hi_s) if np.max(np.abs(vertical + mid * horizontal)) <= limit else (lo_s, mid)
+        else:
+            lo_s = 1.0
+        np.testing.assert_allclose(extra, vertical + lo_s * horizontal, atol=1e-6)
+        if np.max(np.abs(request)) > limit:
+            assert np.all(limited.position_integral == 0.0) and np.any(free.position_integral != 0.0)
         for torque in 0.5 * choice.torque_margin * CORNERS:
             assert attainable(A, lo, hi, np.concatenate([limited.wrench_body[:3], torque]))
         unlimited_out_of_reach += not attainable(A, lo, hi, np.concatenate([free.wrench_body[:3], np.zeros(3)]))
