@@ -238,6 +238,27 @@ class AttitudeOverridePreview:
         return rows
 
 
+@dataclass(frozen=True)
+class LandingPreview:
+    """The limited landing's rows (``FeasibleAttitudeRecovery.update``): the attitude columns of
+    ``attitude``'s, the position from ``start`` (at ``start_tick``) straight down at ``speed``."""
+
+    attitude: ReferencePreview
+    start_tick: int
+    start: np.ndarray          # (3,) m
+    speed: float               # m/s, downwards
+    dt: float
+
+    def rows(self, tick: int, count: int) -> np.ndarray:
+        rows = np.array(self.attitude.rows(tick, count), dtype=float)
+        t = (tick + np.arange(count) - self.start_tick) * self.dt
+        rows[:, 0:2] = self.start[:2]
+        rows[:, 2] = self.start[2] - self.speed * t
+        rows[:, 3:9] = 0.0
+        rows[:, 5] = -self.speed
+        return rows
+
+
 class FeasibleAttitudeRecovery:
     """A setpoint source around another (the scenario's trajectory, the commander): its references
     pass through until a motor failure is known, then the attitude is the recovery's (module
@@ -272,6 +293,7 @@ class FeasibleAttitudeRecovery:
         self.maneuvers = maneuvers
         self.maneuver: ManeuverTracker | None = None      # the maneuver being flown
         self.land_speed = float(default("MPC_LAND_SPEED"))  # m/s, the limited landing's descent
+        self._landing: tuple[int, np.ndarray] | None = None  # the limited landing's last reference (tick, position)
         self.failed: tuple[int, ...] = ()
         self.target: RecoveryAttitude | None = None       # the attitude flown (None: the inner one)
         self.target_attitude: np.ndarray | None = None
@@ -403,6 +425,7 @@ class FeasibleAttitudeRecovery:
             position = np.array(self._estimate.position, dtype=float)
             velocity = np.array([0.0, 0.0, -self.land_speed])
             acceleration = np.zeros(3)
+            self._landing = (tick, position)
         return Reference(position, velocity, acceleration, attitude, shaped.angular_velocity,
                          shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body, limit)
 
@@ -440,7 +463,12 @@ class FeasibleAttitudeRecovery:
         inner = self.inner.preview_source(tick)
         if self.target is None:
             return inner
-        return AttitudeOverridePreview(inner, self.shaper.preview(), self._heading.copy())
+        preview = AttitudeOverridePreview(inner, self.shaper.preview(), self._heading.copy())
+        if self._landing is None or self._force_limit() is None:
+            return preview
+        # the planner predicts the landing flown (its model has no force limit: docs/failures.md)
+        start_tick, start = self._landing
+        return LandingPreview(preview, start_tick, start.copy(), self.land_speed, self.vehicle.dt)
 
     @property
     def landed(self) -> bool:

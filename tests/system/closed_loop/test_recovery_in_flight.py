@@ -184,3 +184,9 @@ def test_a_mid_turn_failure_lands_where_the_vehicle_is_with_its_attitude_held():
     up = log["attitude"][landing][:, 2, :]                     # R^T e3 per tick
     tilt = np.arccos(np.clip(up @ recovery.target.up_body, -1.0, 1.0))
     assert tilt.max() < HELD_ATTITUDE_RAD
+    # what the CiLQR planner is shown is the landing flown: from the vehicle, down at the landing speed
+    last = len(log["position"]) - 1
+    rows = recovery.preview_source(last).rows(last, 20)
+    np.testing.assert_allclose(rows[:, 3:6], np.tile([0.0, 0.0, -default("MPC_LAND_SPEED")], (20, 1)))
+    np.testing.assert_allclose(np.diff(rows[:, 2]), -default("MPC_LAND_SPEED") * v.dt)
+    np.testing.assert_allclose(rows[0, :2], log["position"][last, :2], atol=0.01)
