@@ -52,6 +52,7 @@ from numba import njit
 
 from flightstack.jit import KERNEL
 from flightstack.messages import StateEstimate
+from flightstack.model.equations import euler_rate
 from flightstack.params import ParamBinding, settings_bindings
 from flightstack.vehicle.params import VehicleParams
 
@@ -132,22 +133,13 @@ def rate_observer_step(rate, disturbance, k_rate, k_torque, torque_matrix, inert
     (3,) [N m] updated in place: the rigid body's rate change under torque_matrix @ thrust plus the
     disturbance, corrected towards ``gyro`` (3,). A non-finite gyro sample gets the prediction alone;
     a non-finite thrust keeps the last rate; either returns False and leaves the disturbance alone."""
-    tau = np.zeros(3)
-    for i in range(3):
-        for j in range(thrust.shape[0]):
-            tau[i] += torque_matrix[i, j] * thrust[j]
+    tau = torque_matrix @ thrust + disturbance
     if not np.all(np.isfinite(tau)):
         out[:] = rate
         return False
-    jw = inertia @ rate
-    rhs = np.empty(3)
-    rhs[0] = tau[0] + disturbance[0] - (rate[1] * jw[2] - rate[2] * jw[1])
-    rhs[1] = tau[1] + disturbance[1] - (rate[2] * jw[0] - rate[0] * jw[2])
-    rhs[2] = tau[2] + disturbance[2] - (rate[0] * jw[1] - rate[1] * jw[0])
-    dw = inertia_inv @ rhs
-    predicted = np.empty(3)
-    for i in range(3):
-        predicted[i] = rate[i] + dt * dw[i]
+    # Euler's equation of the plant (flightstack.model.equations), one explicit step
+    dw0, dw1, dw2 = euler_rate(rate[0], rate[1], rate[2], tau, inertia, inertia_inv)
+    predicted = np.array([rate[0] + dt * dw0, rate[1] + dt * dw1, rate[2] + dt * dw2])
     if not np.all(np.isfinite(gyro)):
         out[:] = predicted
         return False
