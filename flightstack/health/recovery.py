@@ -293,7 +293,6 @@ class FeasibleAttitudeRecovery:
         self.maneuvers = maneuvers
         self.maneuver: ManeuverTracker | None = None      # the maneuver being flown
         self.land_speed = float(default("MPC_LAND_SPEED"))  # m/s, the limited landing's descent
-        self._landing: tuple[int, np.ndarray] | None = None  # the limited landing's last reference (tick, position)
         self.failed: tuple[int, ...] = ()
         self.target: RecoveryAttitude | None = None       # the attitude flown (None: the inner one)
         self.target_attitude: np.ndarray | None = None
@@ -425,7 +424,6 @@ class FeasibleAttitudeRecovery:
             position = np.array(self._estimate.position, dtype=float)
             velocity = np.array([0.0, 0.0, -self.land_speed])
             acceleration = np.zeros(3)
-            self._landing = (tick, position)
         return Reference(position, velocity, acceleration, attitude, shaped.angular_velocity,
                          shaped.angular_acceleration, ref.idle, ref.force_body, ref.torque_body, limit)
 
@@ -464,11 +462,12 @@ class FeasibleAttitudeRecovery:
         if self.target is None:
             return inner
         preview = AttitudeOverridePreview(inner, self.shaper.preview(), self._heading.copy())
-        if self._landing is None or self._force_limit() is None:
+        if self._estimate is None or self._force_limit() is None:
             return preview
-        # the planner predicts the landing flown (its model has no force limit: docs/failures.md)
-        start_tick, start = self._landing
-        return LandingPreview(preview, start_tick, start.copy(), self.land_speed, self.vehicle.dt)
+        # the planner predicts the landing flown, from the last update's (its model has no force limit:
+        # docs/failures.md)
+        return LandingPreview(preview, self._tick, np.array(self._estimate.position, dtype=float), self.land_speed,
+                              self.vehicle.dt)
 
     @property
     def landed(self) -> bool:
