@@ -93,6 +93,7 @@ def cmd_maneuvers(args: argparse.Namespace) -> int:
 
     from flightstack.health.maneuver import (VARIANTS, ManeuverLibrary, level_hover_thrust, library_key, library_path,
                                              sample)
+    from flightstack.analysis.capability import ActuatorSet, CapabilityError
     from flightstack.health.maneuver_design import DesignError, require_casadi
     from flightstack.health.recovery import RecoveryAttitudes, failure_sets
     from flightstack.vehicle.params import VehicleConfigError, load_vehicle
@@ -111,10 +112,11 @@ def cmd_maneuvers(args: argparse.Namespace) -> int:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
     n = vehicle.rotor_count
     if args.fail:
-        bad = [m for m in args.fail if not 1 <= m <= n]
-        if bad:
-            raise CliError(f"--fail: motor {bad[0]} does not exist: the vehicle has motors 1..{n}")
         sets = [tuple(sorted({m - 1 for m in args.fail}))]
+        try:
+            ActuatorSet.from_vehicle(vehicle, sets[0])          # names a motor the vehicle does not have
+        except CapabilityError as exc:
+            raise CliError(f"--fail: {exc}") from None
     else:
         attitudes = RecoveryAttitudes(vehicle)
         sets = [s for s in failure_sets(n, pairs=not args.singles) if needs_maneuver(vehicle, s, attitudes)]
